@@ -1,0 +1,1 @@
+"""Skylane bench service."""

@@ -1,0 +1,48 @@
+"""The ``skylane`` command: dispatches to each subcommand's module, imported lazily.
+
+Every module named here has ``main(argv: list[str]) -> int``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "hub": ("services.common.hub", "run the embedded Zenoh hub (a router-mode session)"),
+    "world": ("services.physics.world_cli", "generate or inspect the urban SDF world"),
+    "physics": ("services.physics.main", "run the physics server"),
+    "autopilot": ("services.autopilot.main", "run one vehicle's autopilot"),
+    "policy": ("services.policy.main", "run policy inference"),
+    "safety": ("services.safety.main", "run the safety monitor"),
+    "recorder": ("services.recorder.main", "run the MCAP recorder"),
+    "replay": ("services.recorder.replay", "publish an MCAP recording back onto Zenoh"),
+    "control": ("services.control.main", "run the FastAPI control plane"),
+    "up": ("services.deploy.up", "start and supervise the whole stack"),
+    "demo": ("services.deploy.demo", "the end-to-end demo: three drones fly crossing routes"),
+    "bench": ("services.bench.main", "benchmarks: rtf, latency, estop"),
+    "grid": ("services.grid.cli", "phase 1: grid world and attention DQN (train, eval, view)"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: skylane COMMAND [ARGS...]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"skylane: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

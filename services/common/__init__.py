@@ -1,0 +1,1 @@
+"""Shared contracts every service imports: keyspace, wire messages, codec, Zenoh settings."""

@@ -1,0 +1,130 @@
+"""Every msgpack wire message of Skylane, in one place. Units and frames are in field names.
+
+Frames: ``enu`` is the world frame (x east, y north, z up, metres, origin at the world centre on
+the ground), as in Gazebo/SDF; ``ned`` is PX4's local frame (x north, y east, z down); ``flu`` is
+the body frame (x forward, y left, z up); ``frd`` is PX4's body frame. Quaternions are
+``quat_wxyz`` rotating body (FLU) into world (ENU) unless the name says otherwise.
+Times: ``t_sim_s`` is simulation time in seconds; ``t_wall_s`` is Unix wall time in seconds.
+
+MAVLink traffic (the vehicles' own language) is not defined here: it is raw MAVLink 2 frames,
+see ``services.common.mavlink``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+@dataclass
+class Message:
+    """Base of every msgpack wire message (see ``services.common.codec``)."""
+
+
+@dataclass
+class VehicleState(Message):
+    """Ground truth of one vehicle, from the physics server."""
+
+    uav_id: int
+    t_sim_s: float
+    pos_enu_m: Vec3
+    vel_enu_mps: Vec3
+    quat_wxyz: Quat
+    ang_vel_flu_radps: Vec3
+    motor_cmd: tuple[float, float, float, float]  # normalised 0..1, PX4 quad-x order
+    airspeed_mps: float
+    collided: bool
+    alive: bool  # its autopilot is connected (lockstep: answering)
+
+
+@dataclass
+class WorldState(Message):
+    """Every vehicle's ground truth at one instant (telemetry rate, e.g. 50 Hz)."""
+
+    run_id: str
+    t_sim_s: float
+    step: int
+    wind_enu_mps: Vec3
+    vehicles: list[VehicleState]
+
+
+@dataclass
+class Clock(Message):
+    """Simulation clock, published by the physics server."""
+
+    run_id: str
+    t_sim_s: float
+    step: int
+    t_wall_s: float
+    rtf: float  # sim seconds per wall second over the last window
+    mode: str  # "lockstep" | "realtime"
+    paused: bool
+
+
+@dataclass
+class CollisionEvent(Message):
+    """A vehicle touched something: ``other`` is a model name (building_3, tree_2, ground, uav_1)."""
+
+    run_id: str
+    t_sim_s: float
+    uav_id: int
+    other: str
+    pos_enu_m: Vec3
+
+
+@dataclass
+class SafetyEvent(Message):
+    """What the safety monitor saw. ``kind``: conflict, loss_of_separation, geofence, collision, stale."""
+
+    run_id: str
+    t_sim_s: float
+    kind: str
+    uav_ids: list[int]
+    severity: str  # "info" | "warning" | "critical"
+    detail: str
+    distance_m: float = float("nan")  # separation now (loss_of_separation) or at CPA (conflict)
+    t_cpa_s: float = float("nan")  # time to closest point of approach (conflict)
+    action: str = "none"  # what the monitor did: none, hold, land, estop
+
+
+@dataclass
+class EstopCommand(Message):
+    """Emergency stop: ``uav_ids`` empty means every vehicle. ``behaviour``: hover | land."""
+
+    run_id: str
+    request_id: str
+    t_wall_s: float
+    uav_ids: list[int] = field(default_factory=list)
+    behaviour: str = "hover"
+    pause_physics: bool = True
+    reason: str = ""
+
+
+@dataclass
+class EstopAck(Message):
+    """One service's acknowledgement of an e-stop (``source`` is e.g. autopilot-0 or physics)."""
+
+    run_id: str
+    request_id: str
+    source: str
+    t_wall_s: float
+    uav_id: int = -1
+
+
+@dataclass
+class RunAnnounce(Message):
+    """The control plane's current run: services (re)bind their keys to ``run_id``."""
+
+    run_id: str
+    state: str  # "starting" | "running" | "stopped"
+    scenario_json: str  # the full scenario, JSON text
+    t_wall_s: float
+
+
+#: Every msgpack wire message, by name (recorder schemas, replay, docs).
+ALL_MESSAGES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce)
+}

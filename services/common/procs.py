@@ -1,0 +1,128 @@
+"""Child processes and readiness: used by the launcher, the benchmarks and integration tests.
+
+Processes are stopped with SIGINT, then SIGKILL after a grace period. Readiness is waited on
+through liveliness tokens, never fixed sleeps.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from services.common import keys
+
+
+def free_port() -> int:
+    """A free TCP port on loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceProcess:
+    """One service as a child process: ``skylane <argv...>`` run by this interpreter."""
+
+    def __init__(self, name: str, argv: list[str], log_dir: Path | None = None, env: dict | None = None):
+        self.name = name
+        self.argv = [sys.executable, "-m", "services.cli", *argv]
+        self._log_file = None
+        stdout = None
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            self._log_file = open(log_dir / f"{name}.log", "wb")
+            stdout = self._log_file
+        full_env = dict(os.environ)
+        full_env.update(env or {})
+        full_env.setdefault("PYTHONUNBUFFERED", "1")
+        self.proc = subprocess.Popen(self.argv, stdout=stdout, stderr=subprocess.STDOUT if stdout else None,
+                                     env=full_env, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, grace_s: float = 10.0) -> int:
+        """SIGINT, wait up to ``grace_s``, then SIGKILL. Returns the exit code."""
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signal.SIGINT)
+                self.proc.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if self._log_file:
+            self._log_file.close()
+            self._log_file = None
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+
+
+class LivelinessWatch:
+    """Tracks which liveliness tokens under a key expression are alive."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str | None = None):
+        self._alive: set[str] = set()
+        self._cond = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(
+            key_expr or keys.liveliness_wildcard(), self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+            self._cond.notify_all()
+
+    def alive(self) -> set[str]:
+        with self._cond:
+            return set(self._alive)
+
+    def wait_for(self, wanted: set[str], timeout_s: float = 30.0) -> bool:
+        """Wait until every key in ``wanted`` is alive."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not wanted <= self._alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def wait_gone(self, key: str, timeout_s: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while key in self._alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass

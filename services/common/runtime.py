@@ -1,0 +1,57 @@
+"""Process scaffolding shared by every entry point: logging, graceful shutdown, liveliness."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import threading
+from typing import Iterator
+
+import zenoh
+
+from services.common import keys
+
+_LOG_FORMAT = "%(asctime)s %(levelname).1s %(name)s: %(message)s"
+
+
+def setup_logging(level: str | None = None) -> None:
+    """Configure logging once per process (level from the argument, else INFO)."""
+    logging.basicConfig(level=(level or "INFO").upper(), format=_LOG_FORMAT)
+
+
+def shutdown_event() -> threading.Event:
+    """An event set on SIGINT or SIGTERM (call from the main thread)."""
+    stop = threading.Event()
+
+    def _handler(signum, _frame):
+        logging.getLogger("skylane").info("signal %s: shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    return stop
+
+
+@contextlib.contextmanager
+def liveliness(session: zenoh.Session, service: str, instance: str | None = None) -> Iterator[str]:
+    """Hold a liveliness token for this service instance while the block runs."""
+    key = keys.liveliness_key(service, instance or str(os.getpid()))
+    token = session.liveliness().declare_token(key)
+    try:
+        yield key
+    finally:
+        with contextlib.suppress(Exception):
+            token.undeclare()
+
+
+@contextlib.contextmanager
+def session_scope(settings) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session and always close it (a declared callback subscriber otherwise hangs exit)."""
+    session = settings.open()
+    try:
+        yield session
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()

@@ -1,0 +1,1 @@
+"""Skylane control service."""

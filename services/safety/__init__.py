@@ -1,0 +1,1 @@
+"""Skylane safety service."""
