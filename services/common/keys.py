@@ -13,7 +13,8 @@ Layout (version chunk ``@v1``; ``@`` chunks are never matched by ``*`` or ``**``
     skylane/@v1/<run>/safety/event             safety -> all          msgpack SafetyEvent
     skylane/@v1/<run>/safety/estop             control/safety -> all  msgpack EstopCommand
     skylane/@v1/<run>/safety/estop_ack         autopilot/physics -> * msgpack EstopAck
-    skylane/@v1/<run>/policy/<name>/...        policy service keys
+    skylane/@v1/<run>/policy/progress          policy -> all          msgpack MissionProgress
+    skylane/@v1/<run>/policy/<name>/<leaf>     other policy service keys
     skylane/@v1/@ctl/<service>/<verb>          control-plane RPC (queryables), not run scoped
     skylane/@v1/@ctl/run                       current run announcement (msgpack RunAnnounce)
     skylane/@v1/@live/<service>/<instance>     liveliness token of every service instance
@@ -49,6 +50,7 @@ RUN_CHANNELS = {
     "safety_event": "safety/event",
     "safety_estop": "safety/estop",
     "safety_estop_ack": "safety/estop_ack",
+    "mission_progress": "policy/progress",
 }
 _UAV_BY_PATH = {v: k for k, v in UAV_CHANNELS.items()}
 _RUN_BY_PATH = {v: k for k, v in RUN_CHANNELS.items()}

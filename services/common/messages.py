@@ -123,8 +123,26 @@ class RunAnnounce(Message):
     t_wall_s: float
 
 
+@dataclass
+class MissionProgress(Message):
+    """The flying controller's progress for one vehicle (policy service -> all).
+
+    ``phase``: idle, arming, takeoff, enroute, landing, done, failed, aborted.
+    """
+
+    run_id: str
+    t_sim_s: float
+    uav_id: int
+    phase: str
+    waypoint_index: int  # next waypoint (== count when all reached)
+    waypoint_count: int
+    success: bool  # every waypoint reached and landed without collision
+    detail: str = ""
+
+
 #: Every msgpack wire message, by name (recorder schemas, replay, docs).
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
-    for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce)
+    for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
+                MissionProgress)
 }

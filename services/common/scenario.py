@@ -1,0 +1,159 @@
+"""Scenario files (YAML or JSON): what a run simulates and how it is flown.
+
+Validated with pydantic; an invalid scenario raises ``ScenarioError`` whose message names the
+field at fault (``drones.1.waypoints_enu_m.0``). Positions are world ENU metres.
+Built-in scenarios live in ``services/deploy/scenarios/<name>.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+
+Vec3 = tuple[float, float, float]
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario; ``errors`` lists (field path, message)."""
+
+    def __init__(self, errors: list[tuple[str, str]]):
+        self.errors = errors
+        super().__init__("; ".join(f"{loc}: {msg}" for loc, msg in errors))
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _finite(v: Vec3) -> Vec3:
+    if not all(math.isfinite(c) for c in v):
+        raise ValueError("coordinates must be finite numbers")
+    return v
+
+
+class WorldSpec(_Strict):
+    """Generator parameters of the urban world (see services.physics.world)."""
+
+    rows: int = Field(4, ge=1, le=20, description="building rows along Y")
+    cols: int = Field(5, ge=1, le=20, description="building columns along X")
+    spacing_m: float = Field(35.0, ge=20.0, le=200.0, description="centre-to-centre building spacing")
+    seed: int | None = Field(None, description="world seed (default: the scenario seed)")
+    randomize: bool = Field(False, description="apply domain randomization (heights, trees, wind)")
+
+
+class RandomizationSpec(_Strict):
+    """Domain-randomization ranges (paper §3.2.4)."""
+
+    building_height_m: float = Field(10.0, ge=0, le=30, description="+- around the 40 m height")
+    tree_position_m: float = Field(5.0, ge=0, le=20, description="+- jitter of tree positions")
+    tree_count: tuple[int, int] = Field((5, 15), description="inclusive range of tree count")
+    wind_mps: tuple[float, float] = Field((1.0, 4.0), description="range of the steady wind speed")
+
+    @field_validator("tree_count", "wind_mps")
+    @classmethod
+    def _ordered(cls, v):
+        if v[0] > v[1] or v[0] < 0:
+            raise ValueError("must be [low, high] with 0 <= low <= high")
+        return v
+
+
+class DroneSpec(_Strict):
+    start_enu_m: Vec3 = Field(description="start position on the ground, world ENU")
+    waypoints_enu_m: list[Vec3] = Field(min_length=1, description="waypoint sequence, world ENU")
+    speed_mps: float = Field(5.0, gt=0, le=15.0, description="cruise ground speed")
+    acceptance_radius_m: float = Field(2.0, gt=0, le=20.0)
+
+    _chk_start = field_validator("start_enu_m")(lambda cls, v: _finite(v))
+
+    @field_validator("waypoints_enu_m")
+    @classmethod
+    def _wps(cls, v):
+        for w in v:
+            _finite(w)
+            if w[2] <= 0:
+                raise ValueError("waypoint altitude (z) must be above ground")
+        return v
+
+
+class SafetySpec(_Strict):
+    separation_m: float = Field(5.0, gt=0, le=100)
+    lookahead_s: float = Field(10.0, ge=0, le=120, description="conflict-detection look-ahead")
+    stale_timeout_s: float = Field(2.0, gt=0, le=60)
+    on_conflict: Literal["none", "hold", "land", "estop"] = "none"
+    on_loss_of_separation: Literal["none", "hold", "land", "estop"] = "none"
+    on_geofence: Literal["none", "hold", "land", "estop"] = "hold"
+    on_collision: Literal["none", "hold", "land", "estop"] = "estop"
+    estop_behaviour: Literal["hover", "land"] = "hover"
+
+
+class Scenario(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    description: str = ""
+    seed: int = 0
+    world: WorldSpec = WorldSpec()
+    wind_mps: float = Field(2.5, ge=0, le=20, description="steady wind along +X (east)")
+    gusts: bool = False
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    duration_s: float = Field(120.0, gt=0, le=3600, description="sim-time limit of the run")
+    controller: Literal["scripted", "policy"] = "scripted"
+    policy_checkpoint: str | None = None
+    randomization: RandomizationSpec | None = None
+    safety: SafetySpec = SafetySpec()
+    geofence_xy_m: float = Field(100.0, gt=0, le=10_000)
+    ceiling_m: float = Field(120.0, gt=0, le=10_000)
+    drones: list[DroneSpec] = Field(min_length=1, max_length=100)
+
+    @model_validator(mode="after")
+    def _inside_geofence(self):
+        for i, d in enumerate(self.drones):
+            for j, w in enumerate([d.start_enu_m, *d.waypoints_enu_m]):
+                if abs(w[0]) > self.geofence_xy_m or abs(w[1]) > self.geofence_xy_m or w[2] > self.ceiling_m:
+                    where = "start_enu_m" if j == 0 else f"waypoints_enu_m.{j - 1}"
+                    raise ValueError(f"drones.{i}.{where}: {list(w)} is outside the geofence")
+        if self.controller == "policy" and not self.policy_checkpoint:
+            raise ValueError("policy_checkpoint: required when controller is 'policy'")
+        return self
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+
+def _loc(err: dict) -> str:
+    return ".".join(str(p) for p in err.get("loc", ())) or "scenario"
+
+
+def parse_scenario(data: dict) -> Scenario:
+    """Validate a scenario given as a dict; raises ScenarioError naming the fields at fault."""
+    if not isinstance(data, dict):
+        raise ScenarioError([("scenario", "must be a mapping")])
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError([(_loc(e), e["msg"]) for e in exc.errors()]) from None
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name, or a YAML/JSON file by path."""
+    path = Path(name_or_path)
+    if not path.exists():
+        path = SCENARIO_DIR / f"{name_or_path}.yaml"
+        if not path.exists():
+            raise ScenarioError([("scenario", f"no file {name_or_path!r} and no built-in of that name "
+                                               f"(built-ins: {builtin_names()})")])
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise ScenarioError([("scenario", f"{path}: cannot parse: {exc}")]) from None
+    return parse_scenario(data)
