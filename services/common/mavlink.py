@@ -27,6 +27,49 @@ PX4_SUB_AUTO_RTL = 5
 PX4_SUB_AUTO_LAND = 6
 
 
+# Geodetic reference of the world origin (ENU 0,0,0 on the ground): PX4 SITL's default home.
+# The physics server fills HIL_GPS from world ENU with ``gps_from_ned``; the autopilot maps its
+# GPS fixes back to world coordinates (geofence) with ``ned_from_gps``. Both use these numbers.
+WORLD_ORIGIN_LAT_DEG = 47.397742
+WORLD_ORIGIN_LON_DEG = 8.545594
+WORLD_ORIGIN_ALT_M = 488.0  # AMSL of the world ground plane
+EARTH_RADIUS_M = 6371000.0  # as PX4's CONSTANTS_RADIUS_OF_EARTH
+# Earth magnetic field in the world (NED, gauss); declination 0 so magnetic north is true north.
+WORLD_MAG_NED_GAUSS = (0.21, 0.0, 0.42)
+
+
+def ned_from_gps(lat_deg: float, lon_deg: float, ref_lat_deg: float = WORLD_ORIGIN_LAT_DEG,
+                 ref_lon_deg: float = WORLD_ORIGIN_LON_DEG) -> tuple[float, float]:
+    """North, east metres of (lat, lon) from the reference (PX4 MapProjection: azimuthal equidistant)."""
+    import math
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    rlat, rlon = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    sin_r, cos_r = math.sin(rlat), math.cos(rlat)
+    sin_l, cos_l = math.sin(lat), math.cos(lat)
+    cos_d = math.cos(lon - rlon)
+    arg = max(-1.0, min(1.0, sin_r * sin_l + cos_r * cos_l * cos_d))
+    c = math.acos(arg)
+    k = c / math.sin(c) if abs(c) > 1e-12 else 1.0
+    return (k * (cos_r * sin_l - sin_r * cos_l * cos_d) * EARTH_RADIUS_M,
+            k * cos_l * math.sin(lon - rlon) * EARTH_RADIUS_M)
+
+
+def gps_from_ned(north_m: float, east_m: float, ref_lat_deg: float = WORLD_ORIGIN_LAT_DEG,
+                 ref_lon_deg: float = WORLD_ORIGIN_LON_DEG) -> tuple[float, float]:
+    """Latitude, longitude (degrees) of a point north/east metres from the reference (inverse of ``ned_from_gps``)."""
+    import math
+    rlat, rlon = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    x, y = north_m / EARTH_RADIUS_M, east_m / EARTH_RADIUS_M
+    c = math.hypot(x, y)
+    if c < 1e-15:
+        return ref_lat_deg, ref_lon_deg
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    sin_r, cos_r = math.sin(rlat), math.cos(rlat)
+    lat = math.asin(cos_c * sin_r + (x * sin_c * cos_r) / c)
+    lon = rlon + math.atan2(y * sin_c, c * cos_r * cos_c - x * sin_r * sin_c)
+    return math.degrees(lat), math.degrees(lon)
+
+
 def px4_custom_mode(main: int, sub: int = 0) -> int:
     return (main << 16) | (sub << 24)
 
