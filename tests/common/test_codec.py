@@ -1,0 +1,85 @@
+"""The msgpack codec: round trips, and every malformed payload is rejected with a reason."""
+
+import logging
+import math
+
+import msgpack
+import pytest
+
+from services.common import codec
+from services.common.messages import ALL_MESSAGES, Clock, EstopCommand, VehicleState, WorldState
+
+
+def _vehicle(i=0):
+    return VehicleState(uav_id=i, t_sim_s=1.5, pos_enu_m=(1.0, 2.0, 3.0), vel_enu_mps=(0.0, 0.5, -0.1),
+                        quat_wxyz=(1.0, 0.0, 0.0, 0.0), ang_vel_flu_radps=(0.0, 0.0, 0.1),
+                        motor_cmd=(0.5, 0.5, 0.5, 0.5), airspeed_mps=2.5, collided=False, alive=True)
+
+
+def test_nested_message_round_trips():
+    ws = WorldState(run_id="r", t_sim_s=1.5, step=375, wind_enu_mps=(2.5, 0.0, 0.0),
+                    vehicles=[_vehicle(0), _vehicle(1)])
+    assert codec.decode(WorldState, codec.encode(ws)) == ws
+
+
+def test_defaults_fill_missing_optional_fields():
+    raw = msgpack.packb({"run_id": "r", "request_id": "x", "t_wall_s": 1.0})
+    cmd = codec.decode(EstopCommand, raw)
+    assert cmd.uav_ids == [] and cmd.behaviour == "hover" and cmd.pause_physics is True
+
+
+def _clock_dict(**over):
+    d = {"run_id": "r", "t_sim_s": 1.0, "step": 250, "t_wall_s": 0.0, "rtf": 1.0, "mode": "realtime", "paused": False}
+    d.update(over)
+    return d
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"\xc1", "not msgpack"),
+    (msgpack.packb([1, 2, 3]), "expected a map"),
+    (msgpack.packb({k: v for k, v in _clock_dict().items() if k != "step"}), "Clock.step: missing field"),
+    (msgpack.packb(_clock_dict(step="250")), "Clock.step: expected an integer"),
+    (msgpack.packb(_clock_dict(step=True)), "Clock.step: expected an integer"),
+    (msgpack.packb(_clock_dict(rtf=float("inf"))), "Clock.rtf: infinite"),
+    (msgpack.packb(_clock_dict(paused=1)), "Clock.paused: expected a boolean"),
+    (msgpack.packb(_clock_dict(mode=3)), "Clock.mode: expected a string"),
+])
+def test_malformed_payloads_are_rejected_with_the_field(payload, reason):
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(Clock, payload)
+
+
+def test_wrong_array_length_names_the_path():
+    bad = codec._to_wire(_vehicle())
+    bad["pos_enu_m"] = [1.0, 2.0]
+    with pytest.raises(codec.DecodeError, match=r"VehicleState.pos_enu_m: expected an array of 3"):
+        codec.decode(VehicleState, msgpack.packb(bad))
+    ws = {"run_id": "r", "t_sim_s": 0.0, "step": 0, "wind_enu_mps": [0, 0, 0], "vehicles": [bad]}
+    with pytest.raises(codec.DecodeError, match=r"WorldState.vehicles\[0\].pos_enu_m"):
+        codec.decode(WorldState, msgpack.packb(ws))
+
+
+def test_nan_is_allowed_as_not_set():
+    out = codec.decode(Clock, msgpack.packb(_clock_dict(rtf=float("nan"))))
+    assert math.isnan(out.rtf)
+
+
+def test_oversized_payload_rejected():
+    with pytest.raises(codec.DecodeError, match="exceeds"):
+        codec.decode(Clock, b"\x00" * (codec.MAX_PAYLOAD_BYTES + 1))
+
+
+def test_rejects_counts_and_logs(caplog):
+    rejects = codec.Rejects(logging.getLogger("t"))
+    with caplog.at_level(logging.WARNING):
+        assert rejects.decode(Clock, "k1", b"\xc1") is None
+        assert rejects.decode(Clock, "k1", msgpack.packb({})) is None
+        assert rejects.decode(Clock, "k2", codec.encode(Clock(**_clock_dict()))) is not None
+    assert rejects.total == 2 and rejects.by_key == {"k1": 2}
+    assert "rejected payload on k1" in caplog.text
+
+
+@pytest.mark.parametrize("name", sorted(ALL_MESSAGES))
+def test_every_message_has_a_json_schema(name):
+    schema = codec.json_schema(ALL_MESSAGES[name])
+    assert schema["title"] == name and schema["type"] == "object" and schema["properties"]

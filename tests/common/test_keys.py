@@ -1,0 +1,65 @@
+"""The keyspace: every key built by keys.py parses back to what built it; strangers are rejected."""
+
+import pytest
+
+from services.common import keys
+
+
+@pytest.mark.parametrize("channel", sorted(keys.UAV_CHANNELS))
+def test_uav_keys_round_trip(channel):
+    key = keys.uav_key("run-1", 7, channel)
+    assert key.startswith("skylane/@v1/run-1/uav/7/")
+    parsed = keys.parse_key(key)
+    assert (parsed.kind, parsed.channel, parsed.run, parsed.uav_id) == ("uav", channel, "run-1", 7)
+
+
+@pytest.mark.parametrize("channel", sorted(keys.RUN_CHANNELS))
+def test_run_keys_round_trip(channel):
+    parsed = keys.parse_key(keys.run_key("r_2", channel))
+    assert (parsed.kind, parsed.channel, parsed.run) == ("run", channel, "r_2")
+
+
+def test_liveliness_ctl_policy_and_announce_keys_round_trip():
+    p = keys.parse_key(keys.liveliness_key("autopilot", "3"))
+    assert (p.kind, p.service, p.instance) == ("live", "autopilot", "3")
+    p = keys.parse_key(keys.ctl_key("physics", "start"))
+    assert (p.kind, p.service, p.channel) == ("ctl", "physics", "start")
+    p = keys.parse_key(keys.policy_key("r", "ppo", "obs"))
+    assert (p.kind, p.service, p.channel, p.run) == ("policy", "ppo", "obs", "r")
+    assert keys.parse_key(keys.run_announce_key()).kind == "announce"
+
+
+@pytest.mark.parametrize("bad", [
+    "other/@v1/r/clock",            # foreign root
+    "skylane/@v0/r/clock",          # other version
+    "skylane/@v1/r/uav/x/state",    # non-integer id
+    "skylane/@v1/r/uav/1/nope",     # unknown uav channel
+    "skylane/@v1/r/nope",           # unknown run channel
+    "skylane/@v1/r r/clock",        # bad run chunk
+    "skylane/@v1/@ctl/a/b/c",       # malformed ctl key
+])
+def test_parse_rejects_keys_outside_the_keyspace(bad):
+    with pytest.raises(keys.KeyError_):
+        keys.parse_key(bad)
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "a*", "x" * 65, "@v1"])
+def test_builders_reject_bad_chunks(run):
+    with pytest.raises(keys.KeyError_):
+        keys.run_key(run, "clock")
+
+
+@pytest.mark.parametrize("uav_id", [-1, 1.5, True, "1", 10_000])
+def test_builders_reject_bad_uav_ids(uav_id):
+    with pytest.raises(keys.KeyError_):
+        keys.uav_key("r", uav_id, "state")
+
+
+def test_wildcards_cover_their_keys():
+    import zenoh
+
+    assert zenoh.KeyExpr(keys.uav_wildcard("r", "state")).intersects(zenoh.KeyExpr(keys.uav_key("r", 4, "state")))
+    assert zenoh.KeyExpr(keys.run_wildcard("r")).intersects(zenoh.KeyExpr(keys.run_key("r", "clock")))
+    # '@' chunks are never matched by wildcards: liveliness and control traffic stay out of recordings
+    assert not zenoh.KeyExpr("skylane/@v1/**").intersects(zenoh.KeyExpr(keys.liveliness_key("hub", "1")))
+    assert not zenoh.KeyExpr(keys.run_wildcard("r")).intersects(zenoh.KeyExpr(keys.run_key("q", "clock")))

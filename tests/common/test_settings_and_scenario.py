@@ -1,0 +1,63 @@
+"""Zenoh settings and scenarios fail at start naming the field that is wrong."""
+
+import json
+
+import pytest
+
+from services.common.scenario import ScenarioError, parse_scenario
+from services.common.zenoh_settings import SettingsError, ZenohSettings
+
+
+def test_default_settings_are_a_client_of_the_local_hub_without_multicast():
+    s = ZenohSettings()
+    assert s.mode == "client" and s.connect == ["tcp/127.0.0.1:7447"] and s.multicast_scouting is False
+    conf = s.to_config()  # accepted by zenoh itself
+    assert conf is not None
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"mode": "server"}, "zenoh.mode"),
+    ({"connect": ["127.0.0.1:7447"]}, "zenoh.connect"),
+    ({"connect": []}, "zenoh.connect"),
+    ({"mode": "router", "listen": []}, "zenoh.listen"),
+    ({"gossip": "yes"}, "zenoh.gossip"),
+    ({"conect": ["tcp/1.2.3.4:7447"]}, "zenoh.conect"),
+    ({"connect_timeout_ms": -5}, "zenoh.connect_timeout_ms"),
+])
+def test_bad_settings_name_the_field(data, field):
+    with pytest.raises(SettingsError, match=field.replace(".", r"\.")):
+        ZenohSettings.from_dict(data)
+
+
+def test_settings_from_file(tmp_path):
+    f = tmp_path / "z.json"
+    f.write_text(json.dumps({"zenoh": {"mode": "peer", "connect": ["tcp/10.0.0.1:7447"], "listen": ["tcp/0.0.0.0:7448"]}}))
+    s = ZenohSettings.from_file(f)
+    assert s.mode == "peer" and s.listen == ["tcp/0.0.0.0:7448"]
+
+
+def _scenario(**over):
+    d = {"name": "t", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10]]}]}
+    d.update(over)
+    return d
+
+
+def test_minimal_scenario_gets_defaults():
+    sc = parse_scenario(_scenario())
+    assert sc.clock == "realtime" and sc.wind_mps == 2.5 and sc.safety.separation_m == 5.0
+
+
+@pytest.mark.parametrize("over, field", [
+    ({"drones": []}, "drones"),
+    ({"clock": "warp"}, "clock"),
+    ({"drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, -1]]}]}, "drones.0.waypoints_enu_m"),
+    ({"drones": [{"start_enu_m": [0, 0], "waypoints_enu_m": [[0, 0, 1]]}]}, "drones.0.start_enu_m"),
+    ({"drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[500, 0, 10]]}]}, "drones.0.waypoints_enu_m.0"),
+    ({"wind_mps": -1}, "wind_mps"),
+    ({"surprise": 1}, "surprise"),
+    ({"controller": "policy"}, "policy_checkpoint"),
+])
+def test_bad_scenarios_name_the_field(over, field):
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_scenario(**over))
+    assert field in str(err.value)
