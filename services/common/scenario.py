@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -129,6 +130,16 @@ def _loc(err: dict) -> str:
     return ".".join(str(p) for p in err.get("loc", ())) or "scenario"
 
 
+_MODEL_ERROR = re.compile(r"^Value error, ([A-Za-z0-9_.]+): (.*)$", re.S)
+
+
+def _located(err: dict) -> tuple[str, str]:
+    """(field path, message); a whole-scenario check names its field in the message: move it to the path."""
+    loc, msg = _loc(err), err["msg"]
+    m = _MODEL_ERROR.match(msg) if loc == "scenario" else None
+    return (m.group(1), m.group(2)) if m else (loc, msg)
+
+
 def parse_scenario(data: dict) -> Scenario:
     """Validate a scenario given as a dict; raises ScenarioError naming the fields at fault."""
     if not isinstance(data, dict):
@@ -136,7 +147,7 @@ def parse_scenario(data: dict) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError([(_loc(e), e["msg"]) for e in exc.errors()]) from None
+        raise ScenarioError([_located(e) for e in exc.errors()]) from None
 
 
 def builtin_names() -> list[str]:
