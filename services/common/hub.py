@@ -20,7 +20,7 @@ def main(argv: list[str]) -> int:
     runtime.setup_logging(args.log_level)
     settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB])
     stop = runtime.shutdown_event()
-    with runtime.session_scope(settings) as session, runtime.liveliness(session, "hub"):
+    with runtime.session_scope(settings) as session, runtime.liveliness(session, "hub", "main"):
         log.info("hub up, listening on %s", ", ".join(settings.listen))
         stop.wait()
     log.info("hub stopped")

@@ -126,3 +126,19 @@ class LivelinessWatch:
             self._sub.undeclare()
         except Exception:
             pass
+
+
+def wait_tcp(endpoint: str, timeout_s: float = 30.0) -> bool:
+    """Wait until a ``tcp/HOST:PORT`` endpoint accepts connections (the hub is listening)."""
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp":
+        return True  # only TCP can be probed this way; others are left to Zenoh's own retry
+    host, _, port = addr.rpartition(":")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.02)
+    return False

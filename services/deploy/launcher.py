@@ -1,0 +1,173 @@
+"""Starts the stack as separate processes, waits until each is live, supervises, stops cleanly.
+
+``plan(config)`` is pure: it says which processes to start, with which arguments, and which
+liveliness token means each one is ready. ``Launcher`` runs a plan.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.common import keys, procs, runtime
+from services.common.zenoh_settings import ZenohSettings
+from services.deploy.config import LaunchConfig
+
+log = logging.getLogger("skylane.launcher")
+
+
+@dataclass
+class ProcessSpec:
+    name: str
+    argv: list[str]
+    ready_key: str | None  # liveliness key that means "up"; None: no token to wait for
+    env: dict = field(default_factory=dict)
+
+
+def zenoh_args(settings: ZenohSettings) -> list[str]:
+    out = ["--mode", settings.mode]
+    for e in settings.connect:
+        out += ["--connect", e]
+    for e in settings.listen:
+        out += ["--listen", e]
+    return out
+
+
+def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None = None) -> list[ProcessSpec]:
+    """The processes of this host, in start order. ``extra`` appends arguments per service name."""
+    extra = extra or {}
+    z = zenoh_args(cfg.zenoh_settings())
+    common = ["--log-level", cfg.log_level]
+    specs: list[ProcessSpec] = []
+    if cfg.hub_listen:
+        hub_argv = ["hub", *sum((["--listen", e] for e in cfg.hub_listen), []), *common]
+        specs.append(ProcessSpec("hub", hub_argv, keys.liveliness_key("hub", "main")))
+    run = ["--run", cfg.run]
+    if "physics" in cfg.services:
+        specs.append(ProcessSpec("physics", [
+            "physics", "--drones", str(cfg.drones), "--world", world_file, "--clock", cfg.clock,
+            "--seed", str(cfg.seed), *run, *z, *common, *extra.get("physics", [])],
+            keys.liveliness_key("physics", "main")))
+    if "autopilots" in cfg.services:
+        for i in cfg.ids_here():
+            udp = (["--udp", "--udp-offboard-port", str(cfg.udp_offboard_base + i),
+                    "--udp-local-port", str(cfg.udp_local_base + i), "--udp-gcs-port", str(cfg.udp_gcs_port)]
+                   if cfg.udp else ["--no-udp"])
+            specs.append(ProcessSpec(f"autopilot-{i}", [
+                "autopilot", "--id", str(i), *run, *udp, *z, *common, *extra.get("autopilot", [])],
+                keys.liveliness_key("autopilot", str(i))))
+    work = Path(cfg.work_dir)
+    if "safety" in cfg.services:
+        specs.append(ProcessSpec("safety", ["safety", *run, *z, *common, *extra.get("safety", [])],
+                                 keys.liveliness_key("safety", "main")))
+    if "recorder" in cfg.services:
+        specs.append(ProcessSpec("recorder", [
+            "recorder", *run, "--out-dir", str(work / "recordings"), *z, *common, *extra.get("recorder", [])],
+            keys.liveliness_key("recorder", "main")))
+    if "policy" in cfg.services:
+        specs.append(ProcessSpec("policy", ["policy", *run, *z, *common, *extra.get("policy", [])],
+                                 keys.liveliness_key("policy", "main")))
+    if "control" in cfg.services:
+        specs.append(ProcessSpec("control", [
+            "control", "--host", cfg.control_host, "--port", str(cfg.control_port),
+            "--recordings-dir", str(work / "recordings"), *z, *common, *extra.get("control", [])],
+            keys.liveliness_key("control", "main")))
+    return specs
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+class Launcher:
+    """Runs a plan: start in order, wait for each token, supervise, stop in reverse order."""
+
+    def __init__(self, cfg: LaunchConfig, specs: list[ProcessSpec], log_dir: Path, ready_timeout_s: float = 60.0):
+        self.cfg = cfg
+        self.specs = specs
+        self.log_dir = log_dir
+        self.ready_timeout_s = ready_timeout_s
+        self.children: dict[str, procs.ServiceProcess] = {}
+        self.session = None
+        self.watch: procs.LivelinessWatch | None = None
+        self.failed: dict[str, int] = {}
+
+    def start(self) -> None:
+        try:
+            for spec in self.specs:
+                self._start_one(spec)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start_one(self, spec: ProcessSpec) -> None:
+        log.info("starting %s", spec.name)
+        child = procs.ServiceProcess(spec.name, spec.argv, log_dir=self.log_dir, env=spec.env)
+        self.children[spec.name] = child
+        if spec.name == "hub":
+            for ep in self.cfg.hub_listen:
+                if not procs.wait_tcp(ep, self.ready_timeout_s):
+                    raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}")
+        if self.session is None:
+            self.session = self.cfg.zenoh_settings().open()
+            self.watch = procs.LivelinessWatch(self.session)
+        if spec.ready_key and not self._wait_ready(spec, child):
+            raise LaunchError(f"{spec.name} not live after {self.ready_timeout_s:.0f} s "
+                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}")
+
+    def _wait_ready(self, spec: ProcessSpec, child: procs.ServiceProcess) -> bool:
+        deadline = time.monotonic() + self.ready_timeout_s
+        while time.monotonic() < deadline:
+            if self.watch.wait_for({spec.ready_key}, timeout_s=0.25):
+                return True
+            if not child.alive():
+                return False
+        return False
+
+    def supervise(self, stop: threading.Event, until=None, poll_s: float = 0.2) -> None:
+        """Block until ``stop`` is set or ``until()`` returns true; log children that die."""
+        while not stop.is_set():
+            for name, child in self.children.items():
+                if name not in self.failed and not child.alive():
+                    self.failed[name] = child.proc.returncode
+                    log.error("%s exited with code %s; see %s", name, child.proc.returncode,
+                              self.log_dir / f"{name}.log")
+            if until is not None and until():
+                return
+            stop.wait(poll_s)
+
+    def stop(self) -> dict[str, int]:
+        """SIGINT every child in reverse start order (then kill); returns exit codes."""
+        codes = {}
+        if self.watch is not None:
+            self.watch.close()
+            self.watch = None
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+        for name in reversed(list(self.children)):
+            codes[name] = self.children[name].stop()
+            log.info("%s stopped (exit %s)", name, codes[name])
+        return codes
+
+
+def ensure_world(cfg: LaunchConfig) -> str:
+    """The world file to load: the configured one, or the default world generated into work_dir."""
+    if cfg.world:
+        if not Path(cfg.world).exists():
+            raise LaunchError(f"world: file {cfg.world!r} does not exist")
+        return cfg.world
+    from services.physics import world as world_mod
+
+    out = Path(cfg.work_dir) / "world" / f"default-{cfg.seed}.sdf"
+    world_mod.write(world_mod.generate(world_mod.WorldParams(seed=cfg.seed)), out)
+    return str(out)
+
+
+__all__ = ["LaunchConfig", "Launcher", "ProcessSpec", "plan", "ensure_world", "runtime"]
