@@ -11,6 +11,7 @@ Layout (version chunk ``@v1``; ``@`` chunks are never matched by ``*`` or ``**``
     skylane/@v1/<run>/world/collision          physics -> all         msgpack CollisionEvent
     skylane/@v1/<run>/clock                    physics -> all         msgpack Clock
     skylane/@v1/<run>/safety/event             safety -> all          msgpack SafetyEvent
+    skylane/@v1/<run>/safety/metrics           safety -> all          msgpack SafetyMetrics (live run summary, 1 Hz)
     skylane/@v1/<run>/safety/estop             control/safety -> all  msgpack EstopCommand
     skylane/@v1/<run>/safety/estop_ack         autopilot/physics -> * msgpack EstopAck
     skylane/@v1/<run>/policy/progress          policy -> all          msgpack MissionProgress
@@ -48,6 +49,7 @@ RUN_CHANNELS = {
     "world_collision": "world/collision",
     "clock": "clock",
     "safety_event": "safety/event",
+    "safety_metrics": "safety/metrics",
     "safety_estop": "safety/estop",
     "safety_estop_ack": "safety/estop_ack",
     "mission_progress": "policy/progress",

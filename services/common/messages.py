@@ -87,6 +87,7 @@ class SafetyEvent(Message):
     distance_m: float = float("nan")  # separation now (loss_of_separation) or at CPA (conflict)
     t_cpa_s: float = float("nan")  # time to closest point of approach (conflict)
     action: str = "none"  # what the monitor did: none, hold, land, estop
+    phase: str = "start"  # "start" | "end" of the episode (hysteresis: one of each per episode)
 
 
 @dataclass
@@ -140,9 +141,18 @@ class MissionProgress(Message):
     detail: str = ""
 
 
+@dataclass
+class SafetyMetrics(Message):
+    """The safety monitor's live run metrics (services.safety.metrics.RunSummary as JSON text)."""
+
+    run_id: str
+    t_sim_s: float
+    summary_json: str
+
+
 #: Every msgpack wire message, by name (recorder schemas, replay, docs).
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
-                MissionProgress)
+                MissionProgress, SafetyMetrics)
 }
