@@ -1,0 +1,127 @@
+"""`skylane bench latency`: a MAVLink setpoint sent by a client -> applied by the autopilot.
+
+The client sends SET_POSITION_TARGET_LOCAL_NED (velocity) with a unique value at a fixed rate;
+the autopilot applies it on receipt and echoes the active setpoint as POSITION_TARGET_LOCAL_NED.
+Each sample is the round trip, client send -> echo received: an upper bound on send -> applied.
+Over Zenoh (client -> hub -> autopilot) and over UDP (PX4 SITL's offboard port).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+
+from services.bench.common import percentile, write_json
+from services.common.mavclient import ZenohMavClient
+from services.common.mavlink import mavlink
+from services.deploy.harness import local_stack
+from services.deploy.resources import table
+
+VELOCITY_ONLY = 0b0000_1101_1100_0111  # PX4 type_mask: ignore position, acceleration, yaw, yaw rate
+
+
+def _setpoint(target_system: int, k: int):
+    vx = ((k % 1000) + 1) * 1e-3  # unique per sample, exact in float32
+    return vx, mavlink.MAVLink_set_position_target_local_ned_message(
+        k & 0xFFFFFFFF, target_system, 1, mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
+        0, 0, 0, vx, 0, 0, 0, 0, 0, 0, 0)
+
+
+def _run(send, samples: int, rate_hz: float, echoes: dict, cond: threading.Condition, timeout_s: float) -> list[float]:
+    rtts = []
+    period = 1.0 / rate_hz
+    next_t = time.perf_counter()
+    for k in range(samples):
+        vx = send(k)
+        t0 = time.perf_counter()
+        with cond:
+            ok = cond.wait_for(lambda: vx in echoes, timeout_s)
+            t1 = echoes.pop(vx, None) if ok else None
+            echoes.clear()
+        if t1 is not None:
+            rtts.append((t1 - t0) * 1e3)
+        next_t += period
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+    return rtts
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="skylane bench latency", description=__doc__)
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--rate-hz", type=float, default=50.0, help="command rate (the paper: 50 Hz)")
+    p.add_argument("--transport", choices=["zenoh", "udp", "both"], default="both")
+    p.add_argument("--json", metavar="FILE")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    results = {}
+    with local_stack(drones=1, clock="realtime", udp=args.transport != "zenoh") as stack:
+        run = stack.cfg.run
+        echoes: dict[float, float] = {}
+        cond = threading.Condition()
+
+        def on_msg(m, t):
+            if m.get_type() == "POSITION_TARGET_LOCAL_NED":
+                with cond:
+                    echoes[round(m.vx, 6)] = t
+                    cond.notify_all()
+
+        client = ZenohMavClient(stack.session, run, 0, on_message=on_msg)
+        try:
+            if not client.wait_for(lambda c: "HEARTBEAT" in c.last, 30):
+                raise RuntimeError("no HEARTBEAT from the autopilot over Zenoh")
+            if args.transport in ("zenoh", "both"):
+                def send_z(k):
+                    vx, msg = _setpoint(1, k)
+                    client.send(msg)
+                    return round(vx, 6)
+                _run(send_z, 20, args.rate_hz, echoes, cond, 1.0)  # warm-up
+                results["zenoh"] = _run(send_z, args.samples, args.rate_hz, echoes, cond, 1.0)
+            if args.transport in ("udp", "both"):
+                port = stack.cfg.udp_offboard_base
+                conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
+                                                  source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+                                                  dialect="common")
+                if conn.wait_heartbeat(timeout=30) is None:
+                    raise RuntimeError(f"no HEARTBEAT on UDP {port}")
+                stop = threading.Event()
+
+                def rx():
+                    while not stop.is_set():
+                        m = conn.recv_match(type="POSITION_TARGET_LOCAL_NED", blocking=True, timeout=0.2)
+                        if m is not None:
+                            on_msg(m, time.perf_counter())
+
+                th = threading.Thread(target=rx, daemon=True)
+                th.start()
+
+                def send_u(k):
+                    vx, msg = _setpoint(1, k)
+                    conn.mav.send(msg)
+                    return round(vx, 6)
+                try:
+                    _run(send_u, 20, args.rate_hz, echoes, cond, 1.0)
+                    results["udp"] = _run(send_u, args.samples, args.rate_hz, echoes, cond, 1.0)
+                finally:
+                    stop.set()
+                    th.join(2)
+                    conn.close()
+        finally:
+            client.close()
+    rows, out = [], {"bench": "latency", "samples": args.samples, "rate_hz": args.rate_hz, "results": {}}
+    for name, rtts in results.items():
+        stats = {"received": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),
+                 "mean_ms": sum(rtts) / len(rtts) if rtts else float("nan"), "max_ms": max(rtts, default=float("nan"))}
+        out["results"][name] = stats
+        rows.append([name, f"{stats['received']}/{args.samples}", f"{stats['p50_ms']:.3f}", f"{stats['p99_ms']:.3f}",
+                     f"{stats['mean_ms']:.3f}", f"{stats['max_ms']:.3f}"])
+    print(table(rows, ["transport", "received", "p50 ms", "p99 ms", "mean ms", "max ms"]))
+    print(f"Round trip client send -> POSITION_TARGET_LOCAL_NED echo, {args.rate_hz:g} Hz commands "
+          "(the paper: 2.1 ms mean over ROS 2 DDS at 50 Hz; target p99 <= 1 ms).")
+    write_json(args.json, out)
+    return 0

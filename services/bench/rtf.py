@@ -1,0 +1,107 @@
+"""`skylane bench rtf`: real-time factor of the stack, each autopilot its own process.
+
+Lockstep: how much faster than real time the whole loop (physics step -> every autopilot ->
+actuators -> next step) runs. Real time: whether the stack keeps up with the wall clock for N
+vehicles (RTF >= 0.99 and every autopilot still live). The vehicles are armed and take off so
+that the estimator, controllers and mixer all run, as in a mission.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+from services.bench.common import ClockWatch, write_json
+from services.common import codec, keys
+from services.common.mavclient import ZenohMavClient
+from services.common.mavlink import mavlink
+from services.common.messages import WorldState
+from services.deploy.harness import local_stack
+from services.deploy.resources import ResourceMeter, table
+
+log = logging.getLogger("skylane.bench.rtf")
+
+
+def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> int:
+    """Arm and take off every vehicle; returns how many acknowledged the arm."""
+    armed = 0
+    for c in clients:
+        ok = False
+        deadline = time.monotonic() + timeout_s
+        while not ok and time.monotonic() < deadline:
+            c.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            ack = c.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+            ok = ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+        if ok:
+            armed += 1
+            c.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), alt_m)
+    return armed
+
+
+def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float) -> dict:
+    with local_stack(drones=drones, clock=clock) as stack:
+        session = stack.session
+        watch = ClockWatch(session, stack.cfg.run)
+        alive = {}
+
+        def on_world(sample):
+            try:
+                ws = codec.decode(WorldState, sample.payload.to_bytes())
+            except codec.DecodeError:
+                return
+            alive.update({v.uav_id: v.alive for v in ws.vehicles})
+
+        sub = session.declare_subscriber(keys.run_key(stack.cfg.run, "world_state"), on_world)
+        clients = [ZenohMavClient(session, stack.cfg.run, i) for i in range(drones)]
+        try:
+            if watch.wait_sim_time(0.0, 60.0) is None:
+                raise RuntimeError("no clock from physics")
+            armed = _take_off(clients, 10.0, 60.0) if fly else 0
+            c0 = watch.wait_sim_time(watch.last.t_sim_s + warmup_s, 120.0)
+            w0 = watch.t_recv
+            meter = ResourceMeter({n: ch.pid for n, ch in stack.children.items()})
+            meter.start()
+            time.sleep(seconds)  # the measurement window itself (wall time is what we measure)
+            usage = meter.stop()
+            c1, w1 = watch.last, watch.t_recv
+            rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
+            return {
+                "drones": drones, "clock": clock, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
+                "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
+                "cpu_percent_total": sum(u.cpu_percent for u in usage),
+                "rss_mb_total": sum(u.rss_mb for u in usage),
+                "per_process": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb} for u in usage},
+            }
+        finally:
+            for c in clients:
+                c.close()
+            sub.undeclare()
+            watch.close()
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="skylane bench rtf", description=__doc__)
+    p.add_argument("--drones", type=int, nargs="+", default=[3], help="vehicle counts to measure")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--seconds", type=float, default=15.0, help="wall-clock measurement window")
+    p.add_argument("--warmup-s", type=float, default=3.0, help="sim seconds to skip after take-off")
+    p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
+    p.add_argument("--json", metavar="FILE")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    rows, results = [], []
+    for n in args.drones:
+        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s)
+        results.append(r)
+        holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
+        rows.append([n, r["clock"], f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
+                     f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
+                     f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
+        print(table(rows[-1:], ["drones", "clock", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB",
+                                "RTF>=1"]), flush=True)
+    print()
+    print(table(rows, ["drones", "clock", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]))
+    print("CPU is percent of one core summed over every process of the stack (hub, physics, autopilots).")
+    write_json(args.json, {"bench": "rtf", "results": results})
+    return 0
