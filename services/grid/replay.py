@@ -1,0 +1,75 @@
+"""Replay buffers of single-drone transitions (all drones share one buffer and one network).
+
+``ReplayBuffer`` samples uniformly. ``PrioritizedReplayBuffer`` is proportional prioritised
+replay (Schaul et al. 2016), the paper's suggested remedy for forgetting: P(i) ~ p_i^alpha,
+importance weights (N P(i))^-beta normalised by their max. Sampling is O(capacity) with
+numpy, fine at 100k.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, obs_dim: int, seed: int = 0):
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros(capacity, dtype=np.int64)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.dones = np.zeros(capacity, dtype=np.float32)
+        self.pos = 0
+        self.size = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, obs, actions, rewards, next_obs, dones) -> np.ndarray:
+        n = len(actions)
+        idx = (self.pos + np.arange(n)) % self.capacity
+        self.obs[idx] = obs
+        self.next_obs[idx] = next_obs
+        self.actions[idx] = actions
+        self.rewards[idx] = rewards
+        self.dones[idx] = dones
+        self.pos = int((self.pos + n) % self.capacity)
+        self.size = int(min(self.size + n, self.capacity))
+        return idx
+
+    def _batch(self, idx, weights):
+        return dict(
+            obs=self.obs[idx], actions=self.actions[idx], rewards=self.rewards[idx],
+            next_obs=self.next_obs[idx], dones=self.dones[idx], weights=weights, idx=idx,
+        )
+
+    def sample(self, batch_size: int) -> dict:
+        idx = self.rng.integers(0, self.size, batch_size)
+        return self._batch(idx, np.ones(batch_size, dtype=np.float32))
+
+    def update_priorities(self, idx, td_errors) -> None:  # uniform replay ignores priorities
+        pass
+
+
+class PrioritizedReplayBuffer(ReplayBuffer):
+    def __init__(self, capacity: int, obs_dim: int, seed: int = 0, alpha: float = 0.6,
+                 beta: float = 0.4, eps: float = 1e-3):
+        super().__init__(capacity, obs_dim, seed)
+        self.alpha, self.beta, self.eps = alpha, beta, eps
+        self.priorities = np.zeros(capacity, dtype=np.float64)
+        self.max_priority = 1.0
+
+    def add(self, obs, actions, rewards, next_obs, dones) -> np.ndarray:
+        idx = super().add(obs, actions, rewards, next_obs, dones)
+        self.priorities[idx] = self.max_priority
+        return idx
+
+    def sample(self, batch_size: int) -> dict:
+        p = self.priorities[: self.size] ** self.alpha
+        p /= p.sum()
+        idx = self.rng.choice(self.size, batch_size, p=p)
+        w = (self.size * p[idx]) ** (-self.beta)
+        return self._batch(idx, (w / w.max()).astype(np.float32))
+
+    def update_priorities(self, idx, td_errors) -> None:
+        pr = np.abs(np.asarray(td_errors, dtype=np.float64)) + self.eps
+        self.priorities[idx] = pr
+        self.max_priority = max(self.max_priority, float(pr.max()))
