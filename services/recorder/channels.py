@@ -1,0 +1,144 @@
+"""Which payload each recorded key carries: ONE table, looked up through ``keys.parse_key``.
+
+Three storage kinds:
+
+* ``json``: a msgpack wire message (``services.common.messages``), transcoded to JSON with a
+  JSON schema (MCAP well-known encodings ``json`` / ``jsonschema``). NaN floats become ``null``
+  (JSON has no NaN); replay turns them back into NaN.
+* ``mavlink``: raw MAVLink 2 frames, byte for byte (message encoding ``mavlink2``, no schema).
+* ``raw``: any other key under the run (``policy/<name>/<leaf>``, or a key outside the known
+  keyspace): bytes as received (message encoding ``application/octet-stream``, no schema).
+"""
+
+from __future__ import annotations
+
+import math
+import typing
+from dataclasses import dataclass, fields
+
+from services.common import codec, keys
+from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
+                                      SafetyEvent, SafetyMetrics, VehicleState, WorldState)
+
+MAVLINK = "mavlink2"
+
+#: (parsed key kind, channel name) -> message class, or MAVLINK for raw MAVLink 2 frames.
+CHANNEL_TYPES: dict[tuple[str, str], type[Message] | str] = {
+    ("uav", "sim_sensor"): MAVLINK,
+    ("uav", "sim_actuator"): MAVLINK,
+    ("uav", "mavlink_out"): MAVLINK,
+    ("uav", "mavlink_in"): MAVLINK,
+    ("uav", "state"): VehicleState,
+    ("run", "world_state"): WorldState,
+    ("run", "world_collision"): CollisionEvent,
+    ("run", "clock"): Clock,
+    ("run", "safety_event"): SafetyEvent,
+    ("run", "safety_estop"): EstopCommand,
+    ("run", "safety_estop_ack"): EstopAck,
+    ("run", "mission_progress"): MissionProgress,
+    ("run", "safety_metrics"): SafetyMetrics,
+}
+
+JSON_ENCODING = "json"
+JSONSCHEMA_ENCODING = "jsonschema"
+MAVLINK_ENCODING = "mavlink2"
+RAW_ENCODING = "application/octet-stream"
+MAVLINK_CHANNEL_METADATA = {"protocol": "mavlink2", "dialect": "common"}
+#: Topic prefix of the channel that keeps payloads rejected on a typed channel (see ``invalid_topic``).
+INVALID_PREFIX = "@invalid/"
+MAVLINK2_STX = 0xFD
+MAVLINK2_MIN_FRAME = 12  # header 10 + checksum 2, empty payload
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """How one key is stored: ``kind`` is json, mavlink or raw; ``cls`` is set for json."""
+
+    kind: str
+    cls: type[Message] | None = None
+    run: str | None = None
+
+    @property
+    def message_encoding(self) -> str:
+        return {"json": JSON_ENCODING, "mavlink": MAVLINK_ENCODING, "raw": RAW_ENCODING}[self.kind]
+
+
+def spec_for_key(key: str) -> ChannelSpec:
+    """Storage of one key (never raises: a key outside the keyspace is stored raw)."""
+    try:
+        parsed = keys.parse_key(key)
+    except keys.KeyError_:
+        return ChannelSpec("raw")
+    found = CHANNEL_TYPES.get((parsed.kind, parsed.channel))
+    if found is None:
+        return ChannelSpec("raw", run=parsed.run)
+    if found == MAVLINK:
+        return ChannelSpec("mavlink", run=parsed.run)
+    return ChannelSpec("json", cls=found, run=parsed.run)
+
+
+def invalid_topic(key: str) -> str:
+    """Topic of the channel that stores the payloads of ``key`` that failed validation."""
+    return INVALID_PREFIX + key
+
+
+def is_invalid_topic(topic: str) -> bool:
+    return topic.startswith(INVALID_PREFIX)
+
+
+# -- JSON transcoding ---------------------------------------------------------------------------
+
+def to_json_obj(value: typing.Any) -> typing.Any:
+    """A decoded message as JSON-able data; NaN -> None (JSON has no NaN)."""
+    if isinstance(value, Message):
+        return {f.name: to_json_obj(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [to_json_obj(v) for v in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def from_json_obj(value: typing.Any) -> typing.Any:
+    """Inverse of ``to_json_obj`` for wire data: None -> NaN (no message field is optional)."""
+    if value is None:
+        return math.nan
+    if isinstance(value, dict):
+        return {k: from_json_obj(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [from_json_obj(v) for v in value]
+    return value
+
+
+def _nullable_numbers(schema: typing.Any) -> typing.Any:
+    if isinstance(schema, dict):
+        if schema.get("type") == "number":
+            return {**schema, "type": ["number", "null"], "description": "null encodes NaN (not set)"}
+        return {k: _nullable_numbers(v) for k, v in schema.items()}
+    if isinstance(schema, list):
+        return [_nullable_numbers(v) for v in schema]
+    return schema
+
+
+def recorded_json_schema(cls: type[Message]) -> dict:
+    """The JSON schema written into MCAP for ``cls``: ``codec.json_schema`` with NaN stored as null."""
+    schema = _nullable_numbers(codec.json_schema(cls))
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return schema
+
+
+def sim_time_ns(msg: Message) -> int | None:
+    """Simulation time of a message in ns, if it carries a usable ``t_sim_s``."""
+    t = getattr(msg, "t_sim_s", None)
+    if isinstance(t, float) and math.isfinite(t) and 0.0 <= t < 9.2e9:
+        return int(t * 1e9)
+    return None
+
+
+def looks_like_mavlink2(payload: bytes) -> str | None:
+    """None if the payload starts like a MAVLink 2 frame, else the reason (CRC is not checked)."""
+    if len(payload) < MAVLINK2_MIN_FRAME:
+        return f"{len(payload)} bytes is shorter than a MAVLink 2 frame"
+    if payload[0] != MAVLINK2_STX:
+        return f"first byte 0x{payload[0]:02x} is not the MAVLink 2 start 0xfd"
+    return None

@@ -1,0 +1,212 @@
+"""Bounded hand-off between the Zenoh callback threads and one writer thread. No Zenoh here.
+
+``Sink.offer`` (called on a Zenoh thread) never blocks: it counts the message as received and
+either queues it or, when the queue is full, drops it and counts the drop. The writer thread
+owns the file: it opens, writes and closes recordings in queue order, so a run switch puts
+every message of the old run into the old file.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from services.recorder.writer import McapRecording, count_table
+
+log = logging.getLogger("skylane.recorder")
+
+DEFAULT_QUEUE_MESSAGES = 200_000
+
+
+class Sink:
+    """Where one run's subscriber callback puts messages; counts received and dropped per key."""
+
+    def __init__(self, pipeline: "Pipeline", run_id: str):
+        self._p = pipeline
+        self.run_id = run_id
+        self.received: dict[str, int] = {}
+        self.dropped: dict[str, int] = {}
+
+    def offer(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+        """Queue one message; False (and counted as dropped) if the queue is full. Never blocks."""
+        p = self._p
+        with p._cond:
+            self.received[key] = self.received.get(key, 0) + 1
+            if len(p._queue) >= p.max_messages:
+                self.dropped[key] = self.dropped.get(key, 0) + 1
+                p.dropped_total += 1
+                return False
+            p._queue.append((self, key, payload, log_time_ns))
+            if p._writer_waiting:
+                p._cond.notify()
+        return True
+
+
+@dataclass
+class ClosedFile:
+    run_id: str
+    path: str
+    counts: dict[str, dict[str, int]]
+
+
+OpenFn = Callable[[str, "str | None"], McapRecording]
+
+
+class Pipeline:
+    """The queue and the writer thread. ``open_recording(run_id, scenario_json)`` makes a recording."""
+
+    def __init__(self, open_recording: OpenFn, max_messages: int = DEFAULT_QUEUE_MESSAGES):
+        if not isinstance(max_messages, int) or max_messages < 1:
+            raise ValueError(f"queue_messages: {max_messages!r} must be an integer >= 1")
+        self.max_messages = max_messages
+        self._open = open_recording
+        self._cond = threading.Condition()
+        self._queue: collections.deque = collections.deque()
+        self._writer_waiting = False
+        self._stopping = False
+        self.dropped_total = 0
+        self.late_total = 0  # messages of a run whose file was already closed
+        self.errors: list[str] = []
+        self.closed_files: list[ClosedFile] = []
+        self._current: McapRecording | None = None
+        self._current_sink: Sink | None = None
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+
+    # -- control (any thread) ----------------------------------------------------------------------
+    def _control(self, item: tuple) -> None:
+        with self._cond:  # control items bypass the bound: they are few and must not be lost
+            self._queue.append(item)
+            self._cond.notify()
+
+    def bind(self, run_id: str, scenario_json: str | None = None) -> Sink:
+        """Close the current file (if any) and record ``run_id`` into a new one; returns its sink."""
+        sink = Sink(self, run_id)
+        self._control(("open", sink, scenario_json))
+        return sink
+
+    def set_scenario(self, run_id: str, scenario_json: str) -> None:
+        """Add the scenario metadata to the current file of ``run_id`` if it has none yet."""
+        self._control(("scenario", run_id, scenario_json))
+
+    def unbind(self) -> None:
+        """Close the current file (the caller first stops feeding its sink)."""
+        self._control(("close",))
+
+    def stop(self, timeout_s: float = 60.0) -> None:
+        """Write out everything queued, close the file and end the writer thread."""
+        self._control(("close",))
+        self._control(("stop",))
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.error("writer thread did not finish within %.0f s", timeout_s)
+
+    def wait_idle(self, timeout_s: float = 30.0) -> bool:
+        """Wait until the queue is empty (tests, benchmarks)."""
+        import time
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._queue or not self._writer_waiting:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._thread.is_alive():
+                    return False
+                self._cond.wait(min(left, 0.05))
+            return True
+
+    # -- status (any thread) -----------------------------------------------------------------------
+    def status(self) -> dict:
+        with self._cond:
+            rec, sink = self._current, self._current_sink
+            depth = len(self._queue)
+            received = dict(sink.received) if sink else {}
+            dropped = dict(sink.dropped) if sink else {}
+        table = count_table(dict(rec.counts) if rec else {}, received, dropped) if (rec or sink) else {}
+        totals = {name: sum(row[name] for row in table.values()) for name in ("received", "written", "rejected",
+                                                                              "dropped")}
+        return {
+            "state": "recording" if rec is not None else "idle",
+            "run_id": rec.run_id if rec else None,
+            "file": str(rec.part_path) if rec else None,
+            "queue_depth": depth,
+            "queue_max": self.max_messages,
+            "totals": totals,
+            "channels": table,
+            "dropped_total": self.dropped_total,
+            "late_total": self.late_total,
+            "errors": list(self.errors[-5:]),
+            "closed_files": [{"run_id": c.run_id, "path": c.path} for c in self.closed_files[-20:]],
+        }
+
+    # -- writer thread -----------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue:
+                    self._writer_waiting = True
+                    self._cond.notify_all()  # wakes wait_idle
+                    self._cond.wait()
+                self._writer_waiting = False
+                batch, self._queue = self._queue, collections.deque()
+            for item in batch:
+                if item[0] == "stop":
+                    with self._cond:
+                        self._writer_waiting = True
+                        self._cond.notify_all()
+                    return
+                try:
+                    self._handle(item)
+                except Exception as exc:  # a disk error must not kill the recorder silently
+                    msg = f"{type(exc).__name__}: {exc}"
+                    if len(self.errors) < 1000:
+                        self.errors.append(msg)
+                    log.exception("writer error")
+
+    def _handle(self, item: tuple) -> None:
+        head = item[0]
+        if isinstance(head, Sink):
+            sink, key, payload, t_ns = item
+            if sink is not self._current_sink or self._current is None:
+                self.late_total += 1
+                return
+            self._current.write(key, payload, t_ns)
+        elif head == "open":
+            self._close_current()
+            sink, scenario_json = item[1], item[2]
+            rec = self._open(sink.run_id, scenario_json)
+            with self._cond:
+                self._current, self._current_sink = rec, sink
+            log.info("recording run %s to %s", sink.run_id, rec.part_path)
+        elif head == "scenario":
+            if self._current is not None and self._current.run_id == item[1]:
+                if self._current.set_scenario(item[2]):
+                    log.info("scenario metadata added to %s", self._current.part_path)
+        elif head == "close":
+            self._close_current()
+
+    def _close_current(self) -> None:
+        rec, sink = self._current, self._current_sink
+        if rec is None:
+            return
+        with self._cond:
+            self._current, self._current_sink = None, None
+            received = dict(sink.received) if sink else {}
+            dropped = dict(sink.dropped) if sink else {}
+        path = rec.close(received, dropped)
+        counts = count_table(rec.counts, received, dropped)
+        self.closed_files.append(ClosedFile(rec.run_id, str(path), counts))
+        totals = {n: sum(r[n] for r in counts.values()) for n in ("received", "written", "rejected", "dropped")}
+        log.info("closed %s: %s", path, ", ".join(f"{k} {v}" for k, v in totals.items()))
+
+
+def open_in_dir(out_dir: Path, now_ns: Callable[[], int], settings=None) -> OpenFn:
+    """An ``open_recording`` that writes ``out_dir/<run_id>.mcap`` (the adapter's clock is passed in)."""
+    from services.recorder.writer import McapRecording, final_path_for
+
+    def _open(run_id: str, scenario_json: str | None) -> McapRecording:
+        return McapRecording(final_path_for(Path(out_dir), run_id), run_id, now_ns(), scenario_json, settings)
+
+    return _open

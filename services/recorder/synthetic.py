@@ -1,0 +1,48 @@
+"""Synthetic Skylane traffic (wire messages and MAVLink frames) for the recorder tests and benchmark."""
+
+from __future__ import annotations
+
+from services.common import codec, keys
+from services.common.mavlink import MavEndpoint, mavlink
+from services.common.messages import Clock, SafetyEvent, VehicleState, WorldState
+
+
+def vehicle(uav_id: int, t: float) -> VehicleState:
+    return VehicleState(uav_id=uav_id, t_sim_s=t, pos_enu_m=(1.0 * uav_id, 2.0, 10.0 + t), vel_enu_mps=(0.5, 0.0, 0.0),
+                        quat_wxyz=(1.0, 0.0, 0.0, 0.0), ang_vel_flu_radps=(0.0, 0.0, 0.1),
+                        motor_cmd=(0.5, 0.5, 0.5, 0.5), airspeed_mps=0.5, collided=False, alive=True)
+
+
+def world_state(run: str, step: int, n_uav: int = 3) -> WorldState:
+    t = step * 0.02
+    return WorldState(run_id=run, t_sim_s=t, step=step, wind_enu_mps=(0.0, 1.0, 0.0),
+                      vehicles=[vehicle(i, t) for i in range(n_uav)])
+
+
+def clock(run: str, step: int) -> Clock:
+    return Clock(run_id=run, t_sim_s=step * 0.004, step=step, t_wall_s=1.7e9 + step * 0.004, rtf=1.0,
+                 mode="lockstep", paused=False)
+
+
+def safety_event_nan(run: str) -> SafetyEvent:
+    return SafetyEvent(run_id=run, t_sim_s=1.0, kind="stale", uav_ids=[0], severity="info", detail="x")
+
+
+def hil_actuator(uav_id: int, i: int) -> bytes:
+    ep = MavEndpoint(system_id=1 + uav_id)
+    msg = mavlink.MAVLink_hil_actuator_controls_message(i * 4000, [0.1 * (i % 10)] * 16, 0, 0)
+    return ep.pack(msg)
+
+
+def heartbeat(uav_id: int) -> bytes:
+    ep = MavEndpoint(system_id=1 + uav_id)
+    return ep.pack(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3))
+
+
+def run_keys(run: str) -> dict[str, str]:
+    return {
+        "world": keys.run_key(run, "world_state"),
+        "clock": keys.run_key(run, "clock"),
+        "act0": keys.uav_key(run, 0, "sim_actuator"),
+        "out1": keys.uav_key(run, 1, "mavlink_out"),
+    }

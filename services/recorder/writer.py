@@ -1,0 +1,220 @@
+"""The writer core: one run's messages -> one MCAP file. No Zenoh, no clock (times are given).
+
+Layout of a file (``<run_id>.mcap``, written as ``<run_id>.mcap.part`` and renamed on close):
+
+* one channel per key expression (topic = the key); typed msgpack channels are stored as JSON
+  with a JSON schema named after the message class, MAVLink channels raw (``mavlink2``);
+* a payload that fails validation on a typed channel is counted as ``rejected`` and written, as
+  received, to the channel ``@invalid/<key>`` (``application/octet-stream``, metadata ``invalid_of``,
+  ``expected``): nothing published is silently lost, and replay skips those channels;
+* metadata ``skylane`` (version, run_id, start time), ``scenario`` (``scenario_json``, when known)
+  and, last, ``counts`` (totals, plus one JSON entry per topic: received/written/rejected/dropped);
+* log time = receive wall time (ns); publish time = sim time for messages with ``t_sim_s``,
+  else the log time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from services.common import codec
+from services.recorder import channels
+from services.recorder.channels import ChannelSpec
+
+log = logging.getLogger("skylane.recorder.writer")
+
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+DEFAULT_CHUNK_BYTES = 1024 * 1024
+PART_SUFFIX = ".part"
+PROFILE = "skylane"
+COUNT_FIELDS = ("received", "written", "rejected", "dropped")
+
+
+def skylane_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("skylane")
+    except Exception:  # not installed as a distribution (running from a checkout)
+        return "0+unknown"
+
+
+@dataclass
+class WriterSettings:
+    """compression: zstd | lz4 | none; chunk_bytes: uncompressed chunk size (>= 1 KiB)."""
+
+    compression: str = "zstd"
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES
+
+    def __post_init__(self) -> None:
+        if self.compression not in COMPRESSIONS:
+            raise ValueError(f"compression: {self.compression!r} is not one of {sorted(COMPRESSIONS)}")
+        if not isinstance(self.chunk_bytes, int) or self.chunk_bytes < 1024:
+            raise ValueError(f"chunk_bytes: {self.chunk_bytes!r} must be an integer >= 1024")
+
+
+@dataclass
+class _Channel:
+    id: int
+    spec: ChannelSpec
+    sequence: int = 0
+
+
+@dataclass
+class ChannelCounts:
+    written: int = 0
+    rejected: int = 0
+    last_reason: str = ""
+
+
+def final_path_for(out_dir: Path, run_id: str) -> Path:
+    """``out_dir/<run_id>.mcap``; if taken, ``<run_id>.1.mcap``, ``.2``, ... (never overwrite)."""
+    path = out_dir / f"{run_id}.mcap"
+    n = 0
+    while path.exists() or path.with_name(path.name + PART_SUFFIX).exists():
+        n += 1
+        path = out_dir / f"{run_id}.{n}.mcap"
+    return path
+
+
+class McapRecording:
+    """Writes one run to ``path`` (via ``path.part``); ``close`` finishes the file and renames it."""
+
+    def __init__(self, path: Path, run_id: str, start_time_ns: int, scenario_json: str | None = None,
+                 settings: WriterSettings | None = None):
+        self.settings = settings or WriterSettings()
+        self.path = Path(path)
+        self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
+        self.run_id = run_id
+        self.start_time_ns = start_time_ns
+        self.counts: dict[str, ChannelCounts] = {}
+        self._channels: dict[str, _Channel] = {}
+        self._invalid: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._scenario_written = False
+        self.closed = False
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.part_path, "wb")
+        self._writer = Writer(self._file, chunk_size=self.settings.chunk_bytes,
+                              compression=COMPRESSIONS[self.settings.compression])
+        self._writer.start(profile=PROFILE, library=f"skylane-recorder/{skylane_version()}")
+        self._writer.add_metadata("skylane", {
+            "version": skylane_version(),
+            "run_id": run_id,
+            "start_time_ns": str(start_time_ns),
+            "compression": self.settings.compression,
+        })
+        if scenario_json:
+            self.set_scenario(scenario_json)
+
+    # -- metadata --------------------------------------------------------------------------------
+    def set_scenario(self, scenario_json: str) -> bool:
+        """Add the ``scenario`` metadata record once; returns False if it was already written."""
+        if self._scenario_written or not scenario_json:
+            return False
+        self._writer.add_metadata("scenario", {"scenario_json": scenario_json})
+        self._scenario_written = True
+        return True
+
+    @property
+    def has_scenario(self) -> bool:
+        return self._scenario_written
+
+    # -- channels --------------------------------------------------------------------------------
+    def _schema_id(self, cls) -> int:
+        name = cls.__name__
+        if name not in self._schemas:
+            data = json.dumps(channels.recorded_json_schema(cls), separators=(",", ":")).encode()
+            self._schemas[name] = self._writer.register_schema(name, channels.JSONSCHEMA_ENCODING, data)
+        return self._schemas[name]
+
+    def _channel(self, key: str) -> _Channel:
+        ch = self._channels.get(key)
+        if ch is None:
+            spec = channels.spec_for_key(key)
+            if spec.kind == "json":
+                cid = self._writer.register_channel(key, channels.JSON_ENCODING, self._schema_id(spec.cls),
+                                                    {"skylane_wire": "msgpack"})
+            elif spec.kind == "mavlink":
+                cid = self._writer.register_channel(key, channels.MAVLINK_ENCODING, 0,
+                                                    dict(channels.MAVLINK_CHANNEL_METADATA))
+            else:
+                cid = self._writer.register_channel(key, channels.RAW_ENCODING, 0, {})
+            ch = self._channels[key] = _Channel(cid, spec)
+            self.counts[key] = ChannelCounts()
+        return ch
+
+    def _invalid_channel(self, key: str, spec: ChannelSpec) -> int:
+        cid = self._invalid.get(key)
+        if cid is None:
+            expected = spec.cls.__name__ if spec.cls else spec.kind
+            cid = self._writer.register_channel(channels.invalid_topic(key), channels.RAW_ENCODING, 0,
+                                                {"invalid_of": key, "expected": expected})
+            self._invalid[key] = cid
+        return cid
+
+    # -- messages --------------------------------------------------------------------------------
+    def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+        """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
+        if self.closed:
+            raise RuntimeError("recording is closed")
+        ch = self._channel(key)
+        spec = ch.spec
+        publish_ns = log_time_ns
+        reason = None
+        data = payload
+        if spec.kind == "json":
+            try:
+                msg = codec.decode(spec.cls, payload)
+            except codec.DecodeError as exc:
+                reason = str(exc)
+            else:
+                data = json.dumps(channels.to_json_obj(msg), separators=(",", ":"), allow_nan=False).encode()
+                sim_ns = channels.sim_time_ns(msg)
+                publish_ns = log_time_ns if sim_ns is None else sim_ns
+        elif spec.kind == "mavlink":
+            reason = channels.looks_like_mavlink2(payload)
+        counts = self.counts[key]
+        if reason is not None:
+            counts.rejected += 1
+            counts.last_reason = reason
+            self._writer.add_message(self._invalid_channel(key, spec), log_time_ns, bytes(payload), log_time_ns,
+                                     counts.rejected - 1)
+            return False
+        self._writer.add_message(ch.id, log_time_ns, data, publish_ns, ch.sequence)
+        ch.sequence += 1
+        counts.written += 1
+        return True
+
+    # -- close -----------------------------------------------------------------------------------
+    def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None) -> Path:
+        """Write the ``counts`` metadata, finish the MCAP (summary, footer) and rename ``.part`` away."""
+        if self.closed:
+            return self.path
+        table = count_table(self.counts, received or {}, dropped or {})
+        record = {f"total_{name}": str(sum(row[name] for row in table.values())) for name in COUNT_FIELDS}
+        record.update({key: json.dumps(row, separators=(",", ":")) for key, row in table.items()})
+        self._writer.add_metadata("counts", record)
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        os.replace(self.part_path, self.path)
+        self.closed = True
+        return self.path
+
+
+def count_table(written: dict[str, ChannelCounts], received: dict[str, int],
+                dropped: dict[str, int]) -> dict[str, dict[str, int]]:
+    """Per key: received, written, rejected, dropped (received = written + rejected + dropped)."""
+    out = {}
+    for key in sorted(set(written) | set(received) | set(dropped)):
+        c = written.get(key) or ChannelCounts()
+        out[key] = {"received": received.get(key, c.written + c.rejected + dropped.get(key, 0)),
+                    "written": c.written, "rejected": c.rejected, "dropped": dropped.get(key, 0)}
+    return out

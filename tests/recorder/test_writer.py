@@ -1,0 +1,207 @@
+"""Writer core: (key, payload, t) -> MCAP that the mcap reader reads back as documented."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from services.common import codec, keys
+from services.common.messages import ALL_MESSAGES, Clock, SafetyEvent, WorldState
+from services.recorder import channels, synthetic
+from services.recorder.pipeline import Pipeline, open_in_dir
+from services.recorder.writer import McapRecording, WriterSettings, final_path_for
+
+RUN = "r1"
+T0 = 1_700_000_000_000_000_000
+
+
+def _read(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        msgs = [(s, c, m) for s, c, m in reader.iter_messages(log_time_order=True)]
+    with open(path, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    return summary, msgs, meta
+
+
+def _sample_stream(n: int):
+    k = synthetic.run_keys(RUN)
+    out = []
+    for i in range(n):
+        t = T0 + i * 1_000_000
+        out.append((k["world"], codec.encode(synthetic.world_state(RUN, i)), t))
+        out.append((k["clock"], codec.encode(synthetic.clock(RUN, i)), t + 1))
+        out.append((k["act0"], synthetic.hil_actuator(0, i), t + 2))
+        out.append((k["out1"], synthetic.heartbeat(1), t + 3))
+    return out
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_given_a_stream_when_recorded_then_reader_sees_channels_schemas_encodings_counts(tmp_path, compression):
+    path = tmp_path / f"{RUN}.mcap"
+    rec = McapRecording(path, RUN, T0, scenario_json='{"name": "demo"}',
+                        settings=WriterSettings(compression, chunk_bytes=4096))
+    stream = _sample_stream(50)
+    for key, payload, t in stream:
+        assert rec.write(key, payload, t)
+    assert not path.exists() and rec.part_path.exists()  # nothing complete-looking until close
+    rec.close()
+    assert path.exists() and not rec.part_path.exists()
+
+    summary, msgs, meta = _read(path)
+    k = synthetic.run_keys(RUN)
+    by_topic = {c.topic: c for c in summary.channels.values()}
+    assert set(by_topic) == set(k.values())
+    assert by_topic[k["world"]].message_encoding == "json"
+    assert summary.schemas[by_topic[k["world"]].schema_id].name == "WorldState"
+    assert summary.schemas[by_topic[k["world"]].schema_id].encoding == "jsonschema"
+    assert summary.schemas[by_topic[k["clock"]].schema_id].name == "Clock"
+    for mav in (k["act0"], k["out1"]):
+        assert by_topic[mav].message_encoding == "mavlink2"
+        assert by_topic[mav].schema_id == 0
+        assert by_topic[mav].metadata == {"protocol": "mavlink2", "dialect": "common"}
+    counts = summary.statistics.channel_message_counts
+    assert {by_topic[t].topic: counts[by_topic[t].id] for t in by_topic} == {v: 50 for v in k.values()}
+    assert all(ci.compression == compression for ci in summary.chunk_indexes)
+    assert len(summary.chunk_indexes) > 1  # chunked (4 KiB chunks)
+
+    # payloads: MAVLink byte-identical, JSON decodes to the same message, sim time as publish time
+    originals = {(key, t): payload for key, payload, t in stream}
+    for schema, channel, m in msgs:
+        payload = originals[(channel.topic, m.log_time)]
+        if channel.message_encoding == "mavlink2":
+            assert m.data == payload
+            assert m.publish_time == m.log_time
+        else:
+            cls = ALL_MESSAGES[schema.name]
+            obj = json.loads(m.data)
+            assert codec.decode(cls, msgpack.packb(obj)) == codec.decode(cls, payload)
+            assert m.publish_time == int(obj["t_sim_s"] * 1e9)
+    seqs = [m.sequence for _, c, m in msgs if c.topic == k["clock"]]
+    assert seqs == list(range(50))
+
+    assert meta["scenario"] == {"scenario_json": '{"name": "demo"}'}
+    assert meta["skylane"]["run_id"] == RUN and meta["skylane"]["start_time_ns"] == str(T0)
+    assert meta["counts"]["total_written"] == "200" and meta["counts"]["total_rejected"] == "0"
+    assert json.loads(meta["counts"][k["world"]]) == {"received": 50, "written": 50, "rejected": 0, "dropped": 0}
+
+
+def test_given_malformed_payloads_then_counted_rejected_and_kept_raw_on_invalid_channel(tmp_path):
+    k = synthetic.run_keys(RUN)
+    rec = McapRecording(tmp_path / "x.mcap", RUN, T0)
+    bad = [
+        (k["world"], b"\xc1not msgpack"),
+        (k["world"], msgpack.packb({"run_id": RUN})),  # missing fields
+        (k["clock"], codec.encode(synthetic.world_state(RUN, 1))),  # wrong message type
+        (k["act0"], b"\xfe" * 20),  # MAVLink 1 start byte
+        (k["act0"], b"\xfd\x00"),  # too short
+    ]
+    for i, (key, payload) in enumerate(bad):
+        assert rec.write(key, payload, T0 + i) is False
+    assert rec.write(k["clock"], codec.encode(synthetic.clock(RUN, 3)), T0 + 10)
+    rec.close()
+    summary, msgs, meta = _read(tmp_path / "x.mcap")
+    invalid = {c.topic: c for c in summary.channels.values() if channels.is_invalid_topic(c.topic)}
+    assert set(invalid) == {channels.invalid_topic(k["world"]), channels.invalid_topic(k["clock"]),
+                            channels.invalid_topic(k["act0"])}
+    assert invalid[channels.invalid_topic(k["world"])].metadata == {"invalid_of": k["world"], "expected": "WorldState"}
+    stored = sorted(m.data for _, c, m in msgs if channels.is_invalid_topic(c.topic))
+    assert stored == sorted(p for _, p in bad)
+    assert json.loads(meta["counts"][k["world"]])["rejected"] == 2
+    assert json.loads(meta["counts"][k["clock"]]) == {"received": 2, "written": 1, "rejected": 1, "dropped": 0}
+    assert meta["counts"]["total_rejected"] == "5"
+
+
+def test_nan_is_stored_as_null_and_schema_allows_it(tmp_path):
+    key = keys.run_key(RUN, "safety_event")
+    rec = McapRecording(tmp_path / "s.mcap", RUN, T0)
+    assert rec.write(key, codec.encode(synthetic.safety_event_nan(RUN)), T0)
+    rec.close()
+    summary, msgs, _ = _read(tmp_path / "s.mcap")
+    (schema, _, m), = msgs
+    obj = json.loads(m.data)  # strict JSON: json.loads would accept NaN, so check the text too
+    assert b"NaN" not in m.data and obj["distance_m"] is None
+    assert json.loads(schema.data)["properties"]["distance_m"]["type"] == ["number", "null"]
+    assert math.isnan(channels.from_json_obj(obj)["t_cpa_s"])
+
+
+def test_every_keyspace_channel_has_a_storage_type():
+    for ch in keys.UAV_CHANNELS:
+        assert ("uav", ch) in channels.CHANNEL_TYPES, ch
+    for ch in keys.RUN_CHANNELS:
+        assert ("run", ch) in channels.CHANNEL_TYPES, ch
+    assert channels.spec_for_key(keys.policy_key(RUN, "ppo", "action")).kind == "raw"
+    assert channels.spec_for_key(keys.uav_key(RUN, 2, "sim_sensor")).kind == "mavlink"
+    assert channels.spec_for_key(keys.run_key(RUN, "clock")).cls is Clock
+    assert channels.spec_for_key("skylane/@v1/r1/something/else").kind == "raw"
+
+
+def test_unknown_run_key_is_stored_raw(tmp_path):
+    rec = McapRecording(tmp_path / "u.mcap", RUN, T0)
+    key = keys.policy_key(RUN, "ppo", "action")
+    assert rec.write(key, b"\x01\x02", T0)
+    rec.close()
+    summary, msgs, _ = _read(tmp_path / "u.mcap")
+    (_, c, m), = msgs
+    assert c.topic == key and c.message_encoding == "application/octet-stream" and m.data == b"\x01\x02"
+
+
+def test_final_path_never_overwrites(tmp_path):
+    assert final_path_for(tmp_path, "r") == tmp_path / "r.mcap"
+    (tmp_path / "r.mcap").write_bytes(b"")
+    assert final_path_for(tmp_path, "r") == tmp_path / "r.1.mcap"
+
+
+def test_bad_writer_settings_name_the_field():
+    with pytest.raises(ValueError, match="compression"):
+        WriterSettings("bz2")
+    with pytest.raises(ValueError, match="chunk_bytes"):
+        WriterSettings("zstd", 10)
+
+
+# -- pipeline (queue + writer thread) -----------------------------------------------------------
+
+def test_pipeline_full_queue_drops_and_counts_without_blocking(tmp_path):
+    pipeline = Pipeline(open_in_dir(tmp_path, lambda: T0), max_messages=10)
+    sink = pipeline.bind(RUN)
+    key = keys.run_key(RUN, "clock")
+    payload = codec.encode(synthetic.clock(RUN, 1))
+    # Hold the writer's lock so nothing drains: offers past the bound must drop, not wait.
+    with pipeline._cond:  # noqa: SLF001 (the test freezes the writer thread)
+        results = [sink.offer(key, payload, T0 + i) for i in range(25)]
+    assert results.count(False) >= 14  # the "open" control item may or may not have been taken
+    pipeline.stop()
+    (closed,) = pipeline.closed_files
+    row = closed.counts[key]
+    assert row["received"] == 25 and row["written"] + row["dropped"] == 25 and row["dropped"] == results.count(False)
+    _, msgs, meta = _read(closed.path)
+    assert len(msgs) == row["written"]
+    assert json.loads(meta["counts"][key]) == row
+
+
+def test_pipeline_rebind_puts_each_run_in_its_own_file(tmp_path):
+    pipeline = Pipeline(open_in_dir(tmp_path, lambda: T0))
+    s1 = pipeline.bind("a", '{"s": 1}')
+    for i in range(5):
+        s1.offer(keys.run_key("a", "clock"), codec.encode(synthetic.clock("a", i)), T0 + i)
+    s2 = pipeline.bind("b")
+    pipeline.set_scenario("b", '{"s": 2}')
+    for i in range(7):
+        s2.offer(keys.run_key("b", "clock"), codec.encode(synthetic.clock("b", i)), T0 + i)
+    assert s1.offer(keys.run_key("a", "clock"), codec.encode(synthetic.clock("a", 9)), T0 + 9)  # late
+    assert pipeline.wait_idle()
+    st = pipeline.status()
+    assert st["state"] == "recording" and st["run_id"] == "b" and st["totals"]["written"] == 7
+    pipeline.stop()
+    assert [c.run_id for c in pipeline.closed_files] == ["a", "b"]
+    assert pipeline.late_total == 1
+    for name, n, scen in (("a", 5, '{"s": 1}'), ("b", 7, '{"s": 2}')):
+        _, msgs, meta = _read(tmp_path / f"{name}.mcap")
+        assert len(msgs) == n and meta["scenario"]["scenario_json"] == scen
+        assert all(WorldState is not None and json.loads(m.data)["run_id"] == name for _, _, m in msgs)
+    assert not list(tmp_path.glob("*.part"))
