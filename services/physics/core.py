@@ -1,0 +1,332 @@
+"""The physics core: PyBullet DIRECT stepping quadrotors in the urban world (pure: no Zenoh, no clock).
+
+``PhysicsCore(world, starts, CoreConfig(...))`` loads the world's SDF, spawns one body per
+vehicle and then, per ``step()``: first-order motor lag, rotor thrust and torques through
+``vehicle.allocation_matrix()``, drag on airspeed (steady wind + optional seeded gusts),
+one ``stepSimulation``, contact detection (events once per contact start, named by model) and
+the sensors that are due. Rates (validated to divide the physics rate):
+
+    IMU (accel, gyro)             every step (rate_hz, 250 Hz)
+    barometer, magnetometer       baro_mag_hz (50 Hz)
+    GPS                           gps_hz (10 Hz)
+    proximity (16 rays, 30 m)     ray_hz (10 Hz)
+
+Positions are the body centre in world ENU; a vehicle resting on the ground has its centre at
+``z = vehicle.COLLISION_RADIUS_M`` (a start position z is the ground under it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import pybullet as pb
+
+from services.common import vehicle
+
+from . import aero, world as world_mod
+from .frames import rot_from_xyzw, rotate, rotate_t
+from .sensors import NoiseParams, SensorSuite, specific_force_enu
+
+GROUND_NAME = "ground"
+GROUND_CRASH_SPEED_MPS = 2.0  # touching the ground faster than this is a collision (a landing is not)
+CONTACT_DEBOUNCE_S = 0.2  # a pair must be apart this long before a new contact start is reported
+CONTACT_DISTANCE_M = 1e-3
+
+
+class CoreError(ValueError):
+    """Bad core configuration; the message names the field."""
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    rate_hz: int = 250
+    seed: int = 0
+    gusts: bool = False
+    gust_sigma_mps: float = 1.0
+    gust_tau_s: float = 2.0
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    baro_mag_hz: int = 50
+    gps_hz: int = 10
+    ray_hz: int = 10
+    ray_count: int = 16
+    ray_range_m: float = 30.0
+    ray_threads: int = 1
+
+    def validate(self) -> None:
+        if not isinstance(self.rate_hz, int) or self.rate_hz <= 0 or 1_000_000 % self.rate_hz:
+            raise CoreError(f"rate_hz: {self.rate_hz!r} must be a positive integer dividing 1e6 (exact microseconds)")
+        for name in ("baro_mag_hz", "gps_hz", "ray_hz"):
+            hz = getattr(self, name)
+            if not isinstance(hz, int) or hz <= 0 or self.rate_hz % hz:
+                raise CoreError(f"{name}: {hz!r} must be a positive integer dividing rate_hz={self.rate_hz}")
+        if self.ray_count < 1 or self.ray_range_m <= 1.0:
+            raise CoreError("ray_count must be >= 1 and ray_range_m > 1")
+
+
+@dataclass
+class Drone:
+    """Mutable per-vehicle state; sensors hold the latest reading of each (see ``updated``)."""
+
+    uav_id: int
+    body: int
+    suite: SensorSuite
+    cmd: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # commanded, 0..1
+    motor: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # lagged state, 0..1
+    pos: tuple = (0.0, 0.0, 0.0)
+    quat: tuple = (0.0, 0.0, 0.0, 1.0)  # pybullet x y z w, FLU -> ENU
+    vel: tuple = (0.0, 0.0, 0.0)
+    prev_vel: tuple = (0.0, 0.0, 0.0)
+    ang_vel_world: tuple = (0.0, 0.0, 0.0)
+    rot: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    grounded: bool = True
+    collided: bool = False
+    airspeed_mps: float = 0.0
+    # latest sensor readings
+    imu: tuple = (0.0,) * 6  # ax ay az (m/s^2) gx gy gz (rad/s), FRD
+    mag: tuple = (0.0, 0.0, 0.0)  # gauss, FRD
+    baro: tuple = (0.0, 0.0, 0.0)  # hPa, m AMSL, degC
+    gps: tuple = (0.0,) * 6  # lat deg, lon deg, alt m AMSL, vn ve vd m/s
+    ranges: list = field(default_factory=list)  # m; inf: nothing within range. index 0 ahead, clockwise
+    updated: int = 0  # bit 0 imu, 1 baro+mag, 2 gps, 3 ranges (this step)
+
+    def ang_vel_frd(self) -> tuple:
+        x, y, z = rotate_t(self.rot, self.ang_vel_world)
+        return (x, -y, -z)
+
+    def ang_vel_flu(self) -> tuple:
+        return rotate_t(self.rot, self.ang_vel_world)
+
+
+UPD_IMU, UPD_BARO_MAG, UPD_GPS, UPD_RANGES = 1, 2, 4, 8
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact start: vehicle ``uav_id`` touched ``other`` at ``pos_enu_m``."""
+
+    uav_id: int
+    other: str
+    pos_enu_m: tuple
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """pybullet's C importer prints warnings on fd 1; keep service logs clean."""
+    try:
+        fd = os.dup(1)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+
+
+class PhysicsCore:
+    def __init__(self, world: world_mod.WorldDescription, starts: list, config: CoreConfig = CoreConfig(),
+                 wind_enu_mps: tuple | None = None, start_yaw_enu_rad: float = math.pi / 2):
+        config.validate()
+        self.config = config
+        self.world = world
+        self.dt = 1.0 / config.rate_hz
+        self.dt_us = 1_000_000 // config.rate_hz
+        self.step_count = 0
+        self.wind_steady = tuple(wind_enu_mps if wind_enu_mps is not None else world.wind_enu_mps)
+        self.wind = self.wind_steady
+        self._gust = aero.GustModel(config.seed * 7919 + 17, config.gust_sigma_mps, config.gust_tau_s) \
+            if config.gusts else None
+        self._alpha = aero.motor_lag_alpha(self.dt)
+        self._every_bm = config.rate_hz // config.baro_mag_hz
+        self._every_gps = config.rate_hz // config.gps_hz
+        self._every_ray = config.rate_hz // config.ray_hz
+        self._weight = vehicle.MASS_KG * vehicle.GRAVITY_MPS2
+        self._debounce_steps = max(1, round(CONTACT_DEBOUNCE_S * config.rate_hz))
+
+        cid = pb.connect(pb.DIRECT)
+        self.cid = cid
+        pb.setGravity(0, 0, -vehicle.GRAVITY_MPS2, physicsClientId=cid)
+        pb.setTimeStep(self.dt, physicsClientId=cid)
+        with tempfile.TemporaryDirectory(prefix="skylane-world-") as tmp:
+            path = os.path.join(tmp, "world.sdf")
+            world_mod.write(world, path)
+            with _quiet_stdout():
+                bodies = pb.loadSDF(path, physicsClientId=cid)
+        self.names: dict[int, str] = {}
+        for b in bodies:
+            self.names[b] = pb.getBodyInfo(b, physicsClientId=cid)[1].decode()
+        self.ground_body = next((b for b, n in self.names.items() if n == GROUND_NAME), -1)
+
+        r = vehicle.COLLISION_RADIUS_M
+        shape = pb.createCollisionShape(pb.GEOM_SPHERE, radius=r, physicsClientId=cid)
+        qz = (0.0, 0.0, math.sin(start_yaw_enu_rad / 2), math.cos(start_yaw_enu_rad / 2))
+        self.drones: list[Drone] = []
+        self._by_body: dict[int, Drone] = {}
+        for i, s in enumerate(starts):
+            pos = (float(s[0]), float(s[1]), float(s[2]) + r)
+            body = pb.createMultiBody(vehicle.MASS_KG, shape, -1, pos, qz, physicsClientId=cid)
+            pb.changeDynamics(body, -1, lateralFriction=1.0, rollingFriction=0.1, spinningFriction=0.05,
+                              linearDamping=0.0, angularDamping=0.0, restitution=0.0,
+                              localInertiaDiagonal=vehicle.INERTIA_KGM2, physicsClientId=cid)
+            d = Drone(uav_id=i, body=body, suite=SensorSuite(config.seed, i, config.noise, world.origin_alt_m))
+            d.pos, d.quat = pos, qz
+            d.rot = rot_from_xyzw(qz)
+            d.ranges = [math.inf] * config.ray_count
+            self.names[body] = f"uav_{i}"
+            self.drones.append(d)
+            self._by_body[body] = d
+        self._active: dict[tuple[int, int], int] = {}  # (drone body, other body) -> last step seen in contact
+        n = config.ray_count
+        self._ray_dirs = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n)]
+        self._ray_r0 = r + 0.15
+        self._sense(first=True)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def set_motor_commands(self, uav_id: int, cmd) -> None:
+        """Normalised motor commands 0..1 in PX4 motor order (clamped; NaN -> 0)."""
+        c = self.drones[uav_id].cmd
+        for k in range(4):
+            v = cmd[k]
+            c[k] = 0.0 if not v > 0.0 else (1.0 if v > 1.0 else float(v))
+
+    # -- time ----------------------------------------------------------------------------------
+    @property
+    def t_sim_s(self) -> float:
+        return self.step_count * self.dt
+
+    @property
+    def time_usec(self) -> int:
+        return self.step_count * self.dt_us
+
+    # -- stepping ------------------------------------------------------------------------------
+    def step(self) -> list[Contact]:
+        """Advance one physics step; returns the contact starts of this step."""
+        cid = self.cid
+        if self._gust is not None:
+            self.wind = aero.wind_at(self.wind_steady, self._gust.sample(self.dt))
+        wx, wy, wz = self.wind
+        alpha = self._alpha
+        apply_f, apply_t, wf = pb.applyExternalForce, pb.applyExternalTorque, pb.WORLD_FRAME
+        for d in self.drones:
+            aero.motor_lag(d.motor, d.cmd, alpha)
+            t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
+            r = d.rot
+            vx, vy, vz = d.vel
+            fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz))
+            if d.grounded and t_tot < self._weight:
+                fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
+            # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world
+            force = (r[2] * t_tot + fx, r[5] * t_tot + fy, r[8] * t_tot + fz)
+            apply_f(d.body, -1, force, d.pos, wf, physicsClientId=cid)
+            if tx or ty or tz:
+                apply_t(d.body, -1, rotate(r, (tx, -ty, -tz)), wf, physicsClientId=cid)
+        pb.stepSimulation(physicsClientId=cid)
+        self.step_count += 1
+        get_pq, get_v = pb.getBasePositionAndOrientation, pb.getBaseVelocity
+        for d in self.drones:
+            d.prev_vel = d.vel
+            d.pos, d.quat = get_pq(d.body, physicsClientId=cid)
+            d.vel, d.ang_vel_world = get_v(d.body, physicsClientId=cid)
+            d.rot = rot_from_xyzw(d.quat)
+        events = self._contacts()
+        self._sense()
+        return events
+
+    def _contacts(self) -> list[Contact]:
+        k = self.step_count
+        by_body, ground = self._by_body, self.ground_body
+        for d in self.drones:
+            d.grounded = False
+        touching: set[tuple[int, int]] = set()
+        for c in pb.getContactPoints(physicsClientId=self.cid):
+            if c[8] > CONTACT_DISTANCE_M:
+                continue
+            a, b = c[1], c[2]
+            if a in by_body:
+                touching.add((a, b))
+            if b in by_body:
+                touching.add((b, a))
+        events = []
+        active = self._active
+        for pair in touching:
+            d = by_body[pair[0]]
+            if pair[1] == ground:
+                d.grounded = True
+            last = active.get(pair)
+            active[pair] = k
+            if last is not None and k - last <= self._debounce_steps:
+                continue  # an ongoing contact
+            if pair[1] == ground:
+                pv = d.prev_vel
+                if math.sqrt(pv[0] ** 2 + pv[1] ** 2 + pv[2] ** 2) < GROUND_CRASH_SPEED_MPS:
+                    continue  # a landing or resting, not a crash
+            d.collided = True
+            events.append(Contact(d.uav_id, self.names.get(pair[1], f"body_{pair[1]}"), d.pos))
+        if len(active) > 64 * (len(self.drones) + 1):
+            for pair in [p for p, last in active.items() if k - last > self._debounce_steps]:
+                del active[pair]
+        events.sort(key=lambda e: (e.uav_id, e.other))
+        return events
+
+    def _sense(self, first: bool = False) -> None:
+        k = self.step_count
+        dt = self.dt
+        bm = first or k % self._every_bm == 0
+        gps = first or k % self._every_gps == 0
+        rays = first or k % self._every_ray == 0
+        flags = UPD_IMU | (UPD_BARO_MAG if bm else 0) | (UPD_GPS if gps else 0) | (UPD_RANGES if rays else 0)
+        wx, wy, wz = self.wind
+        for d in self.drones:
+            s = d.suite
+            f = specific_force_enu(d.vel, d.prev_vel, dt)
+            d.imu = s.imu(f, d.rot, d.ang_vel_frd())
+            vx, vy, vz = d.vel
+            d.airspeed_mps = math.sqrt((vx - wx) ** 2 + (vy - wy) ** 2 + (vz - wz) ** 2)
+            if bm:
+                d.mag = s.mag(d.rot)
+                d.baro = s.baro(d.pos[2])
+            if gps:
+                d.gps = s.gps(d.pos, d.vel)
+            d.updated = flags
+        if rays:
+            self._cast_rays()
+
+    def _cast_rays(self) -> None:
+        n = self.config.ray_count
+        rng, r0 = self.config.ray_range_m, self._ray_r0
+        froms, tos = [], []
+        for d in self.drones:
+            r = d.rot
+            h = math.hypot(r[0], r[3])
+            ca, sa = (r[0] / h, r[3] / h) if h > 1e-6 else (1.0, 0.0)  # heading in the horizontal plane
+            x, y, z = d.pos
+            for co, so in self._ray_dirs:  # clockwise from the heading, seen from above
+                ux, uy = ca * co + sa * so, sa * co - ca * so
+                froms.append((x + r0 * ux, y + r0 * uy, z))
+                tos.append((x + rng * ux, y + rng * uy, z))
+        hits = pb.rayTestBatch(froms, tos, numThreads=self.config.ray_threads, physicsClientId=self.cid)
+        sigma = self.config.noise.range_m
+        for i, d in enumerate(self.drones):
+            out = d.ranges
+            g = d.suite.range_rng.gauss
+            for k in range(n):
+                h = hits[i * n + k]
+                out[k] = math.inf if h[0] < 0 else max(0.0, r0 + h[2] * (rng - r0) + g(0.0, sigma))
+
+    # -- outputs -------------------------------------------------------------------------------
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            pb.disconnect(physicsClientId=self.cid)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

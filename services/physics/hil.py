@@ -1,0 +1,185 @@
+"""PX4's simulator contract in MAVLink 2 (pure): pack HIL_* sensor messages, parse HIL_ACTUATOR_CONTROLS.
+
+Frames are byte-identical to pymavlink's (``services.common.mavlink``) but packed with
+``struct`` + the pymavlink CRC directly, ~4x faster (tests compare the bytes).
+
+Units (MAVLink spec): HIL_SENSOR acc m/s^2, gyro rad/s, mag gauss, abs_pressure hPa,
+pressure_alt m, temperature degC, body FRD; HIL_GPS lat/lon degE7, alt mm AMSL, eph/epv cm,
+vel/vn/ve/vd cm/s, cog cdeg; HIL_STATE_QUATERNION attitude FRD->NED (w x y z), body rates rad/s,
+lat/lon degE7, alt mm, vx/vy/vz cm/s (NED), accel mG. OBSTACLE_DISTANCE: 16 sectors of 22.5 deg
+clockwise from the nose (frame BODY_FRD), cm, max_distance + 1 = nothing in range.
+Every ``time_usec`` is the simulation time in microseconds.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+from pymavlink.generator.mavcrc import x25crc
+
+from services.common.mavlink import mavlink as ml
+
+from . import frames
+from .core import Drone
+from .sensors import cog_deg
+
+# fields_updated bits of HIL_SENSOR (PX4 SimulatorMavlink's SensorSource)
+FIELDS_ACCEL = 0b111
+FIELDS_GYRO = 0b111000
+FIELDS_MAG = 0b111000000
+FIELDS_BARO = 0b1101000000000  # abs_pressure | pressure_alt | temperature
+FLAG_LOCKSTEP = 1  # HIL_ACTUATOR_CONTROLS flags bit 1 (value 1)
+ARMED = ml.MAV_MODE_FLAG_SAFETY_ARMED
+
+_HDR = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SENSOR = ml.MAVLink_hil_sensor_message
+_GPS = ml.MAVLink_hil_gps_message
+_STATE = ml.MAVLink_hil_state_quaternion_message
+_OBST = ml.MAVLink_obstacle_distance_message
+_ACT = ml.MAVLink_hil_actuator_controls_message
+_ACT_LEN = _ACT.unpacker.size
+MG_PER_MPS2 = 1000.0 / 9.80665
+
+try:  # pymavlink's fast path (fastcrc), else its pure-Python CRC
+    from fastcrc import crc16 as _fcrc
+
+    def _crc(buf: bytes, extra: int) -> int:
+        return _fcrc.mcrf4xx(bytes((extra,)), _fcrc.mcrf4xx(buf, 0xFFFF))
+except Exception:  # pragma: no cover
+    def _crc(buf: bytes, extra: int) -> int:
+        c = x25crc(buf)
+        c.accumulate(bytes((extra,)))
+        return c.crc
+
+
+def _clamp_i(v: float, lo: int, hi: int) -> int:
+    if v != v:
+        return 0
+    return lo if v < lo else hi if v > hi else int(round(v))
+
+
+class HilPacker:
+    """One vehicle's MAVLink 2 sender (its own sequence number), as PX4's simulator is for it."""
+
+    def __init__(self, system_id: int = 1, component_id: int = 0):
+        self.sys, self.comp = system_id, component_id
+        self.seq = 0
+
+    def frame(self, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 trailing-zero truncation
+            n -= 1
+        payload = payload[:n]
+        hdr = _HDR.pack(0xFD, n, 0, 0, self.seq, self.sys, self.comp, msg_id & 0xFFFF, msg_id >> 16)
+        self.seq = (self.seq + 1) & 0xFF
+        body = hdr[1:] + payload
+        return hdr[:1] + body + _CRC.pack(_crc(body, crc_extra))
+
+    def sensor(self, time_usec: int, d: Drone) -> bytes:
+        ax, ay, az, gx, gy, gz = d.imu
+        mx, my, mz = d.mag
+        p, palt, temp = d.baro
+        bits = FIELDS_ACCEL | FIELDS_GYRO
+        if d.updated & 2:
+            bits |= FIELDS_MAG | FIELDS_BARO
+        return self.frame(_SENSOR.id, _SENSOR.crc_extra, _SENSOR.unpacker.pack(
+            time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p, 0.0, palt, temp, bits, 0))
+
+    def gps(self, time_usec: int, d: Drone) -> bytes:
+        lat, lon, alt, vn, ve, vd = d.gps
+        vel = math.hypot(vn, ve)
+        return self.frame(_GPS.id, _GPS.crc_extra, _GPS.unpacker.pack(
+            time_usec, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
+            30, 50, _clamp_i(vel * 100, 0, 65534), _clamp_i(vn * 100, -32767, 32767),
+            _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
+            _clamp_i(cog_deg(vn, ve) * 100, 0, 35999) if vel > 0.2 else 65535, 3, 12, 0, 0))
+
+    def state(self, time_usec: int, d: Drone, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> bytes:
+        """Ground truth; ``lat/lon/alt`` from the true position (the adapter computes them)."""
+        q = frames.quat_ned_frd(d.quat)
+        p, qr, r = d.ang_vel_frd()
+        vn, ve, vd = frames.enu_to_ned(d.vel)
+        ax, ay, az = d.imu[0:3]
+        speed = _clamp_i(d.airspeed_mps * 100, 0, 65535)
+        return self.frame(_STATE.id, _STATE.crc_extra, _STATE.unpacker.pack(
+            time_usec, *q, p, qr, r, int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)),
+            int(round(alt_amsl_m * 1000.0)), _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767),
+            _clamp_i(vd * 100, -32767, 32767), speed, speed, _clamp_i(ax * MG_PER_MPS2, -32767, 32767),
+            _clamp_i(ay * MG_PER_MPS2, -32767, 32767), _clamp_i(az * MG_PER_MPS2, -32767, 32767)))
+
+    def obstacles(self, time_usec: int, ranges, max_range_m: float) -> bytes:
+        n = len(ranges)
+        max_cm = int(max_range_m * 100)
+        dist = [65535] * 72
+        for k in range(min(n, 72)):
+            v = ranges[k]
+            dist[k] = max_cm + 1 if v == math.inf else _clamp_i(v * 100, 0, max_cm)
+        inc = 360.0 / n
+        return self.frame(_OBST.id, _OBST.crc_extra, _OBST.unpacker.pack(
+            time_usec, *dist, 10, max_cm, ml.MAV_DISTANCE_SENSOR_LASER, int(round(inc)), inc, 0.0,
+            ml.MAV_FRAME_BODY_FRD))
+
+
+@dataclass(frozen=True)
+class ActuatorCommand:
+    time_usec: int
+    motors: tuple[float, float, float, float]  # normalised 0..1, PX4 motor order (0 when disarmed)
+    armed: bool
+    lockstep: bool
+
+
+class ActuatorParser:
+    """Parses one Zenoh payload of HIL_ACTUATOR_CONTROLS; ``parse`` returns (command, None) or (None, reason).
+
+    Fast path: a single unsigned MAVLink 2 frame, CRC-checked. Anything else goes through pymavlink.
+    """
+
+    def __init__(self):
+        self._slow = ml.MAVLink(None)
+        self._slow.robust_parsing = True
+
+    def parse(self, data: bytes) -> tuple[ActuatorCommand | None, str | None]:
+        data = bytes(data)
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and data[2] == 0:
+            plen = data[1]
+            msg_id = data[7] | (data[8] << 8) | (data[9] << 16)
+            if n == 12 + plen and msg_id == _ACT.id:
+                body = data[1:10 + plen]
+                if _crc(body, _ACT.crc_extra) != _CRC.unpack_from(data, 10 + plen)[0]:
+                    return None, "bad CRC"
+                payload = data[10:10 + plen] + bytes(max(0, _ACT_LEN - plen))
+                return _command(_ACT.unpacker.unpack(payload[:_ACT_LEN]))
+        try:
+            msgs = self._slow.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink raises several types on garbage
+            return None, f"not MAVLink: {exc}"
+        acts = [m for m in msgs if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
+        if not acts:
+            kinds = sorted({m.get_type() for m in msgs})
+            return None, f"no HIL_ACTUATOR_CONTROLS in payload (got {kinds or 'nothing'})"
+        m = acts[-1]
+        return _command((m.time_usec, m.flags, *m.controls, m.mode))
+
+
+def _command(v) -> tuple[ActuatorCommand | None, str | None]:
+    time_usec, flags = v[0], v[1]
+    controls, mode = v[2:18], v[18]
+    armed = bool(mode & ARMED)
+    motors = []
+    for c in controls[:4]:
+        if c != c:
+            return None, "NaN motor command"
+        motors.append(0.0 if c < 0.0 or not armed else 1.0 if c > 1.0 else float(c))
+    return ActuatorCommand(int(time_usec), tuple(motors), armed, bool(flags & FLAG_LOCKSTEP)), None
+
+
+def pack_actuator(packer: HilPacker, time_usec: int, motors, armed: bool = True, lockstep: bool = True) -> bytes:
+    """What an autopilot sends (tests, benchmarks): HIL_ACTUATOR_CONTROLS with controls[0:4] = motors."""
+    controls = list(motors) + [0.0] * (16 - len(motors))
+    mode = ARMED if armed else 0
+    return packer.frame(_ACT.id, _ACT.crc_extra,
+                        _ACT.unpacker.pack(time_usec, FLAG_LOCKSTEP if lockstep else 0, *controls, mode))
