@@ -1,0 +1,49 @@
+"""Battery model (pure core): energy drawn by the motors (ideal induced power / efficiency) plus avionics."""
+
+from __future__ import annotations
+
+import math
+
+from services.autopilot.params import Params
+from services.common import vehicle
+
+AIR_DENSITY_KGM3 = 1.225
+
+
+class Battery:
+    """``update(dt, motor_cmds)`` integrates the energy used; read ``remaining`` (0..1), ``voltage_v``, ``current_a``."""
+
+    def __init__(self, params: Params | None = None):
+        self.p = params or Params()
+        area = math.pi * self.p.BAT_ROTOR_RADIUS_M ** 2
+        # P_i = T_i^1.5 / sqrt(2 rho A) / eta  (momentum theory)
+        self._k = 1.0 / (math.sqrt(2.0 * AIR_DENSITY_KGM3 * area) * self.p.BAT_PROP_EFF)
+        self.reset()
+
+    def reset(self, remaining: float = 1.0) -> None:
+        self.capacity_j = self.p.BAT_CAPACITY_WH * 3600.0
+        self.energy_j = self.capacity_j * remaining
+        self.power_w = 0.0
+
+    def power(self, motor_cmds) -> float:
+        t_max = vehicle.MAX_THRUST_N
+        k = self._k
+        return self.p.BAT_AVIONICS_W + sum(k * (u * t_max) ** 1.5 for u in motor_cmds if u > 0.0)
+
+    def update(self, dt: float, motor_cmds) -> float:
+        self.power_w = self.power(motor_cmds)
+        self.energy_j = max(0.0, self.energy_j - self.power_w * dt)
+        return self.remaining
+
+    @property
+    def remaining(self) -> float:
+        return self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0
+
+    @property
+    def voltage_v(self) -> float:
+        p = self.p
+        return p.BAT_V_EMPTY + (p.BAT_V_FULL - p.BAT_V_EMPTY) * self.remaining
+
+    @property
+    def current_a(self) -> float:
+        return self.power_w / max(self.voltage_v, 1e-3)

@@ -1,0 +1,285 @@
+"""Commander (pure core): arming, flight-mode state machine and failsafes, after PX4's commander.
+
+States: DISARMED, IDLE (armed on the ground), TAKEOFF, HOLD (loiter), OFFBOARD, LAND, RTL.
+Requests return a ``Result`` (and a reason); they never raise. ``update(now_us, health)`` runs the
+failsafes and auto-disarm on sim time. Failsafe meanings follow PX4's defaults:
+
+* offboard setpoint loss for COM_OF_LOSS_T (1.0 s) -> COM_OBL_ACT (hold)
+* data link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen) -> NAV_DLL_ACT (return)
+* geofence breach -> GF_ACTION (hold)
+* battery low -> return, critical -> land
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from services.autopilot.params import Params
+
+
+class State(enum.Enum):
+    DISARMED = "disarmed"
+    IDLE = "idle"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    OFFBOARD = "offboard"
+    LAND = "land"
+    RTL = "rtl"
+
+
+class Result(enum.IntEnum):
+    """Values match MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+# Failsafe action codes (COM_OBL_ACT, NAV_DLL_ACT, GF_ACTION)
+ACT_NONE, ACT_HOLD, ACT_LAND, ACT_RETURN = 0, 1, 2, 3
+FORCE_ARM_MAGIC = 21196
+OFFBOARD_STREAM_WINDOW_US = 1_000_000  # setpoints counted over this window for the >2 Hz check
+
+
+@dataclass
+class Health:
+    """What the arming checks and failsafes look at (filled by the core every step)."""
+
+    converged: bool = False
+    gps_ok: bool = False
+    battery: float = 1.0  # remaining fraction
+    inside_geofence: bool = True
+    landed: bool = True  # land detector
+    geofence_reason: str = ""
+
+
+class Commander:
+    def __init__(self, params: Params | None = None):
+        self.p = params or Params()
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = State.DISARMED
+        self.selected = State.HOLD  # mode chosen while disarmed (shown in HEARTBEAT)
+        self.armed_at_us = -1
+        self.ever_in_air = False
+        self.landed_since_us = -1
+        self.takeoff_alt_m = self.p.MIS_TAKEOFF_ALT  # above home
+        self.failsafe = ""  # reason of the last failsafe still in effect ("" none)
+        self.events: list[tuple[int, str]] = []  # (MAV_SEVERITY, text), drained by the MAVLink layer
+        self._sp_times: list[int] = []
+        self.last_sp_us = -1
+        self.gcs_seen = False
+        self.last_gcs_us = -1
+        self._dl_lost = False
+        self._gf_latched = False
+        self._bat_low = False
+        self._bat_crit = False
+        self.transitions = 0
+
+    # -- helpers ---------------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        return self.state is not State.DISARMED
+
+    def _event(self, severity: int, text: str) -> None:
+        self.events.append((severity, text))
+        if len(self.events) > 32:
+            del self.events[:-32]
+
+    def _set(self, state: State) -> None:
+        if state is not self.state:
+            self.state = state
+            self.transitions += 1
+
+    def offboard_ready(self, now_us: int) -> bool:
+        """A setpoint stream is running: >= 2 setpoints in the last window, the last one fresh."""
+        p = self.p
+        if self.last_sp_us < 0 or now_us - self.last_sp_us > 1e6 / p.COM_OF_MIN_RATE_HZ:
+            return False
+        recent = [t for t in self._sp_times if now_us - t <= OFFBOARD_STREAM_WINDOW_US]
+        return len(recent) >= 2
+
+    # -- inputs ----------------------------------------------------------------------------
+    def offboard_setpoint(self, now_us: int) -> None:
+        self.last_sp_us = now_us
+        self._sp_times.append(now_us)
+        if len(self._sp_times) > 16:
+            del self._sp_times[:-16]
+
+    def gcs_heartbeat(self, now_us: int) -> None:
+        self.gcs_seen = True
+        self.last_gcs_us = now_us
+        if self._dl_lost:
+            self._dl_lost = False
+            self._event(5, "data link regained")
+
+    # -- requests --------------------------------------------------------------------------
+    def arm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:
+        if self.armed:
+            return Result.ACCEPTED, "already armed"
+        if not force:
+            if not health.converged:
+                return Result.TEMPORARILY_REJECTED, "arming denied: estimator not converged"
+            if not health.gps_ok:
+                return Result.TEMPORARILY_REJECTED, "arming denied: no GPS fix"
+            if health.battery <= self.p.BAT_LOW_THR:
+                return Result.TEMPORARILY_REJECTED, "arming denied: battery low"
+            if not health.inside_geofence:
+                return Result.TEMPORARILY_REJECTED, "arming denied: outside geofence"
+            if not health.landed:
+                return Result.TEMPORARILY_REJECTED, "arming denied: not landed"
+        self.armed_at_us = now_us
+        self.ever_in_air = False
+        self.landed_since_us = now_us
+        self.failsafe = ""
+        self._gf_latched = self._dl_lost = False
+        if self.selected is State.OFFBOARD and self.offboard_ready(now_us):
+            self._set(State.OFFBOARD)
+        elif self.selected is State.TAKEOFF:
+            self._set(State.TAKEOFF)
+        else:
+            self._set(State.IDLE)
+        self._event(6, "armed" + (" (forced)" if force else ""))
+        return Result.ACCEPTED, ""
+
+    def disarm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:
+        if not self.armed:
+            return Result.ACCEPTED, "already disarmed"
+        if not health.landed and not force:
+            return Result.DENIED, "disarm denied: in air (force with 21196)"
+        self._disarm("disarmed")
+        return Result.ACCEPTED, ""
+
+    def _disarm(self, why: str) -> None:
+        self._set(State.DISARMED)
+        self.selected = State.HOLD
+        self._event(6, why)
+
+    def takeoff(self, now_us: int, health: Health, alt_above_home_m: float | None = None) -> tuple[Result, str]:
+        if alt_above_home_m is not None:
+            if not 0.5 <= alt_above_home_m <= self.p.GF_MAX_ALT_M:
+                return Result.DENIED, f"takeoff altitude {alt_above_home_m:.1f} m out of range"
+        if not self.armed:
+            return Result.DENIED, "takeoff denied: not armed"
+        self.takeoff_alt_m = alt_above_home_m if alt_above_home_m is not None else self.p.MIS_TAKEOFF_ALT
+        self.failsafe = ""
+        self._set(State.TAKEOFF)
+        return Result.ACCEPTED, ""
+
+    def takeoff_done(self) -> None:
+        if self.state is State.TAKEOFF:
+            self._set(State.HOLD)
+
+    def land(self, now_us: int, health: Health) -> tuple[Result, str]:
+        if not self.armed:
+            return Result.DENIED, "land denied: not armed"
+        self._set(State.LAND)
+        return Result.ACCEPTED, ""
+
+    def rtl(self, now_us: int, health: Health) -> tuple[Result, str]:
+        if not self.armed:
+            return Result.DENIED, "return denied: not armed"
+        if health.landed and not self.ever_in_air:
+            return Result.DENIED, "return denied: on the ground"
+        self._set(State.RTL)
+        return Result.ACCEPTED, ""
+
+    def hold(self, now_us: int, health: Health) -> tuple[Result, str]:
+        if not self.armed:
+            self.selected = State.HOLD
+            return Result.ACCEPTED, ""
+        self.failsafe = ""
+        self._set(State.IDLE if health.landed and not self.ever_in_air else State.HOLD)
+        return Result.ACCEPTED, ""
+
+    def offboard(self, now_us: int, health: Health) -> tuple[Result, str]:
+        if not self.offboard_ready(now_us):
+            return Result.DENIED, "offboard denied: no setpoint stream (send setpoints at > 2 Hz first)"
+        if not self.armed:
+            self.selected = State.OFFBOARD
+            return Result.ACCEPTED, ""
+        self.failsafe = ""
+        self._set(State.OFFBOARD)
+        return Result.ACCEPTED, ""
+
+    def select_takeoff(self) -> None:
+        """Disarmed vehicles may have AUTO.TAKEOFF selected; arming then takes off."""
+        self.selected = State.TAKEOFF
+
+    # -- failsafe actions ------------------------------------------------------------------
+    def _failsafe(self, action: int, reason: str, health: Health) -> None:
+        if action == ACT_NONE or not self.armed:
+            return
+        if health.landed and not self.ever_in_air:
+            return
+        target = {ACT_HOLD: State.HOLD, ACT_LAND: State.LAND, ACT_RETURN: State.RTL}.get(action)
+        if target is None:
+            return
+        if target is State.RTL and self.state is State.LAND:
+            return  # never climb away from a landing
+        self.failsafe = reason
+        self._event(2, f"failsafe: {reason} -> {target.value}")
+        self._set(target)
+
+    def estop(self, behaviour: str, health: Health) -> tuple[Result, str]:
+        """E-stop: 'hover' brakes to a hold at the current position, 'land' lands."""
+        if not self.armed:
+            return Result.ACCEPTED, "disarmed"
+        if behaviour == "land":
+            self.failsafe = "estop"
+            self._set(State.LAND)
+        elif behaviour == "hover":
+            self.failsafe = "estop"
+            if not (health.landed and not self.ever_in_air):
+                self._set(State.HOLD)
+        else:
+            return Result.DENIED, f"unknown e-stop behaviour {behaviour!r}"
+        self._event(2, f"e-stop: {behaviour}")
+        return Result.ACCEPTED, ""
+
+    # -- periodic --------------------------------------------------------------------------
+    def update(self, now_us: int, health: Health) -> None:
+        p = self.p
+        if not self.armed:
+            return
+        if not health.landed:
+            self.ever_in_air = True
+            self.landed_since_us = -1
+        elif self.landed_since_us < 0:
+            self.landed_since_us = now_us
+        # auto-disarm
+        if health.landed and self.landed_since_us >= 0:
+            if self.ever_in_air and now_us - self.landed_since_us >= p.COM_DISARM_LAND * 1e6:
+                self._disarm("auto-disarmed after landing")
+                return
+            if (not self.ever_in_air and self.state is not State.TAKEOFF and p.COM_DISARM_PRFLT > 0
+                    and now_us - self.armed_at_us >= p.COM_DISARM_PRFLT * 1e6):
+                self._disarm("auto-disarmed: no takeoff")
+                return
+        # battery
+        if health.battery <= p.BAT_CRIT_THR and not self._bat_crit:
+            self._bat_crit = True
+            self._failsafe(ACT_LAND, "battery critical", health)
+        elif health.battery <= p.BAT_LOW_THR and not self._bat_low:
+            self._bat_low = True
+            self._failsafe(ACT_RETURN, "battery low", health)
+        # geofence
+        if not health.inside_geofence:
+            if not self._gf_latched:
+                self._gf_latched = True
+                self._failsafe(int(p.GF_ACTION), "geofence breach " + health.geofence_reason, health)
+        else:
+            self._gf_latched = False
+        # offboard loss
+        if self.state is State.OFFBOARD and (self.last_sp_us < 0 or now_us - self.last_sp_us > p.COM_OF_LOSS_T * 1e6):
+            self._failsafe(int(p.COM_OBL_ACT), "offboard setpoints lost", health)
+            if self.state is State.OFFBOARD:  # action none / on ground: still leave offboard
+                self._set(State.HOLD if self.ever_in_air else State.IDLE)
+        # data link loss
+        if self.gcs_seen and not self._dl_lost and now_us - self.last_gcs_us > p.COM_DL_LOSS_T * 1e6:
+            self._dl_lost = True
+            self._failsafe(int(p.NAV_DLL_ACT), "data link lost", health)

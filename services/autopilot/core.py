@@ -1,0 +1,307 @@
+"""One vehicle's autopilot (pure core): estimator -> commander/navigator -> control cascade -> mixer.
+
+``step()`` runs once per HIL_SENSOR on its sim time and returns the four motor commands. Commands
+(arm, takeoff, offboard setpoints, ...) are methods that return ``(Result, reason)``; they act on
+the latest sim time. No Zenoh, no clock, no environment here.
+"""
+
+from __future__ import annotations
+
+import math
+
+from services.autopilot.battery import Battery
+from services.autopilot.commander import Commander, Health, Result, State
+from services.autopilot.control import Cascade, Setpoint, check_setpoint
+from services.autopilot.estimator import Estimator
+from services.autopilot.mathx import NAN, clamp
+from services.autopilot.mixer import Mixer
+from services.autopilot.params import Params
+from services.common.vehicle import GRAVITY_MPS2
+
+MOTOR_IDLE = 0.05  # armed on the ground (PX4 spins the motors at idle)
+BRAKE_DECEL_MPS2 = 3.0  # hold: stop at the braking point, not the current point
+TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
+MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
+
+
+class LandDetector:
+    """Landed / in air, from vertical speed, horizontal speed and commanded thrust (PX4 MulticopterLandDetector, simplified)."""
+
+    CLIMB_DETECT_M = 0.5  # above the arming altitude: airborne
+    THRUST_LANDED = 0.75  # fraction of hover thrust below which it may be landed
+
+    def __init__(self, params: Params):
+        self.p = params
+        self.landed = True
+        self._since_us = -1
+        self.ground_z = 0.0
+
+    def reset(self, z: float) -> None:
+        self.landed = True
+        self._since_us = -1
+        self.ground_z = z
+
+    def update(self, now_us: int, armed: bool, pos, vel, collective: float) -> bool:
+        p = self.p
+        if not armed:
+            self.landed = True
+            self.ground_z = pos[2]
+            return True
+        if self.landed:
+            if self.ground_z - pos[2] > self.CLIMB_DETECT_M or vel[2] < -0.5:
+                self.landed = False
+                self._since_us = -1
+            return self.landed
+        maybe = (abs(vel[2]) < p.LNDMC_Z_VEL_MAX and math.hypot(vel[0], vel[1]) < 1.0
+                 and collective < self.THRUST_LANDED * p.MPC_THR_HOVER)
+        if not maybe:
+            self._since_us = -1
+        elif self._since_us < 0:
+            self._since_us = now_us
+        elif now_us - self._since_us >= p.LNDMC_TRIG_T * 1e6:
+            self.landed = True
+            self.ground_z = pos[2]
+        return self.landed
+
+
+class Autopilot:
+    def __init__(self, params: Params | None = None):
+        self.p = params or Params()
+        self.est = Estimator(self.p)
+        self.cmd = Commander(self.p)
+        self.ctl = Cascade(self.p)
+        self.mixer = Mixer()
+        self.battery = Battery(self.p)
+        self.land = LandDetector(self.p)
+        self.health = Health()
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to power-on: disarmed, estimator and battery reset."""
+        self.est.reset()
+        self.cmd.reset()
+        self.ctl.reset()
+        self.battery.reset()
+        self.land.reset(0.0)
+        self.health = Health()
+        self.motors = (0.0, 0.0, 0.0, 0.0)
+        self.now_us = 0
+        self.home = (0.0, 0.0, 0.0)
+        self.sp = Setpoint()  # setpoint flown this step
+        self.offboard_sp = Setpoint()
+        self.offboard_type_mask = 0
+        self._state_seen = State.DISARMED
+        self._transitions_seen = 0
+        self._hold_pos = (0.0, 0.0, 0.0)
+        self._hold_yaw = 0.0
+        self._rtl_phase = ""
+        self._rtl_alt_z = 0.0
+        self.steps = 0
+
+    # -- sensor inputs ---------------------------------------------------------------------
+    def on_gps(self, t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats) -> None:
+        self.est.on_gps(t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats)
+
+    def step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
+        """One HIL_SENSOR: estimate, decide, control, mix. Returns motor commands (PX4 order, 0..1)."""
+        dt = (t_us - self.now_us) * 1e-6 if self.steps else 0.004
+        dt = clamp(dt, 0.0, MAX_STEP_DT_S)
+        self.now_us = t_us
+        self.steps += 1
+        est = self.est
+        est.on_sensor(t_us, acc, gyro, mag, abs_pressure_hpa, fields)
+        cmd = self.cmd
+        h = self.health
+        h.converged = est.converged
+        h.gps_ok = est.gps_ok()
+        h.battery = self.battery.remaining
+        self._check_geofence(h)
+        h.landed = self.land.update(t_us, cmd.armed, est.pos, est.vel, self.ctl.collective)
+        cmd.update(t_us, h)
+        if cmd.transitions != self._transitions_seen:
+            self._enter(cmd.state)
+        state = cmd.state
+        if state is State.DISARMED or state is State.IDLE or dt <= 0.0:
+            self.ctl.reset()
+            self.ctl.collective = 0.0
+            self.ctl.yaw_sp = est.yaw
+            m = MOTOR_IDLE if state is State.IDLE else 0.0
+            self.motors = (m, m, m, m)
+        else:
+            sp = self._navigate(state)
+            self.sp = sp
+            landed_idle = h.landed and (state is State.LAND or (state is State.RTL and self._rtl_phase == "land"))
+            if landed_idle:
+                self.ctl.reset()
+                self.ctl.collective = 0.0
+                m = MOTOR_IDLE
+                self.motors = (m, m, m, m)
+            else:
+                thrust, torque = self.ctl.update(dt, sp, est.pos, est.vel, est.acc, est.q, est.rates, est.yaw)
+                self.motors = self.mixer.mix(thrust, torque)
+                self.ctl.rate_ctl.saturated = self.mixer.saturated
+        self.battery.update(dt, self.motors)
+        return self.motors
+
+    # -- navigation ------------------------------------------------------------------------
+    def _check_geofence(self, h: Health) -> None:
+        if not self.est.origin_set:
+            h.inside_geofence = True
+            return
+        x, y, z = self.est.world_enu()
+        p = self.p
+        if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M:
+            h.inside_geofence, h.geofence_reason = False, f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
+        elif z > p.GF_MAX_ALT_M:
+            h.inside_geofence, h.geofence_reason = False, f"altitude {z:.1f} above {p.GF_MAX_ALT_M:g} m"
+        else:
+            h.inside_geofence, h.geofence_reason = True, ""
+
+    def _brake_point(self) -> tuple:
+        pos, vel = self.est.pos, self.est.vel
+        out = []
+        for i in range(3):
+            v = vel[i]
+            out.append(pos[i] + v * abs(v) / (2.0 * BRAKE_DECEL_MPS2))
+        return tuple(out)
+
+    def _enter(self, state: State) -> None:
+        prev = self._state_seen
+        self._state_seen = state
+        self._transitions_seen = self.cmd.transitions
+        est = self.est
+        pc = self.ctl.pos_ctl
+        p = self.p
+        pc.vel_max_xy, pc.vel_max_up, pc.vel_max_dn = p.MPC_XY_CRUISE, p.MPC_Z_VEL_MAX_UP, p.MPC_Z_VEL_MAX_DN
+        if prev is State.DISARMED and state is not State.DISARMED:
+            self.home = tuple(est.pos)
+            self.land.reset(est.pos[2])
+        if state is State.HOLD or state is State.LAND:
+            self._hold_pos = self._brake_point() if state is State.HOLD else tuple(est.pos)
+            self._hold_yaw = est.yaw
+        elif state is State.TAKEOFF:
+            self._hold_pos = (est.pos[0], est.pos[1], self.home[2] - self.cmd.takeoff_alt_m)
+            self._hold_yaw = est.yaw
+            pc.vel_max_up = p.MPC_TKO_SPEED
+        elif state is State.RTL:
+            self._rtl_phase = "climb"
+            self._rtl_alt_z = min(est.pos[2], self.home[2] - p.RTL_RETURN_ALT)
+            self._hold_pos = (est.pos[0], est.pos[1], self._rtl_alt_z)
+            self._hold_yaw = est.yaw
+        elif state is State.OFFBOARD:
+            pc.vel_max_xy = p.MPC_XY_VEL_MAX
+            self._hold_yaw = est.yaw
+
+    def _navigate(self, state: State) -> Setpoint:
+        est = self.est
+        if state is State.OFFBOARD:
+            return self.offboard_sp
+        if state is State.HOLD:
+            return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+        if state is State.TAKEOFF:
+            if est.pos[2] <= self._hold_pos[2] + TAKEOFF_DONE_M:
+                target = self._hold_pos
+                self.cmd.takeoff_done()
+                self._enter(self.cmd.state)
+                self._hold_pos = target  # hold at the takeoff altitude, not the braking point
+            return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+        if state is State.LAND:
+            return self._land_sp()
+        if state is State.RTL:
+            return self._rtl_sp()
+        return Setpoint(pos=tuple(est.pos), yaw=est.yaw)
+
+    def _land_sp(self) -> Setpoint:
+        hp = self._hold_pos
+        return Setpoint(pos=(hp[0], hp[1], NAN), vel=(NAN, NAN, self.p.MPC_LAND_SPEED), yaw=self._hold_yaw)
+
+    def _rtl_sp(self) -> Setpoint:
+        p, est, home = self.p, self.est, self.home
+        pos = est.pos
+        if self._rtl_phase == "climb":
+            if pos[2] <= self._rtl_alt_z + 0.5:
+                self._rtl_phase = "return"
+            return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+        if self._rtl_phase == "return":
+            if math.hypot(pos[0] - home[0], pos[1] - home[1]) <= p.NAV_ACC_RAD and math.hypot(est.vel[0], est.vel[1]) < 0.5:
+                self._rtl_phase = "descend"
+            return Setpoint(pos=(home[0], home[1], self._rtl_alt_z), yaw=self._hold_yaw)
+        target_z = home[2] - p.RTL_DESCEND_ALT
+        if self._rtl_phase == "descend":
+            if pos[2] >= target_z - 0.5 or self._rtl_alt_z >= target_z:
+                self._rtl_phase = "land"
+                self._hold_pos = (home[0], home[1], pos[2])
+            return Setpoint(pos=(home[0], home[1], max(target_z, self._rtl_alt_z)), yaw=self._hold_yaw)
+        return self._land_sp()
+
+    # -- commands (act on the latest sim time) ---------------------------------------------
+    def _after(self, res: tuple[Result, str]) -> tuple[Result, str]:
+        if self.cmd.transitions != self._transitions_seen:
+            self._enter(self.cmd.state)
+        return res
+
+    def arm(self, force: bool = False):
+        self.health.landed = self.land.landed
+        return self._after(self.cmd.arm(self.now_us, self.health, force))
+
+    def disarm(self, force: bool = False):
+        return self._after(self.cmd.disarm(self.now_us, self.health, force))
+
+    def takeoff(self, alt_above_home_m: float | None = None):
+        return self._after(self.cmd.takeoff(self.now_us, self.health, alt_above_home_m))
+
+    def do_land(self):
+        return self._after(self.cmd.land(self.now_us, self.health))
+
+    def rtl(self):
+        return self._after(self.cmd.rtl(self.now_us, self.health))
+
+    def hold(self):
+        return self._after(self.cmd.hold(self.now_us, self.health))
+
+    def offboard(self):
+        return self._after(self.cmd.offboard(self.now_us, self.health))
+
+    def estop(self, behaviour: str):
+        return self._after(self.cmd.estop(behaviour, self.health))
+
+    def gcs_heartbeat(self) -> None:
+        self.cmd.gcs_heartbeat(self.now_us)
+
+    def set_offboard_setpoint(self, sp: Setpoint, type_mask: int = 0) -> str | None:
+        """Apply an offboard setpoint at once; returns the rejection reason, or None if accepted."""
+        why = check_setpoint(sp, self.p)
+        if why is not None:
+            return why
+        if sp.yaw != sp.yaw and sp.yawspeed != sp.yawspeed:
+            sp = Setpoint(sp.pos, sp.vel, sp.acc, self._offboard_yaw(), NAN)
+        self.offboard_sp = sp
+        self.offboard_type_mask = type_mask
+        self.cmd.offboard_setpoint(self.now_us)
+        return None
+
+    def _offboard_yaw(self) -> float:
+        y = self.offboard_sp.yaw
+        if y == y and self.cmd.state is State.OFFBOARD:
+            return y
+        return self.ctl.yaw_sp if self.cmd.armed else self.est.yaw
+
+    # -- telemetry helpers -----------------------------------------------------------------
+    @property
+    def home_amsl_m(self) -> float:
+        return self.est.origin_alt_m - self.home[2]
+
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE: 1 on ground, 2 in air, 3 takeoff, 4 landing."""
+        s = self.cmd.state
+        if not self.cmd.armed or self.land.landed:
+            return 3 if s is State.TAKEOFF else 1
+        if s is State.TAKEOFF:
+            return 3
+        if s is State.LAND or (s is State.RTL and self._rtl_phase == "land"):
+            return 4
+        return 2
+
+    @property
+    def hover_accel(self) -> float:
+        return GRAVITY_MPS2

@@ -1,0 +1,118 @@
+"""Fast MAVLink 2 framing for the lockstep hot path (HIL_SENSOR / HIL_GPS in, HIL_ACTUATOR_CONTROLS out).
+
+pymavlink parses one message in ~10-15 us of pure Python and computes its CRC byte by byte; at
+250 Hz x 3 vehicles that alone eats a good part of the step budget. This module splits frames,
+checks the CRC-16/MCRF4XX in C (``binascii.crc_hqx`` on bit-reversed bytes: the reflected CRC
+equals the bit-reversed non-reflected one over bit-reversed input) and unpacks the two sensor
+messages with precompiled ``struct`` formats. Everything else is handed to pymavlink unchanged.
+Frames it produces are ordinary MAVLink 2 (pymavlink parses them; see tests).
+"""
+
+from __future__ import annotations
+
+import binascii
+import struct
+
+from services.common.mavlink import mavlink
+
+STX2 = 0xFD
+STX1 = 0xFE
+_HDR = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sys comp msgid(lo16) msgid(hi8)
+_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def _rev16(v: int) -> int:
+    return (_REV8[v & 0xFF] << 8) | _REV8[v >> 8]
+
+
+def crc_mcrf4xx(data: bytes, crc_extra: int) -> int:
+    """MAVLink's X.25 CRC of ``data`` followed by the message's CRC_EXTRA byte (C speed)."""
+    return _rev16(binascii.crc_hqx((data + bytes((crc_extra,))).translate(_REV8), 0xFFFF))
+
+
+HIL_SENSOR_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+HIL_GPS_ID = mavlink.MAVLINK_MSG_ID_HIL_GPS
+HIL_ACTUATOR_CONTROLS_ID = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+
+
+def _spec(cls) -> tuple[struct.Struct, int, int]:
+    s = struct.Struct(cls.unpacker.format)
+    return s, s.size, cls.crc_extra
+
+
+_SENSOR, _SENSOR_LEN, _SENSOR_CRC = _spec(mavlink.MAVLink_hil_sensor_message)
+_GPS, _GPS_LEN, _GPS_CRC = _spec(mavlink.MAVLink_hil_gps_message)
+_ACT, _ACT_LEN, _ACT_CRC = _spec(mavlink.MAVLink_hil_actuator_controls_message)
+_CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
+
+
+class FrameError(ValueError):
+    """A payload that is not a sequence of valid MAVLink 2 frames; ``str`` is the reason."""
+
+
+def split_frames(data: bytes) -> list[tuple[int, int, int, bytes, bytes]]:
+    """Split concatenated MAVLink 2 frames: [(msgid, sysid, compid, payload padded to full length, raw frame)].
+
+    Raises ``FrameError`` on garbage, a truncated frame, an unknown message id or a bad CRC.
+    """
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != STX2:
+            raise FrameError(f"byte {i}: 0x{data[i]:02x} is not a MAVLink 2 start marker")
+        if n - i < 12:
+            raise FrameError(f"byte {i}: truncated header")
+        _stx, plen, incompat, _compat, _seq, sysid, compid, lo, hi = _HDR.unpack_from(data, i)
+        msgid = lo | (hi << 16)
+        end = i + 10 + plen + 2 + (13 if incompat & 1 else 0)
+        if end > n:
+            raise FrameError(f"byte {i}: frame of msgid {msgid} truncated ({n - i} of {end - i} bytes)")
+        extra = _CRC_EXTRA.get(msgid)
+        if extra is None:
+            raise FrameError(f"byte {i}: unknown msgid {msgid}")
+        crc = data[i + 10 + plen] | (data[i + 11 + plen] << 8)
+        if crc_mcrf4xx(data[i + 1:i + 10 + plen], extra) != crc:
+            raise FrameError(f"byte {i}: bad CRC for msgid {msgid}")
+        payload = data[i + 10:i + 10 + plen]
+        out.append((msgid, sysid, compid, payload, data[i:end]))
+        i = end
+    return out
+
+
+def _pad(payload: bytes, size: int) -> bytes:
+    if len(payload) < size:
+        return payload + bytes(size - len(payload))
+    return payload[:size]
+
+
+def decode_hil_sensor(payload: bytes) -> tuple:
+    """(time_usec, xacc, yacc, zacc, xgyro, ygyro, zgyro, xmag, ymag, zmag, abs_pressure,
+    diff_pressure, pressure_alt, temperature, fields_updated, id) in HIL_SENSOR units."""
+    return _SENSOR.unpack(_pad(payload, _SENSOR_LEN))
+
+
+def decode_hil_gps(payload: bytes) -> tuple:
+    """Wire order: (time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix_type, sats, id, yaw)."""
+    return _GPS.unpack(_pad(payload, _GPS_LEN))
+
+
+class FramePacker:
+    """Packs HIL_ACTUATOR_CONTROLS frames as one MAVLink 2 system/component (sequence numbers kept)."""
+
+    def __init__(self, system_id: int, component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1):
+        self.system_id = system_id & 0xFF
+        self.component_id = component_id & 0xFF
+        self.seq = 0
+
+    def _frame(self, msgid: int, payload: bytes, crc_extra: int) -> bytes:
+        payload = payload.rstrip(b"\0") or b"\0"  # MAVLink 2 trailing-zero truncation
+        hdr = _HDR.pack(STX2, len(payload), 0, 0, self.seq, self.system_id, self.component_id,
+                        msgid & 0xFFFF, msgid >> 16)
+        self.seq = (self.seq + 1) & 0xFF
+        body = hdr[1:] + payload
+        crc = crc_mcrf4xx(body, crc_extra)
+        return hdr + payload + bytes((crc & 0xFF, crc >> 8))
+
+    def hil_actuator_controls(self, time_usec: int, controls: tuple, mode: int, flags: int) -> bytes:
+        """``controls``: 16 floats (wire order: time_usec, flags, controls[16], mode)."""
+        return self._frame(HIL_ACTUATOR_CONTROLS_ID, _ACT.pack(time_usec, flags, *controls, mode), _ACT_CRC)

@@ -1,0 +1,120 @@
+"""Autopilot parameters, each declared once with default, range, unit and description (PX4 names where one exists).
+
+``Params`` is a plain attribute bag built from the table; ``Params(MPC_XY_VEL_MAX=5)`` overrides
+with range checking. Cores read ``params.NAME``; nothing else hard-codes a tuning value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from services.common import vehicle
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: float
+    lo: float
+    hi: float
+    unit: str
+    description: str
+
+
+_TABLE = (
+    # --- position / velocity control (mc_pos_control) ---
+    Param("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "horizontal position error -> velocity gain"),
+    Param("MPC_Z_P", 1.0, 0.0, 2.0, "1/s", "vertical position error -> velocity gain"),
+    Param("MPC_XY_VEL_P_ACC", 1.8, 0.0, 10.0, "1/s", "horizontal velocity error -> acceleration gain"),
+    Param("MPC_XY_VEL_I_ACC", 0.4, 0.0, 10.0, "1/s^2", "horizontal velocity integral gain"),
+    Param("MPC_XY_VEL_D_ACC", 0.2, 0.0, 2.0, "-", "horizontal velocity derivative gain"),
+    Param("MPC_Z_VEL_P_ACC", 4.0, 0.0, 15.0, "1/s", "vertical velocity error -> acceleration gain"),
+    Param("MPC_Z_VEL_I_ACC", 2.0, 0.0, 10.0, "1/s^2", "vertical velocity integral gain"),
+    Param("MPC_Z_VEL_D_ACC", 0.0, 0.0, 2.0, "-", "vertical velocity derivative gain"),
+    Param("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "horizontal velocity limit (setpoints above it are rejected)"),
+    Param("MPC_XY_CRUISE", 5.0, 0.0, 20.0, "m/s", "horizontal speed of auto modes (RTL, hold re-positioning)"),
+    Param("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "climb rate limit"),
+    Param("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "descent rate limit"),
+    Param("MPC_ACC_HOR_MAX", 5.0, 1.0, 15.0, "m/s^2", "horizontal acceleration limit"),
+    Param("MPC_ACC_UP_MAX", 4.0, 1.0, 15.0, "m/s^2", "upward acceleration limit"),
+    Param("MPC_ACC_DOWN_MAX", 3.0, 1.0, 15.0, "m/s^2", "downward acceleration limit"),
+    Param("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "maximum tilt in flight"),
+    Param("MPC_THR_HOVER", vehicle.HOVER_THROTTLE, 0.1, 0.8, "norm", "hover collective thrust"),
+    Param("MPC_THR_MIN", 0.12, 0.05, 0.5, "norm", "minimum collective thrust in flight"),
+    Param("MPC_THR_MAX", 1.0, 0.5, 1.0, "norm", "maximum collective thrust"),
+    Param("MPC_TKO_SPEED", 1.5, 0.5, 5.0, "m/s", "takeoff climb rate"),
+    Param("MPC_LAND_SPEED", 0.7, 0.2, 3.0, "m/s", "landing descent rate"),
+    Param("MIS_TAKEOFF_ALT", 2.5, 0.5, 100.0, "m", "default takeoff altitude above home"),
+    Param("POS_ABS_MAX_M", 10_000.0, 100.0, 100_000.0, "m", "absolute local position beyond which a setpoint is absurd"),
+    # --- attitude / rate control (mc_att_control, mc_rate_control) ---
+    Param("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude error -> rate gain"),
+    Param("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude error -> rate gain"),
+    Param("MC_YAW_P", 2.8, 0.0, 5.0, "1/s", "yaw attitude error -> rate gain"),
+    Param("MC_ROLLRATE_MAX", 220.0, 0.0, 1800.0, "deg/s", "roll rate limit"),
+    Param("MC_PITCHRATE_MAX", 220.0, 0.0, 1800.0, "deg/s", "pitch rate limit"),
+    Param("MC_YAWRATE_MAX", 200.0, 0.0, 1800.0, "deg/s", "yaw rate limit"),
+    Param("MC_RR_P", 25.0, 0.0, 100.0, "1/s", "roll rate error -> angular acceleration gain"),
+    Param("MC_RR_I", 15.0, 0.0, 100.0, "1/s^2", "roll rate integral gain"),
+    Param("MC_RR_D", 0.25, 0.0, 2.0, "-", "roll rate derivative gain"),
+    Param("MC_YR_P", 8.0, 0.0, 50.0, "1/s", "yaw rate error -> angular acceleration gain"),
+    Param("MC_YR_I", 4.0, 0.0, 50.0, "1/s^2", "yaw rate integral gain"),
+    Param("MC_RATE_INT_LIM", 8.0, 0.0, 50.0, "rad/s^2", "rate integrator limit (angular acceleration)"),
+    # --- estimator ---
+    Param("EKF_ATT_KP", 1.0, 0.0, 10.0, "1/s", "attitude: accelerometer tilt correction gain"),
+    Param("EKF_ATT_KI", 0.05, 0.0, 1.0, "1/s^2", "attitude: gyro bias correction gain"),
+    Param("EKF_MAG_KP", 0.5, 0.0, 10.0, "1/s", "attitude: magnetometer heading correction gain"),
+    Param("EKF_GPS_POS_K", 0.15, 0.0, 1.0, "-", "position correction per GPS fix (fraction of innovation)"),
+    Param("EKF_GPS_VEL_K", 0.25, 0.0, 1.0, "-", "velocity correction per GPS fix"),
+    Param("EKF_BARO_K", 0.02, 0.0, 1.0, "-", "vertical position correction per baro sample"),
+    Param("EKF_CONV_S", 1.0, 0.0, 30.0, "s", "good GPS time before the estimator reports converged"),
+    # --- commander / failsafes ---
+    Param("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
+    Param("COM_OBL_ACT", 1.0, 1.0, 3.0, "enum", "offboard loss action: 1 hold, 2 land, 3 return"),
+    Param("COM_OF_MIN_RATE_HZ", 2.0, 0.5, 50.0, "Hz", "setpoint rate required before OFFBOARD is accepted"),
+    Param("COM_DL_LOSS_T", 10.0, 1.0, 300.0, "s", "data link (GCS heartbeat) loss timeout"),
+    Param("NAV_DLL_ACT", 3.0, 0.0, 3.0, "enum", "data link loss action: 0 none, 1 hold, 2 land, 3 return"),
+    Param("COM_DISARM_LAND", 2.0, 0.0, 20.0, "s", "auto-disarm this long after landing"),
+    Param("COM_DISARM_PRFLT", 10.0, 0.0, 60.0, "s", "auto-disarm when armed on the ground without taking off"),
+    Param("GF_MAX_XY_M", 100.0, 1.0, 10_000.0, "m", "geofence: |x|, |y| limit in the world frame"),
+    Param("GF_MAX_ALT_M", 120.0, 1.0, 10_000.0, "m", "geofence: altitude ceiling above the world ground"),
+    Param("GF_ACTION", 1.0, 0.0, 3.0, "enum", "geofence breach action: 0 none, 1 hold, 2 land, 3 return"),
+    Param("RTL_RETURN_ALT", 30.0, 2.0, 120.0, "m", "return altitude above home (never descend to reach it)"),
+    Param("RTL_DESCEND_ALT", 10.0, 1.0, 120.0, "m", "altitude above home at which RTL descends to land"),
+    Param("NAV_ACC_RAD", 1.0, 0.1, 20.0, "m", "acceptance radius of auto waypoints"),
+    Param("LNDMC_Z_VEL_MAX", 0.25, 0.05, 2.0, "m/s", "land detector: vertical speed below which it may be landed"),
+    Param("LNDMC_TRIG_T", 0.5, 0.1, 5.0, "s", "land detector: time the landed conditions must hold"),
+    # --- battery ---
+    Param("BAT_CAPACITY_WH", vehicle.BATTERY_CAPACITY_WH, 1.0, 10_000.0, "Wh", "usable battery energy"),
+    Param("BAT_LOW_THR", 0.15, 0.05, 0.5, "norm", "remaining fraction: low -> return"),
+    Param("BAT_CRIT_THR", 0.07, 0.01, 0.3, "norm", "remaining fraction: critical -> land"),
+    Param("BAT_V_FULL", 16.8, 1.0, 60.0, "V", "pack voltage at full charge (4S)"),
+    Param("BAT_V_EMPTY", 14.0, 1.0, 60.0, "V", "pack voltage at empty"),
+    Param("BAT_AVIONICS_W", 5.0, 0.0, 100.0, "W", "constant avionics power draw"),
+    Param("BAT_PROP_EFF", 0.55, 0.1, 1.0, "norm", "propulsion efficiency over ideal induced power"),
+    Param("BAT_ROTOR_RADIUS_M", 0.127, 0.02, 1.0, "m", "rotor radius for the induced-power model"),
+)
+
+PARAMS: dict[str, Param] = {p.name: p for p in _TABLE}
+
+
+class Params:
+    """Parameter values: defaults from the table, overrides range-checked (``ValueError`` names the parameter)."""
+
+    def __init__(self, **overrides: float):
+        for p in _TABLE:
+            setattr(self, p.name, float(p.default))
+        for name, value in overrides.items():
+            self.set(name, value)
+
+    def set(self, name: str, value: float) -> None:
+        p = PARAMS.get(name)
+        if p is None:
+            raise ValueError(f"unknown parameter {name!r}")
+        value = float(value)
+        if not math.isfinite(value) or not p.lo <= value <= p.hi:
+            raise ValueError(f"{name}={value} outside [{p.lo}, {p.hi}] {p.unit}")
+        setattr(self, name, value)
+
+    def as_dict(self) -> dict[str, float]:
+        return {p.name: getattr(self, p.name) for p in _TABLE}
