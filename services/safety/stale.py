@@ -1,0 +1,64 @@
+"""Staleness of vehicles (pure): times are given by the caller (monotonic seconds).
+
+A vehicle is stale when, for more than ``timeout_s``:
+  * it was in a WorldState before and no WorldState since has had it (or none arrived), or
+  * its autopilot sent a HEARTBEAT before and none since, or
+  * ``require_heartbeat`` and it has been in WorldStates that long without any HEARTBEAT.
+While the simulation is paused (Clock.paused, e.g. after an e-stop) nothing goes stale: the
+clock of each source restarts when it resumes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class StaleTracker:
+    timeout_s: float = 2.0
+    require_heartbeat: bool = True
+    world_seen_s: dict[int, float] = field(default_factory=dict)  # uav -> last WorldState entry
+    first_seen_s: dict[int, float] = field(default_factory=dict)
+    heartbeat_s: dict[int, float] = field(default_factory=dict)
+    paused: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.timeout_s > 0:
+            raise ValueError(f"stale_timeout_s: must be > 0, got {self.timeout_s}")
+
+    def saw_world(self, uav_ids, now_s: float) -> None:
+        for u in uav_ids:
+            self.world_seen_s[u] = now_s
+            self.first_seen_s.setdefault(u, now_s)
+
+    def saw_heartbeat(self, uav_id: int, now_s: float) -> None:
+        self.heartbeat_s[uav_id] = now_s
+
+    def set_paused(self, paused: bool, now_s: float) -> None:
+        if self.paused and not paused:  # resume: every source gets a fresh timeout
+            for d in (self.world_seen_s, self.first_seen_s, self.heartbeat_s):
+                for k in d:
+                    d[k] = now_s
+        self.paused = paused
+
+    def known(self) -> set[int]:
+        return set(self.world_seen_s) | set(self.heartbeat_s)
+
+    def reasons(self, uav_id: int, now_s: float, timeout_s: float | None = None) -> list[str]:
+        """Why ``uav_id`` is stale at ``now_s`` (empty list: fresh). ``timeout_s`` overrides (hysteresis)."""
+        if self.paused:
+            return []
+        t = self.timeout_s if timeout_s is None else timeout_s
+        out = []
+        w = self.world_seen_s.get(uav_id)
+        if w is not None and now_s - w > t:
+            out.append(f"no WorldState entry for {now_s - w:.1f} s")
+        hb = self.heartbeat_s.get(uav_id)
+        if hb is not None:
+            if now_s - hb > t:
+                out.append(f"no HEARTBEAT for {now_s - hb:.1f} s")
+        elif self.require_heartbeat:
+            first = self.first_seen_s.get(uav_id)
+            if first is not None and now_s - first > t:
+                out.append(f"no HEARTBEAT ever ({now_s - first:.1f} s since first seen)")
+        return out

@@ -1,0 +1,186 @@
+"""The monitor core, driven directly: episodes, hysteresis, actions, geofence, collisions, staleness."""
+
+import math
+
+import pytest
+
+from services.common.messages import CollisionEvent
+from services.common.scenario import SafetySpec
+from services.safety.core import MonitorConfig, SafetyMonitor
+
+from .helpers import head_on, world
+
+
+def run_head_on(monitor, t_end=8.0, dt=0.1, **kw):
+    events, actions = [], []
+    t = 0.0
+    while t <= t_end + 1e-9:
+        out = monitor.world_state(head_on(t, **kw), now_s=t)
+        events += out.events
+        actions += out.actions
+        t = round(t + dt, 6)
+    return events, actions
+
+
+def kinds(events):
+    return [(e.kind, e.phase) for e in events]
+
+
+def test_head_on_gives_one_conflict_then_one_loss_of_separation_not_a_flood():
+    # given two drones 120 m apart closing at 10 m/s, separation 5 m, look-ahead 10 s
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    # when they fly through each other (the sim does not stop them) and apart again
+    events, actions = run_head_on(m, t_end=16.0, gap0=120.0)
+    # then: conflict starts when entering 5 m is <= 10 s away (gap 105 m, t=1.5 s), LoS when < 5 m (t > 11.5 s)
+    starts = [(e.kind, round(e.t_sim_s, 1)) for e in events if e.phase == "start"]
+    assert starts == [("conflict", 1.5), ("loss_of_separation", 11.6)]
+    conflict = events[0]
+    assert conflict.uav_ids == [0, 1] and conflict.severity == "warning" and conflict.action == "none"
+    assert conflict.t_cpa_s == pytest.approx(10.5) and conflict.distance_m == pytest.approx(0.0, abs=1e-6)
+    los = events[1]
+    assert los.severity == "critical" and los.distance_m < 5.0
+    # and both episodes end once clear of 5.5 m for 1 s (min distance reported on the end event)
+    ends = [e for e in events if e.phase == "end"]
+    assert sorted(e.kind for e in ends) == ["conflict", "loss_of_separation"]
+    assert all(e.distance_m == pytest.approx(0.0, abs=1.0) for e in ends)
+    assert actions == []
+
+
+def test_separation_dithering_inside_the_margin_does_not_restart_the_episode():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, lookahead_s=0.0), "r1")
+    gaps = [6.0, 4.9, 5.2, 4.95, 5.3, 4.99, 5.4, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0]
+    events = []
+    for k, gap in enumerate(gaps):
+        t = k * 0.1
+        events += m.world_state(world(t, [(0, (0, 0, 10), (0, 0, 0)), (1, (gap, 0, 10), (0, 0, 0))]), t).events
+    los = [e for e in events if e.kind == "loss_of_separation"]
+    assert [e.phase for e in los] == ["start", "end"]
+    # the end comes 1 s (clear_hold_s) after the gap reached 6 m >= 5.5 m at t=0.7
+    assert los[1].t_sim_s == pytest.approx(1.7)
+
+
+def test_drones_on_the_ground_are_not_checked_for_separation():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    out = m.world_state(world(0, [(0, (0, 0, 0.3), (0, 0, 0)), (1, (2, 0, 0.3), (0, 0, 0))]), 0)
+    assert out.events == []
+    out = m.world_state(world(0.1, [(0, (0, 0, 3), (0, 0, 1)), (1, (2, 0, 3), (0, 0, 1))]), 0.1)
+    assert [e.kind for e in out.events] == ["conflict", "loss_of_separation"]
+
+
+def test_estop_on_loss_of_separation_is_sent_once_and_latched():
+    cfg = MonitorConfig(require_heartbeat=False, on_loss_of_separation="estop", estop_behaviour="land")
+    m = SafetyMonitor(cfg, "r1")
+    events, actions = run_head_on(m)
+    assert [(a.kind, a.uav_ids, a.behaviour) for a in actions] == [("estop", [], "land")]
+    assert [e.action for e in events if e.kind == "loss_of_separation" and e.phase == "start"] == ["estop"]
+    assert m.estop_latched
+    # a second pair losing separation does not e-stop again; a resume after the pause unlatches
+    m.clock(True, 10.0)
+    m.clock(False, 11.0)
+    assert not m.estop_latched
+
+
+def test_hold_on_conflict_commands_both_vehicles_once_and_land_escalates():
+    cfg = MonitorConfig(require_heartbeat=False, on_conflict="hold", on_loss_of_separation="land")
+    m = SafetyMonitor(cfg, "r1")
+    _, actions = run_head_on(m)
+    assert [(a.kind, a.uav_ids) for a in actions] == [("hold", [0, 1]), ("land", [0, 1])]
+
+
+def test_geofence_breach_starts_once_holds_the_vehicle_and_ends_inside_the_margin():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, geofence_xy_m=100, ceiling_m=50), "r1")
+    xs = [99.0, 100.5, 101.0, 99.8, 100.2] + [99.0] * 11  # clear from t=0.5 s, end 1 s later
+    events, actions = [], []
+    for k, x in enumerate(xs):
+        out = m.world_state(world(k * 0.1, [(3, (x, 0, 20), (1, 0, 0))]), k * 0.1)
+        events += out.events
+        actions += out.actions
+    assert kinds(events) == [("geofence", "start"), ("geofence", "end")]
+    assert "|x|=100.5" in events[0].detail and events[0].action == "hold"
+    assert [(a.kind, a.uav_ids) for a in actions] == [("hold", [3])]
+    ceiling = m.world_state(world(2.0, [(3, (0, 0, 50.5), (0, 0, 1))]), 2.0).events
+    assert [(e.kind, "ceiling" in e.detail) for e in ceiling] == [("geofence", True)]
+
+
+def test_collisions_group_repeated_reports_and_ignore_soft_landings():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop"), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 0.4), (0, 0, -0.5)), (1, (10, 0, 20), (0, 0, -6))]), 0.0)
+    # a touch-down at 0.5 m/s is a landing
+    assert m.collision(CollisionEvent("r1", 0.0, 0, "ground", (0, 0, 0))).events == []
+    # a drop onto the ground at 6 m/s is a crash; reports every step of the contact are one episode
+    out = m.collision(CollisionEvent("r1", 0.02, 1, "ground", (10, 0, 0)))
+    assert [(e.kind, e.uav_ids, e.action) for e in out.events] == [("collision", [1], "estop")]
+    for k in range(2, 10):
+        assert m.collision(CollisionEvent("r1", 0.02 * k, 1, "ground", (10, 0, 0))).events == []
+    # drone-drone, reported by both: one episode for the pair
+    a = m.collision(CollisionEvent("r1", 0.3, 0, "uav_1", (5, 0, 10))).events
+    b = m.collision(CollisionEvent("r1", 0.3, 1, "uav_0", (5, 0, 10))).events
+    assert [e.uav_ids for e in a] == [[0, 1]] and b == []
+    # the episodes end 1 s (sim) after the last contact
+    ends = m.world_state(world(1.5, [(0, (0, 0, 0.4), (0, 0, 0)), (1, (10, 0, 0.4), (0, 0, 0))]), 1.5).events
+    assert sorted((e.kind, tuple(e.uav_ids), e.phase) for e in ends) == [
+        ("collision", (0, 1), "end"), ("collision", (1,), "end")]
+
+
+def test_stale_when_world_state_or_heartbeat_stops_and_fresh_again():
+    m = SafetyMonitor(MonitorConfig(stale_timeout_s=2.0), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=100.0)
+    m.heartbeat(0, 100.0)
+    assert m.tick(101.0).events == []
+    # uav 1 never sent a HEARTBEAT: stale after the timeout; uav 0 stays fresh with heartbeats + states
+    m.heartbeat(0, 101.9)
+    m.world_state(world(0.04, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=101.9)
+    ev = m.tick(102.2).events
+    assert [(e.kind, e.uav_ids) for e in ev] == [("stale", [1])] and "no HEARTBEAT ever" in ev[0].detail
+    assert m.tick(102.3).events == []  # no flood
+    # uav 0's heartbeats stop: stale by heartbeat only
+    m.world_state(world(0.06, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=104.0)
+    ev = m.tick(104.05).events
+    assert [(e.kind, e.uav_ids) for e in ev] == [("stale", [0])]
+    assert "no HEARTBEAT for 2.1" in ev[0].detail and "WorldState" not in ev[0].detail
+    # heartbeats come back for both -> fresh again (end events)
+    m.heartbeat(0, 104.1)
+    m.heartbeat(1, 104.1)
+    ev = m.tick(104.2).events
+    assert sorted((e.uav_ids[0], e.phase) for e in ev) == [(0, "end"), (1, "end")]
+
+
+def test_no_staleness_while_paused():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, stale_timeout_s=1.0), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 5), (0, 0, 0))]), now_s=0.0)
+    m.clock(True, 0.5)
+    assert m.tick(10.0).events == []
+    m.clock(False, 10.0)
+    assert m.tick(10.5).events == []
+    assert [e.kind for e in m.tick(11.2).events] == ["stale"]
+
+
+def test_sim_restart_starts_a_new_epoch():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    run_head_on(m, t_end=6.0)
+    assert m.snapshot()["active"]
+    out = m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (50, 0, 10), (0, 0, 0))]), 7.0)
+    assert out.events == [] and m.epochs == 1 and m.snapshot()["active"] == []
+
+
+def test_duplicate_and_non_finite_samples_are_ignored():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    ws = world(1.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (1, 0, 10), (0, 0, 0))])
+    assert len(m.world_state(ws, 1.0).events) == 2
+    assert m.world_state(ws, 1.0).events == [] and m.samples == 1
+    # a vehicle with a NaN position is left out (the pair is then clear, ending after the hold)
+    bad = world(1.1, [(0, (math.nan, 0, 10), (0, 0, 0)), (1, (1, 0, 10), (0, 0, 0))])
+    assert m.world_state(bad, 1.1).events == [] and m.samples == 2
+    assert [e.phase for e in m.world_state(world(2.2, [(1, (1, 0, 10), (0, 0, 0))]), 2.2).events] == ["end", "end"]
+
+
+def test_config_from_scenario_spec_and_field_named_errors():
+    spec = SafetySpec(separation_m=8, on_conflict="land")
+    cfg = MonitorConfig.from_spec(spec, geofence_xy_m=50, ceiling_m=60, clear_hold_s=0.5)
+    assert (cfg.separation_m, cfg.on_conflict, cfg.geofence_xy_m, cfg.clear_hold_s) == (8, "land", 50, 0.5)
+    with pytest.raises(ValueError, match="^separation_m"):
+        MonitorConfig(separation_m=0)
+    with pytest.raises(ValueError, match="^on_geofence"):
+        MonitorConfig(on_geofence="explode")
+    with pytest.raises(ValueError, match="^cpa_mode"):
+        MonitorConfig(cpa_mode="cube")
