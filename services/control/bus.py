@@ -1,0 +1,464 @@
+"""The control plane's Zenoh adapter: declares its keys, decodes into the pure core, encodes its decisions.
+
+Keys (all built by services.common.keys):
+- publishes RunAnnounce on ``run_announce_key()``; serves the current one on ``ctl_key("control", "run")``;
+- queries ``ctl_key(<physics>, "start" | "stop")`` with msgpack dicts, replies ``{"ok": bool, "error": str}``;
+- per run: subscribes world_state, clock, safety_event, world_collision, mission_progress;
+  publishes EstopCommand on safety_estop and collects EstopAck on safety_estop_ack (declared once per run);
+- watches every liveliness token under ``liveliness_wildcard()``.
+
+Zenoh callbacks run on Zenoh threads: they take the lock, update the core, and never query (a
+run that ends from a callback is stopped on the worker thread).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable
+
+import msgpack
+import zenoh
+
+from services.common import keys
+from services.common.codec import Rejects, encode
+from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
+                                      SafetyEvent, WorldState)
+from services.common.scenario import Scenario
+from services.control import core
+from services.control.prom import ControlMetrics
+from services.control.settings import ControlSettings
+
+log = logging.getLogger("skylane.control")
+
+SHUTDOWN_STOP_TIMEOUT_S = 1.0
+TELEMETRY_QUEUE = 256
+
+Listener = Callable[[dict], None]
+
+
+class StartError(RuntimeError):
+    """Physics did not start the run: ``status`` is the HTTP status to report."""
+
+    def __init__(self, status: int, detail: str):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+class EstopTargetError(ValueError):
+    pass
+
+
+class _EstopChannel:
+    """The e-stop publisher and acknowledgement subscriber of one run, declared once."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, decode: Callable):
+        self.run_id = run_id
+        self._decode = decode
+        self._lock = threading.Lock()
+        self._pending: dict[str, tuple[core.EstopCollector, Callable[[], None]]] = {}
+        self._ack_key = keys.run_key(run_id, "safety_estop_ack")
+        self.pub = session.declare_publisher(keys.run_key(run_id, "safety_estop"),
+                                             congestion_control=zenoh.CongestionControl.BLOCK,
+                                             priority=zenoh.Priority.REAL_TIME, express=True)
+        self.sub = session.declare_subscriber(self._ack_key, self._on_ack)
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        t = time.perf_counter()
+        ack = self._decode(EstopAck, self._ack_key, sample.payload.to_bytes())
+        if ack is None:
+            return
+        with self._lock:
+            entry = self._pending.get(ack.request_id)
+            if entry is None:
+                return
+            collector, wake = entry
+            was = collector.complete
+            if collector.add(ack, t) and not was:
+                wake()
+
+    def send(self, cmd: EstopCommand, expected: set[str], t_request_s: float,
+             wake: Callable[[], None]) -> core.EstopCollector:
+        collector = core.EstopCollector(cmd, expected, t_request_s)
+        with self._lock:
+            self._pending[cmd.request_id] = (collector, wake)
+        self.pub.put(encode(cmd))
+        if collector.complete:  # nobody to wait for
+            wake()
+        return collector
+
+    def done(self, request_id: str) -> None:
+        with self._lock:
+            self._pending.pop(request_id, None)
+
+    def close(self) -> None:
+        for ent in (self.sub, self.pub):
+            try:
+                ent.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+
+
+class ControlBus:
+    def __init__(self, session: zenoh.Session, settings: ControlSettings, metrics: ControlMetrics):
+        self._session = session
+        self._settings = settings
+        self._metrics = metrics
+        self._lock = threading.RLock()
+        self.book = core.RunBook()
+        self.rejects = Rejects(log)
+        self._alive: set[str] = set()
+        self._run_subs: dict[str, list] = {}
+        self._estop: dict[str, _EstopChannel] = {}
+        self._listeners: dict[str, set[Listener]] = {}
+        self._limiters: dict[str, core.RateLimiter] = {}
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control-stop")
+        self._decl: list = []
+        self._closed = False
+
+    # -- lifetime ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self._session
+        self._announce_pub = s.declare_publisher(keys.run_announce_key(),
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        self._decl.append(self._announce_pub)
+        self._decl.append(s.declare_queryable(keys.ctl_key("control", "run"), self._on_run_query))
+        self._decl.append(s.liveliness().declare_subscriber(keys.liveliness_wildcard(), self._on_live, history=True))
+        self._metrics.watch(self.services, self._active_view)
+        log.info("control bus up: announcing on %s", keys.run_announce_key())
+
+    def close(self) -> None:
+        """Stop the active run (briefly waiting for physics), then undeclare everything."""
+        if self._closed:
+            return
+        active = self.book.active()
+        if active is not None and active.state == core.RUNNING:
+            self.stop_run(active.run_id, core.END_SHUTDOWN, timeout_s=SHUTDOWN_STOP_TIMEOUT_S)
+        self._closed = True
+        self._worker.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            for run_id in list(self._run_subs):
+                self._close_run_subs(run_id)
+            for ch in self._estop.values():
+                ch.close()
+            self._estop.clear()
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decl.clear()
+
+    # -- decoding ---------------------------------------------------------------------------------
+    def _decode(self, cls, key: str, payload: bytes):
+        msg = self.rejects.decode(cls, key, payload)
+        if msg is None:
+            try:
+                channel = keys.parse_key(key).channel
+            except keys.KeyError_:
+                channel = "unknown"
+            self._metrics.rejected.labels(channel).inc()
+        return msg
+
+    # -- liveliness -------------------------------------------------------------------------------
+    def _on_live(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+
+    def alive_keys(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def services(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for key in self.alive_keys():
+            try:
+                pk = keys.parse_key(key)
+            except keys.KeyError_:
+                continue
+            if pk.kind == "live":
+                out.setdefault(pk.service, []).append(pk.instance)
+        return {k: sorted(v) for k, v in sorted(out.items())}
+
+    # -- run announcement -------------------------------------------------------------------------
+    def _on_run_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            ann = self.book.announce(time.time())
+        if ann is None:
+            query.reply_err(msgpack.packb({"error": "no run yet"}))
+        else:
+            query.reply(keys.ctl_key("control", "run"), encode(ann))
+
+    def _announce(self, ann: RunAnnounce) -> None:
+        self._announce_pub.put(encode(ann))
+        log.info("announced run %s %s", ann.run_id, ann.state)
+
+    # -- physics RPC ------------------------------------------------------------------------------
+    def _query_physics(self, verb: str, payload: dict, timeout_s: float) -> tuple[dict | None, str]:
+        """(reply dict, "") on an ok reply, else (reply or None, the reason)."""
+        key = keys.ctl_key(self._settings.physics_service, verb)
+        try:
+            replies = list(self._session.get(key, payload=msgpack.packb(payload, use_bin_type=True),
+                                             timeout=timeout_s))
+        except Exception as exc:
+            return None, f"query {key} failed: {exc}"
+        if not replies:
+            return None, (f"{self._settings.physics_service} did not answer {verb!r} within {timeout_s:g} s "
+                          f"(is `skylane physics` running and connected to the same hub?)")
+        reply = replies[0]
+        if reply.ok is None:
+            raw = reply.err.payload.to_bytes()
+            try:
+                err = msgpack.unpackb(raw, raw=False)
+                err = err.get("error", err) if isinstance(err, dict) else err
+            except Exception:
+                err = raw.decode(errors="replace")
+            return None, f"{self._settings.physics_service} refused {verb!r}: {err}"
+        try:
+            data = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except Exception as exc:
+            return None, f"{self._settings.physics_service} answered {verb!r} with a non-msgpack reply: {exc}"
+        if not isinstance(data, dict) or not isinstance(data.get("ok"), bool):
+            return None, f"{self._settings.physics_service} answered {verb!r} without a boolean 'ok': {data!r:.200}"
+        if not data["ok"]:
+            return data, f"{self._settings.physics_service} refused {verb!r}: {data.get('error', '')}"
+        return data, ""
+
+    # -- runs -------------------------------------------------------------------------------------
+    def start_run(self, scenario: Scenario) -> dict:
+        """Start a run (raises core.RunBusy or StartError); returns its view."""
+        with self._lock:
+            rec = self.book.begin(scenario, time.time())
+            run_id = rec.run_id
+            self._open_run(run_id)
+        reply, err = self._query_physics("start", {"run_id": run_id, "scenario": scenario.model_dump(mode="json")},
+                                         self._settings.start_timeout_s)
+        with self._lock:
+            if err:
+                self.book.start_failed(run_id, err, time.time())
+                self._close_run_subs(run_id)
+                self._metrics.runs_failed.inc()
+                log.warning("run %s did not start: %s", run_id, err)
+                raise StartError(504 if reply is None and "did not answer" in err else 502, err)
+            ann = self.book.started(run_id, time.time())
+            self._announce(ann)
+            self._metrics.runs_started.inc()
+            view = rec.view()
+        self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.RUNNING})
+        log.info("run %s started (%s, %d drones)", run_id, scenario.name, len(scenario.drones))
+        return view
+
+    def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None) -> dict:
+        """Stop a running run (idempotent); raises core.UnknownRun; returns its view."""
+        with self._lock:
+            rec = self.book.get(run_id)
+            if not self.book.request_stop(run_id, reason):
+                return rec.view()
+        _, err = self._query_physics("stop", {"run_id": run_id}, timeout_s or self._settings.stop_timeout_s)
+        if err:
+            log.warning("run %s: %s", run_id, err)
+        with self._lock:
+            self._close_run_subs(run_id)
+            ann = self.book.finished(run_id, time.time(), error=err)
+            self._announce(ann)
+            self._metrics.runs_finished.labels(reason).inc()
+            view = rec.view()
+        self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.STOPPED, "end_reason": reason})
+        log.info("run %s stopped (%s)", run_id, reason)
+        return view
+
+    def run_view(self, run_id: str, with_metrics: bool = True) -> dict:
+        with self._lock:
+            return self.book.get(run_id).view(with_metrics)
+
+    def runs(self) -> tuple[list[dict], str | None]:
+        with self._lock:
+            return [r.view(with_metrics=False) for r in self.book.all()], self.book.active_id
+
+    def run_summary(self, run_id: str) -> dict:
+        with self._lock:
+            rec = self.book.get(run_id)
+            return core.jsonable({"run_id": run_id, "state": rec.state, "final": rec.frozen_summary is not None,
+                                  "end_reason": rec.end_reason, "summary": rec.summary()})
+
+    def _active_view(self) -> dict | None:
+        with self._lock:
+            rec = self.book.active()
+            return rec.view(with_metrics=False) if rec else None
+
+    def _end_soon(self, run_id: str, reason: str | None) -> None:
+        if reason is not None and not self._closed:
+            log.info("run %s ends: %s", run_id, reason)
+            try:
+                self._worker.submit(self.stop_run, run_id, reason)
+            except RuntimeError:  # worker already shut down
+                pass
+
+    def _open_run(self, run_id: str) -> None:
+        """Declare the run's subscribers and its e-stop channel (called with the lock held)."""
+        for other in [r for r in self._estop if r != run_id]:
+            self._estop.pop(other).close()
+        if run_id not in self._estop:
+            self._estop[run_id] = _EstopChannel(self._session, run_id, self._decode)
+        s = self._session
+        handlers = {
+            "world_state": (WorldState, self._on_world_state),
+            "clock": (Clock, self._on_clock),
+            "mission_progress": (MissionProgress, self._on_progress),
+            "world_collision": (CollisionEvent, self._on_collision),
+            "safety_event": (SafetyEvent, self._on_safety_event),
+        }
+        subs = []
+        for channel, (cls, fn) in handlers.items():
+            key = keys.run_key(run_id, channel)
+            subs.append(s.declare_subscriber(key, self._callback(run_id, key, cls, fn)))
+        self._run_subs[run_id] = subs
+        self._limiters[run_id] = core.RateLimiter(self._settings.telemetry_hz)
+
+    def _close_run_subs(self, run_id: str) -> None:
+        for sub in self._run_subs.pop(run_id, []):
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+    def _callback(self, run_id: str, key: str, cls, fn):
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = self._decode(cls, key, sample.payload.to_bytes())
+            if msg is not None:
+                if getattr(msg, "run_id", run_id) != run_id:
+                    self.rejects.reject(key, f"run_id {msg.run_id!r} on the key of run {run_id!r}")
+                    self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
+                    return
+                fn(run_id, msg)
+        return on_sample
+
+    def _on_world_state(self, run_id: str, ws: WorldState) -> None:
+        with self._lock:
+            reason = self.book.on_world_state(run_id, ws)
+            send = bool(self._listeners.get(run_id)) and self._limiters[run_id].accept(time.monotonic())
+        if send:
+            self._push(run_id, core.world_state_frame(ws))
+        self._end_soon(run_id, reason)
+
+    def _on_clock(self, run_id: str, clock: Clock) -> None:
+        with self._lock:
+            reason = self.book.on_clock(run_id, clock)
+        self._end_soon(run_id, reason)
+
+    def _on_progress(self, run_id: str, mp: MissionProgress) -> None:
+        with self._lock:
+            changed = self.book.progress_changed(run_id, mp)
+            reason = self.book.on_progress(run_id, mp)
+        if changed:
+            self._push(run_id, core.event_frame("mission_progress", mp))
+        self._end_soon(run_id, reason)
+
+    def _on_collision(self, run_id: str, ev: CollisionEvent) -> None:
+        with self._lock:
+            self.book.on_collision(run_id, ev)
+        self._push(run_id, core.event_frame("collision", ev))
+
+    def _on_safety_event(self, run_id: str, ev: SafetyEvent) -> None:
+        with self._lock:
+            self.book.on_safety_event(run_id, ev)
+        self._push(run_id, core.event_frame("safety_event", ev))
+
+    # -- telemetry fan-out ------------------------------------------------------------------------
+    def subscribe_telemetry(self, run_id: str, listener: Listener) -> Callable[[], None]:
+        with self._lock:
+            self.book.get(run_id)
+            self._listeners.setdefault(run_id, set()).add(listener)
+
+        def unsubscribe() -> None:
+            with self._lock:
+                self._listeners.get(run_id, set()).discard(listener)
+        return unsubscribe
+
+    def _push(self, run_id: str, frame: dict) -> None:
+        with self._lock:
+            listeners = list(self._listeners.get(run_id, ()))
+        for fn in listeners:
+            try:
+                fn(frame)
+            except Exception:
+                log.exception("telemetry listener failed")
+
+    # -- e-stop -----------------------------------------------------------------------------------
+    def _prepare_estop(self, run_id: str | None, behaviour: str | None, uav_ids: list[int], reason: str,
+                       pause_physics: bool) -> tuple[_EstopChannel, EstopCommand, set[str]]:
+        with self._lock:
+            rec = self.book.get(run_id) if run_id is not None else self.book.latest()
+            if rec is not None:
+                target = rec.run_id
+                bad = [i for i in uav_ids if i not in rec.uav_ids]
+                if bad:
+                    raise EstopTargetError(f"uav_ids {bad} are not drones of run {target} (0..{len(rec.uav_ids) - 1})")
+                behaviour = behaviour or rec.scenario.safety.estop_behaviour
+                expected = core.expected_sources(uav_ids or rec.uav_ids, pause_physics)
+            else:  # no run yet: whoever is alive
+                target = keys.DEFAULT_RUN
+                behaviour = behaviour or "hover"
+                expected = core.expected_from_liveliness(self._alive, pause_physics)
+                if uav_ids:
+                    expected = {s for s in expected if s == core.PHYSICS_SOURCE} | \
+                        core.expected_sources(uav_ids, False)
+            channel = self._estop.get(target)
+            if channel is None:
+                channel = self._estop[target] = _EstopChannel(self._session, target, self._decode)
+        cmd = EstopCommand(run_id=target, request_id=uuid.uuid4().hex[:16], t_wall_s=time.time(),
+                           uav_ids=list(uav_ids), behaviour=behaviour, pause_physics=pause_physics, reason=reason)
+        return channel, cmd, expected
+
+    def _finish_estop(self, channel: _EstopChannel, collector: core.EstopCollector) -> core.EstopResult:
+        channel.done(collector.command.request_id)
+        result = collector.result()
+        with self._lock:
+            self.book.record_estop(result)
+        self._metrics.estops.labels("complete" if result.complete else "incomplete").inc()
+        if result.latency_ms is not None:
+            self._metrics.estop_latency.observe(result.latency_ms / 1e3)
+        level = logging.INFO if result.complete else logging.WARNING
+        log.log(level, "e-stop %s on run %s: acked %s, missing %s, %s ms", result.request_id, result.run_id,
+                result.acked, result.missing, result.latency_ms)
+        self._push(result.run_id, {"type": "estop", **core.jsonable(result)})
+        return result
+
+    async def estop(self, *, t_request_s: float, run_id: str | None = None, behaviour: str | None = None,
+                    uav_ids: list[int] | None = None, reason: str = "", pause_physics: bool = True) -> core.EstopResult:
+        """Publish an e-stop and wait (without blocking the event loop) for every acknowledgement."""
+        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics)
+        loop = asyncio.get_running_loop()
+        done = asyncio.Event()
+        collector = channel.send(cmd, expected, t_request_s, lambda: loop.call_soon_threadsafe(done.set))
+        try:
+            await asyncio.wait_for(done.wait(), timeout=self._settings.estop_timeout_s)
+        except asyncio.TimeoutError:
+            pass
+        return self._finish_estop(channel, collector)
+
+    def estop_blocking(self, *, t_request_s: float, run_id: str | None = None, behaviour: str | None = None,
+                       uav_ids: list[int] | None = None, reason: str = "",
+                       pause_physics: bool = True) -> core.EstopResult:
+        """The same, for callers without an event loop."""
+        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics)
+        done = threading.Event()
+        collector = channel.send(cmd, expected, t_request_s, done.set)
+        done.wait(self._settings.estop_timeout_s)
+        return self._finish_estop(channel, collector)
+
+
+def describe(bus: ControlBus) -> dict[str, Any]:
+    """What /healthz reports."""
+    runs, active = bus.runs()
+    return {"status": "ok", "active_run": active, "runs": len(runs), "services": bus.services(),
+            "rejected_payloads": bus.rejects.total}

@@ -1,0 +1,1 @@
+"""One router per resource: runs (and their telemetry), estop, services, health/metrics."""

@@ -1,0 +1,160 @@
+"""Runs: start, list, inspect, stop, summary, recording, and the live telemetry WebSocket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.common.scenario import Scenario, ScenarioError, builtin_names, load_scenario, parse_scenario
+from services.control import core
+from services.control.bus import TELEMETRY_QUEUE, StartError
+from services.control.deps import Authorized, BusDep, SettingsDep
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+
+class StartRunRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    scenario: str | dict[str, Any] = Field(
+        description="a built-in scenario name (e.g. dense, sparse) or an inline scenario object",
+        examples=["dense"])
+
+
+def _scenario_error(err: ScenarioError) -> HTTPException:
+    detail = [{"type": "scenario", "loc": ["body", "scenario", *loc.split(".")], "field": loc, "msg": msg}
+              for loc, msg in err.errors]
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=detail)
+
+
+def _scenario(body: StartRunRequest) -> Scenario:
+    if isinstance(body.scenario, str):
+        if body.scenario not in builtin_names():
+            raise _scenario_error(ScenarioError([("scenario", f"no built-in scenario {body.scenario!r} "
+                                                              f"(built-ins: {builtin_names()})")]))
+        try:
+            return load_scenario(body.scenario)
+        except ScenarioError as err:  # a broken built-in file
+            raise _scenario_error(err) from None
+    try:
+        return parse_scenario(body.scenario)
+    except ScenarioError as err:
+        raise _scenario_error(err) from None
+
+
+def _unknown(run_id: str) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no run {run_id!r}")
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, dependencies=[Authorized],
+             summary="Start a run from a built-in or inline scenario")
+def start_run(body: StartRunRequest, bus: BusDep) -> dict:
+    scenario = _scenario(body)
+    try:
+        return bus.start_run(scenario)
+    except core.RunBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    except StartError as exc:
+        raise HTTPException(exc.status, detail=exc.detail) from None
+
+
+@router.get("", summary="Every run, and the active one")
+def list_runs(bus: BusDep) -> dict:
+    runs, active = bus.runs()
+    return {"runs": runs, "active": active}
+
+
+@router.get("/{run_id}", summary="A run: state, sim time, RTF, progress and live metrics")
+def get_run(run_id: str, bus: BusDep) -> dict:
+    try:
+        return bus.run_view(run_id)
+    except core.UnknownRun:
+        raise _unknown(run_id) from None
+
+
+@router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)")
+def stop_run(run_id: str, bus: BusDep) -> dict:
+    try:
+        return bus.stop_run(run_id)
+    except core.UnknownRun:
+        raise _unknown(run_id) from None
+
+
+@router.get("/{run_id}/metrics", summary="The run summary (final once the run stopped)")
+def run_metrics(run_id: str, bus: BusDep) -> dict:
+    try:
+        return bus.run_summary(run_id)
+    except core.UnknownRun:
+        raise _unknown(run_id) from None
+
+
+@router.get("/{run_id}/recording", summary="The run's MCAP recording",
+            response_class=FileResponse, responses={404: {"description": "unknown run or no recording"}})
+def run_recording(run_id: str, bus: BusDep, settings: SettingsDep) -> FileResponse:
+    try:
+        bus.run_view(run_id, with_metrics=False)
+    except core.UnknownRun:
+        raise _unknown(run_id) from None
+    path = settings.recordings_dir / f"{run_id}.mcap"
+    if not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            detail=f"no recording {path} (is `skylane recorder` writing to {settings.recordings_dir}?)")
+    return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+
+@router.websocket("/{run_id}/telemetry")
+async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
+    """JSON frames: hello (the run), world_state (downsampled), mission_progress (on change), collision,
+    safety_event, estop, run_state; closes after the run stopped (code 1000), or 4404 for an unknown run."""
+    await ws.accept()
+    try:
+        view = bus.run_view(run_id, with_metrics=False)
+    except core.UnknownRun:
+        await ws.close(code=4404, reason=f"no run {run_id!r}")
+        return
+    loop = asyncio.get_running_loop()
+    queue: asyncio.Queue[dict] = asyncio.Queue(maxsize=TELEMETRY_QUEUE)
+
+    def put(frame: dict) -> None:
+        if queue.full():  # a slow client loses the oldest frames, never blocks Zenoh
+            queue.get_nowait()
+        queue.put_nowait(frame)
+
+    unsubscribe = bus.subscribe_telemetry(run_id, lambda frame: loop.call_soon_threadsafe(put, frame))
+    receiver = asyncio.ensure_future(_drain(ws))
+    try:
+        await ws.send_json({"type": "hello", "run": view})
+        if view["state"] in (core.STOPPED, core.FAILED):
+            await ws.close(code=1000)
+            return
+        while True:
+            getter = asyncio.ensure_future(queue.get())
+            done, _ = await asyncio.wait({getter, receiver}, return_when=asyncio.FIRST_COMPLETED)
+            if getter not in done:
+                getter.cancel()
+                return
+            frame = getter.result()
+            await ws.send_json(frame)
+            if frame.get("type") == "run_state" and frame.get("state") == core.STOPPED:
+                await ws.close(code=1000)
+                return
+    except (WebSocketDisconnect, RuntimeError):
+        return
+    finally:
+        unsubscribe()
+        receiver.cancel()
+        with contextlib.suppress(BaseException):
+            await receiver
+
+
+async def _drain(ws: WebSocket) -> None:
+    """Read (and ignore) client messages until it disconnects."""
+    with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
