@@ -1,0 +1,567 @@
+"""The physics server's Zenoh adapter: declares every key at start, decode -> core -> encode.
+
+Per step k and vehicle i: ONE put on ``uav/<i>/sim/sensor`` of concatenated MAVLink 2 frames
+(HIL_SENSOR every step; HIL_GPS at ``gps_hz``; HIL_STATE_QUATERNION at ``state_hz``;
+OBSTACLE_DISTANCE at the core's ``ray_hz``). The autopilot answers on ``uav/<i>/sim/actuator``
+with HIL_ACTUATOR_CONTROLS whose ``time_usec`` equals the HIL_SENSOR it answers.
+
+Lockstep: step k+1 happens once every live vehicle answered step k. A vehicle becomes live when
+its token ``@live/autopilot/<i>`` appears or a reply arrives; it is lost (alive=False, motors
+off) when its token goes or it does not answer within ``lockstep_timeout_s`` wall seconds. A
+vehicle that becomes live while a step is pending gets that step's sensor frames (again); the
+same bytes are re-sent every ``RESEND_S`` to a live vehicle that has not answered, so an
+autopilot must answer a repeated ``time_usec`` again (without integrating it twice).
+Real time: steps on absolute wall deadlines, holding each vehicle's latest command.
+
+Threads: Zenoh callbacks only record replies, tokens and requests under one Condition; the
+main thread owns PyBullet and does all stepping and publishing.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import msgpack
+import zenoh
+
+from services.common import codec, keys, messages
+from services.common import mavlink as mav
+
+from . import hil, runspec
+from .core import CoreConfig, PhysicsCore
+
+log = logging.getLogger("skylane.physics")
+
+RESEND_S = 0.1  # re-send a pending step's sensor frames to a live vehicle that has not answered
+IDLE_CLOCK_S = 0.5  # Clock heartbeat (wall) while paused or waiting for autopilots
+RTF_WINDOW_S = 1.0
+REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
+CTL_REPLY_TIMEOUT_S = 20.0
+VERBS = ("pause", "resume", "status", "start", "stop")
+
+
+@dataclass
+class PhysicsSettings:
+    """One typed settings object for the process (built by main.py)."""
+
+    drones: int = 3
+    world_file: str | None = None
+    clock: str = "lockstep"
+    run_id: str = keys.DEFAULT_RUN
+    rate_hz: int = 250
+    telemetry_hz: int = 50
+    gps_hz: int = 10
+    state_hz: int = 50
+    lockstep_timeout_s: float = 0.5
+    seed: int = 0
+    wait_for: int = 0
+    gusts: bool = False
+    service: str = "physics"
+
+    def validate(self) -> None:
+        if self.clock not in runspec.CLOCKS:
+            raise ValueError(f"clock: {self.clock!r} is not one of {runspec.CLOCKS}")
+        for name in ("telemetry_hz", "state_hz", "gps_hz"):
+            hz = getattr(self, name)
+            if hz <= 0 or self.rate_hz % hz:
+                raise ValueError(f"{name}: {hz} must divide rate_hz={self.rate_hz}")
+        if not 1 <= self.drones <= 100:
+            raise ValueError(f"drones: {self.drones} must be in [1, 100]")
+        if self.lockstep_timeout_s <= 0:
+            raise ValueError("lockstep_timeout_s: must be > 0")
+        keys.check_chunk(self.run_id, "run_id")
+
+
+@dataclass
+class Link:
+    """The physics side of one vehicle's autopilot connection."""
+
+    alive: bool = False
+    latest: hil.ActuatorCommand | None = None
+    answered: bool = False  # for the pending lockstep step
+    sent_wall: float = 0.0  # last (re)send of the pending step
+    since_wall: float = 0.0  # when it became responsible for the pending step
+    resend: bool = False  # became live while a step was pending
+    replies: int = 0
+    last_wall: float = 0.0  # last reply (real time: lost when older than the timeout)
+
+
+@dataclass
+class Run:
+    spec: runspec.RunSpec
+    core: PhysicsCore
+    links: list[Link]
+    packers: list[hil.HilPacker]
+    parsers: list[hil.ActuatorParser]
+    decl: list = field(default_factory=list)  # everything to undeclare at the end
+    sensor_pubs: list = field(default_factory=list)
+    state_pubs: list = field(default_factory=list)
+    world_pub: object = None
+    collision_pub: object = None
+    clock_pub: object = None
+    ack_pub: object = None
+    awaiting_usec: int = -1  # the pending lockstep step's time_usec (-1: none)
+    pending: dict = field(default_factory=dict)  # uav id -> cached sensor payload of the pending step
+    started: bool = False  # the --wait-for condition has been met once
+    rtf_hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    rt_base_wall: float = 0.0
+    rt_base_step: int = 0
+    collisions: int = 0
+
+
+class PhysicsAdapter:
+    def __init__(self, session: zenoh.Session, settings: PhysicsSettings, world):
+        settings.validate()
+        self.s = settings
+        self.session = session
+        self.default_world = world
+        self.rejects = codec.Rejects(log)
+        self._cv = threading.Condition()
+        self._commands: collections.deque = collections.deque()
+        self._tokens: set[int] = set()
+        self._run: Run | None = None
+        self.paused = False
+        self._decl = []
+        self._steps = 0
+        self._every_tel = settings.rate_hz // settings.telemetry_hz
+        self._every_state = settings.rate_hz // settings.state_hz
+        self._every_gps = settings.rate_hz // settings.gps_hz
+        self._last_idle_clock = 0.0
+
+    # -- declarations ----------------------------------------------------------------------------
+    def declare(self) -> None:
+        s = self.session
+        self._decl.append(s.liveliness().declare_token(keys.liveliness_key(self.s.service, "main")))
+        self._decl.append(s.liveliness().declare_subscriber(keys.liveliness_wildcard("autopilot"),
+                                                            self._on_token, history=True))
+        for verb in VERBS:
+            self._decl.append(s.declare_queryable(keys.ctl_key(self.s.service, verb),
+                                                  lambda q, v=verb: self._on_query(v, q)))
+
+    def close(self) -> None:
+        with self._cv:
+            run, self._run = self._run, None
+        if run:
+            self._end_run(run)
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decl.clear()
+
+    def _begin_run(self, spec: runspec.RunSpec) -> Run:
+        cfg = CoreConfig(rate_hz=self.s.rate_hz, seed=spec.seed, gusts=spec.gusts, gps_hz=self.s.gps_hz)
+        core = PhysicsCore(spec.world, spec.starts, cfg, wind_enu_mps=spec.wind_enu_mps)
+        n = len(spec.starts)
+        run = Run(spec, core, [Link() for _ in range(n)], [hil.HilPacker(system_id=i + 1, component_id=1)
+                                                           for i in range(n)],
+                  [hil.ActuatorParser() for _ in range(n)])
+        s, rid = self.session, spec.run_id
+        for i in range(n):
+            run.sensor_pubs.append(s.declare_publisher(keys.uav_key(rid, i, "sim_sensor")))
+            run.state_pubs.append(s.declare_publisher(keys.uav_key(rid, i, "state")))
+        run.world_pub = s.declare_publisher(keys.run_key(rid, "world_state"))
+        run.collision_pub = s.declare_publisher(keys.run_key(rid, "world_collision"))
+        run.clock_pub = s.declare_publisher(keys.run_key(rid, "clock"))
+        run.ack_pub = s.declare_publisher(keys.run_key(rid, "safety_estop_ack"))
+        run.decl += [*run.sensor_pubs, *run.state_pubs, run.world_pub, run.collision_pub, run.clock_pub, run.ack_pub]
+        now = time.monotonic()
+        with self._cv:
+            for i in range(n):
+                if i in self._tokens:
+                    run.links[i].alive = True
+                    run.links[i].since_wall = now
+        for i in range(n):
+            run.decl.append(s.declare_subscriber(keys.uav_key(rid, i, "sim_actuator"),
+                                                 lambda smp, i=i, r=run: self._on_actuator(r, i, smp)))
+        run.decl.append(s.declare_subscriber(keys.run_key(rid, "safety_estop"),
+                                             lambda smp, r=run: self._on_estop(r, smp)))
+        run.rt_base_wall, run.rt_base_step = now, 0
+        log.info("run %s: %s clock, %d vehicles at %s, wind %s m/s, seed %d", rid, spec.clock, n,
+                 [tuple(round(c, 1) for c in st) for st in spec.starts], spec.wind_enu_mps, spec.seed)
+        return run
+
+    def _end_run(self, run: Run) -> None:
+        for d in reversed(run.decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        run.decl.clear()
+        run.core.close()
+        log.info("run %s ended at t=%.3f s (step %d)", run.spec.run_id, run.core.t_sim_s, run.core.step_count)
+
+    # -- callbacks (Zenoh threads) -----------------------------------------------------------------
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        try:
+            pk = keys.parse_key(str(sample.key_expr))
+            uav = int(pk.instance)
+        except (keys.KeyError_, ValueError, TypeError):
+            return
+        put = sample.kind == zenoh.SampleKind.PUT
+        with self._cv:
+            (self._tokens.add if put else self._tokens.discard)(uav)
+            run = self._run
+            if run is None or uav >= len(run.links):
+                return
+            link = run.links[uav]
+            if put and not link.alive:
+                self._set_alive(run, uav, True, "its liveliness token appeared")
+            elif not put and link.alive:
+                self._set_alive(run, uav, False, "its liveliness token disappeared")
+            self._cv.notify_all()
+
+    def _set_alive(self, run: Run, uav: int, alive: bool, why: str) -> None:
+        """Under the lock."""
+        link = run.links[uav]
+        link.alive = alive
+        if alive:
+            link.since_wall = time.monotonic()
+            link.resend = True
+            log.info("run %s: vehicle %d live (%s)", run.spec.run_id, uav, why)
+        else:
+            link.answered = False
+            link.latest = None
+            log.warning("run %s: vehicle %d lost (%s); its motors stop, the others go on", run.spec.run_id, uav, why)
+
+    def _on_actuator(self, run: Run, uav: int, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        cmd, err = run.parsers[uav].parse(sample.payload.to_bytes())
+        if err is not None:
+            self.rejects.reject(key, err)
+            return
+        with self._cv:
+            if run is not self._run:
+                return
+            link = run.links[uav]
+            link.latest = cmd
+            link.replies += 1
+            link.last_wall = time.monotonic()
+            if not link.alive:
+                self._set_alive(run, uav, True, "it answered")
+            if cmd.time_usec == run.awaiting_usec and not link.answered:
+                link.answered = True
+                if all(lk.answered or not lk.alive for lk in run.links):
+                    self._cv.notify_all()
+            elif link.resend:
+                self._cv.notify_all()
+
+    def _on_estop(self, run: Run, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(messages.EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
+        if msg is None or not msg.pause_physics:
+            return
+        with self._cv:
+            if run is not self._run:
+                return
+            self.paused = True
+            self._cv.notify_all()
+        log.warning("run %s: e-stop %s (%s): physics paused", run.spec.run_id, msg.request_id, msg.reason)
+        with contextlib.suppress(Exception):  # the run may be ending concurrently
+            run.ack_pub.put(codec.encode(messages.EstopAck(run_id=run.spec.run_id, request_id=msg.request_id,
+                                                       source="physics", t_wall_s=time.time())))
+
+    def _on_query(self, verb: str, query: zenoh.Query) -> None:
+        try:
+            payload = None
+            if query.payload is not None:
+                raw = query.payload.to_bytes()
+                if raw:
+                    try:
+                        payload = msgpack.unpackb(raw, raw=False)
+                    except Exception as exc:
+                        self._reply(query, {"ok": False, "error": f"payload is not msgpack: {exc}"})
+                        return
+            if verb in ("pause", "resume"):
+                with self._cv:
+                    self.paused = verb == "pause"
+                    if self._run is not None and not self.paused:
+                        self._run.rt_base_wall = time.monotonic()
+                        self._run.rt_base_step = self._run.core.step_count
+                    self._cv.notify_all()
+                log.info("%s requested", verb)
+                self._reply(query, {"ok": True, "paused": self.paused})
+            elif verb == "status":
+                self._reply(query, self.status())
+            else:
+                done = threading.Event()
+                box: dict = {}
+                with self._cv:
+                    self._commands.append((verb, payload, done, box))
+                    self._cv.notify_all()
+                if not done.wait(CTL_REPLY_TIMEOUT_S):
+                    box = {"ok": False, "error": f"{verb} not handled within {CTL_REPLY_TIMEOUT_S} s"}
+                self._reply(query, box)
+        except Exception as exc:  # a control request must never take the server down
+            log.exception("control %s failed", verb)
+            self._reply(query, {"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+
+    @staticmethod
+    def _reply(query: zenoh.Query, data: dict) -> None:
+        try:
+            query.reply(query.key_expr, msgpack.packb(data, use_bin_type=True))
+        except Exception as exc:
+            log.warning("could not reply to %s: %s", query.key_expr, exc)
+
+    def status(self) -> dict:
+        with self._cv:
+            run = self._run
+            if run is None:
+                return {"ok": True, "state": "idle", "run_id": "", "paused": self.paused,
+                        "rejects": self.rejects.total}
+            return {"ok": True, "state": "paused" if self.paused else "running", "run_id": run.spec.run_id,
+                    "clock": run.spec.clock, "paused": self.paused, "t_sim_s": run.core.t_sim_s,
+                    "step": run.core.step_count, "rtf": self._rtf(run),
+                    "vehicles": [{"uav_id": i, "alive": lk.alive, "replies": lk.replies}
+                                 for i, lk in enumerate(run.links)],
+                    "collisions": run.collisions, "rejects": self.rejects.total,
+                    "rejects_by_key": dict(self.rejects.by_key)}
+
+    # -- main loop (main thread) -----------------------------------------------------------------
+    def run_forever(self, stop: threading.Event, initial: runspec.RunSpec | None) -> None:
+        if initial is not None:
+            self._run = self._begin_run(initial)
+        # wake the loop on a signal
+        threading.Thread(target=self._wake_on, args=(stop,), daemon=True).start()
+        while not stop.is_set():
+            self._handle_commands()
+            run = self._run
+            if run is None or self.paused:
+                self._idle(run, stop)
+                continue
+            if run.spec.clock == "lockstep":
+                self._lockstep_once(run, stop)
+            else:
+                self._realtime_once(run, stop)
+
+    def _wake_on(self, stop: threading.Event) -> None:
+        stop.wait()
+        with self._cv:
+            self._cv.notify_all()
+
+    def _idle(self, run: Run | None, stop: threading.Event) -> None:
+        with self._cv:
+            if not self._commands and not stop.is_set():
+                self._cv.wait(IDLE_CLOCK_S)
+        if run is not None:
+            self._idle_clock(run)
+
+    def _idle_clock(self, run: Run) -> None:
+        now = time.monotonic()
+        if now - self._last_idle_clock >= IDLE_CLOCK_S:
+            self._last_idle_clock = now
+            self._publish_clock(run)
+
+    def _handle_commands(self) -> None:
+        while True:
+            with self._cv:
+                if not self._commands:
+                    return
+                verb, payload, done, box = self._commands.popleft()
+            try:
+                box.update(self._command(verb, payload))
+            except Exception as exc:
+                log.exception("%s failed", verb)
+                box.update({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+            done.set()
+
+    def _command(self, verb: str, payload) -> dict:
+        if verb == "stop":
+            with self._cv:
+                run, self._run = self._run, None
+            if run is None:
+                return {"ok": True, "run_id": "", "detail": "no run"}
+            if isinstance(payload, dict) and payload.get("run_id") not in (None, run.spec.run_id):
+                with self._cv:
+                    self._run = run
+                return {"ok": False, "error": f"run_id {payload.get('run_id')!r} is not the current run "
+                                              f"{run.spec.run_id!r}"}
+            self._end_run(run)
+            return {"ok": True, "run_id": run.spec.run_id, "t_sim_s": run.core.t_sim_s}
+        # start
+        try:
+            spec = runspec.spec_from_start(payload, self.s.drones)
+        except runspec.SpecError as exc:
+            log.warning("start refused: %s", exc)
+            return {"ok": False, "error": str(exc)}
+        with self._cv:
+            old, self._run = self._run, None
+        if old is not None:
+            self._end_run(old)
+        run = self._begin_run(spec)
+        with self._cv:
+            self._run = run
+            self.paused = False
+        return {"ok": True, "run_id": spec.run_id, "drones": len(spec.starts), "clock": spec.clock,
+                "starts_enu_m": [list(s) for s in spec.starts]}
+
+    # -- lockstep ----------------------------------------------------------------------------------
+    def _lockstep_once(self, run: Run, stop: threading.Event) -> None:
+        core, links = run.core, run.links
+        with self._cv:
+            live = sum(lk.alive for lk in links)
+            if not run.started and (live == 0 or live < min(self.s.wait_for, len(links))):
+                self._cv.wait(IDLE_CLOCK_S)
+                waiting = True
+            elif live == 0:
+                self._cv.wait(IDLE_CLOCK_S)
+                waiting = True
+            else:
+                waiting = False
+                run.started = True
+        if waiting:
+            self._idle_clock(run)
+            return
+        t_usec = core.time_usec
+        if run.awaiting_usec != t_usec:
+            payloads = [self._sensor_payload(run, i, t_usec) for i in range(len(links))]
+            now = time.monotonic()
+            with self._cv:
+                run.pending = dict(enumerate(payloads))
+                run.awaiting_usec = t_usec
+                for lk in links:
+                    lk.answered = False
+                    lk.resend = False
+                    lk.sent_wall = now
+                    lk.since_wall = now
+            for i, pl in enumerate(payloads):
+                run.sensor_pubs[i].put(pl)
+        else:  # re-entering a pending step (after a pause): restart the timeouts, re-send
+            now = time.monotonic()
+            with self._cv:
+                for lk in links:
+                    if not lk.answered:
+                        lk.since_wall = now
+                        lk.resend = True
+        timeout = self.s.lockstep_timeout_s
+        while True:
+            resend = []
+            lost = []
+            with self._cv:
+                if self._commands or stop.is_set() or self.paused or run is not self._run:
+                    return  # the pending step stays pending; its frames are re-sent if needed
+                now = time.monotonic()
+                waiting_for = [i for i, lk in enumerate(links) if lk.alive and not lk.answered]
+                if not waiting_for:
+                    break
+                next_wake = now + timeout
+                for i in waiting_for:
+                    lk = links[i]
+                    if now - lk.since_wall >= timeout:
+                        lost.append(i)
+                        continue
+                    if lk.resend or now - lk.sent_wall >= RESEND_S:
+                        lk.resend = False
+                        lk.sent_wall = now
+                        resend.append(i)
+                    next_wake = min(next_wake, lk.since_wall + timeout, lk.sent_wall + RESEND_S)
+                for i in lost:
+                    self._set_alive(run, i, False, f"no answer to t={t_usec} us within {timeout} s")
+                if not resend and not lost:
+                    self._cv.wait(max(0.0, next_wake - now))
+                    continue
+            for i in resend:
+                run.sensor_pubs[i].put(run.pending[i])
+        # every live vehicle answered: apply and step
+        with self._cv:
+            for i, lk in enumerate(links):
+                if lk.alive and lk.latest is not None:
+                    core.set_motor_commands(i, lk.latest.motors)
+                else:
+                    core.set_motor_commands(i, (0.0, 0.0, 0.0, 0.0))
+        self._step(run)
+
+    # -- real time ---------------------------------------------------------------------------------
+    def _realtime_once(self, run: Run, stop: threading.Event) -> None:
+        core = run.core
+        dt = core.dt
+        with self._cv:
+            now = time.monotonic()
+            deadline = run.rt_base_wall + (core.step_count - run.rt_base_step) * dt
+            if now < deadline:
+                if not self._commands and not stop.is_set():
+                    self._cv.wait(deadline - now)
+                return
+            if now - deadline > REALTIME_MAX_LAG_S:
+                log.warning("run %s: real time fell %.3f s behind; re-basing the clock", run.spec.run_id,
+                            now - deadline)
+                run.rt_base_wall, run.rt_base_step = now, core.step_count
+            timeout = self.s.lockstep_timeout_s
+            for i, lk in enumerate(run.links):
+                if lk.alive and now - max(lk.since_wall, lk.last_wall) > timeout:
+                    self._set_alive(run, i, False, f"no actuator message within {timeout} s")
+                cmd = lk.latest.motors if (lk.alive and lk.latest is not None) else (0.0, 0.0, 0.0, 0.0)
+                core.set_motor_commands(i, cmd)
+        t_usec = core.time_usec
+        for i in range(len(run.links)):
+            run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
+        self._step(run)
+
+    # -- shared ------------------------------------------------------------------------------------
+    def _sensor_payload(self, run: Run, i: int, t_usec: int) -> bytes:
+        core = run.core
+        d = core.drones[i]
+        pk = run.packers[i]
+        k = core.step_count
+        parts = [pk.sensor(t_usec, d)]
+        if k % self._every_gps == 0:
+            parts.append(pk.gps(t_usec, d))
+        if k % self._every_state == 0:
+            lat, lon = mav.gps_from_ned(d.pos[1], d.pos[0], core.world.origin_lat_deg, core.world.origin_lon_deg)
+            parts.append(pk.state(t_usec, d, lat, lon, core.world.origin_alt_m + d.pos[2]))
+        if d.updated & 8:
+            parts.append(pk.obstacles(t_usec, d.ranges, core.config.ray_range_m))
+        return b"".join(parts)
+
+    def _step(self, run: Run) -> None:
+        core = run.core
+        events = core.step()
+        for e in events:
+            run.collisions += 1
+            log.warning("run %s: t=%.3f s vehicle %d collided with %s at %s", run.spec.run_id, core.t_sim_s,
+                        e.uav_id, e.other, tuple(round(c, 2) for c in e.pos_enu_m))
+            run.collision_pub.put(codec.encode(messages.CollisionEvent(
+                run_id=run.spec.run_id, t_sim_s=core.t_sim_s, uav_id=e.uav_id, other=e.other,
+                pos_enu_m=tuple(e.pos_enu_m))))
+        if core.step_count % self._every_tel == 0:
+            self._publish_telemetry(run)
+
+    def _vehicle_state(self, run: Run, i: int) -> messages.VehicleState:
+        core = run.core
+        d = core.drones[i]
+        return messages.VehicleState(
+            uav_id=i, t_sim_s=core.t_sim_s, pos_enu_m=tuple(d.pos), vel_enu_mps=tuple(d.vel),
+            quat_wxyz=(d.quat[3], d.quat[0], d.quat[1], d.quat[2]), ang_vel_flu_radps=d.ang_vel_flu(),
+            motor_cmd=tuple(d.cmd), airspeed_mps=d.airspeed_mps, collided=d.collided, alive=run.links[i].alive)
+
+    def _publish_telemetry(self, run: Run) -> None:
+        core = run.core
+        states = [self._vehicle_state(run, i) for i in range(len(run.links))]
+        for i, st in enumerate(states):
+            run.state_pubs[i].put(codec.encode(st))
+        run.world_pub.put(codec.encode(messages.WorldState(
+            run_id=run.spec.run_id, t_sim_s=core.t_sim_s, step=core.step_count, wind_enu_mps=tuple(core.wind),
+            vehicles=states)))
+        now = time.monotonic()
+        run.rtf_hist.append((now, core.t_sim_s))
+        while len(run.rtf_hist) > 2 and now - run.rtf_hist[1][0] >= RTF_WINDOW_S:
+            run.rtf_hist.popleft()
+        self._publish_clock(run)
+
+    @staticmethod
+    def _rtf(run: Run) -> float:
+        h = run.rtf_hist
+        if len(h) < 2 or h[-1][0] <= h[0][0]:
+            return 0.0
+        return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
+
+    def _publish_clock(self, run: Run) -> None:
+        core = run.core
+        run.clock_pub.put(codec.encode(messages.Clock(
+            run_id=run.spec.run_id, t_sim_s=core.t_sim_s, step=core.step_count, t_wall_s=time.time(),
+            rtf=0.0 if self.paused else self._rtf(run), mode=run.spec.clock, paused=self.paused)))

@@ -1,0 +1,124 @@
+"""What a physics run simulates (pure): built from the command line or from a control-plane "start".
+
+``spec_from_start(payload, defaults)`` accepts the control plane's scenario (see
+``services.common.scenario``) or the minimal form ``{"world": {...generator params... | "file": PATH},
+"drones": [{"start_enu_m": [x, y, z]}, ...], "clock": "lockstep"|"realtime", "wind_mps": float,
+"seed": int}`` and raises ``SpecError`` naming the field at fault. ``wind_mps`` overrides the
+world's wind unless the world is randomized (then the randomized wind is used).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from services.common import keys
+
+from . import world as world_mod
+
+CLOCKS = ("lockstep", "realtime")
+
+
+class SpecError(ValueError):
+    """A bad start request; the message names the field."""
+
+
+@dataclass
+class RunSpec:
+    run_id: str
+    world: world_mod.WorldDescription
+    starts: list[tuple[float, float, float]]
+    clock: str
+    seed: int
+    wind_enu_mps: tuple[float, float, float]
+    gusts: bool = False
+
+
+def default_spec(run_id: str, world: world_mod.WorldDescription, drones: int, clock: str, seed: int,
+                 gusts: bool = False) -> RunSpec:
+    return RunSpec(run_id, world, world_mod.start_positions(world, drones), clock, seed, world.wind_enu_mps, gusts)
+
+
+_WORLD_KEYS = {"rows": "rows", "cols": "cols", "spacing_m": "spacing_m", "seed": "seed", "randomize": "randomize"}
+_RAND_KEYS = {"building_height_m": "rand_building_height_m", "tree_position_m": "rand_tree_position_m",
+              "tree_count": "rand_tree_count", "wind_mps": "rand_wind_mps"}
+
+
+def _num(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise SpecError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
+    if not isinstance(payload, dict):
+        raise SpecError("start: payload must be a map {run_id, scenario}")
+    run_id = payload.get("run_id")
+    try:
+        keys.check_chunk(run_id, "run_id")
+    except keys.KeyError_ as exc:
+        raise SpecError(str(exc)) from None
+    sc = payload.get("scenario", {})
+    if not isinstance(sc, dict):
+        raise SpecError("scenario: must be a map")
+    seed = sc.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise SpecError(f"scenario.seed: expected an integer, got {seed!r}")
+    clock = sc.get("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise SpecError(f"scenario.clock: {clock!r} is not one of {CLOCKS}")
+    wspec = sc.get("world") or {}
+    if not isinstance(wspec, dict):
+        raise SpecError("scenario.world: must be a map")
+    if "file" in wspec:
+        try:
+            world = world_mod.load(wspec["file"])
+        except world_mod.WorldError as exc:
+            raise SpecError(f"scenario.world.file: {exc}") from None
+    else:
+        params = {}
+        for k, v in wspec.items():
+            if k not in _WORLD_KEYS:
+                raise SpecError(f"scenario.world.{k}: unknown world parameter (known: {sorted(_WORLD_KEYS)} or 'file')")
+            if v is not None:
+                params[_WORLD_KEYS[k]] = v
+        params.setdefault("seed", seed)
+        rand = sc.get("randomization") or {}
+        if not isinstance(rand, dict):
+            raise SpecError("scenario.randomization: must be a map")
+        for k, v in rand.items():
+            if k not in _RAND_KEYS:
+                raise SpecError(f"scenario.randomization.{k}: unknown (known: {sorted(_RAND_KEYS)})")
+            params[_RAND_KEYS[k]] = tuple(v) if isinstance(v, (list, tuple)) else v
+        for k in ("geofence_xy_m", "ceiling_m"):
+            if k in sc:
+                params[k] = _num(sc[k], f"scenario.{k}")
+        if not params.get("randomize") and "wind_mps" in sc:
+            params["wind_mps"] = _num(sc["wind_mps"], "scenario.wind_mps")
+        try:
+            world = world_mod.generate(world_mod.WorldParams.from_dict(params))
+        except (world_mod.WorldError, TypeError) as exc:
+            raise SpecError(f"scenario.{exc}" if isinstance(exc, world_mod.WorldError) else
+                            f"scenario.world: {exc}") from None
+    wind = world.wind_enu_mps
+    if "file" in wspec and "wind_mps" in sc:
+        wind = (_num(sc["wind_mps"], "scenario.wind_mps"), 0.0, 0.0)
+    drones = sc.get("drones")
+    if drones is None:
+        try:
+            starts = world_mod.start_positions(world, default_drones)
+        except world_mod.WorldError as exc:
+            raise SpecError(f"scenario.drones: {exc}") from None
+    else:
+        if not isinstance(drones, list) or not 1 <= len(drones) <= 100:
+            raise SpecError("scenario.drones: must be a list of 1..100 drones")
+        starts = []
+        for i, d in enumerate(drones):
+            s = d.get("start_enu_m") if isinstance(d, dict) else None
+            if not isinstance(s, (list, tuple)) or len(s) != 3:
+                raise SpecError(f"scenario.drones.{i}.start_enu_m: expected [x, y, z]")
+            starts.append(tuple(_num(c, f"scenario.drones.{i}.start_enu_m") for c in s))
+    gusts = sc.get("gusts", False)
+    if not isinstance(gusts, bool):
+        raise SpecError(f"scenario.gusts: expected a boolean, got {gusts!r}")
+    return RunSpec(run_id, world, starts, clock, seed, wind, gusts)
