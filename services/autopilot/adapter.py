@@ -1,0 +1,284 @@
+"""Autopilot adapter: Zenoh keys and UDP sockets around the pure MAVLink core (one vehicle per process).
+
+Zenoh (declared at bind time, re-declared when the control plane announces a new run):
+    sub  uav/<id>/sim/sensor      HIL_SENSOR [+ HIL_GPS ...] -> one control step per HIL_SENSOR
+    pub  uav/<id>/sim/actuator    HIL_ACTUATOR_CONTROLS, same time_usec (lockstep: always answered)
+    sub  uav/<id>/mavlink/in      client commands
+    pub  uav/<id>/mavlink/out     telemetry, ACKs, setpoint echoes
+    sub  safety/estop  -> pub safety/estop_ack
+    sub  @ctl/run (RunAnnounce)   not run scoped
+    liveliness @live/autopilot/<id>
+UDP, as PX4 SITL: bind 127.0.0.1:(14580+id), telemetry to 127.0.0.1:(14540+id) and to whoever sent
+commands; a second socket sends to the GCS port 14550. Every link feeds the same core under one lock,
+so a setpoint is applied and echoed on receipt.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from services.autopilot.core import Autopilot
+from services.autopilot.mavlink_iface import MavlinkInterface
+from services.autopilot.params import Params
+from services.common import codec, keys
+from services.common.messages import EstopAck, EstopCommand, RunAnnounce
+
+log = logging.getLogger("skylane.autopilot")
+
+UDP_RECV_TIMEOUT_S = 0.2  # socket threads poll the stop flag this often
+HEARTBEAT_FALLBACK_S = 1.0  # wall-clock HEARTBEAT when no sim payload arrived for this long (paused sim)
+CONTROL_RUN_QUERY_TIMEOUT_S = 1.0
+UDP_MAX_BYTES = 65535
+
+
+@dataclass
+class AutopilotSettings:
+    """One autopilot process."""
+
+    vehicle_id: int
+    run: str = keys.DEFAULT_RUN
+    udp: bool = True
+    udp_host: str = "127.0.0.1"
+    udp_offboard_port: int | None = None  # default 14540 + id (the offboard API listens there)
+    udp_local_port: int | None = None  # default 14580 + id (we bind it)
+    udp_gcs_port: int | None = 14550  # None: no GCS link
+    geofence_xy_m: float = 100.0
+    ceiling_m: float = 120.0
+
+    def __post_init__(self) -> None:
+        keys.check_uav_id(self.vehicle_id)
+        keys.check_chunk(self.run, "run")
+        if self.udp_offboard_port is None:
+            self.udp_offboard_port = 14540 + self.vehicle_id
+        if self.udp_local_port is None:
+            self.udp_local_port = 14580 + self.vehicle_id
+        for name in ("udp_offboard_port", "udp_local_port", "udp_gcs_port"):
+            v = getattr(self, name)
+            if v is not None and not 0 <= v <= 65535:
+                raise ValueError(f"{name}: {v} is not a port number")
+
+
+class _UdpLink:
+    """One UDP socket: receives client frames, sends telemetry to a fixed peer and to the last sender."""
+
+    def __init__(self, name: str, host: str, bind_port: int, peer_port: int | None):
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, bind_port))
+        self.sock.settimeout(UDP_RECV_TIMEOUT_S)
+        self.peer = (host, peer_port) if peer_port is not None else None
+        self.client = None  # address commands last came from
+        self.errors = 0
+
+    def send(self, data: bytes) -> None:
+        for addr in (self.peer, self.client if self.client != self.peer else None):
+            if addr is None:
+                continue
+            try:
+                self.sock.sendto(data, addr)
+            except OSError:  # nobody listening (ICMP port unreachable) or buffer full
+                self.errors += 1
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
+class AutopilotAdapter:
+    def __init__(self, session: zenoh.Session, settings: AutopilotSettings, params: Params | None = None):
+        self.session = session
+        self.s = settings
+        p = params or Params()
+        p.set("GF_MAX_XY_M", settings.geofence_xy_m)
+        p.set("GF_MAX_ALT_M", settings.ceiling_m)
+        self.params = p
+        self.ap = Autopilot(p)
+        self.iface = MavlinkInterface(self.ap, settings.vehicle_id)
+        self.rejects = codec.Rejects(log)
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._run_decl: list = []
+        self._decl: list = []
+        self._threads: list[threading.Thread] = []
+        self.links: list[_UdpLink] = []
+        self.run = None
+        self._act_pub = self._out_pub = self._ack_pub = None
+        self._last_sim_wall = 0.0
+        self.steps = 0
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.session
+        vid = self.s.vehicle_id
+        self._decl.append(s.liveliness().declare_token(keys.liveliness_key("autopilot", str(vid))))
+        self._decl.append(s.declare_subscriber(keys.run_announce_key(), self._on_announce))
+        self.bind_run(self.s.run)
+        if self.s.udp:
+            self.links.append(_UdpLink("offboard", self.s.udp_host, self.s.udp_local_port, self.s.udp_offboard_port))
+            if self.s.udp_gcs_port is not None:
+                self.links.append(_UdpLink("gcs", self.s.udp_host, 0, self.s.udp_gcs_port))
+            for link in self.links:
+                t = threading.Thread(target=self._udp_loop, args=(link,), name=f"udp-{link.name}", daemon=True)
+                t.start()
+                self._threads.append(t)
+        t = threading.Thread(target=self._query_current_run, name="run-query", daemon=True)
+        t.start()
+        log.info("autopilot %d up: run %s, system id %d, udp %s", vid, self.run, self.iface.system_id,
+                 f"{self.s.udp_local_port}->{self.s.udp_offboard_port}, gcs {self.s.udp_gcs_port}"
+                 if self.s.udp else "off")
+
+    def bind_run(self, run: str) -> None:
+        """(Re)declare every run-scoped key under ``run``."""
+        s, vid = self.session, self.s.vehicle_id
+        self._undeclare(self._run_decl)
+        self.run = run
+        self._act_pub = s.declare_publisher(keys.uav_key(run, vid, "sim_actuator"))
+        self._out_pub = s.declare_publisher(keys.uav_key(run, vid, "mavlink_out"))
+        self._ack_pub = s.declare_publisher(keys.run_key(run, "safety_estop_ack"))
+        self._run_decl = [
+            self._act_pub, self._out_pub, self._ack_pub,
+            s.declare_subscriber(keys.uav_key(run, vid, "sim_sensor"), self._on_sensor),
+            s.declare_subscriber(keys.uav_key(run, vid, "mavlink_in"), self._on_mavlink_in),
+            s.declare_subscriber(keys.run_key(run, "safety_estop"), self._on_estop),
+        ]
+
+    def housekeeping(self) -> None:
+        """Called about once a second from the main thread: HEARTBEAT while the simulation is paused."""
+        if time.monotonic() - self._last_sim_wall >= HEARTBEAT_FALLBACK_S:
+            with self.lock:
+                hb = self.iface.heartbeat()
+            self._broadcast([hb])
+
+    def close(self) -> None:
+        self._stop.set()
+        self._undeclare(self._run_decl)
+        self._undeclare(self._decl)
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for link in self.links:
+            link.close()
+        log.info("autopilot %d stopped: %d steps, counts %s, rejects %d", self.s.vehicle_id, self.steps,
+                 self.iface.counts, self.rejects.total)
+
+    @staticmethod
+    def _undeclare(items: list) -> None:
+        while items:
+            d = items.pop()
+            try:
+                d.undeclare()
+            except Exception:  # already closed
+                pass
+
+    # -- Zenoh callbacks -------------------------------------------------------------------
+    def _on_sensor(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        with self.lock:
+            replies, tele, err = self.iface.handle_sim(data)
+        if err is not None:
+            self.rejects.reject(str(sample.key_expr), err)
+            return
+        pub = self._act_pub
+        for r in replies:
+            pub.put(r)
+        self.steps += len(replies)
+        self._last_sim_wall = time.monotonic()
+        if tele:
+            self._broadcast(tele)
+
+    def _on_mavlink_in(self, sample: zenoh.Sample) -> None:
+        self._client_frames(sample.payload.to_bytes(), str(sample.key_expr))
+
+    def _client_frames(self, data: bytes, where: str) -> None:
+        with self.lock:
+            bad0 = self.iface.counts["bad_frames"]
+            out = self.iface.handle_mavlink(data)
+            bad = self.iface.counts["bad_frames"] - bad0
+        if bad:
+            self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
+        if out:
+            self._broadcast(out)
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        cmd = self.rejects.decode(EstopCommand, key, sample.payload.to_bytes())
+        if cmd is None:
+            return
+        vid = self.s.vehicle_id
+        if cmd.uav_ids and vid not in cmd.uav_ids:
+            return
+        with self.lock:
+            res, reason = self.ap.estop(cmd.behaviour)
+            out = self.iface.drain_events()
+        log.warning("e-stop %s (%s): %s %s", cmd.request_id, cmd.reason, cmd.behaviour, res.name)
+        ack = EstopAck(run_id=self.run, request_id=cmd.request_id, source=f"autopilot-{vid}",
+                       t_wall_s=time.time(), uav_id=vid)
+        self._ack_pub.put(codec.encode(ack))
+        if out:
+            self._broadcast(out)
+
+    def _on_announce(self, sample: zenoh.Sample) -> None:
+        ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), sample.payload.to_bytes())
+        if ann is not None:
+            self.apply_announce(ann)
+
+    def apply_announce(self, ann: RunAnnounce) -> None:
+        try:
+            keys.check_chunk(ann.run_id, "run")
+        except keys.KeyError_ as exc:
+            self.rejects.reject(keys.run_announce_key(), str(exc))
+            return
+        if ann.state == "running" and ann.run_id != self.run:
+            log.info("run %s running: rebinding from %s and resetting the vehicle", ann.run_id, self.run)
+            with self.lock:
+                self.bind_run(ann.run_id)
+                self.ap.reset()
+                self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
+        elif ann.state == "stopped" and ann.run_id == self.run:
+            log.info("run %s stopped: vehicle idle (disarmed, reset)", ann.run_id)
+            with self.lock:
+                self.ap.reset()
+                self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
+        elif ann.state not in ("starting", "running", "stopped"):
+            self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} unknown")
+
+    def _query_current_run(self) -> None:
+        try:
+            for reply in self.session.get(keys.ctl_key("control", "run"), timeout=CONTROL_RUN_QUERY_TIMEOUT_S):
+                if reply.ok is not None:
+                    ann = self.rejects.decode(RunAnnounce, keys.ctl_key("control", "run"), reply.ok.payload.to_bytes())
+                    if ann is not None and not self._stop.is_set():
+                        self.apply_announce(ann)
+        except Exception as exc:  # no control plane, or closing
+            log.debug("no current run from the control plane: %s", exc)
+
+    # -- UDP -------------------------------------------------------------------------------
+    def _udp_loop(self, link: _UdpLink) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = link.sock.recvfrom(UDP_MAX_BYTES)
+            except socket.timeout:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                time.sleep(0.01)  # ICMP error of an earlier send: retry
+                continue
+            link.client = addr
+            self._client_frames(data, f"udp:{link.name}")
+
+    def _broadcast(self, frames: list[bytes]) -> None:
+        data = b"".join(frames)
+        try:
+            self._out_pub.put(data)
+        except Exception as exc:  # session closing
+            log.debug("mavlink_out put failed: %s", exc)
+        for link in self.links:
+            link.send(data)

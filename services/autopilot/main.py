@@ -1,0 +1,60 @@
+"""``skylane autopilot``: one vehicle's PX4-like autopilot process (see ``services.autopilot.adapter``)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from services.autopilot.adapter import AutopilotAdapter, AutopilotSettings
+from services.autopilot.params import Params
+from services.common import keys, runtime
+from services.common.zenoh_settings import SettingsError, ZenohSettings
+
+log = logging.getLogger("skylane.autopilot")
+HOUSEKEEPING_PERIOD_S = 1.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="skylane autopilot", description=__doc__)
+    p.add_argument("--id", type=int, required=True, help="vehicle id (MAVLink system id is id + 1)")
+    p.add_argument("--run", default=keys.DEFAULT_RUN, help="run id until the control plane announces one")
+    p.add_argument("--udp", action=argparse.BooleanOptionalAction, default=True,
+                   help="MAVLink over UDP as PX4 SITL (default on)")
+    p.add_argument("--udp-offboard-port", type=int, help="send telemetry here (default 14540 + id)")
+    p.add_argument("--udp-local-port", type=int, help="bind this port for commands (default 14580 + id)")
+    p.add_argument("--udp-gcs-port", type=int, default=14550, help="GCS telemetry port (default 14550; 0 = off)")
+    p.add_argument("--geofence-xy-m", type=float, default=100.0, help="geofence |x|,|y| limit in the world frame")
+    p.add_argument("--ceiling-m", type=float, default=120.0, help="geofence altitude ceiling above the ground")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter (see services/autopilot/params.py), repeatable")
+    ZenohSettings.add_arguments(p)
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    runtime.setup_logging(args.log_level)
+    try:
+        zsettings = ZenohSettings.from_args(args)
+        settings = AutopilotSettings(
+            vehicle_id=args.id, run=args.run, udp=args.udp, udp_offboard_port=args.udp_offboard_port,
+            udp_local_port=args.udp_local_port, udp_gcs_port=args.udp_gcs_port or None,
+            geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m)
+        params = Params()
+        for item in args.param:
+            name, _, value = item.partition("=")
+            params.set(name.strip(), float(value))
+    except (SettingsError, ValueError, keys.KeyError_) as exc:
+        log.error("bad settings: %s", exc)
+        return 2
+    stop = runtime.shutdown_event()
+    with runtime.session_scope(zsettings) as session:
+        adapter = AutopilotAdapter(session, settings, params)
+        try:
+            adapter.start()
+            while not stop.wait(HOUSEKEEPING_PERIOD_S):
+                adapter.housekeeping()
+        finally:
+            adapter.close()
+    return 0

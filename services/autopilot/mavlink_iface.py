@@ -1,0 +1,351 @@
+"""The autopilot's MAVLink side (pure: bytes in, frames out), as PX4's mavlink module and simulator link.
+
+* ``handle_sim(payload)``: one physics payload (HIL_SENSOR [+ HIL_GPS, HIL_STATE_QUATERNION, ...]);
+  runs one control step per HIL_SENSOR and returns the HIL_ACTUATOR_CONTROLS reply frames (same
+  ``time_usec``) plus the telemetry due at that sim time.
+* ``handle_mavlink(data)``: client frames (COMMAND_LONG, SET_MODE, SET_POSITION_TARGET_LOCAL_NED,
+  HEARTBEAT); returns the responses (COMMAND_ACK, POSITION_TARGET_LOCAL_NED echo, STATUSTEXT).
+* ``heartbeat()``: one HEARTBEAT (the adapter's wall-clock fallback when the simulation is paused).
+
+System id is 1 + vehicle id (PX4 SITL instance i uses MAV_SYS_ID i+1), component 1 (autopilot).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+from services.autopilot import fastmav
+from services.autopilot.commander import Result, State
+from services.autopilot.control import Setpoint
+from services.autopilot.core import Autopilot
+from services.common import mavlink as mavdefs
+from services.common.mavlink import MavEndpoint, mavlink
+
+log = logging.getLogger("skylane.autopilot.mavlink")
+
+NAN = float("nan")
+# Telemetry streams: name -> rate in Hz of sim time (PX4's default onboard/offboard profile-ish)
+STREAM_RATES_HZ = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 2.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "ATTITUDE": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "POSITION_TARGET_LOCAL_NED": 5.0,
+}
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
+TM_X, TM_Y, TM_Z = 1, 2, 4
+TM_VX, TM_VY, TM_VZ = 8, 16, 32
+TM_AX, TM_AY, TM_AZ = 64, 128, 256
+TM_FORCE = 512
+TM_YAW, TM_YAW_RATE = 1024, 2048
+
+_STATE_MODE = {
+    State.DISARMED: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER),
+    State.IDLE: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER),
+    State.HOLD: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER),
+    State.TAKEOFF: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_TAKEOFF),
+    State.LAND: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LAND),
+    State.RTL: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_RTL),
+    State.OFFBOARD: mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_OFFBOARD),
+}
+
+
+class MavlinkInterface:
+    def __init__(self, autopilot: Autopilot, vehicle_id: int):
+        self.ap = autopilot
+        self.vehicle_id = vehicle_id
+        self.system_id = 1 + vehicle_id
+        self.ep = MavEndpoint(self.system_id)
+        self.act = fastmav.FramePacker(self.system_id)
+        self._due_us = {name: 0 for name in STREAM_RATES_HZ}
+        self._period_us = {name: int(1e6 / hz) for name, hz in STREAM_RATES_HZ.items()}
+        self.counts = {"sim_payloads": 0, "hil_sensor": 0, "hil_gps": 0, "commands": 0,
+                       "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0}
+        self.boot_us = None
+
+    # -- simulator link (hot path) ---------------------------------------------------------
+    def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
+        """Returns (actuator reply frames, telemetry frames, rejection reason or None)."""
+        try:
+            frames = fastmav.split_frames(payload)
+        except fastmav.FrameError as exc:
+            self.counts["bad_frames"] += 1
+            return [], [], str(exc)
+        self.counts["sim_payloads"] += 1
+        ap = self.ap
+        replies = []
+        sensors = []
+        for msgid, _sys, _comp, body, _raw in frames:
+            if msgid == fastmav.HIL_GPS_ID:
+                g = fastmav.decode_hil_gps(body)
+                # wire order: time_usec lat lon alt eph epv vel vn ve vd cog fix sats id yaw
+                ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
+                self.counts["hil_gps"] += 1
+            elif msgid == fastmav.HIL_SENSOR_ID:
+                sensors.append(body)
+        tele: list[bytes] = []
+        for body in sensors:
+            s = fastmav.decode_hil_sensor(body)
+            t_us = s[0]
+            if self.boot_us is None:
+                self.boot_us = t_us
+            m = ap.step(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]), s[10], s[14])
+            armed = ap.cmd.armed
+            mode = (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            replies.append(self.act.hil_actuator_controls(t_us, (m[0], m[1], m[2], m[3]) + _ZEROS12, mode, 1))
+            self.counts["hil_sensor"] += 1
+        if sensors:
+            tele = self.telemetry(self.ap.now_us)
+        return replies, tele, None
+
+    # -- telemetry -------------------------------------------------------------------------
+    def _boot_ms(self) -> int:
+        return max(0, int(self.ap.now_us // 1000)) & 0xFFFFFFFF
+
+    def telemetry(self, now_us: int) -> list[bytes]:
+        out = []
+        due, period = self._due_us, self._period_us
+        for name in STREAM_RATES_HZ:
+            if now_us >= due[name]:
+                nxt = due[name] + period[name]
+                due[name] = nxt if nxt > now_us else now_us + period[name]
+                msg = getattr(self, "_msg_" + name.lower())()
+                if msg is not None:
+                    out.append(self.ep.pack(msg))
+        out.extend(self.drain_events())
+        return out
+
+    def drain_events(self) -> list[bytes]:
+        ev = self.ap.cmd.events
+        out = []
+        while ev:
+            sev, text = ev.pop(0)
+            out.append(self.ep.pack(mavlink.MAVLink_statustext_message(sev, text[:50].encode())))
+        return out
+
+    def heartbeat(self) -> bytes:
+        return self.ep.pack(self._msg_heartbeat())
+
+    def _msg_heartbeat(self):
+        ap = self.ap
+        st = ap.cmd.state
+        shown = ap.cmd.selected if st is State.DISARMED else st
+        custom = _STATE_MODE[shown]
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if shown is State.OFFBOARD:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        else:
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if ap.cmd.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if ap.cmd.failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
+        elif ap.cmd.armed:
+            status = mavlink.MAV_STATE_ACTIVE
+        else:
+            status = mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                                 base, custom, status, 3)
+
+    def _msg_sys_status(self):
+        b = self.ap.battery
+        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                   | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
+        health = sensors if self.ap.est.gps_ok() else sensors & ~mavlink.MAV_SYS_STATUS_SENSOR_GPS
+        return mavlink.MAVLink_sys_status_message(
+            sensors, sensors, health, 0, int(b.voltage_v * 1000), min(32767, int(b.current_a * 100)),
+            max(0, min(100, int(round(b.remaining * 100)))), 0, 0, 0, 0, 0, 0)
+
+    def _msg_extended_sys_state(self):
+        return mavlink.MAVLink_extended_sys_state_message(0, self.ap.landed_state())
+
+    def _msg_attitude(self):
+        e = self.ap.est
+        r = e.rates
+        return mavlink.MAVLink_attitude_message(self._boot_ms(), e.roll, e.pitch, e.yaw, r[0], r[1], r[2])
+
+    def _msg_local_position_ned(self):
+        e = self.ap.est
+        if not e.origin_set:
+            return None
+        p, v = e.pos, e.vel
+        return mavlink.MAVLink_local_position_ned_message(self._boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _msg_global_position_int(self):
+        e = self.ap.est
+        if not e.origin_set:
+            return None
+        lat, lon, alt = e.global_position()
+        v = e.vel
+        hdg = int(round(math.degrees(e.yaw) * 100)) % 36000
+        return mavlink.MAVLink_global_position_int_message(
+            self._boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round((self.ap.home[2] - e.pos[2]) * 1000)), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
+
+    def _msg_position_target_local_ned(self):
+        if self.ap.cmd.state is not State.OFFBOARD:
+            return None
+        return self._target_msg(self.ap.offboard_sp, self.ap.offboard_type_mask)
+
+    def _target_msg(self, sp: Setpoint, type_mask: int):
+        return mavlink.MAVLink_position_target_local_ned_message(
+            self._boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, type_mask, *sp.pos, *sp.vel, *sp.acc,
+            sp.yaw, sp.yawspeed)
+
+    # -- client link -----------------------------------------------------------------------
+    def handle_mavlink(self, data: bytes) -> list[bytes]:
+        bad0 = self.ep.bad_frames
+        msgs = self.ep.parse(data)
+        self.counts["bad_frames"] += self.ep.bad_frames - bad0
+        out: list[bytes] = []
+        for m in msgs:
+            t = m.get_type()
+            h = _HANDLERS.get(t)
+            if h is not None:
+                h(self, m, out)
+        out.extend(self.drain_events())
+        return out
+
+    def _for_us(self, m) -> bool:
+        ts = getattr(m, "target_system", 0)
+        if ts not in (0, self.system_id):
+            self.counts["wrong_target"] += 1
+            return False
+        tc = getattr(m, "target_component", 0)
+        if tc not in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            self.counts["wrong_target"] += 1
+            return False
+        return True
+
+    def _on_heartbeat(self, m, out) -> None:
+        if m.type == mavlink.MAV_TYPE_GCS:
+            self.ap.gcs_heartbeat()
+
+    def _ack(self, m, command: int, res: Result, reason: str, out) -> None:
+        if reason and res is not Result.ACCEPTED:
+            log.info("command %d -> %s: %s", command, res.name, reason)
+            out.append(self.ep.pack(mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_WARNING, reason[:50].encode())))
+        out.append(self.ep.pack(mavlink.MAVLink_command_ack_message(
+            command, int(res), 0, 0, m.get_srcSystem(), m.get_srcComponent())))
+
+    def _on_command_long(self, m, out) -> None:
+        if not self._for_us(m):
+            return
+        self.counts["commands"] += 1
+        res, reason = self._command(m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7))
+        self._ack(m, m.command, res, reason, out)
+
+    def _command(self, c: int, p: tuple) -> tuple[Result, str]:
+        ap = self.ap
+        if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(round(p[1])) == 21196 if p[1] == p[1] else False
+            if p[0] == 1.0:
+                return ap.arm(force)
+            if p[0] == 0.0:
+                return ap.disarm(force)
+            return Result.DENIED, f"arm param1 {p[0]} is neither 0 nor 1"
+        if c == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return ap.takeoff(self._takeoff_alt(p[6]))
+        if c == mavlink.MAV_CMD_NAV_LAND:
+            return ap.do_land()
+        if c == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.rtl()
+        if c == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return Result.UNSUPPORTED, "only PX4 custom modes are supported"
+            return self._set_mode(int(p[1]), int(p[2]))
+        return Result.UNSUPPORTED, ""
+
+    def _takeoff_alt(self, param7: float) -> float | None:
+        """PX4: param7 is the AMSL altitude (NaN: MIS_TAKEOFF_ALT). Convenience: a value below the
+        home altitude AMSL is taken as metres above home."""
+        if param7 != param7:
+            return None
+        home = self.ap.home_amsl_m
+        if home == home and param7 >= home:
+            return param7 - home
+        return param7
+
+    def _set_mode(self, main: int, sub: int) -> tuple[Result, str]:
+        ap = self.ap
+        if main == mavdefs.PX4_MAIN_OFFBOARD:
+            return ap.offboard()
+        if main == mavdefs.PX4_MAIN_AUTO:
+            if sub == mavdefs.PX4_SUB_AUTO_LOITER:
+                return ap.hold()
+            if sub == mavdefs.PX4_SUB_AUTO_TAKEOFF:
+                if not ap.cmd.armed:
+                    ap.cmd.select_takeoff()
+                    return Result.ACCEPTED, ""
+                return ap.takeoff(None)
+            if sub == mavdefs.PX4_SUB_AUTO_LAND:
+                return ap.do_land()
+            if sub == mavdefs.PX4_SUB_AUTO_RTL:
+                return ap.rtl()
+        return Result.UNSUPPORTED, f"mode {main}/{sub} not supported (no RC: offboard and auto modes only)"
+
+    def _on_set_mode(self, m, out) -> None:
+        if m.target_system not in (0, self.system_id):
+            self.counts["wrong_target"] += 1
+            return
+        main, sub = mavdefs.px4_mode_parts(m.custom_mode)
+        res, reason = self._set_mode(main, sub)
+        self._ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE, res, reason, out)
+
+    def _on_set_position_target_local_ned(self, m, out) -> None:
+        if not self._for_us(m):
+            return
+        if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            self._reject_sp(f"coordinate frame {m.coordinate_frame} not supported (MAV_FRAME_LOCAL_NED only)", out)
+            return
+        sp = setpoint_from_mavlink(m)
+        if sp is None:
+            self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)
+            return
+        why = self.ap.set_offboard_setpoint(sp, m.type_mask)
+        if why is not None:
+            self._reject_sp(why, out)
+            return
+        self.counts["setpoints"] += 1
+        out.append(self.ep.pack(self._target_msg(self.ap.offboard_sp, m.type_mask)))
+
+    def _reject_sp(self, why: str, out) -> None:
+        n = self.counts["setpoints_rejected"] = self.counts["setpoints_rejected"] + 1
+        if n == 1 or n % 50 == 0:
+            log.warning("setpoint rejected (%d so far): %s", n, why)
+            out.append(self.ep.pack(mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_WARNING, ("setpoint rejected: " + why)[:50].encode())))
+
+
+def setpoint_from_mavlink(m) -> Setpoint | None:
+    """PX4's type_mask rules: a set bit ignores that field (NaN); None for force setpoints."""
+    tm = m.type_mask
+    if tm & TM_FORCE:
+        return None
+
+    def f(bit, v):
+        return NAN if tm & bit else float(v)
+
+    return Setpoint(pos=(f(TM_X, m.x), f(TM_Y, m.y), f(TM_Z, m.z)),
+                    vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
+                    acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
+                    yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
+
+
+def _i16(v: float) -> int:
+    v = int(round(v))
+    return -32767 if v < -32767 else 32767 if v > 32767 else v
+
+
+_ZEROS12 = (0.0,) * 12
+_HANDLERS = {
+    "HEARTBEAT": MavlinkInterface._on_heartbeat,
+    "COMMAND_LONG": MavlinkInterface._on_command_long,
+    "SET_MODE": MavlinkInterface._on_set_mode,
+    "SET_POSITION_TARGET_LOCAL_NED": MavlinkInterface._on_set_position_target_local_ned,
+}
