@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import typing
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from services.common import codec, keys
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
@@ -88,19 +88,8 @@ def is_invalid_topic(topic: str) -> bool:
 
 # -- JSON transcoding ---------------------------------------------------------------------------
 
-def to_json_obj(value: typing.Any) -> typing.Any:
-    """A decoded message as JSON-able data; NaN -> None (JSON has no NaN)."""
-    if isinstance(value, Message):
-        return {f.name: to_json_obj(getattr(value, f.name)) for f in fields(value)}
-    if isinstance(value, (list, tuple)):
-        return [to_json_obj(v) for v in value]
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    return value
-
-
 def from_json_obj(value: typing.Any) -> typing.Any:
-    """Inverse of ``to_json_obj`` for wire data: None -> NaN (no message field is optional)."""
+    """Stored JSON back to wire data: None -> NaN (the recorder stores NaN as null; no field is optional)."""
     if value is None:
         return math.nan
     if isinstance(value, dict):
@@ -125,14 +114,6 @@ def recorded_json_schema(cls: type[Message]) -> dict:
     schema = _nullable_numbers(codec.json_schema(cls))
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     return schema
-
-
-def sim_time_ns(msg: Message) -> int | None:
-    """Simulation time of a message in ns, if it carries a usable ``t_sim_s``."""
-    t = getattr(msg, "t_sim_s", None)
-    if isinstance(t, float) and math.isfinite(t) and 0.0 <= t < 9.2e9:
-        return int(t * 1e9)
-    return None
 
 
 def looks_like_mavlink2(payload: bytes) -> str | None:

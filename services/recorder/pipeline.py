@@ -192,12 +192,13 @@ class Pipeline:
         if rec is None:
             return
         with self._cond:
-            self._current, self._current_sink = None, None
             received = dict(sink.received) if sink else {}
             dropped = dict(sink.dropped) if sink else {}
         path = rec.close(received, dropped)
         counts = count_table(rec.counts, received, dropped)
-        self.closed_files.append(ClosedFile(rec.run_id, str(path), counts))
+        with self._cond:  # status shows "idle" only once the file is complete and listed
+            self.closed_files.append(ClosedFile(rec.run_id, str(path), counts))
+            self._current, self._current_sink = None, None
         totals = {n: sum(r[n] for r in counts.values()) for n in ("received", "written", "rejected", "dropped")}
         log.info("closed %s: %s", path, ", ".join(f"{k} {v}" for k, v in totals.items()))
 

@@ -46,3 +46,44 @@ def run_keys(run: str) -> dict[str, str]:
         "act0": keys.uav_key(run, 0, "sim_actuator"),
         "out1": keys.uav_key(run, 1, "mavlink_out"),
     }
+
+
+def hil_sensor(uav_id: int, i: int) -> bytes:
+    ep = MavEndpoint(system_id=1 + uav_id)
+    msg = mavlink.MAVLink_hil_sensor_message(i * 4000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.01 * i, 0.21, 0.0, 0.42,
+                                             1013.0, 0.0, 10.0, 20.0, 0x1FFF)
+    return ep.pack(msg)
+
+
+def attitude(uav_id: int, i: int) -> bytes:
+    ep = MavEndpoint(system_id=1 + uav_id)
+    return ep.pack(mavlink.MAVLink_attitude_message(i * 10, 0.01, 0.02, 0.03, 0.0, 0.0, 0.0))
+
+
+# Nominal per-second rates (Hz) of one drone's channels and of the run-wide ones.
+UAV_RATES_HZ = {"sim_sensor": 250, "sim_actuator": 250, "mavlink_out": 100, "state": 50}
+RUN_RATES_HZ = {"world_state": 50, "clock": 50}
+
+
+def nominal_second(run: str, n_uav: int = 3) -> list[tuple[float, str, bytes]]:
+    """One second of a run's traffic at real time: (offset s, key, payload), sorted by offset."""
+    out = []
+    for uav in range(n_uav):
+        for channel, hz in UAV_RATES_HZ.items():
+            key = keys.uav_key(run, uav, channel)
+            for i in range(hz):
+                if channel == "sim_sensor":
+                    payload = hil_sensor(uav, i)
+                elif channel == "sim_actuator":
+                    payload = hil_actuator(uav, i)
+                elif channel == "mavlink_out":
+                    payload = attitude(uav, i) if i % 10 else heartbeat(uav)
+                else:
+                    payload = codec.encode(vehicle(uav, i / hz))
+                out.append((i / hz, key, payload))
+    for i in range(RUN_RATES_HZ["world_state"]):
+        out.append((i / 50, keys.run_key(run, "world_state"), codec.encode(world_state(run, i, n_uav))))
+    for i in range(RUN_RATES_HZ["clock"]):
+        out.append((i / 50, keys.run_key(run, "clock"), codec.encode(clock(run, i * 5))))
+    out.sort(key=lambda r: r[0])
+    return out

@@ -20,12 +20,13 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from mcap.writer import CompressionType, Writer
 
-from services.common import codec
 from services.recorder import channels
 from services.recorder.channels import ChannelSpec
+from services.recorder.transcode import TranscodeError, compile_transcoder
 
 log = logging.getLogger("skylane.recorder.writer")
 
@@ -34,6 +35,7 @@ DEFAULT_CHUNK_BYTES = 1024 * 1024
 PART_SUFFIX = ".part"
 PROFILE = "skylane"
 COUNT_FIELDS = ("received", "written", "rejected", "dropped")
+MAX_SIM_TIME_S = 9.2e9  # publish time is a uint64 of ns
 
 
 def skylane_version() -> str:
@@ -59,17 +61,20 @@ class WriterSettings:
 
 
 @dataclass
-class _Channel:
-    id: int
-    spec: ChannelSpec
-    sequence: int = 0
-
-
-@dataclass
 class ChannelCounts:
     written: int = 0
     rejected: int = 0
     last_reason: str = ""
+
+
+@dataclass
+class _Channel:
+    id: int
+    spec: ChannelSpec
+    counts: ChannelCounts
+    transcode: Callable[[bytes], tuple[bytes, float | None]] | None = None
+    mavlink: bool = False
+    sequence: int = 0
 
 
 def final_path_for(out_dir: Path, run_id: str) -> Path:
@@ -102,6 +107,7 @@ class McapRecording:
         self._file = open(self.part_path, "wb")
         self._writer = Writer(self._file, chunk_size=self.settings.chunk_bytes,
                               compression=COMPRESSIONS[self.settings.compression])
+        self._add = self._writer.add_message
         self._writer.start(profile=PROFILE, library=f"skylane-recorder/{skylane_version()}")
         self._writer.add_metadata("skylane", {
             "version": skylane_version(),
@@ -134,6 +140,8 @@ class McapRecording:
         return self._schemas[name]
 
     def _channel(self, key: str) -> _Channel:
+        if self.closed:
+            raise RuntimeError("recording is closed")
         ch = self._channels.get(key)
         if ch is None:
             spec = channels.spec_for_key(key)
@@ -145,8 +153,10 @@ class McapRecording:
                                                     dict(channels.MAVLINK_CHANNEL_METADATA))
             else:
                 cid = self._writer.register_channel(key, channels.RAW_ENCODING, 0, {})
-            ch = self._channels[key] = _Channel(cid, spec)
-            self.counts[key] = ChannelCounts()
+            counts = self.counts[key] = ChannelCounts()
+            ch = self._channels[key] = _Channel(cid, spec, counts,
+                                                compile_transcoder(spec.cls) if spec.kind == "json" else None,
+                                                spec.kind == "mavlink")
         return ch
 
     def _invalid_channel(self, key: str, spec: ChannelSpec) -> int:
@@ -161,35 +171,32 @@ class McapRecording:
     # -- messages --------------------------------------------------------------------------------
     def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
-        if self.closed:
-            raise RuntimeError("recording is closed")
-        ch = self._channel(key)
-        spec = ch.spec
-        publish_ns = log_time_ns
-        reason = None
-        data = payload
-        if spec.kind == "json":
+        ch = self._channels.get(key) or self._channel(key)
+        counts = ch.counts
+        if ch.transcode is not None:  # typed msgpack channel -> JSON
             try:
-                msg = codec.decode(spec.cls, payload)
-            except codec.DecodeError as exc:
-                reason = str(exc)
-            else:
-                data = json.dumps(channels.to_json_obj(msg), separators=(",", ":"), allow_nan=False).encode()
-                sim_ns = channels.sim_time_ns(msg)
-                publish_ns = log_time_ns if sim_ns is None else sim_ns
-        elif spec.kind == "mavlink":
-            reason = channels.looks_like_mavlink2(payload)
-        counts = self.counts[key]
-        if reason is not None:
-            counts.rejected += 1
-            counts.last_reason = reason
-            self._writer.add_message(self._invalid_channel(key, spec), log_time_ns, bytes(payload), log_time_ns,
-                                     counts.rejected - 1)
-            return False
-        self._writer.add_message(ch.id, log_time_ns, data, publish_ns, ch.sequence)
+                data, t_sim_s = ch.transcode(payload)
+            except TranscodeError as exc:
+                return self._reject(key, ch, payload, log_time_ns, str(exc))
+            publish_ns = log_time_ns
+            if type(t_sim_s) is float and 0.0 <= t_sim_s < MAX_SIM_TIME_S:
+                publish_ns = int(t_sim_s * 1e9)
+            self._add(ch.id, log_time_ns, data, publish_ns, ch.sequence)
+        else:
+            if ch.mavlink and (len(payload) < channels.MAVLINK2_MIN_FRAME or payload[0] != channels.MAVLINK2_STX):
+                return self._reject(key, ch, payload, log_time_ns, channels.looks_like_mavlink2(payload))
+            self._add(ch.id, log_time_ns, payload, log_time_ns, ch.sequence)
         ch.sequence += 1
         counts.written += 1
         return True
+
+    def _reject(self, key: str, ch: _Channel, payload: bytes, log_time_ns: int, reason: str) -> bool:
+        counts = ch.counts
+        counts.rejected += 1
+        counts.last_reason = reason
+        self._writer.add_message(self._invalid_channel(key, ch.spec), log_time_ns, bytes(payload), log_time_ns,
+                                 counts.rejected - 1)
+        return False
 
     # -- close -----------------------------------------------------------------------------------
     def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None) -> Path:
