@@ -276,7 +276,7 @@ class DroneMission:
             if hb is not None and self.pos_ned_m is not None and t is not None:
                 self._set_step("prestream", "streaming setpoints before OFFBOARD")
                 self._streaming = True
-                self._stream_t0 = t
+                self._stream_t0 = None  # set by the first setpoint
                 self.setpoints_sent = 0
             return out
         if self.step in ("climb", "enroute") and hb is not None:
@@ -285,7 +285,8 @@ class DroneMission:
             if not link.is_offboard(hb):
                 return self._fail(f"autopilot left OFFBOARD (custom_mode 0x{hb.custom_mode:08x})")
         if self.step == "prestream":
-            if t - self._stream_t0 >= OFFBOARD_PRESTREAM_S and self.setpoints_sent >= OFFBOARD_PRESTREAM_MIN_SETPOINTS:
+            if self._stream_t0 is not None and t - self._stream_t0 >= OFFBOARD_PRESTREAM_S and \
+                    self.setpoints_sent >= OFFBOARD_PRESTREAM_MIN_SETPOINTS:
                 if link.is_offboard(hb):
                     self._set_step("arm", "arming")
                     if not link.is_armed(hb):
@@ -389,5 +390,7 @@ class DroneMission:
                     self.waypoint_index = self.waypoint_count
                     out += self._start_land()
         self.setpoints_sent += 1
+        if self._stream_t0 is None:
+            self._stream_t0 = self.t_s
         out.insert(0, link.velocity_setpoint(self.uav_id, int(round((self.t_s or 0.0) * 1000)), vel, yaw))
         return out

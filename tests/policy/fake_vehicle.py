@@ -50,6 +50,7 @@ class FakeVehicle:
         self._next_hb = 0.0
         self._next_ext = 0.0
         self.ground_time = 0.0
+        self.land_cmd_pos: tuple | None = None  # where it was when NAV_LAND arrived
 
     # ------------------------------------------------------------------ uplink
     def receive(self, data: bytes) -> bytes:
@@ -91,6 +92,7 @@ class FakeVehicle:
             self.armed = m.param1 == 1.0
             return [self._ack(m.command, mavlink.MAV_RESULT_ACCEPTED)] if self.ack_arm else []
         if m.command == mavlink.MAV_CMD_NAV_LAND:
+            self.land_cmd_pos = tuple(self.pos)
             if not self.armed:
                 return [self._ack(m.command, mavlink.MAV_RESULT_DENIED)]
             self.mode = AUTO_LAND

@@ -1,0 +1,263 @@
+"""Mission state machine: every transition driven by MAVLink telemetry built with pymavlink."""
+
+import math
+
+import pytest
+
+from services.common.mavlink import MavEndpoint, mavlink
+from services.common.messages import CollisionEvent, EstopCommand
+from services.common.scenario import parse_scenario
+from services.policy import link, mission as M
+from services.policy.fleet import Fleet
+from tests.policy.fake_vehicle import AUTO_LAND, OFFBOARD, POSCTL, FakeVehicle, fly
+
+START = (10.0, -5.0, 0.0)
+ROUTE = [[10.0, -5.0, 10.0], [40.0, -5.0, 10.0], [40.0, 20.0, 10.0]]
+
+
+def scenario(**drone):
+    d = {"start_enu_m": list(START), "waypoints_enu_m": ROUTE, "speed_mps": 5.0}
+    d.update(drone)
+    return parse_scenario({"name": "t", "duration_s": 120.0, "drones": [d]})
+
+
+def make_fleet(**kw):
+    return Fleet("r1", scenario(**kw))
+
+
+def phase(fleet, i=0):
+    return fleet.missions[i].phase
+
+
+# ---------------------------------------------------------------------------- hand-built telemetry
+AP = MavEndpoint(1, 1)  # the autopilot of uav 0
+
+
+def hb(custom_mode=POSCTL, armed=False):
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    return AP.pack(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+                                                     custom_mode, mavlink.MAV_STATE_STANDBY, 3))
+
+
+def lpn(t_s, pos=(0.0, 0.0, 0.0)):
+    return AP.pack(mavlink.MAVLink_local_position_ned_message(int(round(t_s * 1000)), *pos, 0.0, 0.0, 0.0))
+
+
+def ack(command, result):
+    return AP.pack(mavlink.MAVLink_command_ack_message(command, result, 0, 0, 255, 190))
+
+
+def parsed(fleet, data):
+    out, _ = fleet.on_mavlink(0, data)
+    return MavEndpoint(1, 1).parse(out)
+
+
+def test_idle_until_heartbeat_then_streams_before_requesting_offboard():
+    f = make_fleet()
+    # given position estimates but no HEARTBEAT: no setpoints, still idle
+    for k in range(10):
+        assert [m.get_type() for m in parsed(f, lpn(k * 0.02))] in ([], ["HEARTBEAT"])
+    assert phase(f) == "idle"
+    # when the autopilot's HEARTBEAT arrives, setpoints stream, one per LOCAL_POSITION_NED
+    parsed(f, hb())
+    sent = []
+    t = 0.2
+    while not any(m.get_type() == "COMMAND_LONG" for _, m in sent) and t < 5:
+        t += 0.02
+        sent += [(t, m) for m in parsed(f, lpn(t))]
+    assert phase(f) == "arming"
+    sps = [(tt, m) for tt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    cmd_t, cmd = next((tt, m) for tt, m in sent if m.get_type() == "COMMAND_LONG")
+    # then DO_SET_MODE OFFBOARD only after >= 1 s and >= 3 setpoints of streaming
+    assert cmd.command == mavlink.MAV_CMD_DO_SET_MODE
+    assert (cmd.param1, cmd.param2, cmd.param3) == (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    before = [tt for tt, _ in sps if tt <= cmd_t]
+    assert len(before) >= M.OFFBOARD_PRESTREAM_MIN_SETPOINTS
+    assert cmd_t - before[0] >= M.OFFBOARD_PRESTREAM_S - 1e-9
+    lpns = round((t - 0.2) / 0.02)
+    assert len(sps) == lpns  # exactly one setpoint per position estimate
+    # and the stream holds still (zero velocity) while on the ground
+    assert all((m.vx, m.vy, m.vz) == (0.0, 0.0, 0.0) for _, m in sps)
+
+
+def drive_to_offboard_request(f):
+    parsed(f, hb())
+    t = 0.0
+    while f.missions[0].step != "offboard":
+        t += 0.02
+        parsed(f, lpn(t))
+    return t
+
+
+def test_denied_offboard_is_retried_after_the_retry_delay_then_arms():
+    f = make_fleet()
+    t = drive_to_offboard_request(f)
+    # when the autopilot denies the mode change, nothing is re-sent before COMMAND_RETRY_DELAY_S
+    parsed(f, ack(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_DENIED))
+    resent = []
+    t0 = t
+    while not resent:
+        t += 0.02
+        resent = [m for m in parsed(f, lpn(t)) if m.get_type() == "COMMAND_LONG"]
+    assert t - t0 >= M.COMMAND_RETRY_DELAY_S - 1e-9
+    assert resent[0].command == mavlink.MAV_CMD_DO_SET_MODE and resent[0].confirmation == 1
+    assert "DENIED" in f.missions[0].detail
+    # when it is accepted and the HEARTBEAT shows OFFBOARD, the mission arms
+    parsed(f, ack(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_ACCEPTED))
+    out = parsed(f, hb(OFFBOARD))
+    assert [m.command for m in out if m.get_type() == "COMMAND_LONG"] == [mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
+    # then armed + OFFBOARD in the HEARTBEAT starts the climb
+    parsed(f, hb(OFFBOARD, armed=True))
+    assert phase(f) == "takeoff"
+    sp = [m for m in parsed(f, lpn(t + 0.02)) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"][0]
+    assert sp.vz < 0 and abs(sp.vx) < 1e-9 and abs(sp.vy) < 1e-9  # straight up (NED: -z)
+
+
+def test_offboard_denied_every_time_fails_after_max_attempts():
+    f, v = make_fleet(), FakeVehicle(0, deny_offboard=1000)
+    fly(f, {0: v}, 60)
+    assert phase(f) == "failed"
+    assert f.missions[0].detail == (f"OFFBOARD: gave up after {M.COMMAND_MAX_ATTEMPTS} attempts (MAV_RESULT_DENIED)")
+    assert len(v.commands(mavlink.MAV_CMD_DO_SET_MODE)) == M.COMMAND_MAX_ATTEMPTS
+    assert v.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == []  # never armed
+    assert not f.missions[0].streaming
+
+
+def test_missing_acks_are_resent_with_a_rising_confirmation_then_fail():
+    f, v = make_fleet(), FakeVehicle(0, ignore_commands=True)
+    fly(f, {0: v}, 60)
+    cmds = v.commands(mavlink.MAV_CMD_DO_SET_MODE)
+    assert [m.confirmation for _, m in cmds] == list(range(M.COMMAND_MAX_ATTEMPTS))
+    gaps = [b[0] - a[0] for a, b in zip(cmds, cmds[1:])]
+    assert all(g == pytest.approx(M.COMMAND_ACK_TIMEOUT_S, abs=0.03) for g in gaps)
+    assert phase(f) == "failed" and "no COMMAND_ACK" in f.missions[0].detail
+
+
+def test_full_mission_with_a_fake_vehicle_lands_after_the_last_waypoint():
+    f, v = make_fleet(), FakeVehicle(0, deny_offboard=2, deny_arm=1)
+    phases = [phase(f)]
+    t = 0.0
+    while not f.finished and t < 120:
+        t = t + fly(f, {0: v}, 0.02)
+        p = phase(f)
+        if not phases or phases[-1] != p:
+            phases.append(p)
+    assert phases == ["idle", "arming", "takeoff", "enroute", "landing", "done"]
+    m = f.missions[0]
+    assert m.success and m.waypoint_index == 3
+    assert len(v.commands(mavlink.MAV_CMD_DO_SET_MODE)) == 3  # 2 denied + 1 accepted
+    assert len(v.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) == 2  # 1 temporarily rejected
+    lands = v.commands(mavlink.MAV_CMD_NAV_LAND)
+    assert len(lands) == 1
+    # LAND was sent once the last waypoint (local NED) was within the acceptance radius
+    last = (25.0, 30.0, -10.0)  # ENU (40, 20, 10) from start (10, -5, 0)
+    land_t = lands[0][0]
+    assert math.dist(v.land_cmd_pos, last) <= 2.0  # the acceptance radius
+    assert v.on_ground and m.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    assert math.hypot(v.pos[0] - last[0], v.pos[1] - last[1]) <= 2.0 + 0.5
+    # no setpoint after the autopilot took over the landing (mode AUTO.LAND seen in its HEARTBEAT)
+    sp_times = [tt for tt, _ in v.received("SET_POSITION_TARGET_LOCAL_NED")]
+    assert max(sp_times) <= land_t + 1.0 + 0.05
+    # a GCS heartbeat every second of telemetry time
+    hbs = v.received("HEARTBEAT")
+    assert len(hbs) == pytest.approx(t / M.GCS_HEARTBEAT_PERIOD_S, abs=2)
+    assert all(h.type == mavlink.MAV_TYPE_GCS for _, h in hbs)
+
+
+def test_a_vehicle_that_cannot_fly_the_leg_fails_on_timeout_and_is_landed():
+    f, v = make_fleet(), FakeVehicle(0, horizontal_gain=0.0)  # climbs, but never moves sideways
+    fly(f, {0: v}, 200)
+    m = f.missions[0]
+    assert m.phase == "failed" and m.detail.startswith("enroute timed out")
+    leg = 30.0  # first leg after the climb: (10,-5) -> (40,-5)
+    limit = M.TIMEOUT_MARGIN_S + M.TIMEOUT_FACTOR * leg / 5.0
+    assert m.detail == f"enroute timed out after {limit:.0f} s"
+    assert len(v.commands(mavlink.MAV_CMD_NAV_LAND)) == 1  # best-effort land
+
+
+def test_mission_fails_when_it_exceeds_the_scenario_duration():
+    sc = parse_scenario({"name": "t", "duration_s": 10.0,
+                         "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10], [90, 0, 10]]}]})
+    f = Fleet("r1", sc)
+    fly(f, {0: FakeVehicle(0)}, 30)
+    assert phase(f) == "failed" and "duration_s=10" in f.missions[0].detail
+
+
+def test_collision_fails_the_mission_but_ground_contact_on_the_ground_does_not():
+    f, v = make_fleet(), FakeVehicle(0)
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "takeoff")
+    f.on_collision(CollisionEvent("r1", 0.0, 0, "ground", START))
+    assert phase(f) == "takeoff"
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "enroute")
+    _, out = f.on_collision(CollisionEvent("r1", 0.0, 0, "building_3", START))
+    assert phase(f) == "failed" and f.missions[0].detail == "collision with building_3"
+    assert [m.command for m in MavEndpoint(1, 1).parse(out)] == [mavlink.MAV_CMD_NAV_LAND]
+    assert not f.missions[0].success
+
+
+def test_estop_aborts_and_stops_setpoints():
+    sc = parse_scenario({"name": "t", "drones": [
+        {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10], [50, 0, 10]]},
+        {"start_enu_m": [0, 10, 0], "waypoints_enu_m": [[0, 10, 10], [50, 10, 10]]}]})
+    f = Fleet("r1", sc)
+    vs = {0: FakeVehicle(0), 1: FakeVehicle(1)}
+    fly(f, vs, 60, until=lambda: phase(f, 0) == "enroute" and phase(f, 1) == "enroute")
+    # an e-stop naming only uav 1
+    assert f.on_estop(EstopCommand("r1", "req-1", 0.0, uav_ids=[1], reason="test")) == [1]
+    n0, n1 = vs[0].sp_count, vs[1].sp_count
+    fly(f, vs, 2.0, until=lambda: False)
+    assert phase(f, 1) == "aborted" and f.missions[1].detail == "e-stop: test"
+    assert vs[1].sp_count == n1  # not one more setpoint
+    assert vs[0].sp_count > n0 and phase(f, 0) == "enroute"
+    # an e-stop with no ids aborts everyone
+    f.on_estop(EstopCommand("r1", "req-2", 0.0))
+    assert phase(f, 0) == "aborted"
+
+
+def test_leaving_offboard_in_flight_fails_and_stops_streaming():
+    f, v = make_fleet(), FakeVehicle(0)
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "enroute")
+    v.mode = AUTO_LAND  # e.g. a failsafe or another operator
+    fly(f, {0: v}, 2.0, until=lambda: phase(f) != "enroute")
+    assert phase(f) == "failed" and "left OFFBOARD" in f.missions[0].detail
+
+
+def test_emitted_frames_parse_with_ids_frame_and_type_mask():
+    sc = parse_scenario({"name": "t", "drones": [
+        {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10]]},
+        {"start_enu_m": [5, 0, 0], "waypoints_enu_m": [[5, 0, 10]]},
+        {"start_enu_m": [9, 0, 0], "waypoints_enu_m": [[9, 0, 10]]}]})
+    f = Fleet("r1", sc)
+    v = FakeVehicle(2)
+    seen = []
+    t = 0.0
+    while len({m.get_type() for m in seen}) < 3 and t < 10:
+        t += 0.02
+        out, n = f.on_mavlink(2, v.step(0.02))
+        assert n >= 1
+        seen += MavEndpoint(3, 1).parse(out)
+        v.receive(out)
+    sps = [m for m in seen if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    cmds = [m for m in seen if m.get_type() == "COMMAND_LONG"]
+    hbs = [m for m in seen if m.get_type() == "HEARTBEAT"]
+    assert sps and cmds and hbs
+    for m in seen:
+        assert (m.get_srcSystem(), m.get_srcComponent()) == (255, 190)
+    for m in sps + cmds:
+        assert (m.target_system, m.target_component) == (3, 1)
+    for m in sps:
+        assert m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+        assert m.type_mask == link.VELOCITY_YAW_TYPE_MASK == 0b0000_1001_1100_0111
+        assert not m.type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        assert m.type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    assert hbs[0].type == mavlink.MAV_TYPE_GCS
+
+
+def test_frames_from_another_system_and_garbage_are_dropped():
+    f = make_fleet()
+    other = MavEndpoint(7, 1)
+    foreign = other.pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+    out, n = f.on_mavlink(0, foreign + b"\xfd\x09garbage-bytes")
+    assert (out, n) == (b"", 0)
+    assert f.links[0].foreign == 1
+    assert phase(f) == "idle"
