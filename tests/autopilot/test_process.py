@@ -1,0 +1,140 @@
+"""Real processes: `skylane hub` + `skylane autopilot`, driven over Zenoh (HIL) and UDP (pymavlink)."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import pytest
+
+from services.common import mavlink as _mavdefs  # noqa: F401  (sets MAVLINK20 before pymavlink.mavutil)
+from services.common import codec, keys
+from services.common.mavlink import MavEndpoint, mavlink
+from services.common.messages import EstopAck, EstopCommand
+from services.common.procs import LivelinessWatch, ServiceProcess, free_port, free_udp_port
+from services.common.zenoh_settings import ZenohSettings
+
+from pymavlink import mavutil  # noqa: E402
+
+pytestmark = pytest.mark.integration
+RUN = "aptest"
+
+
+@pytest.fixture
+def stack(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    hub = ServiceProcess("hub", ["hub", "--listen", ep], log_dir=tmp_path)
+    offboard, local, gcs = free_udp_port(), free_udp_port(), free_udp_port()
+    ap = None
+    session = None
+    watch = None
+    try:
+        settings = ZenohSettings(connect=[ep], connect_timeout_ms=-1)
+        session = settings.open()
+        watch = LivelinessWatch(session, keys.liveliness_wildcard())
+        ap = ServiceProcess("autopilot", ["autopilot", "--id", "0", "--run", RUN, "--connect", ep,
+                                          "--udp-offboard-port", str(offboard), "--udp-local-port", str(local),
+                                          "--udp-gcs-port", str(gcs), "--log-level", "DEBUG"], log_dir=tmp_path)
+        assert watch.wait_for({keys.liveliness_key("autopilot", "0")}, 60), "autopilot never became live"
+        yield {"session": session, "ap": ap, "offboard": offboard, "local": local, "tmp": tmp_path}
+    finally:
+        if watch is not None:
+            watch.close()
+        if ap is not None and ap.alive():
+            ap.stop()
+        if session is not None:
+            session.close()
+        hub.stop()
+
+
+def _sensor_frame(ep: MavEndpoint, t_us: int) -> bytes:
+    return ep.pack(mavlink.MAVLink_hil_sensor_message(
+        t_us, 0.0, 0.0, -9.80665, 0.0, 0.0, 0.0, 0.21, 0.0, 0.42, 955.0, 0.0, 500.0, 15.0, 0x1FFF, 0))
+
+
+def test_given_running_autopilot_when_fed_hil_and_mavlink_then_it_answers_and_exits_cleanly(stack):
+    session = stack["session"]
+    replies: queue.Queue = queue.Queue()
+    rx = MavEndpoint(200, 1)
+    sub = session.declare_subscriber(keys.uav_key(RUN, 0, "sim_actuator"),
+                                     lambda s: replies.put(s.payload.to_bytes()))
+    acks: queue.Queue = queue.Queue()
+    ack_sub = session.declare_subscriber(keys.run_key(RUN, "safety_estop_ack"),
+                                         lambda s: acks.put(codec.decode(EstopAck, s.payload.to_bytes())))
+    pub = session.declare_publisher(keys.uav_key(RUN, 0, "sim_sensor"))
+    tx = MavEndpoint(0, 0)
+    try:
+        # when: HIL_SENSOR frames arrive, then each is answered with the same time_usec
+        # (the subscriber may need a moment to be routed: resend the first frame until answered)
+        t_us = 1_000_000
+        deadline = time.monotonic() + 30
+        got = None
+        while got is None and time.monotonic() < deadline:
+            pub.put(_sensor_frame(tx, t_us))
+            try:
+                got = replies.get(timeout=0.5)
+            except queue.Empty:
+                pass
+        assert got is not None, "no HIL_ACTUATOR_CONTROLS reply"
+        while not replies.empty():
+            replies.get_nowait()
+        for k in range(1, 101):
+            t = t_us + 4000 * k
+            pub.put(_sensor_frame(tx, t))
+            msgs = rx.parse(replies.get(timeout=10))
+            assert len(msgs) == 1 and msgs[0].get_type() == "HIL_ACTUATOR_CONTROLS"
+            m = msgs[0]
+            assert m.time_usec == t
+            assert m.flags == 1
+            assert list(m.controls[:4]) == [0.0] * 4  # disarmed: zeros
+            assert not m.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+        # and a pymavlink offboard client on the offboard port sees PX4 heartbeats
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{stack['offboard']}", source_system=255,
+                                          source_component=190)
+        try:
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=15)
+            assert hb is not None, "no HEARTBEAT on the offboard port"
+            assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+            assert hb.type == mavlink.MAV_TYPE_QUADROTOR
+            assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            assert hb.get_srcSystem() == 1
+            # when: a normal arm (estimator not converged on this synthetic stream) -> rejected
+            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+            assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            # when: a force arm -> accepted, and the next actuator reply is armed
+            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+            assert ack.target_system == 255 and ack.target_component == 190
+        finally:
+            conn.close()
+        pub.put(_sensor_frame(tx, t_us + 4000 * 200))
+        m = rx.parse(replies.get(timeout=10))[0]
+        assert m.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+        # when: malformed payloads arrive, then they are rejected and the process keeps answering
+        pub.put(b"\x00garbage")
+        pub.put(_sensor_frame(tx, t_us + 4000 * 201)[:-3])
+        pub.put(_sensor_frame(tx, t_us + 4000 * 202))
+        m = rx.parse(replies.get(timeout=10))[0]
+        assert m.time_usec == t_us + 4000 * 202
+
+        # when: an e-stop for every vehicle, then the autopilot acknowledges it
+        estop_pub = session.declare_publisher(keys.run_key(RUN, "safety_estop"))
+        estop_pub.put(codec.encode(EstopCommand(run_id=RUN, request_id="r1", t_wall_s=time.time(), behaviour="land")))
+        ack = acks.get(timeout=10)
+        assert ack.source == "autopilot-0" and ack.uav_id == 0 and ack.request_id == "r1"
+        estop_pub.undeclare()
+    finally:
+        sub.undeclare()
+        ack_sub.undeclare()
+        pub.undeclare()
+    # then: SIGINT exits 0
+    assert stack["ap"].stop(grace_s=15) == 0
+    log = (stack["tmp"] / "autopilot.log").read_text()
+    assert "rejected payload" in log
+    assert "autopilot 0 stopped" in log
