@@ -97,6 +97,19 @@ class RecorderAdapter:
         else:
             self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} is not starting/running/stopped")
 
+    def query_current_run(self, timeout_s: float = 2.0) -> None:
+        """Ask for the current run (if the control plane answers on the announce key) and adopt it."""
+        try:
+            replies = list(self.session.get(keys.run_announce_key(), timeout=timeout_s))
+        except zenoh.ZError as exc:
+            log.info("no current run answer: %s", exc)
+            return
+        for reply in replies:
+            if reply.ok is not None:
+                ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), reply.ok.payload.to_bytes())
+                if ann is not None:
+                    self._announces.put(ann)
+
     def status(self) -> dict:
         st = self.pipeline.status()
         st["subscribed_run"] = self._run_id

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+import zenoh
 
 from services.common import keys, runtime
 from services.common.scenario import ScenarioError, load_scenario
@@ -44,6 +47,12 @@ class RecorderSettings:
                 raise ValueError(f"run: {exc}") from None
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise ValueError(f"out_dir: {self.out_dir} exists and is not a directory")
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"out_dir: cannot create {self.out_dir}: {exc.strerror}") from None
+        if not os.access(self.out_dir, os.W_OK):
+            raise ValueError(f"out_dir: {self.out_dir} is not writable")
         if not isinstance(self.queue_messages, int) or self.queue_messages < 1:
             raise ValueError(f"queue_messages: {self.queue_messages!r} must be >= 1")
 
@@ -84,7 +93,6 @@ def main(argv: list[str]) -> int:
     except (ValueError, SettingsError, ScenarioError) as exc:
         log.error("bad configuration: %s", exc)
         return 2
-    settings.out_dir.mkdir(parents=True, exist_ok=True)
     stop = runtime.shutdown_event()
     pipeline = Pipeline(open_in_dir(settings.out_dir, time.time_ns, settings.writer), settings.queue_messages)
     try:
@@ -94,9 +102,14 @@ def main(argv: list[str]) -> int:
             try:
                 with runtime.liveliness(session, "recorder", "main"):
                     log.info("recorder up: out dir %s, run %s", settings.out_dir, settings.run or "(from announce)")
+                    if settings.run is None and settings.follow_announce:
+                        adapter.query_current_run()
                     adapter.run(stop)
             finally:
                 adapter.close()
+    except zenoh.ZError as exc:
+        log.error("zenoh: %s (connect %s)", exc, ", ".join(zsettings.connect))
+        return 1
     finally:
         pipeline.stop()
     for f in pipeline.closed_files:

@@ -68,6 +68,9 @@ def summary(stats: ReplayStats, wall_s: float) -> str:
     lines.append(f"{'total':<60} {stats.total:>9} {sum(stats.bytes_out.values()):>11}")
     for reason, n in sorted(stats.skipped.items()):
         lines.append(f"skipped {n} ({reason})")
+    lines.extend(stats.notes)
+    if stats.truncated:
+        lines.append(f"stopped early, file damaged: {stats.truncated}")
     lines.append(f"recording span {rec_s:.3f} s, replayed in {wall_s:.3f} s")
     return "\n".join(lines)
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import BinaryIO, Iterator
 
 import msgpack
-from mcap.reader import make_reader
+from mcap.reader import NonSeekingReader, make_reader
 
 from services.common import codec, keys
 from services.common.messages import ALL_MESSAGES
@@ -65,6 +65,8 @@ class ReplayStats:
     skipped: dict[str, int] = field(default_factory=dict)
     first_log_ns: int | None = None
     last_log_ns: int | None = None
+    truncated: str | None = None  # why reading stopped early (a damaged, unfinished file)
+    notes: list[str] = field(default_factory=list)
 
     def skip(self, reason: str) -> None:
         self.skipped[reason] = self.skipped.get(reason, 0) + 1
@@ -115,10 +117,27 @@ class Transcoder:
         return codec.encode(msg)
 
 
+def _stored_messages(stream: BinaryIO, stats: "ReplayStats") -> Iterator[tuple]:
+    """(schema, channel, message) in log-time order; a file without summary (a ``.part`` left by a
+    crash) is streamed in file order up to the first damaged record, counted as ``truncated``."""
+    try:
+        summary = make_reader(stream).get_summary()
+    except Exception:  # mcap raises several types for a file without a valid footer
+        summary = None
+    stream.seek(0)
+    if summary is not None:
+        yield from make_reader(stream).iter_messages(log_time_order=True)
+        return
+    stats.notes.append("no summary (unfinished file?): read in file order")
+    try:
+        yield from NonSeekingReader(stream, validate_crcs=True).iter_messages(log_time_order=False)
+    except Exception as exc:
+        stats.truncated = f"{type(exc).__name__}: {str(exc)[:120]}"
+
+
 def iter_replay(stream: BinaryIO, transcoder: Transcoder, stats: ReplayStats) -> Iterator[ReplayItem]:
     """Every replayable message of an MCAP stream in log-time order."""
-    reader = make_reader(stream)
-    for schema, channel, message in reader.iter_messages(log_time_order=True):
+    for schema, channel, message in _stored_messages(stream, stats):
         if channels.is_invalid_topic(channel.topic):
             stats.skip("invalid (rejected when recorded)")
             continue

@@ -90,3 +90,21 @@ def test_json_channel_that_does_not_validate_is_skipped_not_crashing():
     ok = t.payload_for("json", "Clock", b'{"run_id":"r","t_sim_s":1.0,"step":1,"t_wall_s":2.0,"rtf":1.0,'
                                         b'"mode":"lockstep","paused":false}')
     assert codec.decode(Clock, ok).step == 1
+
+
+def test_unfinished_file_replays_its_complete_chunks(tmp_path):
+    from services.recorder.writer import WriterSettings
+    rec = McapRecording(tmp_path / "full.mcap", "r1", T0, settings=WriterSettings("zstd", 4096))
+    second = synthetic.nominal_second("r1")
+    for i, (offset, key, payload) in enumerate(second):
+        rec.write(key, payload, T0 + int(offset * 1e9) + i)
+    rec.close()
+    data = (tmp_path / "full.mcap").read_bytes()
+    (tmp_path / "cut.mcap.part").write_bytes(data[: len(data) * 6 // 10])  # as a crash would leave it
+    stats = ReplayStats()
+    with open(tmp_path / "cut.mcap.part", "rb") as f:
+        items = list(iter_replay(f, Transcoder(), stats))
+    assert 0 < len(items) < len(second)
+    assert stats.truncated and stats.notes
+    want = {(key, T0 + int(offset * 1e9) + i): payload for i, (offset, key, payload) in enumerate(second)}
+    assert all(want[(it.key, it.log_time_ns)] == it.payload for it in items if "mavlink" in it.key or "sim" in it.key)
