@@ -71,16 +71,17 @@ def main(argv: list[str]) -> int:
         log.error("bad configuration: %s", exc)
         return 2
     stop = runtime.shutdown_event()
-    with runtime.session_scope(zsettings) as session, runtime.liveliness(session, "policy", "main"):
-        svc = PolicyService(session, settings.options)
+    with runtime.session_scope(zsettings) as session:
+        svc = PolicyService(session, settings.options)  # declares its subscribers before the token says "up"
         try:
             if settings.scenario is not None:
                 svc.bind(settings.run, settings.scenario)
             elif settings.options.follow_announce:
                 svc.query_current_run()
-            log.info("policy up (run %s, %s)", settings.run,
-                     f"scenario {settings.scenario.name}" if settings.scenario else "waiting for a run announcement")
-            ok = svc.run(stop, exit_when_done=settings.exit_when_done)
+            with runtime.liveliness(session, "policy", "main"):
+                log.info("policy up (run %s, %s)", settings.run, f"scenario {settings.scenario.name}"
+                         if settings.scenario else "waiting for a run announcement")
+                ok = svc.run(stop, exit_when_done=settings.exit_when_done)
         finally:
             svc.close()
     log.info("policy stopped")
