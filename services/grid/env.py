@@ -37,6 +37,7 @@ ACTION_NAMES = ("up", "down", "left", "right", "stay")
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (0, 0)], dtype=np.int64)
 MAX_STEPS = 500
 UNREACHABLE = 10_000  # BFS distance of a cell that cannot reach the goal
+PAD = 2  # the 5 x 5 neighbourhood reaches 2 cells each way
 
 # Seed streams: a layout is named by (seed, stream, index). Training layouts come only from
 # TRAIN_STREAM, model selection from VALID_STREAM, evaluation only from EVAL_STREAM, so no
@@ -96,25 +97,22 @@ def distance_maps(obstacles: np.ndarray) -> np.ndarray:
     (obstacle cells included). Drones are ignored. Batched frontier expansion in numpy.
     """
     k = obstacles.shape[0]
-    free = ~obstacles[:, None]
-    dist = np.full((k, N_DRONES, GRID, GRID), UNREACHABLE, dtype=np.int32)
     frontier = np.zeros((k, N_DRONES, GRID, GRID), dtype=bool)
     frontier[:, np.arange(N_DRONES), GOALS[:, 0], GOALS[:, 1]] = True
-    frontier &= free
-    visited = frontier.copy()
-    dist[frontier] = 0
-    d = 0
+    frontier &= ~obstacles[:, None]
+    open_ = ~obstacles[:, None] & ~frontier  # free and not reached yet
+    dist = np.zeros((k, N_DRONES, GRID, GRID), dtype=np.int32)
+    padded = np.zeros((k, N_DRONES, GRID + 2, GRID + 2), dtype=bool)
+    inner = padded[..., 1:-1, 1:-1]
     while frontier.any():
-        d += 1
-        nb = np.zeros_like(frontier)
-        nb[..., 1:, :] |= frontier[..., :-1, :]
-        nb[..., :-1, :] |= frontier[..., 1:, :]
-        nb[..., :, 1:] |= frontier[..., :, :-1]
-        nb[..., :, :-1] |= frontier[..., :, 1:]
-        nb &= free & ~visited
-        dist[nb] = d
-        visited |= nb
-        frontier = nb
+        inner[...] = frontier
+        frontier = padded[..., :-2, 1:-1] | padded[..., 2:, 1:-1]
+        frontier |= padded[..., 1:-1, :-2]
+        frontier |= padded[..., 1:-1, 2:]
+        frontier &= open_
+        dist += open_  # a cell reached at iteration d was open for d iterations
+        open_ &= ~frontier
+    dist[open_ | obstacles[:, None]] = UNREACHABLE
     return dist
 
 
@@ -174,6 +172,8 @@ class GridState:
     best_d: np.ndarray  # (B, N) float64: closest Euclidean approach so far
     stall: np.ndarray  # (B, N) int64: steps since best_d last improved
     t: np.ndarray  # (B,) int64: steps taken
+    obstacles_pad: np.ndarray  # (B, G+4, G+4) obstacles padded with True (off-grid), for sensing
+    dist_pad: np.ndarray  # (B, N, G+4, G+4) BFS maps padded with UNREACHABLE
 
     @property
     def batch(self) -> int:
@@ -199,6 +199,8 @@ def initial_state(obstacles: np.ndarray, dist: np.ndarray) -> GridState:
         best_d=goal_distance(pos),
         stall=np.zeros((b, N_DRONES), dtype=np.int64),
         t=np.zeros(b, dtype=np.int64),
+        obstacles_pad=np.pad(obstacles, ((0, 0), (PAD, PAD), (PAD, PAD)), constant_values=True),
+        dist_pad=np.pad(dist, ((0, 0), (0, 0), (PAD, PAD), (PAD, PAD)), constant_values=UNREACHABLE),
     )
 
 
@@ -300,7 +302,6 @@ def step_rules(
 
 
 # ----------------------------------------------------------------------------- observation
-PAD = 2
 WINDOW = 2 * PAD + 1  # 5 x 5 neighbourhood
 CELLS = WINDOW * WINDOW
 SELF_DIM = 5  # position (2), goal (2), cumulative travel (1)
@@ -337,8 +338,8 @@ def observe(state: GridState, extra: bool = True, rows: np.ndarray | None = None
     rr = pos[..., 0, None, None] + PAD + _DR  # (k, N, 5, 5)
     cc = pos[..., 1, None, None] + PAD + _DC
     bi = np.arange(k)[:, None, None, None]
-    obst = np.pad(state.obstacles[rows], ((0, 0), (PAD, PAD), (PAD, PAD)), constant_values=True)
-    out[..., SLICE_OBSTACLES] = obst[bi, rr, cc].reshape(k, N_DRONES, CELLS)
+    br = rows[:, None, None, None]
+    out[..., SLICE_OBSTACLES] = state.obstacles_pad[br, rr, cc].reshape(k, N_DRONES, CELLS)
 
     occ = np.zeros((k, GRID + 2 * PAD, GRID + 2 * PAD), dtype=np.float32)
     b_idx, d_idx = np.nonzero(active)
@@ -348,11 +349,8 @@ def observe(state: GridState, extra: bool = True, rows: np.ndarray | None = None
     out[..., SLICE_DRONES] = drones.reshape(k, N_DRONES, CELLS)
 
     if extra:
-        dist = np.pad(
-            state.dist[rows], ((0, 0), (0, 0), (PAD, PAD), (PAD, PAD)), constant_values=UNREACHABLE
-        )
         di = np.arange(N_DRONES)[None, :, None, None]
-        win = dist[bi, di, rr, cc].astype(np.float32)
+        win = state.dist_pad[br, di, rr, cc].astype(np.float32)
         own = win[:, :, PAD, PAD][..., None, None]
         rel = np.clip(win - own, -2 * PAD, 2 * PAD) / (2 * PAD)
         rel = np.where(win >= UNREACHABLE, 1.0, rel)

@@ -237,6 +237,8 @@ def train(args: Args, progress: bool = True) -> dict:
             budget += last_valid - now  # validation time does not eat the training budget
     bar.close()
     csv_file.close()
+    if "score" not in best:  # never validated (no gradient step yet): keep the final weights
+        save_checkpoint(run_dir / "model.pt", qnet, args, {"valid": best})
     wall = time.time() - start
     plot_curves(csv_path, run_dir / "curves.png", run_name)
     summary = {
