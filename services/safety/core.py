@@ -15,8 +15,8 @@ Kinds, keys and rules:
 * ``geofence`` (vehicle): outside +-``geofence_xy_m`` X/Y or above ``ceiling_m``; ends when
   ``clear_margin_m`` back inside.
 * ``collision`` (vehicle, or the pair for drone-drone): from CollisionEvent; a ground touch below
-  ``ground_crash_speed_mps`` is a landing and ignored. Ends ``collision_quiet_s`` (sim) after the
-  last contact report.
+  ``ground_crash_speed_mps`` is a landing and ignored (default 0: the physics server already drops
+  landings). Ends ``collision_quiet_s`` (sim) after the last contact report.
 * ``stale`` (vehicle): ``stale.py``; no action (SafetySpec has none), clock = monotonic seconds.
 
 Geometry hysteresis runs on simulation time (``WorldState.t_sim_s``); a sim clock that jumps back

@@ -16,7 +16,8 @@ Rules (the control plane's GET /runs/{id}/metrics and the demo print these):
 * **Collisions**: CollisionEvents grouped into episodes per (drone, other); a report within
   ``collision_quiet_s`` (sim) of the previous one for the same pair is the same collision. A
   ground contact slower than ``ground_crash_speed_mps`` (speed in the drone's last WorldState)
-  is a landing, not a collision (``services.safety.rules``). A drone-drone collision counts
+  is a landing, not a collision (``services.safety.rules``; default 0: every ground
+  CollisionEvent counts, as the physics server already leaves out touch-downs under 2 m/s). A drone-drone collision counts
   once in the total and once for each of the two drones.
 * **Mission success** of a drone: its latest MissionProgress says ``success`` AND it had no
   collision. Run ``mission_success``: every drone (seen in WorldState or MissionProgress)

@@ -6,7 +6,11 @@ import math
 import re
 
 AIRBORNE_ALT_M = 1.0  # a vehicle whose world ENU z is above this is airborne
-GROUND_CRASH_SPEED_MPS = 3.0  # a ground contact at or above this speed is a crash, below it a landing
+# A ground contact below this speed (the drone's speed in its last WorldState) is a landing, not a
+# collision. 0 = count every ground CollisionEvent: the physics server already drops touch-downs
+# slower than its own GROUND_CRASH_SPEED_MPS (2 m/s, from the step before contact), which is more
+# exact than a 50 Hz WorldState. Raise it only for a source that reports every ground contact.
+GROUND_CRASH_SPEED_MPS = 0.0
 _UAV_OTHER = re.compile(r"^uav_(\d{1,4})$")
 
 

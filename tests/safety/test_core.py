@@ -103,7 +103,7 @@ def test_geofence_breach_starts_once_holds_the_vehicle_and_ends_inside_the_margi
 
 
 def test_collisions_group_repeated_reports_and_ignore_soft_landings():
-    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop"), "r1")
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop", ground_crash_speed_mps=3.0), "r1")
     m.world_state(world(0.0, [(0, (0, 0, 0.4), (0, 0, -0.5)), (1, (10, 0, 20), (0, 0, -6))]), 0.0)
     # a touch-down at 0.5 m/s is a landing
     assert m.collision(CollisionEvent("r1", 0.0, 0, "ground", (0, 0, 0))).events == []

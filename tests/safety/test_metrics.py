@@ -78,7 +78,7 @@ def test_all_succeeding_gives_run_mission_time_as_the_longest():
 
 
 def test_collision_episodes_landings_and_drone_pairs():
-    m = RunMetrics("r1", collision_quiet_s=1.0)
+    m = RunMetrics("r1", collision_quiet_s=1.0, ground_crash_speed_mps=3.0)
     m.add_world_state(world(0.0, [(0, (0, 0, 0.4), (0, 0, -0.6)), (1, (10, 0, 5), (0, 0, -7)), (2, (30, 0, 5), (1, 0, 0))]))
     for k in range(10):  # a gentle landing reported every step: not a collision
         m.add_collision(CollisionEvent("r1", 0.02 * k, 0, "ground", (0, 0, 0)))
@@ -106,6 +106,13 @@ def test_safety_events_are_counted_by_start_and_summary_is_plain_json():
     assert d["per_drone"][0]["path_length_m"] == pytest.approx(1.0)
     assert d["per_drone"][0]["airborne_time_s"] == pytest.approx(1.0)
     assert "separation compliance 100.0% of 2 samples" in s.format_table()
+
+
+def test_by_default_every_ground_collision_event_counts_as_the_physics_already_filters_landings():
+    m = RunMetrics("r1")
+    m.add_world_state(world(0.0, [(0, (0, 0, 0.4), (0, 0, -0.5))]))
+    m.add_collision(CollisionEvent("r1", 0.0, 0, "ground", (0, 0, 0)))
+    assert m.summary().collisions_by_kind["ground"] == 1
 
 
 def test_bad_separation_is_refused():
