@@ -98,17 +98,24 @@ class RecorderAdapter:
             self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} is not starting/running/stopped")
 
     def query_current_run(self, timeout_s: float = 2.0) -> None:
-        """Ask for the current run (if the control plane answers on the announce key) and adopt it."""
-        try:
-            replies = list(self.session.get(keys.run_announce_key(), timeout=timeout_s))
-        except zenoh.ZError as exc:
-            log.info("no current run answer: %s", exc)
-            return
-        for reply in replies:
-            if reply.ok is not None:
-                ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), reply.ok.payload.to_bytes())
-                if ann is not None:
+        """Ask the control plane for its current run and adopt it if it is starting or running.
+
+        The control plane serves it on ``ctl_key("control", "run")``; ``run_announce_key()`` is asked
+        too, for a service that answers there."""
+        for key in (keys.ctl_key("control", "run"), keys.run_announce_key()):
+            try:
+                replies = list(self.session.get(key, timeout=timeout_s))
+            except zenoh.ZError as exc:
+                log.info("no answer on %s: %s", key, exc)
+                continue
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                ann = self.rejects.decode(RunAnnounce, key, reply.ok.payload.to_bytes())
+                if ann is not None and ann.state in REBIND_STATES:
+                    log.info("current run from %s: %s (%s)", key, ann.run_id, ann.state)
                     self._announces.put(ann)
+                    return
 
     def status(self) -> dict:
         st = self.pipeline.status()

@@ -102,7 +102,7 @@ def main(argv: list[str]) -> int:
             try:
                 with runtime.liveliness(session, "recorder", "main"):
                     log.info("recorder up: out dir %s, run %s", settings.out_dir, settings.run or "(from announce)")
-                    if settings.run is None and settings.follow_announce:
+                    if settings.follow_announce:
                         adapter.query_current_run()
                     adapter.run(stop)
             finally:

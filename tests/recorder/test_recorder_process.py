@@ -224,3 +224,19 @@ def test_replay_publishes_the_recording(hub, session, tmp_path, speed, new_run):
     if speed == "1.0":
         span = col.got[-1][2] - col.got[0][2]
         assert 0.37 <= span < 2.0, span  # recorded span 0.398 s
+
+
+def test_recorder_adopts_the_control_planes_current_run_at_start(hub, session, tmp_path):
+    s, watch = session
+    current = codec.encode(RunAnnounce(run_id="current", state="running", scenario_json='{"n": 1}', t_wall_s=1.0))
+    queryable = s.declare_queryable(keys.ctl_key("control", "run"),
+                                    lambda q: q.reply(keys.ctl_key("control", "run"), current))
+    proc = _start_recorder(hub, tmp_path, "stale")
+    try:
+        assert watch.wait_for({RECORDER_TOKEN}, 30)
+        _wait(lambda: _status(s).get("run_id") == "current", what="recorder to adopt the current run")
+    finally:
+        queryable.undeclare()
+        assert proc.stop() == 0
+    _, meta = _messages(tmp_path / "out" / "current.mcap")
+    assert meta["scenario"]["scenario_json"] == '{"n": 1}'
