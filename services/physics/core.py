@@ -186,6 +186,7 @@ class PhysicsCore:
         n = config.ray_count
         self._ray_dirs = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n)]
         self._ray_r0 = r + 0.15
+        pb.performCollisionDetection(physicsClientId=cid)  # build the broadphase: the first rays hit
         self._sense(first=True)
 
     # -- inputs ------------------------------------------------------------------------------
@@ -313,12 +314,13 @@ class PhysicsCore:
                 tos.append((x + rng * ux, y + rng * uy, z))
         hits = pb.rayTestBatch(froms, tos, numThreads=self.config.ray_threads, physicsClientId=self.cid)
         sigma = self.config.noise.range_m
+        span = rng - r0
         for i, d in enumerate(self.drones):
             out = d.ranges
-            g = d.suite.range_rng.gauss
+            z = d.suite.ranges.take(n)
             for k in range(n):
                 h = hits[i * n + k]
-                out[k] = math.inf if h[0] < 0 else max(0.0, r0 + h[2] * (rng - r0) + g(0.0, sigma))
+                out[k] = math.inf if h[0] < 0 else max(0.0, r0 + h[2] * span + sigma * z[k])
 
     # -- outputs -------------------------------------------------------------------------------
     def close(self) -> None:

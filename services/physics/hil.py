@@ -43,15 +43,19 @@ _ACT = ml.MAVLink_hil_actuator_controls_message
 _ACT_LEN = _ACT.unpacker.size
 MG_PER_MPS2 = 1000.0 / 9.80665
 
+_EXTRA = [bytes((i,)) for i in range(256)]
+
 try:  # pymavlink's fast path (fastcrc), else its pure-Python CRC
     from fastcrc import crc16 as _fcrc
 
+    _mcrf4xx = _fcrc.mcrf4xx
+
     def _crc(buf: bytes, extra: int) -> int:
-        return _fcrc.mcrf4xx(bytes((extra,)), _fcrc.mcrf4xx(buf, 0xFFFF))
+        return _mcrf4xx(buf + _EXTRA[extra], 0xFFFF)
 except Exception:  # pragma: no cover
     def _crc(buf: bytes, extra: int) -> int:
         c = x25crc(buf)
-        c.accumulate(bytes((extra,)))
+        c.accumulate(_EXTRA[extra])
         return c.crc
 
 
@@ -69,10 +73,8 @@ class HilPacker:
         self.seq = 0
 
     def frame(self, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 trailing-zero truncation
         n = len(payload)
-        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 trailing-zero truncation
-            n -= 1
-        payload = payload[:n]
         hdr = _HDR.pack(0xFD, n, 0, 0, self.seq, self.sys, self.comp, msg_id & 0xFFFF, msg_id >> 16)
         self.seq = (self.seq + 1) & 0xFF
         body = hdr[1:] + payload

@@ -2,15 +2,16 @@
 
 Outputs are in the units and frames PX4's HIL messages use: body FRD, NED velocities,
 geodetic position from the world origin of ``services.common.mavlink``.
-Every suite draws from its own ``random.Random`` streams seeded from (seed, uav id), so a run
+Every suite draws from its own seeded ``GaussStream``s seeded from (seed, uav id), so a run
 is reproducible and one sensor's rate does not change another's noise.
 """
 
 from __future__ import annotations
 
 import math
-import random
 from dataclasses import dataclass
+
+import numpy as np
 
 from services.common import mavlink as mav
 from services.common.vehicle import GRAVITY_MPS2
@@ -73,51 +74,74 @@ def world_to_frd(r, v_enu):
     return (x, -y, -z)
 
 
+class GaussStream:
+    """Standard normal samples from a seeded generator, drawn in blocks (reproducible, ~20x cheaper
+    per sample than ``random.gauss`` in the hot loop)."""
+
+    BLOCK = 4096
+
+    def __init__(self, seed: int):
+        self._gen = np.random.default_rng(seed)
+        self._buf: list[float] = []
+        self._i = 0
+
+    def take(self, n: int) -> list[float]:
+        i = self._i
+        if i + n > len(self._buf):
+            self._buf = self._gen.standard_normal(self.BLOCK).tolist()
+            i = 0
+        self._i = i + n
+        return self._buf[i:i + n]
+
+
 class SensorSuite:
     """One vehicle's sensors; call with the true state, get noisy readings."""
 
     def __init__(self, seed: int, uav_id: int, noise: NoiseParams = NoiseParams(),
                  origin_alt_m: float = mav.WORLD_ORIGIN_ALT_M):
-        base = (int(seed) * 1_000_003 + int(uav_id)) * 8
-        self._imu = random.Random(base + 1)
-        self._mag = random.Random(base + 2)
-        self._baro = random.Random(base + 3)
-        self._gps = random.Random(base + 4)
-        self.range_rng = random.Random(base + 5)
+        base = [abs(int(seed)), int(uav_id)]
+        self._imu = GaussStream(base + [1])
+        self._mag = GaussStream(base + [2])
+        self._baro = GaussStream(base + [3])
+        self._gps = GaussStream(base + [4])
+        self.ranges = GaussStream(base + [5])
         self.noise = noise
         self.origin_alt_m = origin_alt_m
 
     def imu(self, f_enu, r, w_frd):
         """(ax, ay, az, gx, gy, gz): accel m/s^2 and gyro rad/s in FRD."""
-        n, g = self.noise, self._imu.gauss
+        n = self.noise
+        z0, z1, z2, z3, z4, z5 = self._imu.take(6)
         ax, ay, az = world_to_frd(r, f_enu)
-        ab, gb = n.accel_bias_mps2, n.gyro_bias_radps
-        return (ax + ab + g(0.0, n.accel_mps2), ay + ab + g(0.0, n.accel_mps2), az + ab + g(0.0, n.accel_mps2),
-                w_frd[0] + gb + g(0.0, n.gyro_radps), w_frd[1] + gb + g(0.0, n.gyro_radps),
-                w_frd[2] + gb + g(0.0, n.gyro_radps))
+        ab, gb, sa, sg = n.accel_bias_mps2, n.gyro_bias_radps, n.accel_mps2, n.gyro_radps
+        return (ax + ab + sa * z0, ay + ab + sa * z1, az + ab + sa * z2,
+                w_frd[0] + gb + sg * z3, w_frd[1] + gb + sg * z4, w_frd[2] + gb + sg * z5)
 
     def mag(self, r):
         """Magnetic field (gauss) in FRD."""
-        s, g = self.noise.mag_gauss, self._mag.gauss
+        s = self.noise.mag_gauss
+        z0, z1, z2 = self._mag.take(3)
         x, y, z = world_to_frd(r, MAG_ENU_GAUSS)
-        return (x + g(0.0, s), y + g(0.0, s), z + g(0.0, s))
+        return (x + s * z0, y + s * z1, z + s * z2)
 
     def baro(self, z_enu_m: float):
         """(abs_pressure hPa, pressure_alt m AMSL, temperature degC)."""
-        n, g = self.noise, self._baro.gauss
+        n = self.noise
+        z0, z1 = self._baro.take(2)
         alt = self.origin_alt_m + z_enu_m
-        p = pressure_hpa(alt) + g(0.0, n.baro_hpa)
-        return (p, pressure_altitude_m(p), temperature_c(alt) + g(0.0, n.temperature_c))
+        p = pressure_hpa(alt) + n.baro_hpa * z0
+        return (p, pressure_altitude_m(p), temperature_c(alt) + n.temperature_c * z1)
 
     def gps(self, pos_enu, vel_enu):
         """(lat deg, lon deg, alt m AMSL, vn, ve, vd m/s)."""
-        n, g = self.noise, self._gps.gauss
-        north = pos_enu[1] + g(0.0, n.gps_xy_m)
-        east = pos_enu[0] + g(0.0, n.gps_xy_m)
+        n = self.noise
+        z0, z1, z2, z3, z4, z5 = self._gps.take(6)
+        north = pos_enu[1] + n.gps_xy_m * z0
+        east = pos_enu[0] + n.gps_xy_m * z1
         lat, lon = mav.gps_from_ned(north, east)
-        alt = self.origin_alt_m + pos_enu[2] + g(0.0, n.gps_z_m)
+        alt = self.origin_alt_m + pos_enu[2] + n.gps_z_m * z2
         sv = n.gps_vel_mps
-        return (lat, lon, alt, vel_enu[1] + g(0.0, sv), vel_enu[0] + g(0.0, sv), -vel_enu[2] + g(0.0, sv))
+        return (lat, lon, alt, vel_enu[1] + sv * z3, vel_enu[0] + sv * z4, -vel_enu[2] + sv * z5)
 
 
 def cog_deg(vn: float, ve: float) -> float:

@@ -1,0 +1,190 @@
+"""The physics core: hover, motor lag, drag and wind, yaw torque sign, ground rest, collisions, determinism."""
+
+import math
+
+import pytest
+
+from services.common import vehicle
+from services.physics import aero, core as core_mod, world as w
+from services.physics.core import CoreConfig, PhysicsCore
+from services.physics.sensors import NoiseParams
+
+QUIET = CoreConfig(noise=NoiseParams.zero())
+
+
+@pytest.fixture(scope="module")
+def city():
+    return w.generate()
+
+
+def _core(city, starts, cfg=QUIET, wind=(0.0, 0.0, 0.0), **kw):
+    return PhysicsCore(city, starts, cfg, wind_enu_mps=wind, **kw)
+
+
+def _fly(c, cmds, steps):
+    for _ in range(steps):
+        for i, u in enumerate(cmds):
+            c.set_motor_commands(i, u)
+        c.step()
+
+
+def test_allocation_and_hover_balance_gravity():
+    t, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts([vehicle.HOVER_THROTTLE] * 4))
+    assert t == pytest.approx(vehicle.MASS_KG * vehicle.GRAVITY_MPS2)
+    assert (tx, ty, tz) == pytest.approx((0, 0, 0), abs=1e-12)
+
+
+def test_hover_holds_altitude(city):
+    with _core(city, [(-1.0, 5.0, 10.0)]) as c:  # start in the air, motors spun up
+        d = c.drones[0]
+        d.motor[:] = [vehicle.HOVER_THROTTLE] * 4
+        _fly(c, [[vehicle.HOVER_THROTTLE] * 4], 500)
+        assert d.pos[2] == pytest.approx(10.0 + vehicle.COLLISION_RADIUS_M, abs=0.01)
+        assert math.hypot(*d.vel) < 0.01
+        assert d.imu[2] == pytest.approx(-vehicle.GRAVITY_MPS2, abs=1e-3)  # hovering: specific force = +g up
+
+
+def test_motor_lag_time_constant():
+    alpha = aero.motor_lag_alpha(0.004)
+    u = [0.0] * 4
+    steps = round(vehicle.MOTOR_TAU_S / 0.004)
+    for _ in range(steps):
+        aero.motor_lag(u, [1.0] * 4, alpha)
+    assert u[0] == pytest.approx(1 - math.exp(-1), abs=1e-9)  # 63 % after one time constant
+
+
+def test_motor_lag_in_the_core(city):
+    with _core(city, [(-1.0, 5.0, 0.0)]) as c:
+        _fly(c, [[1.0] * 4], 5)  # 5 steps = 20 ms = tau
+        assert c.drones[0].motor[0] == pytest.approx(1 - math.exp(-1), abs=1e-6)
+
+
+def test_wind_drag_pushes_downwind(city):
+    with _core(city, [(-1.0, 5.0, 15.0)], wind=(3.0, 0.0, 0.0)) as c:
+        d = c.drones[0]
+        d.motor[:] = [vehicle.HOVER_THROTTLE] * 4
+        _fly(c, [[vehicle.HOVER_THROTTLE] * 4], 1250)  # 5 s
+        assert d.vel[0] > 1.5 and d.pos[0] > -1.0 + 3.0
+        assert abs(d.pos[1] - 5.0) < 0.05
+        assert d.airspeed_mps < 3.0
+    assert aero.drag_force((2.0, 0.0, 0.0))[0] < 0 and aero.drag_force((0.0, 0.0, -1.0))[2] > 0
+
+
+def test_yaw_torque_sign_matches_vehicle(city):
+    # speed up the CCW rotors (spin +1: motors 1 and 2): FRD yaw torque > 0, so yaw rate about FRD z (down) > 0,
+    # i.e. clockwise seen from above: the ENU yaw decreases
+    u = [vehicle.HOVER_THROTTLE] * 4
+    for i, (_, _, spin) in enumerate(vehicle.ROTORS):
+        u[i] *= 1.1 if spin > 0 else 0.9
+    assert aero.body_wrench(aero.rotor_thrusts(u))[3] > 0
+    with _core(city, [(-1.0, 5.0, 10.0)]) as c:
+        d = c.drones[0]
+        d.motor[:] = u
+        _fly(c, [u], 50)
+        assert d.ang_vel_frd()[2] > 0.1
+        assert d.ang_vel_world[2] < -0.1
+
+
+def test_roll_torque_sign(city):
+    # more thrust on the left rotors (y < 0 in FRD) rolls right: positive FRD roll rate
+    u = [vehicle.HOVER_THROTTLE * (1.05 if y < 0 else 0.95) for _, y, _ in vehicle.ROTORS]
+    with _core(city, [(-1.0, 5.0, 10.0)]) as c:
+        d = c.drones[0]
+        d.motor[:] = u
+        _fly(c, [u], 25)
+        assert d.ang_vel_frd()[0] > 0.1
+
+
+def test_resting_on_the_ground_is_stable_in_wind(city):
+    with _core(city, [(-1.0, 5.0, 0.0)], cfg=CoreConfig(), wind=(4.0, 0.0, 0.0)) as c:
+        d = c.drones[0]
+        _fly(c, [[0.0] * 4], 2500)  # 10 s
+        assert d.pos[0] == pytest.approx(-1.0, abs=0.01) and d.pos[1] == pytest.approx(5.0, abs=0.01)
+        assert d.pos[2] == pytest.approx(vehicle.COLLISION_RADIUS_M, abs=0.005)
+        assert d.grounded and not d.collided
+        assert d.imu[2] == pytest.approx(-vehicle.GRAVITY_MPS2, abs=0.3)
+
+
+def test_takeoff_and_landing_are_not_collisions(city):
+    with _core(city, [(-1.0, 5.0, 0.0)]) as c:
+        d = c.drones[0]
+        events, top = [], 0.0
+        for k in range(3000):  # climb at 1 m/s for 3 s, then descend at 0.5 m/s (a P loop on vertical speed)
+            target = 1.0 if k < 750 else -0.5
+            u = vehicle.HOVER_THROTTLE * (1.0 + 0.5 * (target - d.vel[2]))
+            c.set_motor_commands(0, [u] * 4)
+            events += c.step()
+            top = max(top, d.pos[2])
+        assert top > 2.5 and d.grounded and events == [] and not d.collided
+
+
+def test_building_collision_named_once(city):
+    b = city.buildings[3]
+    x, y, _ = b.center_enu_m
+    start = (x - 12.0, y, 10.0)
+    with _core(city, [start]) as c:
+        d = c.drones[0]
+        d.motor[:] = [vehicle.HOVER_THROTTLE] * 4
+        p = pytest.importorskip("pybullet")
+        p.resetBaseVelocity(d.body, (4.0, 0.0, 0.0), (0, 0, 0), physicsClientId=c.cid)
+        d.vel = (4.0, 0.0, 0.0)
+        events = []
+        for _ in range(500):
+            c.set_motor_commands(0, [vehicle.HOVER_THROTTLE] * 4)
+            events += c.step()
+        assert [e.other for e in events][:1] == ["building_3"]
+        assert sum(e.other == "building_3" for e in events) <= 2  # once per contact start
+        assert d.collided
+
+
+def test_drone_drone_collision_named_by_model(city):
+    with _core(city, [(-1.0, 5.0, 10.0), (-1.0 + 0.65, 5.0, 10.0)]) as c:
+        events = []
+        for _ in range(20):
+            for i in range(2):
+                c.set_motor_commands(i, [vehicle.HOVER_THROTTLE] * 4)
+            events += c.step()
+        assert {(e.uav_id, e.other) for e in events} == {(0, "uav_1"), (1, "uav_0")}
+
+
+def test_crash_into_ground_is_a_collision(city):
+    with _core(city, [(-1.0, 5.0, 6.0)]) as c:
+        events = []
+        for _ in range(500):
+            events += c.step()
+        assert [(e.uav_id, e.other) for e in events] == [(0, "ground")]
+
+
+def test_proximity_rays_see_a_building(city):
+    b = city.buildings[3]
+    x, y, _ = b.center_enu_m
+    with _core(city, [(x - 12.5, y, 10.0)], start_yaw_enu_rad=0.0) as c:  # facing east, wall 5 m ahead
+        d = c.drones[0]
+        assert d.ranges[0] == pytest.approx(5.0, abs=0.05)
+        assert d.ranges[8] == math.inf or d.ranges[8] > 5.0  # behind: open street
+    with _core(city, [(x - 12.5, y, 10.0)], start_yaw_enu_rad=math.pi / 2) as c:  # facing north: wall on the right
+        assert c.drones[0].ranges[4] == pytest.approx(5.0, abs=0.05)  # 90 deg clockwise
+
+
+def test_rates_validated():
+    with pytest.raises(core_mod.CoreError, match="gps_hz"):
+        CoreConfig(gps_hz=7).validate()
+    with pytest.raises(core_mod.CoreError, match="rate_hz"):
+        CoreConfig(rate_hz=300).validate()
+
+
+def _trajectory(city, seed):
+    cfg = CoreConfig(seed=seed, gusts=True)
+    with PhysicsCore(city, w.start_positions(city, 2), cfg) as c:
+        out = []
+        for k in range(600):
+            for i in range(2):
+                c.set_motor_commands(i, [0.5 + 0.1 * math.sin(k / 50 + i)] * 4)
+            c.step()
+            out.append((c.drones[0].pos, c.drones[1].imu, c.drones[0].gps, tuple(c.drones[1].ranges), c.wind))
+        return out
+
+
+def test_core_is_deterministic_per_seed(city):
+    a, b, c = _trajectory(city, 4), _trajectory(city, 4), _trajectory(city, 5)
+    assert a == b and a != c

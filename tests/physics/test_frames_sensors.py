@@ -1,0 +1,124 @@
+"""Frame conversions (ENU/FLU <-> NED/FRD) and the sensor models."""
+
+import math
+
+import pytest
+
+from services.common import mavlink as mav
+from services.common.vehicle import GRAVITY_MPS2
+from services.physics import frames, sensors
+
+
+def _xyzw(roll, pitch, yaw):
+    """pybullet quaternion (FLU->ENU) of ZYX Euler angles in the ENU/FLU convention."""
+    w, x, y, z = frames.quat_wxyz_from_euler(roll, pitch, yaw)
+    return (x, y, z, w)
+
+
+def _ned_euler(q_xyzw):
+    return frames.euler_from_quat_wxyz(frames.quat_ned_frd(q_xyzw))
+
+
+def test_vector_conversions():
+    assert frames.enu_to_ned((1.0, 2.0, 3.0)) == (2.0, 1.0, -3.0)
+    assert frames.ned_to_enu(frames.enu_to_ned((1.0, 2.0, 3.0))) == (1.0, 2.0, 3.0)
+    assert frames.flu_to_frd((1.0, 2.0, 3.0)) == (1.0, -2.0, -3.0)
+
+
+@pytest.mark.parametrize("yaw_enu,yaw_ned", [(math.pi / 2, 0.0), (0.0, math.pi / 2), (math.pi, -math.pi / 2),
+                                             (-math.pi / 2, math.pi)])
+def test_yaw_enu_to_ned(yaw_enu, yaw_ned):
+    r, p, y = _ned_euler(_xyzw(0, 0, yaw_enu))
+    assert r == pytest.approx(0, abs=1e-9) and p == pytest.approx(0, abs=1e-9)
+    assert math.cos(y - yaw_ned) == pytest.approx(1.0)
+    assert math.cos(frames.yaw_ned_from_enu(yaw_enu) - yaw_ned) == pytest.approx(1.0)
+
+
+def test_nose_up_is_positive_pitch_in_frd():
+    # FLU: nose up is a negative rotation about +y (left)
+    r, p, y = _ned_euler(_xyzw(0, -0.3, math.pi / 2))
+    assert p == pytest.approx(0.3) and r == pytest.approx(0, abs=1e-9) and y == pytest.approx(0, abs=1e-9)
+
+
+def test_right_wing_down_is_positive_roll_in_frd():
+    # FLU: right wing down is a positive rotation about +x (forward)
+    r, p, y = _ned_euler(_xyzw(0.2, 0, math.pi / 2))
+    assert r == pytest.approx(0.2) and p == pytest.approx(0, abs=1e-9)
+
+
+def test_yawed_90_world_vector_in_body():
+    # facing north (ENU yaw 90 deg): a north (world +y) vector is body forward
+    rot = frames.rot_from_xyzw(_xyzw(0, 0, math.pi / 2))
+    assert sensors.world_to_frd(rot, (0.0, 1.0, 0.0)) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+    # an east vector is to the right (FRD +y), up is -z
+    assert sensors.world_to_frd(rot, (1.0, 0.0, 0.0)) == pytest.approx((0.0, 1.0, 0.0), abs=1e-12)
+    assert sensors.world_to_frd(rot, (0.0, 0.0, 1.0)) == pytest.approx((0.0, 0.0, -1.0), abs=1e-12)
+
+
+def test_quaternion_rotates_like_the_matrix():
+    q = _xyzw(0.3, -0.2, 1.1)
+    rot = frames.rot_from_xyzw(q)
+    qn = frames.quat_ned_frd(q)
+    v_frd = (0.3, -1.2, 2.0)
+    # rotate FRD->NED with the quaternion: q v q*
+    vq = frames.quat_mul(frames.quat_mul(qn, (0.0, *v_frd)), (qn[0], -qn[1], -qn[2], -qn[3]))[1:]
+    v_enu = frames.rotate(rot, frames.frd_to_flu(v_frd))
+    assert vq == pytest.approx(frames.enu_to_ned(v_enu), abs=1e-12)
+
+
+def test_at_rest_accel_reads_minus_g_in_frd():
+    s = sensors.SensorSuite(0, 0, sensors.NoiseParams.zero())
+    rot = frames.rot_from_xyzw(_xyzw(0, 0, 0.7))
+    f = sensors.specific_force_enu((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.004)
+    ax, ay, az, gx, gy, gz = s.imu(f, rot, (0.0, 0.0, 0.0))
+    assert (ax, ay) == pytest.approx((0.0, 0.0), abs=1e-12) and az == pytest.approx(-GRAVITY_MPS2)
+    # pitched nose up by 30 deg at rest: the specific force is "up" (+z ENU), which now has a component
+    # along the raised nose (+x FRD)
+    rot = frames.rot_from_xyzw(_xyzw(0, -math.radians(30), 0))
+    ax, ay, az, *_ = s.imu(f, rot, (0.0, 0.0, 0.0))
+    assert ax == pytest.approx(GRAVITY_MPS2 * math.sin(math.radians(30)))
+    assert az == pytest.approx(-GRAVITY_MPS2 * math.cos(math.radians(30)))
+
+
+def test_free_fall_reads_zero():
+    s = sensors.SensorSuite(0, 0, sensors.NoiseParams.zero())
+    f = sensors.specific_force_enu((0.0, 0.0, -GRAVITY_MPS2 * 0.004), (0.0, 0.0, 0.0), 0.004)
+    assert s.imu(f, frames.rot_from_xyzw((0, 0, 0, 1)), (0, 0, 0))[:3] == pytest.approx((0, 0, 0), abs=1e-9)
+
+
+def test_mag_points_north_and_down():
+    s = sensors.SensorSuite(0, 0, sensors.NoiseParams.zero())
+    north = s.mag(frames.rot_from_xyzw(_xyzw(0, 0, math.pi / 2)))  # facing north
+    assert north == pytest.approx(mav.WORLD_MAG_NED_GAUSS)
+    east = s.mag(frames.rot_from_xyzw(_xyzw(0, 0, 0)))  # facing east: north is to the left (-y)
+    assert east == pytest.approx((0.0, -mav.WORLD_MAG_NED_GAUSS[0], mav.WORLD_MAG_NED_GAUSS[2]), abs=1e-12)
+
+
+def test_baro_and_gps():
+    s = sensors.SensorSuite(0, 0, sensors.NoiseParams.zero())
+    p0, alt0, t0 = s.baro(0.0)
+    p10, alt10, _ = s.baro(10.0)
+    assert 950 < p0 < 960 and alt0 == pytest.approx(mav.WORLD_ORIGIN_ALT_M, abs=1e-6)
+    assert alt10 - alt0 == pytest.approx(10.0, abs=1e-6) and p10 < p0
+    assert 11 < t0 < 13
+    lat, lon, alt, vn, ve, vd = s.gps((30.0, 40.0, 12.0), (1.0, 2.0, 3.0))
+    north, east = mav.ned_from_gps(lat, lon)
+    assert (north, east) == pytest.approx((40.0, 30.0), abs=1e-6)
+    assert alt == pytest.approx(mav.WORLD_ORIGIN_ALT_M + 12.0)
+    assert (vn, ve, vd) == (2.0, 1.0, -3.0)
+    assert sensors.cog_deg(0.0, 1.0) == pytest.approx(90.0)
+
+
+def test_noise_is_seeded():
+    a = sensors.SensorSuite(3, 1)
+    b = sensors.SensorSuite(3, 1)
+    c = sensors.SensorSuite(3, 2)
+    rot = frames.rot_from_xyzw((0, 0, 0, 1))
+    ra = [a.imu((0, 0, 9.8), rot, (0, 0, 0)) for _ in range(5000)]
+    rb = [b.imu((0, 0, 9.8), rot, (0, 0, 0)) for _ in range(5000)]
+    rc = [c.imu((0, 0, 9.8), rot, (0, 0, 0)) for _ in range(5)]
+    assert ra == rb and ra[:5] != rc
+    xs = [r[0] for r in ra]
+    mean = sum(xs) / len(xs)
+    std = math.sqrt(sum((x - mean) ** 2 for x in xs) / len(xs))
+    assert abs(mean) < 0.01 and std == pytest.approx(sensors.NoiseParams().accel_mps2, rel=0.1)
