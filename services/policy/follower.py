@@ -24,8 +24,9 @@ LOOKAHEAD_M = 6.0
 #: Vertical speed limits (m/s), below PX4's MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN defaults.
 MAX_CLIMB_MPS = 2.5
 MAX_DESCENT_MPS = 1.5
-#: Hard speed ceiling whatever the scenario asks (m/s).
-MAX_SPEED_MPS = 15.0
+#: Hard horizontal speed ceiling whatever the scenario asks (m/s): PX4's MPC_XY_VEL_MAX default,
+#: above which the autopilot rejects setpoints.
+MAX_SPEED_MPS = 12.0
 #: Horizontal command speed below which the yaw setpoint is held rather than turned to the track.
 YAW_HOLD_SPEED_MPS = 0.5
 #: Gain of the hold-position loop once every waypoint is reached (1/s).
@@ -82,12 +83,12 @@ class WaypointFollower:
                  yaw_rad: float = 0.0, start_ned_m: Sequence[float] | None = None):
         if not waypoints_ned_m:
             raise ValueError("waypoints_ned_m: at least one waypoint is needed")
-        if not (0 < speed_mps <= MAX_SPEED_MPS):
-            raise ValueError(f"speed_mps: {speed_mps} must be in (0, {MAX_SPEED_MPS}]")
+        if not speed_mps > 0:
+            raise ValueError(f"speed_mps: {speed_mps} must be > 0")
         if acceptance_radius_m <= 0:
             raise ValueError(f"acceptance_radius_m: {acceptance_radius_m} must be > 0")
         self.waypoints: list[Vec3] = [tuple(float(c) for c in w) for w in waypoints_ned_m]  # type: ignore[misc]
-        self.speed_mps = float(speed_mps)
+        self.speed_mps = min(float(speed_mps), MAX_SPEED_MPS)
         self.acceptance_radius_m = float(acceptance_radius_m)
         self.index = 0
         self.yaw_rad = float(yaw_rad)

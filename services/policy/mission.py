@@ -24,7 +24,7 @@ from services.common.mavlink import mavlink
 from services.common.scenario import DroneSpec
 from services.policy import link
 from services.policy.controller import VehicleObservation, VelocityCommand
-from services.policy.follower import MAX_CLIMB_MPS, Vec3, WaypointFollower, enu_to_local_ned
+from services.policy.follower import MAX_CLIMB_MPS, MAX_SPEED_MPS, Vec3, WaypointFollower, enu_to_local_ned
 
 # --- named constants (telemetry-time seconds) ---------------------------------------------------
 #: Setpoints must stream this long (and at least OFFBOARD_PRESTREAM_MIN_SETPOINTS of them, i.e.
@@ -39,6 +39,9 @@ COMMAND_EFFECT_TIMEOUT_S = 2.0
 COMMAND_RETRY_DELAY_S = 0.5
 #: Attempts (first send included) before the mission fails.
 COMMAND_MAX_ATTEMPTS = 5
+#: TEMPORARILY_REJECTED means "not ready yet" (e.g. arming checks while the estimator converges):
+#: retried every COMMAND_RETRY_DELAY_S without counting as an attempt, for up to this long.
+COMMAND_NOT_READY_TIMEOUT_S = 30.0
 GCS_HEARTBEAT_PERIOD_S = 1.0
 #: Take-off is done when the altitude error is below this.
 CLIMB_ACCEPTANCE_M = 1.0
@@ -67,6 +70,8 @@ class _Command:
     build: Callable[[int], object]  # confirmation -> message
     command: int
     attempts: int = 0
+    not_ready: int = 0  # TEMPORARILY_REJECTED answers (not counted against COMMAND_MAX_ATTEMPTS)
+    first_t: float | None = None
     sent_t: float = 0.0
     accepted_t: float | None = None
     retry_at: float | None = None
@@ -75,6 +80,8 @@ class _Command:
     def send(self, t: float) -> object:
         msg = self.build(self.attempts)  # confirmation counts re-sends, as MAVLink asks
         self.attempts += 1
+        if self.first_t is None:
+            self.first_t = t
         self.sent_t, self.accepted_t, self.retry_at = t, None, None
         return msg
 
@@ -86,7 +93,7 @@ class DroneMission:
                  command_fn: Callable[[VehicleObservation], VelocityCommand], waypoint_count: int | None = None):
         self.uav_id = uav_id
         self.start_enu_m: Vec3 = tuple(drone.start_enu_m)  # type: ignore[assignment]
-        self.speed_mps = drone.speed_mps
+        self.speed_mps = min(drone.speed_mps, MAX_SPEED_MPS)
         self.duration_s = duration_s
         self._command_fn = command_fn
         self._route_ned: list[Vec3] = [enu_to_local_ned(w, drone.start_enu_m) for w in drone.waypoints_enu_m]
@@ -168,7 +175,7 @@ class DroneMission:
                 self._land_seen_landed_state = True
         elif mtype == "COMMAND_ACK":
             self._on_ack(msg)
-        if self.t_s is not None and not self.finished:
+        if self.t_s is not None:  # also when finished: an e-stopped vehicle must not see a data-link loss
             if self._last_hb_sent_t is None or self.t_s - self._last_hb_sent_t >= GCS_HEARTBEAT_PERIOD_S:
                 self._last_hb_sent_t = self.t_s
                 out.append(link.gcs_heartbeat())
@@ -231,6 +238,8 @@ class DroneMission:
         elif ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
             cmd.sent_t = t  # keep waiting
         elif ack.result in _RETRYABLE:
+            if ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
+                cmd.not_ready += 1
             cmd.retry_at = t + COMMAND_RETRY_DELAY_S
             self.detail = f"{cmd.name}: {cmd.last_result} (attempt {cmd.attempts})"
             self.changed = True
@@ -257,8 +266,10 @@ class DroneMission:
                 cmd.last_result = "accepted but no effect"
         if not due:
             return []
-        if cmd.attempts >= COMMAND_MAX_ATTEMPTS:
+        if cmd.attempts - cmd.not_ready >= COMMAND_MAX_ATTEMPTS:
             return self._fail(f"{cmd.name}: gave up after {cmd.attempts} attempts ({cmd.last_result})")
+        if t - cmd.first_t >= COMMAND_NOT_READY_TIMEOUT_S:
+            return self._fail(f"{cmd.name}: still {cmd.last_result} after {COMMAND_NOT_READY_TIMEOUT_S:g} s")
         msg = cmd.send(t)
         self.detail = f"{cmd.name} (attempt {cmd.attempts}, last: {cmd.last_result})"
         self.changed = True

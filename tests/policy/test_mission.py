@@ -164,6 +164,28 @@ def test_full_mission_with_a_fake_vehicle_lands_after_the_last_waypoint():
     assert all(h.type == mavlink.MAV_TYPE_GCS for _, h in hbs)
 
 
+def test_arming_not_ready_is_retried_without_using_up_attempts_then_times_out():
+    # given an autopilot whose arming checks pass only after 8 TEMPORARILY_REJECTED answers (estimator converging)
+    f, v = make_fleet(), FakeVehicle(0, deny_arm=M.COMMAND_MAX_ATTEMPTS + 3)
+    fly(f, {0: v}, 120)
+    assert f.missions[0].success  # more than COMMAND_MAX_ATTEMPTS sends, still fine
+    assert len(v.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) == M.COMMAND_MAX_ATTEMPTS + 4
+    # given one that is never ready: failed after COMMAND_NOT_READY_TIMEOUT_S
+    f, v = make_fleet(), FakeVehicle(0, deny_arm=10_000)
+    fly(f, {0: v}, 120)
+    assert f.missions[0].detail == (f"ARM: still MAV_RESULT_TEMPORARILY_REJECTED after "
+                                    f"{M.COMMAND_NOT_READY_TIMEOUT_S:g} s")
+    sends = v.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert sends[-1][0] - sends[0][0] == pytest.approx(M.COMMAND_NOT_READY_TIMEOUT_S, abs=M.COMMAND_RETRY_DELAY_S + 0.1)
+
+
+def test_speed_is_capped_at_the_autopilot_limit():
+    f, v = make_fleet(speed_mps=15.0), FakeVehicle(0)
+    fly(f, {0: v}, 120)
+    assert f.missions[0].success
+    assert v.max_speed_cmd <= 12.0 + 1e-6
+
+
 def test_a_vehicle_that_cannot_fly_the_leg_fails_on_timeout_and_is_landed():
     f, v = make_fleet(), FakeVehicle(0, horizontal_gain=0.0)  # climbs, but never moves sideways
     fly(f, {0: v}, 200)
