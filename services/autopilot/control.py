@@ -19,6 +19,9 @@ from services.common import vehicle
 
 G = vehicle.GRAVITY_MPS2
 _INF = math.inf
+# aerodynamic drag per unit mass (quadratic, linear) of the vehicle model: the velocity feed-forward
+_DRAG_XY = (vehicle.DRAG_QUAD_XY / vehicle.MASS_KG, vehicle.DRAG_LIN_XY / vehicle.MASS_KG)
+_DRAG_Z = (vehicle.DRAG_QUAD_Z / vehicle.MASS_KG, vehicle.DRAG_LIN_Z / vehicle.MASS_KG)
 
 
 def _fin(v: float) -> bool:
@@ -105,6 +108,10 @@ class PositionControl:
 class VelocityControl:
     """Velocity PID -> acceleration -> thrust vector, with PX4's anti-windup (PositionControl::_velocityControl).
 
+Unlike PX4 it adds a drag feed-forward on the velocity setpoint (MPC_DRAG_FF, from vehicle.py's drag
+model): the integrator then only carries wind and model error, so position steps do not overshoot
+by the wound-up drag compensation.
+
     Output ``thr_sp``: normalised thrust vector in NED (collective 0..1 along it).
     """
 
@@ -127,6 +134,7 @@ class VelocityControl:
         kp_xy, ki_xy, kd_xy = p.MPC_XY_VEL_P_ACC, p.MPC_XY_VEL_I_ACC, p.MPC_XY_VEL_D_ACC
         kp_z, ki_z, kd_z = p.MPC_Z_VEL_P_ACC, p.MPC_Z_VEL_I_ACC, p.MPC_Z_VEL_D_ACC
         hover = p.MPC_THR_HOVER
+        drag_ff = p.MPC_DRAG_FF
         vel, vsp, vd, ff, it = self.vel, self.vel_sp, self.vel_dot, self.acc_ff, self.int
         err = [0.0, 0.0, 0.0]
         acc = [ff[0], ff[1], ff[2]]
@@ -134,17 +142,23 @@ class VelocityControl:
             if vsp[i] == vsp[i]:
                 e = vsp[i] - vel[i]
                 err[i] = e
-                a = e * kp + it[i] - vd[i] * kd
+                v = vsp[i]
+                cq, cl = (_DRAG_XY if i < 2 else _DRAG_Z)
+                a = e * kp + it[i] - vd[i] * kd + drag_ff * (cq * abs(v) + cl) * v
                 acc[i] = a if acc[i] != acc[i] else acc[i] + a
             elif acc[i] != acc[i]:
                 acc[i] = 0.0
-        # acceleration saturation
+        # acceleration saturation (the anti-windup below sees the unsaturated request)
+        req_x, req_y = acc[0], acc[1]
         axy = math.hypot(acc[0], acc[1])
         if axy > p.MPC_ACC_HOR_MAX:
             s = p.MPC_ACC_HOR_MAX / axy
             acc[0] *= s
             acc[1] *= s
-        acc[2] = clamp(acc[2], -p.MPC_ACC_UP_MAX, p.MPC_ACC_DOWN_MAX)
+        req_z = acc[2]
+        acc[2] = clamp(req_z, -p.MPC_ACC_UP_MAX, p.MPC_ACC_DOWN_MAX)
+        if (req_z < acc[2] and err[2] < 0.0) or (req_z > acc[2] and err[2] > 0.0):
+            err[2] = 0.0  # acceleration-limited: do not wind the vertical integrator
         self.acc_sp = (acc[0], acc[1], acc[2])
         # acceleration -> thrust direction with tilt limit (PositionControl::_accelerationControl)
         bx, by, bz = -acc[0], -acc[1], G
@@ -173,13 +187,13 @@ class VelocityControl:
             s = mxy / txy
             tx, ty = tx * s, ty * s
         self.thr_sp = (tx, ty, tz)
-        # horizontal tracking anti-windup
+        # horizontal anti-windup: no integration while the request is saturated (acceleration or
+        # thrust limit). PX4's tracking anti-windup assumes jerk-limited setpoints; offboard clients
+        # here may step positions by tens of metres, where it winds the integrator backwards.
         k = G / hover
         px, py = tx * k, ty * k
-        if acc[0] * acc[0] + acc[1] * acc[1] > px * px + py * py:
-            arw = 2.0 / kp_xy if kp_xy > 0 else 0.0
-            err[0] -= arw * (acc[0] - px)
-            err[1] -= arw * (acc[1] - py)
+        if req_x * req_x + req_y * req_y > (px * px + py * py) * 1.0001 + 1e-6:
+            err[0] = err[1] = 0.0
         it[0] += err[0] * ki_xy * dt
         it[1] += err[1] * ki_xy * dt
         it[2] = clamp(it[2] + err[2] * ki_z * dt, -G, G)

@@ -25,13 +25,14 @@ class Param:
 _TABLE = (
     # --- position / velocity control (mc_pos_control) ---
     Param("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "horizontal position error -> velocity gain"),
-    Param("MPC_Z_P", 1.0, 0.0, 2.0, "1/s", "vertical position error -> velocity gain"),
+    Param("MPC_Z_P", 1.5, 0.0, 2.0, "1/s", "vertical position error -> velocity gain (PX4 1.0)"),
     Param("MPC_XY_VEL_P_ACC", 1.8, 0.0, 10.0, "1/s", "horizontal velocity error -> acceleration gain"),
-    Param("MPC_XY_VEL_I_ACC", 0.4, 0.0, 10.0, "1/s^2", "horizontal velocity integral gain"),
+    Param("MPC_XY_VEL_I_ACC", 0.2, 0.0, 10.0, "1/s^2", "horizontal velocity integral gain (PX4 0.4; drag feed-forward carries the rest)"),
     Param("MPC_XY_VEL_D_ACC", 0.2, 0.0, 2.0, "-", "horizontal velocity derivative gain"),
     Param("MPC_Z_VEL_P_ACC", 4.0, 0.0, 15.0, "1/s", "vertical velocity error -> acceleration gain"),
-    Param("MPC_Z_VEL_I_ACC", 2.0, 0.0, 10.0, "1/s^2", "vertical velocity integral gain"),
+    Param("MPC_Z_VEL_I_ACC", 1.0, 0.0, 10.0, "1/s^2", "vertical velocity integral gain (PX4 2.0)"),
     Param("MPC_Z_VEL_D_ACC", 0.0, 0.0, 2.0, "-", "vertical velocity derivative gain"),
+    Param("MPC_DRAG_FF", 1.0, 0.0, 1.5, "-", "velocity feed-forward of the vehicle's drag model (0 off)"),
     Param("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "horizontal velocity limit (setpoints above it are rejected)"),
     Param("MPC_XY_CRUISE", 5.0, 0.0, 20.0, "m/s", "horizontal speed of auto modes (RTL, hold re-positioning)"),
     Param("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "climb rate limit"),
@@ -58,7 +59,7 @@ _TABLE = (
     Param("MC_RR_I", 15.0, 0.0, 100.0, "1/s^2", "roll rate integral gain"),
     Param("MC_RR_D", 0.25, 0.0, 2.0, "-", "roll rate derivative gain"),
     Param("MC_YR_P", 8.0, 0.0, 50.0, "1/s", "yaw rate error -> angular acceleration gain"),
-    Param("MC_YR_I", 4.0, 0.0, 50.0, "1/s^2", "yaw rate integral gain"),
+    Param("MC_YR_I", 1.0, 0.0, 50.0, "1/s^2", "yaw rate integral gain"),
     Param("MC_RATE_INT_LIM", 8.0, 0.0, 50.0, "rad/s^2", "rate integrator limit (angular acceleration)"),
     # --- estimator ---
     Param("EKF_ATT_KP", 1.0, 0.0, 10.0, "1/s", "attitude: accelerometer tilt correction gain"),
