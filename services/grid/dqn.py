@@ -11,10 +11,12 @@ def td_target(
     rewards: torch.Tensor,
     dones: torch.Tensor,
     next_q_target: torch.Tensor,
-    gamma: float,
+    gamma: float | torch.Tensor,
     next_q_online: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """y = r + gamma (1 - d) Q_target(s', a*).
+
+    ``gamma`` may be a per-sample tensor (gamma^m for m-step returns).
 
     a* = argmax Q_target(s', .) as in the paper, or argmax Q_online(s', .) when
     ``next_q_online`` is given (double DQN).
@@ -47,3 +49,20 @@ def epsilon_greedy(q: np.ndarray, eps: float, rng: np.random.Generator) -> np.nd
     greedy = q.argmax(-1)
     random = rng.integers(0, q.shape[-1], greedy.shape)
     return np.where(rng.random(greedy.shape) < eps, random, greedy)
+
+
+def nstep_returns(rewards: np.ndarray, n: int, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """n-step returns of one drone's reward sequence r_0..r_{L-1}.
+
+    Returns (G, m): G_t = sum_{k<m_t} gamma^k r_{t+k} with m_t = min(n, L - t) steps; the
+    bootstrap state is s_{t+m_t} with discount gamma^m_t (no bootstrap if that is a terminal).
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    length = rewards.size
+    t = np.arange(length)
+    m = np.minimum(n, length - t)
+    padded = np.concatenate([rewards, np.zeros(n)])
+    g = np.zeros(length)
+    for k in range(n):
+        g += np.where(k < m, gamma**k * padded[t + k], 0.0)
+    return g, m

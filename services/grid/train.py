@@ -25,7 +25,7 @@ from services.grid import env as E
 from services.grid.dqn import dqn_loss, epsilon, epsilon_greedy, td_target
 from services.grid.evaluate import greedy_policy, heldout_layouts, rollout
 from services.grid.model import ARCHS, make_qnet
-from services.grid.replay import PrioritizedReplayBuffer, ReplayBuffer
+from services.grid.replay import PrioritizedReplayBuffer, ReplayBuffer, TrajectoryRecorder
 from services.grid.vec_env import VecGridEnv
 
 log = logging.getLogger(__name__)
@@ -60,6 +60,7 @@ class Args:
     eps_decay: float = _h(0.997, "epsilon multiplier per episode")
     eps_min: float = _h(0.01, "epsilon floor")
     grad_clip: float = _h(5.0, "gradient norm clip")
+    n_step: int = _h(1, "n-step returns (deviation when > 1; 1 = the paper's one-step target)")
     double_dqn: bool = _h(True, "double DQN target (deviation; False = the paper's max target)")
     reward_scale: float = _h(0.01, "rewards are multiplied by this inside the loss (deviation)")
     prioritized: bool = _h(False, "prioritised replay (the paper's remedy for forgetting)")
@@ -155,6 +156,11 @@ def train(args: Args, progress: bool = True) -> dict:
     writer.writerow(CSV_COLUMNS)
 
     obs = env.reset()
+    recorder = None
+    if args.n_step > 1:  # n-step transitions are assembled per drone when its episode ends
+        recorder = TrajectoryRecorder(args.num_envs, E.N_DRONES, E.OBS_DIM, args.max_steps,
+                                      args.n_step, args.gamma)
+        recorder.start(np.arange(args.num_envs), obs)
     start = time.time()
     budget = 60.0 * args.minutes
     episodes = grad_steps = vec_steps = transitions = 0
@@ -168,6 +174,7 @@ def train(args: Args, progress: bool = True) -> dict:
     while time.time() - start < budget and episodes < args.max_episodes:
         # act: one shared network, each drone epsilon-greedy on its own observation
         live = env.state.active.copy()
+        t_before = env.state.t.copy()
         with torch.no_grad():
             q = qnet(torch.from_numpy(obs.reshape(-1, E.OBS_DIM))).numpy()
         actions = epsilon_greedy(q, eps, act_rng).reshape(args.num_envs, E.N_DRONES)
@@ -175,9 +182,17 @@ def train(args: Args, progress: bool = True) -> dict:
         vec_steps += 1
 
         # store one transition per drone that acted; truncation bootstraps, termination not
-        rb.add(obs[live], actions[live], out.rewards[live] * args.reward_scale, next_obs[live],
-               out.terminated[live].astype(np.float32))
         transitions += int(live.sum())
+        if recorder is None:
+            rb.add(obs[live], actions[live], out.rewards[live] * args.reward_scale, next_obs[live],
+                   out.terminated[live].astype(np.float32), args.gamma)
+        else:
+            recorder.record(t_before, actions, out.rewards * args.reward_scale, live, out.terminated,
+                            next_obs)
+            done_rows = np.nonzero(out.done)[0]
+            for b_ in done_rows:
+                rb.add(*recorder.flush(b_, int(t_before[b_]) + 1))
+            recorder.start(done_rows, env.obs[done_rows])
         obs = env.obs
 
         for ep in finished:
@@ -197,7 +212,7 @@ def train(args: Args, progress: bool = True) -> dict:
             with torch.no_grad():
                 next_online = qnet(o2) if args.double_dqn else None
                 y = td_target(torch.from_numpy(b["rewards"]), torch.from_numpy(b["dones"]),
-                              target(o2), args.gamma, next_online)
+                              target(o2), torch.from_numpy(b["discounts"]), next_online)
             loss, td = dqn_loss(qnet(o), torch.from_numpy(b["actions"]), y,
                                 torch.from_numpy(b["weights"]))
             optimizer.zero_grad()

@@ -74,3 +74,32 @@ def test_prioritized_replay_prefers_large_td_errors():
     assert (b["idx"] == 7).mean() > 0.9
     assert b["weights"][b["idx"] == 7].max() < b["weights"].max() + 1e-6
     assert b["weights"][b["idx"] != 7].min() == pytest.approx(1.0)
+
+
+def test_nstep_returns():
+    from services.grid.dqn import nstep_returns
+
+    g, m = nstep_returns(np.array([1.0, 2.0, 3.0, 4.0]), n=2, gamma=0.5)
+    assert g.tolist() == pytest.approx([1 + 0.5 * 2, 2 + 0.5 * 3, 3 + 0.5 * 4, 4])
+    assert m.tolist() == [2, 2, 2, 1]
+    g1, m1 = nstep_returns(np.array([1.0, 2.0]), n=1, gamma=0.5)
+    assert g1.tolist() == [1.0, 2.0] and m1.tolist() == [1, 1]
+
+
+def test_trajectory_recorder_builds_nstep_transitions():
+    from services.grid.replay import TrajectoryRecorder
+
+    rec = TrajectoryRecorder(num_envs=1, n_drones=2, obs_dim=1, max_steps=10, n=3, gamma=0.5)
+    rec.start(np.array([0]), np.array([[[0.0], [0.0]]]))
+    # drone 0 flies 4 steps then terminates; drone 1 stops after 1 step (terminal too)
+    for t in range(4):
+        live = np.array([[True, t == 0]])
+        term = np.array([[t == 3, t == 0]])
+        rec.record(np.array([t]), np.array([[t, 4]]), np.array([[1.0, 7.0]]) * live, live, term,
+                   np.array([[[t + 1.0], [t + 1.0]]]))
+    obs, act, g, nxt, done, disc = rec.flush(0, 4)
+    assert obs[:, 0].tolist() == [0, 1, 2, 3, 0] and act.tolist() == [0, 1, 2, 3, 4]
+    assert g.tolist() == pytest.approx([1.75, 1.75, 1.5, 1.0, 7.0])
+    assert nxt[:, 0].tolist() == [3, 4, 4, 4, 1]
+    assert done.tolist() == [0, 1, 1, 1, 1]
+    assert disc.tolist() == pytest.approx([0.125, 0.125, 0.25, 0.5, 0.5])
