@@ -1,0 +1,240 @@
+"""Commander: every request from every state, arming checks, failsafes and auto-disarm (sim time)."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.autopilot.commander import Commander, Health, Result, State
+from services.autopilot.params import Params
+
+S = 1_000_000  # one second in microseconds
+OK = dict(converged=True, gps_ok=True, battery=1.0, inside_geofence=True, landed=True)
+
+
+def health(**kw) -> Health:
+    return Health(**{**OK, **kw})
+
+
+def in_state(state: State, params: Params | None = None) -> tuple[Commander, int]:
+    """A commander driven into ``state`` through legal requests; returns it and the current time."""
+    c = Commander(params or Params())
+    t = 10 * S
+    if state is State.DISARMED:
+        return c, t
+    assert c.arm(t, health())[0] is Result.ACCEPTED
+    if state is State.IDLE:
+        return c, t
+    assert c.takeoff(t, health(), 5.0)[0] is Result.ACCEPTED
+    t += S
+    c.update(t, health(landed=False))  # airborne
+    if state is State.TAKEOFF:
+        return c, t
+    c.takeoff_done()
+    if state is State.HOLD:
+        return c, t
+    if state is State.OFFBOARD:
+        c.offboard_setpoint(t - 100_000)
+        c.offboard_setpoint(t)
+        assert c.offboard(t, health(landed=False))[0] is Result.ACCEPTED
+        return c, t
+    if state is State.LAND:
+        assert c.land(t, health(landed=False))[0] is Result.ACCEPTED
+        return c, t
+    if state is State.RTL:
+        assert c.rtl(t, health(landed=False))[0] is Result.ACCEPTED
+        return c, t
+    raise AssertionError(state)
+
+
+# (start state, request) -> (result, resulting state); in-air states are asked with landed=False
+TABLE = {
+    (State.DISARMED, "arm"): (Result.ACCEPTED, State.IDLE),
+    (State.DISARMED, "disarm"): (Result.ACCEPTED, State.DISARMED),
+    (State.DISARMED, "takeoff"): (Result.DENIED, State.DISARMED),
+    (State.DISARMED, "land"): (Result.DENIED, State.DISARMED),
+    (State.DISARMED, "rtl"): (Result.DENIED, State.DISARMED),
+    (State.DISARMED, "hold"): (Result.ACCEPTED, State.DISARMED),
+    (State.DISARMED, "offboard"): (Result.ACCEPTED, State.DISARMED),  # selected; arming enters it
+    (State.IDLE, "arm"): (Result.ACCEPTED, State.IDLE),
+    (State.IDLE, "disarm"): (Result.ACCEPTED, State.DISARMED),
+    (State.IDLE, "takeoff"): (Result.ACCEPTED, State.TAKEOFF),
+    (State.IDLE, "land"): (Result.ACCEPTED, State.LAND),
+    (State.IDLE, "rtl"): (Result.DENIED, State.IDLE),
+    (State.IDLE, "hold"): (Result.ACCEPTED, State.IDLE),
+    (State.IDLE, "offboard"): (Result.ACCEPTED, State.OFFBOARD),
+}
+for s in (State.TAKEOFF, State.HOLD, State.OFFBOARD, State.LAND, State.RTL):
+    TABLE.update({
+        (s, "arm"): (Result.ACCEPTED, s),
+        (s, "disarm"): (Result.DENIED, s),  # in air: only forced
+        (s, "takeoff"): (Result.ACCEPTED, State.TAKEOFF),
+        (s, "land"): (Result.ACCEPTED, State.LAND),
+        (s, "rtl"): (Result.ACCEPTED, State.RTL),
+        (s, "hold"): (Result.ACCEPTED, State.HOLD),
+        (s, "offboard"): (Result.ACCEPTED, State.OFFBOARD),
+    })
+
+
+@pytest.mark.parametrize("start, request_", sorted(TABLE, key=lambda k: (k[0].value, k[1])))
+def test_given_state_when_request_then_legal_transitions_accepted_and_illegal_refused(start, request_):
+    c, t = in_state(start)
+    in_air = start not in (State.DISARMED, State.IDLE)
+    h = health(landed=not in_air)
+    c.offboard_setpoint(t - 100_000)
+    c.offboard_setpoint(t)
+    fn = {"arm": lambda: c.arm(t, h), "disarm": lambda: c.disarm(t, h), "takeoff": lambda: c.takeoff(t, h, 5.0),
+          "land": lambda: c.land(t, h), "rtl": lambda: c.rtl(t, h), "hold": lambda: c.hold(t, h),
+          "offboard": lambda: c.offboard(t, h)}[request_]
+    res, reason = fn()
+    want_res, want_state = TABLE[(start, request_)]
+    assert res is want_res, reason
+    assert c.state is want_state
+    if res is not Result.ACCEPTED:
+        assert reason
+
+
+def test_given_in_air_when_force_disarm_then_disarmed():
+    c, t = in_state(State.HOLD)
+    assert c.disarm(t, health(landed=False), force=True)[0] is Result.ACCEPTED
+    assert c.state is State.DISARMED
+
+
+@pytest.mark.parametrize("bad, why", [
+    (dict(converged=False), "estimator"), (dict(gps_ok=False), "GPS"), (dict(battery=0.1), "battery"),
+    (dict(inside_geofence=False), "geofence"), (dict(landed=False), "landed")])
+def test_given_failed_preflight_check_when_arm_then_rejected_unless_forced(bad, why):
+    c = Commander()
+    res, reason = c.arm(0, health(**bad))
+    assert res is Result.TEMPORARILY_REJECTED and why in reason and c.state is State.DISARMED
+    assert c.arm(0, health(**bad), force=True)[0] is Result.ACCEPTED
+
+
+def test_given_offboard_selected_and_stream_when_armed_then_enters_offboard():
+    c = Commander()
+    c.offboard_setpoint(0)
+    c.offboard_setpoint(100_000)
+    assert c.offboard(100_000, health())[0] is Result.ACCEPTED
+    assert c.arm(150_000, health())[0] is Result.ACCEPTED
+    assert c.state is State.OFFBOARD
+
+
+def test_given_no_setpoint_stream_when_offboard_requested_then_denied():
+    c, t = in_state(State.HOLD)
+    assert c.offboard(t, health(landed=False))[0] is Result.DENIED
+    c.offboard_setpoint(t)  # a single setpoint is not a stream
+    assert c.offboard(t, health(landed=False))[0] is Result.DENIED
+    c.offboard_setpoint(t - 2 * S)  # old ones do not count
+    assert c.offboard(t, health(landed=False))[0] is Result.DENIED
+    c.offboard_setpoint(t + 200_000)
+    assert c.offboard(t + 200_000, health(landed=False))[0] is Result.ACCEPTED
+
+
+def test_given_offboard_when_setpoints_stop_then_hold_after_exactly_com_of_loss_t():
+    c, t = in_state(State.OFFBOARD)
+    h = health(landed=False)
+    c.update(t + 999_000, h)
+    assert c.state is State.OFFBOARD
+    c.update(t + 1_001_000, h)
+    assert c.state is State.HOLD and "offboard" in c.failsafe
+
+
+@pytest.mark.parametrize("action, want", [(1, State.HOLD), (2, State.LAND), (3, State.RTL)])
+def test_given_offboard_loss_action_param_when_lost_then_that_action(action, want):
+    c, t = in_state(State.OFFBOARD, Params(COM_OBL_ACT=action))
+    c.update(t + 2 * S, health(landed=False))
+    assert c.state is want
+
+
+@pytest.mark.parametrize("action, want", [(1, State.HOLD), (3, State.RTL), (2, State.LAND), (0, State.OFFBOARD)])
+def test_given_flying_when_geofence_breached_then_configured_action_once(action, want):
+    c, t = in_state(State.OFFBOARD, Params(GF_ACTION=action))
+    c.update(t + 1000, health(landed=False, inside_geofence=False, geofence_reason="xy"))
+    assert c.state is want
+    if action:
+        # latched: the operator may take over again while outside, no re-trigger
+        c.offboard_setpoint(t + 2000)
+        c.offboard_setpoint(t + 3000)
+        assert c.offboard(t + 3000, health(landed=False, inside_geofence=False))[0] is Result.ACCEPTED
+        c.update(t + 4000, health(landed=False, inside_geofence=False))
+        assert c.state is State.OFFBOARD
+        # back inside then out again: triggers again
+        c.update(t + 5000, health(landed=False))
+        c.update(t + 6000, health(landed=False, inside_geofence=False))
+        assert c.state is want
+
+
+def test_given_flying_when_battery_low_then_return_and_when_critical_then_land():
+    c, t = in_state(State.HOLD)
+    c.update(t + 1000, health(landed=False, battery=0.14))
+    assert c.state is State.RTL and "battery low" in c.failsafe
+    c.update(t + 2000, health(landed=False, battery=0.13))
+    assert c.state is State.RTL
+    c.update(t + 3000, health(landed=False, battery=0.06))
+    assert c.state is State.LAND and "critical" in c.failsafe
+
+
+def test_given_gcs_heartbeats_when_they_stop_then_return_after_timeout():
+    c, t = in_state(State.OFFBOARD, Params(COM_OF_LOSS_T=60))
+    h = health(landed=False)
+    c.gcs_heartbeat(t)
+    c.update(t + 9 * S, h)
+    assert c.state is State.OFFBOARD
+    c.update(t + 10 * S + 1000, h)
+    assert c.state is State.RTL and "data link" in c.failsafe
+
+
+def test_given_no_gcs_ever_when_time_passes_then_no_data_link_failsafe():
+    c, t = in_state(State.HOLD)
+    c.update(t + 100 * S, health(landed=False))
+    assert c.state is State.HOLD
+
+
+def test_given_data_link_action_hold_when_lost_then_hold_and_regain_clears():
+    c, t = in_state(State.RTL, Params(NAV_DLL_ACT=1))
+    c.gcs_heartbeat(t)
+    c.update(t + 11 * S, health(landed=False))
+    assert c.state is State.HOLD
+    c.gcs_heartbeat(t + 12 * S)
+    assert any("regained" in e[1] for e in c.events)
+
+
+def test_given_landing_when_landed_then_auto_disarm_after_com_disarm_land():
+    c, t = in_state(State.LAND)
+    c.update(t + S, health(landed=True))  # touchdown
+    c.update(t + 2_900_000, health(landed=True))
+    assert c.state is State.LAND
+    c.update(t + 3 * S + 1000, health(landed=True))
+    assert c.state is State.DISARMED
+
+
+def test_given_armed_on_ground_when_no_takeoff_then_auto_disarm_after_preflight_timeout():
+    c, t = in_state(State.IDLE)
+    c.update(t + 9 * S, health())
+    assert c.state is State.IDLE
+    c.update(t + 10 * S + 1000, health())
+    assert c.state is State.DISARMED
+
+
+def test_given_on_ground_when_failsafes_fire_then_nothing_happens():
+    c, t = in_state(State.IDLE)
+    c.update(t + 1000, health(battery=0.1, inside_geofence=False))
+    assert c.state is State.IDLE
+
+
+def test_given_landing_when_battery_low_then_never_climbs_back_to_return():
+    c, t = in_state(State.LAND)
+    c.update(t + 1000, health(landed=False, battery=0.1))
+    assert c.state is State.LAND
+
+
+@pytest.mark.parametrize("behaviour, want", [("hover", State.HOLD), ("land", State.LAND)])
+def test_given_flying_when_estop_then_hover_or_land(behaviour, want):
+    c, t = in_state(State.OFFBOARD)
+    assert c.estop(behaviour, health(landed=False))[0] is Result.ACCEPTED
+    assert c.state is want
+
+
+def test_given_unknown_estop_behaviour_when_requested_then_denied():
+    c, t = in_state(State.HOLD)
+    assert c.estop("explode", health(landed=False))[0] is Result.DENIED
+    assert c.state is State.HOLD
