@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -107,7 +108,6 @@ class Pipeline:
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait until the queue is empty (tests, benchmarks)."""
-        import time
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while self._queue or not self._writer_waiting:

@@ -24,6 +24,7 @@ from typing import Callable
 
 from mcap.writer import CompressionType, Writer
 
+from services.common import codec
 from services.recorder import channels
 from services.recorder.channels import ChannelSpec
 from services.recorder.transcode import TranscodeError, compile_transcoder
@@ -98,6 +99,7 @@ class McapRecording:
         self.run_id = run_id
         self.start_time_ns = start_time_ns
         self.counts: dict[str, ChannelCounts] = {}
+        self.rejects = codec.Rejects(log)  # logs the first rejection per key, then every 100th
         self._channels: dict[str, _Channel] = {}
         self._invalid: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -194,6 +196,7 @@ class McapRecording:
         counts = ch.counts
         counts.rejected += 1
         counts.last_reason = reason
+        self.rejects.reject(key, reason)
         self._writer.add_message(self._invalid_channel(key, ch.spec), log_time_ns, bytes(payload), log_time_ns,
                                  counts.rejected - 1)
         return False

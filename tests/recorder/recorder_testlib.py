@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
-
-from services.common import codec
 
 
 def same_message(a, b) -> bool:
     """Equality that treats NaN == NaN (SafetyEvent defaults are NaN)."""
-    wa, wb = codec._to_wire(a), codec._to_wire(b)  # noqa: SLF001 (field-by-field view of a message)
-    return _eq(wa, wb)
+    return type(a) is type(b) and _eq(_fields(a), _fields(b))
+
+
+def _fields(value):
+    if dataclasses.is_dataclass(value):
+        return {f.name: _fields(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [_fields(v) for v in value]
+    return value
 
 
 def _eq(a, b) -> bool:

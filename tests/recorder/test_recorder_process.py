@@ -175,7 +175,7 @@ def _recording(path, run):
                              (keys.run_key(run, "safety_event"), codec.encode(synthetic.safety_event_nan(run)))):
             rec.write(key, payload, t)
             sent.append((key, payload))
-            t += 2_000_000  # 200 messages over 0.398 s
+            t += 5_000_000  # 200 messages over 0.995 s
     rec.close()
     return sent
 
@@ -223,7 +223,7 @@ def test_replay_publishes_the_recording(hub, session, tmp_path, speed, new_run):
             assert same_message(codec.decode(SafetyEvent, got_payload), want)
     if speed == "1.0":
         span = col.got[-1][2] - col.got[0][2]
-        assert 0.37 <= span < 2.0, span  # recorded span 0.398 s
+        assert 0.8 <= span < 5.0, span  # recorded span 0.995 s; at max speed this takes ~0.05 s
 
 
 def test_recorder_adopts_the_control_planes_current_run_at_start(hub, session, tmp_path):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 
 import msgpack
 import pytest
@@ -167,21 +169,31 @@ def test_bad_writer_settings_name_the_field():
 # -- pipeline (queue + writer thread) -----------------------------------------------------------
 
 def test_pipeline_full_queue_drops_and_counts_without_blocking(tmp_path):
-    pipeline = Pipeline(open_in_dir(tmp_path, lambda: T0), max_messages=10)
+    entered, release = threading.Event(), threading.Event()
+    real_open = open_in_dir(tmp_path, lambda: T0)
+
+    def slow_open(run_id, scenario_json):  # freezes the writer thread inside its first job
+        entered.set()
+        release.wait(10)
+        return real_open(run_id, scenario_json)
+
+    pipeline = Pipeline(slow_open, max_messages=10)
     sink = pipeline.bind(RUN)
+    assert entered.wait(10)
     key = keys.run_key(RUN, "clock")
     payload = codec.encode(synthetic.clock(RUN, 1))
-    # Hold the writer's lock so nothing drains: offers past the bound must drop, not wait.
-    with pipeline._cond:  # noqa: SLF001 (the test freezes the writer thread)
-        results = [sink.offer(key, payload, T0 + i) for i in range(25)]
-    assert results.count(False) >= 14  # the "open" control item may or may not have been taken
+    t = time.monotonic()
+    results = [sink.offer(key, payload, T0 + i) for i in range(25)]
+    assert time.monotonic() - t < 1.0  # offers never wait for the writer
+    assert results == [True] * 10 + [False] * 15
+    release.set()
     pipeline.stop()
     (closed,) = pipeline.closed_files
-    row = closed.counts[key]
-    assert row["received"] == 25 and row["written"] + row["dropped"] == 25 and row["dropped"] == results.count(False)
+    assert closed.counts[key] == {"received": 25, "written": 10, "rejected": 0, "dropped": 15}
     _, msgs, meta = _read(closed.path)
-    assert len(msgs) == row["written"]
-    assert json.loads(meta["counts"][key]) == row
+    assert len(msgs) == 10
+    assert json.loads(meta["counts"][key]) == closed.counts[key]
+    assert meta["counts"]["total_dropped"] == "15"
 
 
 def test_pipeline_rebind_puts_each_run_in_its_own_file(tmp_path):
