@@ -1,0 +1,133 @@
+"""The simulation core end to end: hub, physics and autopilots as separate processes over Zenoh."""
+
+import math
+import os
+import threading
+import time
+
+import pytest
+
+from services.common.mavclient import ZenohMavClient
+from services.common.mavlink import PX4_MAIN_OFFBOARD, mavlink, px4_custom_mode, px4_mode_parts
+from services.deploy.harness import local_stack
+
+pytestmark = pytest.mark.integration
+
+VELOCITY_ONLY = 0b0000_1101_1100_0111  # PX4 type_mask: velocity setpoint, ignore the rest
+
+
+def _arm(client, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        ack = client.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+        if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+            return True
+    return False
+
+
+def test_stack_comes_up_with_every_vehicle_on_the_ground_and_live(world_watch):
+    with local_stack(drones=3, clock="realtime") as stack:
+        assert set(stack.children) == {"hub", "physics", "autopilot-0", "autopilot-1", "autopilot-2"}
+        ww = world_watch(stack.session, stack.cfg.run)
+        assert ww.wait(lambda ws: len(ws.vehicles) == 3 and all(v.alive for v in ws.vehicles), 30)
+        t0 = ww.last.t_sim_s
+        assert ww.wait(lambda ws: ws.t_sim_s > t0 + 1.0, 30)
+        for v in ww.last.vehicles:
+            assert abs(v.pos_enu_m[2]) < 0.5, f"vehicle {v.uav_id} not resting on the ground: {v.pos_enu_m}"
+            assert not v.collided
+            assert math.hypot(*v.vel_enu_mps) < 0.2
+
+
+def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch):
+    target = 10.0
+    with local_stack(drones=1, clock="lockstep") as stack:
+        ww = world_watch(stack.session, stack.cfg.run)
+        client = ZenohMavClient(stack.session, stack.cfg.run, 0)
+        try:
+            assert ww.wait(lambda ws: ws.vehicles and ws.vehicles[0].alive, 30)
+            assert ww.last.wind_enu_mps[0] == pytest.approx(2.5, abs=0.01), "default world wind is 2.5 m/s along X"
+            assert _arm(client)
+            client.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, target)
+            assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] > target - 0.5, 120), "never reached altitude"
+            t_reached = ww.last.t_sim_s
+            assert ww.wait(lambda ws: ws.t_sim_s > t_reached + 5.0, 120)  # settle
+            t_hold = ww.last.t_sim_s
+            assert ww.wait(lambda ws: ws.t_sim_s > t_hold + 15.0, 180)
+            with ww.cond:
+                zs = [ws.vehicles[0].pos_enu_m[2] for ws in ww.history if ws.t_sim_s >= t_hold]
+            assert len(zs) > 100
+            assert max(abs(z - target) for z in zs) <= 0.5, f"altitude left 10 +- 0.5 m: {min(zs):.2f}..{max(zs):.2f}"
+            assert not ww.last.vehicles[0].collided
+        finally:
+            client.close()
+
+
+def test_pymavlink_over_udp_arms_switches_to_offboard_and_moves_the_vehicle(world_watch):
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    with local_stack(drones=2, clock="realtime", udp=True) as stack:
+        ww = world_watch(stack.session, stack.cfg.run)
+        port = stack.cfg.udp_offboard_base + 1  # vehicle 1, as PX4 SITL instance 1
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
+                                          dialect="common")
+        stop = threading.Event()
+        vel = [0.0, 0.0, 0.0]
+
+        def stream():  # an offboard setpoint stream at 20 Hz, as PX4 requires before OFFBOARD
+            while not stop.is_set():
+                conn.mav.set_position_target_local_ned_send(0, 2, 1, mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
+                                                            0, 0, 0, vel[0], vel[1], vel[2], 0, 0, 0, 0, 0)
+                stop.wait(0.05)
+
+        th = None
+        try:
+            hb = conn.wait_heartbeat(timeout=30)
+            assert hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb.type == mavlink.MAV_TYPE_QUADROTOR
+            assert conn.target_system == 2
+            assert ww.wait(lambda ws: len(ws.vehicles) == 2 and ws.vehicles[1].alive, 30)
+            start = ww.last.vehicles[1].pos_enu_m
+            th = threading.Thread(target=stream, daemon=True)
+            th.start()
+
+            def command(cmd, *p):
+                p = list(p) + [0.0] * (7 - len(p))
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    conn.mav.command_long_send(2, 1, cmd, 0, *p)
+                    ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+                    if ack is not None and ack.command == cmd and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+                        return True
+                return False
+
+            assert command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD)
+            assert command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert hb is not None and hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            assert px4_mode_parts(hb.custom_mode)[0] == PX4_MAIN_OFFBOARD
+            vel[2] = -2.0  # climb (NED: z down)
+            assert ww.wait(lambda ws: ws.vehicles[1].pos_enu_m[2] > start[2] + 4.0, 30), "did not climb"
+            vel[:] = [2.0, 0.0, 0.0]  # north at 2 m/s
+            assert ww.wait(lambda ws: ws.vehicles[1].pos_enu_m[1] > start[1] + 4.0, 30), "did not fly north"
+            assert not ww.last.vehicles[1].collided
+            # the other vehicle was not touched
+            assert ww.last.vehicles[0].pos_enu_m[2] < 0.5
+        finally:
+            stop.set()
+            if th:
+                th.join(2)
+            conn.close()
+
+
+def test_lockstep_goes_on_after_one_autopilot_is_killed(world_watch):
+    with local_stack(drones=3, clock="lockstep") as stack:
+        ww = world_watch(stack.session, stack.cfg.run)
+        assert ww.wait(lambda ws: len(ws.vehicles) == 3 and all(v.alive for v in ws.vehicles), 30)
+        t0 = ww.last.t_sim_s
+        assert ww.wait(lambda ws: ws.t_sim_s > t0 + 2.0, 60), "lockstep did not advance with all autopilots"
+        stack.children["autopilot-1"].kill()  # SIGKILL: no goodbye
+        assert ww.wait(lambda ws: not ws.vehicles[1].alive, 30), "killed autopilot never declared lost"
+        t1 = ww.last.t_sim_s
+        assert ww.wait(lambda ws: ws.t_sim_s > t1 + 5.0, 60), "lockstep stalled after losing an autopilot"
+        assert ww.last.vehicles[0].alive and ww.last.vehicles[2].alive
