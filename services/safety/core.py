@@ -178,49 +178,64 @@ class SafetyMonitor:
         self.t_sim_s, self.last_step = ws.t_sim_s, ws.step
         t = ws.t_sim_s
         cfg = self.config
-        vehicles = [v for v in ws.vehicles if all(map(math.isfinite, v.pos_enu_m))
-                    and all(map(math.isfinite, v.vel_enu_mps))]
-        self.stale.saw_world([v.uav_id for v in vehicles], now_s)
-        for v in vehicles:
-            self._speed[v.uav_id] = math.sqrt(sum(c * c for c in v.vel_enu_mps))
+        if not ws.vehicles:
+            pos = vel = np.zeros((0, 3))
+        else:
+            pos = np.array([v.pos_enu_m for v in ws.vehicles], dtype=float)
+            vel = np.array([v.vel_enu_mps for v in ws.vehicles], dtype=float)
+        ok = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        if not ok.all():
+            pos, vel = pos[ok], vel[ok]
+        ids = [v.uav_id for v, good in zip(ws.vehicles, ok.tolist()) if good]
+        self.stale.saw_world(ids, now_s)
+        self._speed.update(zip(ids, np.sqrt((vel * vel).sum(axis=1)).tolist()))
+        present = set(ids)
 
-        # geofence, every vehicle
-        seen = set()
-        for v in vehicles:
-            key = ("geofence", v.uav_id)
-            seen.add(key)
-            why = self.geofence.breach(v.pos_enu_m)
-            clear = not self.geofence.breach(v.pos_enu_m, cfg.clear_margin_m)
-            self._edge(out, self._fence.update(key, bool(why), clear, t, why), t)
-        for e in self._fence.clear_missing(seen, t):
+        # geofence: every vehicle, but only those near/over a limit or with an open episode in Python
+        look = set(np.flatnonzero(self.geofence.outside(pos, cfg.clear_margin_m)).tolist())
+        index = {u: k for k, u in enumerate(ids)}
+        look.update(index[key[1]] for key in self._fence.active if key[1] in index)
+        for k in sorted(look):
+            p = tuple(pos[k].tolist())
+            why = self.geofence.breach(p)
+            clear = not self.geofence.breach(p, cfg.clear_margin_m)
+            self._edge(out, self._fence.update(("geofence", ids[k]), bool(why), clear, t, why), t)
+        for e in self._fence.clear_missing({k for k in self._fence.active if k[1] in present}, t):
             self._edge(out, e, t)
 
         # pairs of airborne vehicles
-        air = [v for v in vehicles if rules.airborne(v.pos_enu_m, cfg.airborne_alt_m)]
+        air = np.flatnonzero(pos[:, 2] > cfg.airborne_alt_m)
         seen_pairs: set = set()
         if len(air) >= 2:
-            self._pairs(out, air, t, seen_pairs)
+            self._pairs(out, [ids[k] for k in air.tolist()], pos[air], vel[air], t, seen_pairs)
         for tracker, kind in ((self._conflict, "conflict"), (self._los, "loss_of_separation")):
             for e in tracker.clear_missing({(kind, *p) for p in seen_pairs}, t):
                 self._edge(out, e, t)
         out.extend(self._collision_ends(t))
         return out
 
-    def _pairs(self, out: Output, air: list, t: float, seen_pairs: set) -> None:
+    def _pairs(self, out: Output, ids: list[int], pos: np.ndarray, vel: np.ndarray, t: float,
+               seen_pairs: set) -> None:
+        """Only pairs in conflict now or with an open episode are visited in Python (N=100: 4950 pairs)."""
         cfg = self.config
-        ids = [v.uav_id for v in air]
-        pos = np.array([v.pos_enu_m for v in air], dtype=float)
-        vel = np.array([v.vel_enu_mps for v in air], dtype=float)
+        n = len(ids)
         now = pairwise(pos, vel, cfg.separation_m, cfg.lookahead_s, cfg.cpa_mode, cfg.vertical_separation_m)
-        need_clear = bool(self._conflict.active or self._los.active or now.conflict.any())
-        wide = (pairwise(pos, vel, cfg.separation_m + cfg.clear_margin_m, cfg.lookahead_s, cfg.cpa_mode,
-                         cfg.vertical_separation_m + cfg.clear_margin_m) if need_clear else None)
-        for k in range(len(now.i)):
+        cand = set(np.flatnonzero(now.conflict).tolist())
+        index = {u: k for k, u in enumerate(ids)}
+        for key in [*self._conflict.active, *self._los.active]:
+            ia, ib = index.get(key[1]), index.get(key[2])
+            if ia is None or ib is None:
+                continue  # not both airborne in this sample: clear_missing ends it
+            i, j = min(ia, ib), max(ia, ib)
+            cand.add(i * n - i * (i + 1) // 2 + (j - i - 1))  # position of (i, j) in triu order
+        if not cand:
+            return
+        wide = pairwise(pos, vel, cfg.separation_m + cfg.clear_margin_m, cfg.lookahead_s, cfg.cpa_mode,
+                        cfg.vertical_separation_m + cfg.clear_margin_m)
+        for k in sorted(cand):
             a, b = sorted((ids[now.i[k]], ids[now.j[k]]))
             seen_pairs.add((a, b))
             ckey, lkey = ("conflict", a, b), ("loss_of_separation", a, b)
-            if not (now.conflict[k] or ckey in self._conflict.active or lkey in self._los.active):
-                continue
             dist, d_cpa, t_cpa = float(now.distance_m[k]), float(now.d_cpa_m[k]), float(now.t_cpa_s[k])
             info = {"distance_m": dist, "d_cpa_m": d_cpa, "t_cpa_s": t_cpa, "t_in_s": float(now.t_in_s[k])}
             for tr, key, on, clear in ((self._conflict, ckey, now.conflict[k], not wide.conflict[k]),

@@ -169,20 +169,29 @@ def pairwise(pos_m: np.ndarray, vel_mps: np.ndarray, separation_m: float, lookah
     t_cpa = np.where(still, 0.0, np.maximum(0.0, -np.einsum("ij,ij->i", r, v) / np.where(still, 1.0, a)))
     rc = r + v * t_cpa[:, None]
     d_cpa = np.sqrt(np.einsum("ij,ij->i", rc, rc))
-    if mode == "sphere":
-        los = dist < separation_m
-        t_in, t_out = _window_disc_np(r, v, separation_m)
-    elif mode == "cylinder":
-        vsep = separation_m if vertical_separation_m is None else vertical_separation_m
-        los = (np.hypot(r[:, 0], r[:, 1]) < separation_m) & (np.abs(r[:, 2]) < vsep)
-        h_in, h_out = _window_disc_np(r[:, :2], v[:, :2], separation_m)
-        z_in, z_out = _window_1d_np(r[:, 2], v[:, 2], vsep)
-        t_in, t_out = np.maximum(h_in, z_in), np.minimum(h_out, z_out)
-        empty = t_in >= t_out
-        t_in = np.where(empty, np.inf, t_in)
-        t_out = np.where(empty, -np.inf, t_out)
-    else:
+    if mode not in MODES:
         raise ValueError(f"mode {mode!r} is not one of {MODES}")
+    vsep = separation_m if vertical_separation_m is None else vertical_separation_m
+    # A pair farther apart than the zone's outer radius plus what it can close within the
+    # look-ahead cannot conflict (|r + v t| >= |r| - |v| t): only the rest gets the window maths.
+    outer = separation_m if mode == "sphere" else math.hypot(separation_m, vsep)
+    near = np.flatnonzero(dist <= outer + np.sqrt(a) * lookahead_s + 1e-6)
+    los = np.zeros(len(i), dtype=bool)
+    t_in = np.full(len(i), np.inf)
+    t_out = np.full(len(i), -np.inf)
+    if len(near):
+        rn, vn = r[near], v[near]
+        if mode == "sphere":
+            los[near] = dist[near] < separation_m
+            t_in[near], t_out[near] = _window_disc_np(rn, vn, separation_m)
+        else:
+            los[near] = (np.hypot(rn[:, 0], rn[:, 1]) < separation_m) & (np.abs(rn[:, 2]) < vsep)
+            h_in, h_out = _window_disc_np(rn[:, :2], vn[:, :2], separation_m)
+            z_in, z_out = _window_1d_np(rn[:, 2], vn[:, 2], vsep)
+            w_in, w_out = np.maximum(h_in, z_in), np.minimum(h_out, z_out)
+            empty = w_in >= w_out
+            t_in[near] = np.where(empty, np.inf, w_in)
+            t_out[near] = np.where(empty, -np.inf, w_out)
     conflict = los | ((t_out >= 0) & (t_in <= lookahead_s))
     t_in_rep = np.where(los, np.minimum(0.0, t_in), np.where(t_out >= 0, t_in, np.inf))
     return PairTable(i, j, dist, t_cpa, d_cpa, los, conflict, t_in_rep)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 Vec3 = tuple[float, float, float]
 
 
@@ -33,3 +35,8 @@ class Geofence:
         if z > self.ceiling_m - margin_m:
             return f"z={z:.1f} m > ceiling {self.ceiling_m - margin_m:g} m"
         return ""
+
+    def outside(self, pos_enu_m: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """Boolean mask over an (N, 3) array: ``breach(p, margin_m) != ''`` for every row, vectorised."""
+        lim = self.xy_m - margin_m
+        return (np.abs(pos_enu_m[:, 0]) > lim) | (np.abs(pos_enu_m[:, 1]) > lim) | (pos_enu_m[:, 2] > self.ceiling_m - margin_m)

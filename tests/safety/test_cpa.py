@@ -77,9 +77,10 @@ def test_cpa_pair_of_zero_relative_velocity():
 @pytest.mark.parametrize("mode", ["sphere", "cylinder"])
 def test_batch_agrees_with_scalar_on_random_traffic(mode):
     rng = np.random.default_rng(7)
-    for trial in range(20):
+    for trial in range(40):
         n = int(rng.integers(2, 9))
-        pos = rng.uniform(-40, 40, (n, 3))
+        box = 40 if trial % 2 else 300  # a wide box: most pairs are skipped by the reach prefilter
+        pos = rng.uniform(-box, box, (n, 3))
         vel = rng.uniform(-8, 8, (n, 3))
         if trial % 4 == 0:
             vel[1] = vel[0]  # a parallel pair
