@@ -79,6 +79,8 @@ def _start_recorder(hub, tmp_path, run, *extra):
 def _messages(path):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None  # finished: summary and footer
         msgs = [(s, c, m) for s, c, m in reader.iter_messages()]
     with open(path, "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
