@@ -235,35 +235,39 @@ class Autopilot:
         return self._land_sp()
 
     # -- commands (act on the latest sim time) ---------------------------------------------
+    @property
+    def _h(self) -> Health:
+        self.health.landed = self.land.landed if self.cmd.armed else True
+        return self.health
+
     def _after(self, res: tuple[Result, str]) -> tuple[Result, str]:
         if self.cmd.transitions != self._transitions_seen:
             self._enter(self.cmd.state)
         return res
 
     def arm(self, force: bool = False):
-        self.health.landed = self.land.landed
-        return self._after(self.cmd.arm(self.now_us, self.health, force))
+        return self._after(self.cmd.arm(self.now_us, self._h, force))
 
     def disarm(self, force: bool = False):
-        return self._after(self.cmd.disarm(self.now_us, self.health, force))
+        return self._after(self.cmd.disarm(self.now_us, self._h, force))
 
     def takeoff(self, alt_above_home_m: float | None = None):
-        return self._after(self.cmd.takeoff(self.now_us, self.health, alt_above_home_m))
+        return self._after(self.cmd.takeoff(self.now_us, self._h, alt_above_home_m))
 
     def do_land(self):
-        return self._after(self.cmd.land(self.now_us, self.health))
+        return self._after(self.cmd.land(self.now_us, self._h))
 
     def rtl(self):
-        return self._after(self.cmd.rtl(self.now_us, self.health))
+        return self._after(self.cmd.rtl(self.now_us, self._h))
 
     def hold(self):
-        return self._after(self.cmd.hold(self.now_us, self.health))
+        return self._after(self.cmd.hold(self.now_us, self._h))
 
     def offboard(self):
-        return self._after(self.cmd.offboard(self.now_us, self.health))
+        return self._after(self.cmd.offboard(self.now_us, self._h))
 
     def estop(self, behaviour: str):
-        return self._after(self.cmd.estop(behaviour, self.health))
+        return self._after(self.cmd.estop(behaviour, self._h))
 
     def gcs_heartbeat(self) -> None:
         self.cmd.gcs_heartbeat(self.now_us)

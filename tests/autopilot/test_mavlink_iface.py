@@ -1,0 +1,283 @@
+"""MAVLink interface: lockstep replies, PX4 heartbeat/modes, command ACKs, offboard rules, type_mask, targeting."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.autopilot import fastmav
+from services.autopilot.commander import State
+from services.autopilot.core import Autopilot
+from services.autopilot.mavlink_iface import MavlinkInterface, setpoint_from_mavlink
+from services.common import mavlink as mavdefs
+from services.common.mavlink import MavEndpoint, mavlink
+from services.common.vehicle import GRAVITY_MPS2
+
+SIM = MavEndpoint(0, 0)
+GCS = MavEndpoint(255, 190)
+LAT, LON = mavdefs.gps_from_ned(3.0, 4.0)
+
+
+def sensor(t_us: int) -> bytes:
+    m = mavdefs.WORLD_MAG_NED_GAUSS
+    return SIM.pack(mavlink.MAVLink_hil_sensor_message(
+        t_us, 0.0, 0.0, -GRAVITY_MPS2, 0.0, 0.0, 0.0, m[0], m[1], m[2], 955.0, 0.0, 500.0, 15.0, 0x1FFF, 0))
+
+
+def gps(t_us: int) -> bytes:
+    return SIM.pack(mavlink.MAVLink_hil_gps_message(
+        t_us, 3, int(LAT * 1e7), int(LON * 1e7), 490_000, 30, 50, 0, 0, 0, 0, 65535, 12))
+
+
+class Rig:
+    def __init__(self, vehicle_id: int = 0):
+        self.ap = Autopilot()
+        self.mi = MavlinkInterface(self.ap, vehicle_id)
+        self.t = 1_000_000
+        self.tele: list = []
+
+    def run(self, seconds: float) -> list:
+        """Lockstep for ``seconds`` of sim time; returns the actuator replies (parsed)."""
+        replies = []
+        for _ in range(int(seconds * 250)):
+            data = sensor(self.t) + (gps(self.t) if (self.t // 4000) % 25 == 0 else b"")
+            rep, tele, err = self.mi.handle_sim(data)
+            assert err is None
+            replies += rep
+            self.tele += tele
+            self.t += 4000
+        return replies
+
+    def send(self, msg) -> list:
+        return GCS.parse(b"".join(self.mi.handle_mavlink(GCS.pack(msg))))
+
+    def command(self, cmd: int, *params, target=1):
+        p = list(params) + [0.0] * (7 - len(params))
+        out = self.send(mavlink.MAVLink_command_long_message(target, 1, cmd, 0, *p))
+        acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+        return acks[0] if acks else None
+
+    def telemetry(self, kind: str) -> list:
+        return [m for m in GCS.parse(b"".join(self.tele)) if m.get_type() == kind]
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    r.run(2.0)
+    assert r.ap.est.converged
+    return r
+
+
+def sp_msg(type_mask: int, x=1.0, y=2.0, z=-5.0, vx=0.5, vy=0.0, vz=0.0, yaw=0.3, target=1,
+           frame=mavlink.MAV_FRAME_LOCAL_NED, t=0):
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        t, target, 1, frame, type_mask, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, yaw, 0.0)
+
+
+POS_ONLY = 0b110111111000  # PX4 docs: position setpoint, yaw and yaw rate ignored
+VEL_ONLY = 0b110111000111
+
+
+def test_given_hil_sensor_when_handled_then_one_reply_with_same_time_usec_and_zero_when_disarmed():
+    r = Rig()
+    rx = MavEndpoint(1, 1)
+    for k in range(10):
+        rep, _, err = r.mi.handle_sim(sensor(5_000_000 + 4000 * k) + gps(5_000_000 + 4000 * k))
+        (m,) = rx.parse(rep[0])
+        assert m.get_type() == "HIL_ACTUATOR_CONTROLS" and m.time_usec == 5_000_000 + 4000 * k
+        assert list(m.controls) == [0.0] * 16 and m.flags == 1
+        assert m.get_srcSystem() == 1
+
+
+def test_given_two_hil_sensors_in_one_payload_when_handled_then_two_replies():
+    r = Rig()
+    rep, _, _ = r.mi.handle_sim(sensor(1000) + sensor(5000))
+    assert [m.time_usec for m in (MavEndpoint(1).parse(x)[0] for x in rep)] == [1000, 5000]
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xfd\x01", b"garbage", sensor(1000)[:-1], sensor(1000)[:5] + b"x" + sensor(1000)[6:]])
+def test_given_malformed_sim_payload_when_handled_then_rejected_with_reason(payload):
+    r = Rig()
+    rep, tele, err = r.mi.handle_sim(payload)
+    assert rep == [] and (err is not None or payload == b"")
+
+
+def test_given_stream_when_running_then_px4_heartbeat_and_telemetry_at_sim_rates(rig):
+    rig.tele.clear()
+    rig.run(2.0)
+    hb = rig.telemetry("HEARTBEAT")
+    assert len(hb) == 2
+    assert hb[0].autopilot == mavlink.MAV_AUTOPILOT_PX4 and hb[0].type == mavlink.MAV_TYPE_QUADROTOR
+    assert hb[0].base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb[0].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert mavdefs.px4_mode_parts(hb[0].custom_mode) == (mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER)
+    for kind, hz in (("ATTITUDE", 50), ("LOCAL_POSITION_NED", 30), ("GLOBAL_POSITION_INT", 10),
+                     ("SYS_STATUS", 2), ("EXTENDED_SYS_STATE", 5)):
+        n = len(rig.telemetry(kind))
+        assert abs(n - 2 * hz) <= 1, (kind, n)
+    ss = rig.telemetry("SYS_STATUS")[-1]
+    assert ss.battery_remaining == 100 and ss.voltage_battery > 16000
+    assert rig.telemetry("EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    g = rig.telemetry("GLOBAL_POSITION_INT")[-1]
+    assert g.lat == pytest.approx(LAT * 1e7, abs=30) and g.lon == pytest.approx(LON * 1e7, abs=30)
+    lp = rig.telemetry("LOCAL_POSITION_NED")[-1]
+    assert abs(lp.x) < 0.2 and abs(lp.y) < 0.2  # origin = first fix (own start point)
+
+
+def test_given_converged_when_arm_command_then_accepted_and_heartbeat_armed(rig):
+    ack = rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    assert ack.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert ack.target_system == 255 and ack.target_component == 190
+    hb = MavEndpoint(1).parse(rig.mi.heartbeat())[0]
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == mavlink.MAV_STATE_ACTIVE
+    (m,) = MavEndpoint(1).parse(rig.run(0.004)[0])
+    assert m.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and all(c > 0 for c in m.controls[:4])
+    ack = rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and rig.ap.cmd.state is State.DISARMED
+
+
+def test_given_not_converged_when_arm_then_temporarily_rejected_and_force_magic_accepted():
+    r = Rig()
+    r.run(0.1)
+    ack = r.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    ack = r.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and r.ap.cmd.armed
+
+
+def test_given_flying_when_disarm_then_denied_and_force_accepted(rig):
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    rig.ap.land.landed = False  # as if airborne
+    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0).result == mavlink.MAV_RESULT_DENIED
+    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0).result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_given_armed_when_takeoff_with_amsl_altitude_then_climbs_to_it(rig):
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    home = rig.ap.home_amsl_m
+    ack = rig.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), home + 7.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert rig.ap.cmd.state is State.TAKEOFF and rig.ap.cmd.takeoff_alt_m == pytest.approx(7.0)
+    hb = MavEndpoint(1).parse(rig.mi.heartbeat())[0]
+    assert mavdefs.px4_mode_parts(hb.custom_mode) == (mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_TAKEOFF)
+    # a small value is taken as metres above home; NaN uses MIS_TAKEOFF_ALT
+    rig.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 12.0)
+    assert rig.ap.cmd.takeoff_alt_m == pytest.approx(12.0)
+    rig.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float("nan"))
+    assert rig.ap.cmd.takeoff_alt_m == pytest.approx(rig.ap.p.MIS_TAKEOFF_ALT)
+
+
+def test_given_disarmed_when_takeoff_land_rtl_then_denied(rig):
+    for cmd in (mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+        assert rig.command(cmd).result == mavlink.MAV_RESULT_DENIED
+
+
+def test_given_unknown_command_when_received_then_unsupported(rig):
+    assert rig.command(mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def _offboard_mode_cmd(rig):
+    return rig.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                       mavdefs.PX4_MAIN_OFFBOARD, 0)
+
+
+def test_given_no_setpoint_stream_when_offboard_requested_then_denied(rig):
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    assert _offboard_mode_cmd(rig).result == mavlink.MAV_RESULT_DENIED
+    assert rig.ap.cmd.state is State.IDLE
+
+
+def test_given_setpoint_stream_when_offboard_requested_then_accepted_and_heartbeat_offboard(rig):
+    rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    for _ in range(5):  # 5 setpoints over 0.4 s sim: > 2 Hz
+        out = rig.send(sp_msg(POS_ONLY, z=-3.0))
+        assert [m.get_type() for m in out] == ["POSITION_TARGET_LOCAL_NED"]
+        rig.run(0.1)
+    assert _offboard_mode_cmd(rig).result == mavlink.MAV_RESULT_ACCEPTED
+    assert rig.ap.cmd.state is State.OFFBOARD
+    hb = MavEndpoint(1).parse(rig.mi.heartbeat())[0]
+    assert mavdefs.px4_mode_parts(hb.custom_mode)[0] == mavdefs.PX4_MAIN_OFFBOARD
+    # SET_MODE (the other way in) also works, to hold
+    out = rig.send(mavlink.MAVLink_set_mode_message(1, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                    mavdefs.px4_custom_mode(mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER)))
+    assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert rig.ap.cmd.state is State.IDLE  # hold on the ground is idle
+
+
+def test_given_setpoint_when_applied_then_echoed_at_once_with_the_applied_fields(rig):
+    out = rig.send(sp_msg(POS_ONLY, x=4.0, y=-2.0, z=-6.0))
+    (echo,) = out
+    assert echo.get_type() == "POSITION_TARGET_LOCAL_NED"
+    assert (echo.x, echo.y, echo.z) == (4.0, -2.0, -6.0) and echo.type_mask == POS_ONLY
+    assert math.isnan(echo.vx) and echo.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+
+
+@pytest.mark.parametrize("mask, pos_set, vel_set, yaw_set", [
+    (POS_ONLY, True, False, False),
+    (VEL_ONLY, False, True, False),
+    (0b100111000000, True, True, True),  # pos + vel + yaw
+    (0b010111111000 | 1024, True, False, False),  # yaw ignored, yaw rate given
+])
+def test_given_type_mask_when_setpoint_parsed_then_ignored_fields_are_nan(mask, pos_set, vel_set, yaw_set):
+    sp = setpoint_from_mavlink(sp_msg(mask))
+    assert all((v == v) == pos_set for v in sp.pos)
+    assert all((v == v) == vel_set for v in sp.vel)
+    assert all(v != v for v in sp.acc)
+    assert (sp.yaw == sp.yaw) == yaw_set
+
+
+def test_given_force_bit_when_setpoint_received_then_rejected_not_applied(rig):
+    out = rig.send(sp_msg(POS_ONLY | 512))
+    assert [m.get_type() for m in out] == ["STATUSTEXT"]
+    assert rig.mi.counts["setpoints_rejected"] == 1 and rig.ap.cmd.last_sp_us < 0
+
+
+@pytest.mark.parametrize("msg", [
+    sp_msg(POS_ONLY, x=float("inf")),
+    sp_msg(VEL_ONLY, vx=30.0),
+    sp_msg(POS_ONLY, x=1e7),
+    sp_msg(0b110111111111),  # everything ignored: no axis controlled
+    sp_msg(POS_ONLY, frame=mavlink.MAV_FRAME_GLOBAL_INT),
+])
+def test_given_bad_setpoint_when_received_then_rejected_and_no_stream_started(rig, msg):
+    out = rig.send(msg)
+    assert "POSITION_TARGET_LOCAL_NED" not in [m.get_type() for m in out]
+    assert rig.mi.counts["setpoints_rejected"] == 1 and rig.ap.cmd.last_sp_us < 0
+
+
+def test_given_other_target_system_when_commands_arrive_then_ignored():
+    r = Rig(vehicle_id=2)  # system id 3
+    r.run(2.0)
+    assert r.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target=1) is None
+    assert r.send(sp_msg(POS_ONLY, target=1)) == []
+    assert r.mi.counts["wrong_target"] == 2 and not r.ap.cmd.armed
+    assert r.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, target=0).result == mavlink.MAV_RESULT_ACCEPTED
+    r.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, target=3)
+    assert not r.ap.cmd.armed
+
+
+def test_given_gcs_heartbeat_when_received_then_data_link_tracked(rig):
+    rig.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+    assert rig.ap.cmd.gcs_seen
+    r2 = Rig()
+    r2.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3))
+    assert not r2.ap.cmd.gcs_seen
+
+
+def test_given_garbage_on_client_link_when_handled_then_counted_and_ignored(rig):
+    assert rig.mi.handle_mavlink(b"\xfd\x09garbage-garbage") == []
+    assert rig.mi.counts["bad_frames"] >= 1
+
+
+def test_given_fast_framer_when_compared_with_pymavlink_then_crc_and_frames_agree():
+    data = sensor(123) + gps(456)
+    frames = fastmav.split_frames(data)
+    assert [f[0] for f in frames] == [mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_HIL_GPS]
+    s = fastmav.decode_hil_sensor(frames[0][3])
+    assert s[0] == 123 and s[3] == pytest.approx(-GRAVITY_MPS2)
+    packed = fastmav.FramePacker(7).hil_actuator_controls(99, (0.5,) * 4 + (0.0,) * 12, 128, 1)
+    rx = MavEndpoint(1)
+    (m,) = rx.parse(packed)
+    assert rx.bad_frames == 0 and m.time_usec == 99 and list(m.controls[:4]) == [0.5] * 4 and m.get_srcSystem() == 7
