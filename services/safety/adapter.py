@@ -9,7 +9,8 @@ worker thread owns the core (``SafetyMonitor``) and the metrics (``RunMetrics``)
 Keys, per run (re-declared on a RunAnnounce with a new run id):
   sub  world_state, world_collision, clock, mission_progress, safety_estop_ack, uav/*/mavlink_out
   pub  safety_event, safety_estop, safety_metrics, uav/<id>/mavlink_in (declared when a vehicle appears)
-Not run scoped: sub @ctl/run (RunAnnounce), queryable @ctl/safety/status (msgpack dict).
+Not run scoped: sub @ctl/run (RunAnnounce), queryable @ctl/safety/status (msgpack dict); at start
+one query of @ctl/control/run (the control plane's current RunAnnounce), for a late start.
 """
 
 from __future__ import annotations
@@ -83,8 +84,8 @@ class SafetyAdapter:
         with self._lock:
             self._unbind()
 
-    def _bind(self, run: str, config) -> None:
-        """Declare every run-scoped key and start a fresh monitor (caller holds no Zenoh callback)."""
+    def _reset(self, run: str, config) -> None:
+        """A fresh monitor and metrics for ``run`` (keys unchanged)."""
         self.run = run
         self.config = config
         self.monitor = SafetyMonitor(config, run)
@@ -92,6 +93,14 @@ class SafetyAdapter:
                                   config.ground_crash_speed_mps)
         self._pending.clear()
         self.estop_acks.clear()
+        log.info("monitoring run %s: separation %.1f m, look-ahead %.1f s, %s, actions conflict=%s los=%s "
+                 "geofence=%s collision=%s (e-stop %s)", run, config.separation_m, config.lookahead_s, config.cpa_mode,
+                 config.on_conflict, config.on_loss_of_separation, config.on_geofence, config.on_collision,
+                 config.estop_behaviour)
+
+    def _bind(self, run: str, config) -> None:
+        """Declare every run-scoped key and start a fresh monitor."""
+        self._reset(run, config)
         s = self.session
         self._pub = {ch: s.declare_publisher(keys.run_key(run, ch))
                      for ch in ("safety_event", "safety_estop", "safety_metrics")}
@@ -103,10 +112,6 @@ class SafetyAdapter:
             s.declare_subscriber(keys.run_key(run, "safety_estop_ack"), self._queued("estop_ack")),
             s.declare_subscriber(keys.uav_wildcard(run, "mavlink_out"), self._on_mavlink_out),
         ]
-        log.info("monitoring run %s: separation %.1f m, look-ahead %.1f s, %s, actions conflict=%s los=%s "
-                 "geofence=%s collision=%s (e-stop %s)", run, config.separation_m, config.lookahead_s, config.cpa_mode,
-                 config.on_conflict, config.on_loss_of_separation, config.on_geofence, config.on_collision,
-                 config.estop_behaviour)
 
     def _unbind(self) -> None:
         for d in [*self._run_decls, *self._pub.values(), *self._mavlink_in.values()]:
@@ -146,10 +151,12 @@ class SafetyAdapter:
         self._wake.set()
 
     def _query_announce(self) -> None:
+        """Late start: ask the control plane for the current run (it answers on @ctl/control/run)."""
+        key = keys.ctl_key("control", "run")
         with suppress(Exception):
-            for reply in self.session.get(keys.run_announce_key(), timeout=1.0):
+            for reply in self.session.get(key, timeout=2.0):
                 if reply.ok is not None:
-                    self._inbox.put(("announce", keys.run_announce_key(), reply.ok.payload.to_bytes()))
+                    self._inbox.put(("announce", key, reply.ok.payload.to_bytes()))
                     self._wake.set()
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -264,8 +271,12 @@ class SafetyAdapter:
         except (ValueError, ScenarioError) as exc:  # JSONDecodeError is a ValueError
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
         self._announce_json = ann.scenario_json
-        log.info("run announce: %s (%s) -> rebinding", ann.run_id, ann.state)
         self.counters["run_changes"] += 1
+        if ann.run_id == self.run:
+            log.info("run announce: %s (%s) with a new scenario -> reset", ann.run_id, ann.state)
+            self._reset(ann.run_id, config)
+            return
+        log.info("run announce: %s (%s) -> rebinding", ann.run_id, ann.state)
         self._unbind()
         self._bind(ann.run_id, config)
 

@@ -2,6 +2,7 @@
 
 import math
 import queue
+import time
 
 import msgpack
 import pytest
@@ -27,6 +28,12 @@ def stack(tmp_path_factory):
     procs = [hub]
     session = ZenohSettings(connect=[ep], connect_timeout_ms=-1).open()
     watch = LivelinessWatch(session)
+    # a stand-in control plane that serves the current run, as services/control does on @ctl/control/run
+    current = RunAnnounce(run_id="t1", state="running", scenario_json=Scenario(
+        name="current", geofence_xy_m=80.0, drones=[DroneSpec(start_enu_m=(0, 0, 0), waypoints_enu_m=[(5, 0, 5)])]
+    ).to_json(), t_wall_s=0.0)
+    served = session.declare_queryable(keys.ctl_key("control", "run"),
+                                       lambda q: q.reply(keys.ctl_key("control", "run"), codec.encode(current)))
     try:
         assert watch.wait_for({keys.liveliness_key("hub", "main")}, WAIT_S), "hub did not come up"
         safety = ServiceProcess("safety", ["safety", "--run", "t1", "--on-loss-of-separation", "estop",
@@ -37,6 +44,7 @@ def stack(tmp_path_factory):
         assert safety.stop() == 0, (logs / "safety.log").read_text()  # SIGINT -> clean exit 0
         assert watch.wait_gone(keys.liveliness_key("safety", "main"), 5.0)
     finally:
+        served.undeclare()
         watch.close()
         session.close()
         for p in reversed(procs):
@@ -56,6 +64,15 @@ def status(session):
     raise AssertionError("no status reply")
 
 
+def wait_status(session, pred, timeout=WAIT_S):
+    """Poll the status queryable until ``pred(status)`` (each poll is a round trip; no fixed sleeps)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        st = status(session)
+        if pred(st) or time.monotonic() > deadline:
+            return st
+
+
 def wait_for(q, pred, what, timeout=WAIT_S):
     seen = []
     while True:
@@ -66,6 +83,13 @@ def wait_for(q, pred, what, timeout=WAIT_S):
         seen.append(item)
         if pred(item):
             return item
+
+
+def test_late_start_takes_the_current_run_from_the_control_plane(stack):
+    session, safety, logs = stack
+    st = wait_status(session, lambda st: st["counters"]["run_changes"])
+    assert st["run_id"] == "t1" and st["config"]["geofence_xy_m"] == 80.0
+    assert st["config"]["on_loss_of_separation"] == "estop"  # the explicit CLI flag wins over the scenario
 
 
 def test_converging_drones_give_conflict_then_los_then_estop_and_garbage_is_counted(stack):
@@ -111,10 +135,7 @@ def test_run_announce_rebinds_and_takes_the_scenario_safety_spec(stack):
     announce = session.declare_publisher(keys.run_announce_key())
     announce.put(codec.encode(RunAnnounce(run_id="t2", state="starting", scenario_json=scenario.to_json(),
                                           t_wall_s=0.0)))
-    for _ in range(200):  # wait on matching status (each query is a round trip), never a fixed sleep
-        st = status(session)
-        if st["run_id"] == "t2":
-            break
+    st = wait_status(session, lambda st: st["run_id"] == "t2")
     assert st["run_id"] == "t2" and st["config"]["geofence_xy_m"] == 50.0 and st["config"]["on_geofence"] == "land"
     assert st["config"]["on_loss_of_separation"] == "estop"  # the explicit CLI flag still wins
     assert st["monitor"]["estop_latched"] is False and st["metrics"]["samples"] == 0
@@ -139,10 +160,7 @@ def test_run_announce_rebinds_and_takes_the_scenario_safety_spec(stack):
         assert math.isnan(land.param5) and math.isnan(land.param6)
         # the autopilot acknowledges: no more retries
         out.put(ap.pack(ap.mav.command_ack_encode(mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_RESULT_ACCEPTED)))
-        for _ in range(200):
-            st = status(session)
-            if st["counters"]["commands_acked"]:
-                break
+        st = wait_status(session, lambda st: st["counters"]["commands_acked"])
         assert st["counters"]["commands_acked"] == 1 and st["pending_commands"] == 0
         assert st["counters"]["heartbeats"] >= 1
     finally:
