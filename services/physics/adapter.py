@@ -7,7 +7,8 @@ with HIL_ACTUATOR_CONTROLS whose ``time_usec`` equals the HIL_SENSOR it answers.
 
 Lockstep: step k+1 happens once every live vehicle answered step k. A vehicle becomes live when
 its token ``@live/autopilot/<i>`` appears or a reply arrives; it is lost (alive=False, motors
-off) when its token goes or it does not answer within ``lockstep_timeout_s`` wall seconds. A
+off) when its token goes (then only a new token revives it) or it does not answer within
+``lockstep_timeout_s`` wall seconds (then its next reply revives it). A
 vehicle that becomes live while a step is pending gets that step's sensor frames (again); the
 same bytes are re-sent every ``RESEND_S`` to a live vehicle that has not answered, so an
 autopilot must answer a repeated ``time_usec`` again (without integrating it twice).
@@ -89,6 +90,7 @@ class Link:
     resend: bool = False  # became live while a step was pending
     replies: int = 0
     last_wall: float = 0.0  # last reply (real time: lost when older than the timeout)
+    token_gone: bool = False  # lost because its token went: only a new token makes it live again
 
 
 @dataclass
@@ -135,13 +137,16 @@ class PhysicsAdapter:
 
     # -- declarations ----------------------------------------------------------------------------
     def declare(self) -> None:
+        """Queryables and subscriptions first, the liveliness token last: once it is seen, we answer."""
         s = self.session
-        self._decl.append(s.liveliness().declare_token(keys.liveliness_key(self.s.service, "main")))
         self._decl.append(s.liveliness().declare_subscriber(keys.liveliness_wildcard("autopilot"),
                                                             self._on_token, history=True))
         for verb in VERBS:
             self._decl.append(s.declare_queryable(keys.ctl_key(self.s.service, verb),
                                                   lambda q, v=verb: self._on_query(v, q)))
+
+    def declare_token(self) -> None:
+        self._decl.append(self.session.liveliness().declare_token(keys.liveliness_key(self.s.service, "main")))
 
     def close(self) -> None:
         with self._cv:
@@ -211,6 +216,7 @@ class PhysicsAdapter:
             if run is None or uav >= len(run.links):
                 return
             link = run.links[uav]
+            link.token_gone = not put
             if put and not link.alive:
                 self._set_alive(run, uav, True, "its liveliness token appeared")
             elif not put and link.alive:
@@ -244,6 +250,8 @@ class PhysicsAdapter:
             link.replies += 1
             link.last_wall = time.monotonic()
             if not link.alive:
+                if link.token_gone:
+                    return  # its token went away: a stray reply does not bring it back
                 self._set_alive(run, uav, True, "it answered")
             if cmd.time_usec == run.awaiting_usec and not link.answered:
                 link.answered = True
@@ -325,7 +333,10 @@ class PhysicsAdapter:
     # -- main loop (main thread) -----------------------------------------------------------------
     def run_forever(self, stop: threading.Event, initial: runspec.RunSpec | None) -> None:
         if initial is not None:
-            self._run = self._begin_run(initial)
+            run = self._begin_run(initial)
+            with self._cv:
+                self._run = run
+        self.declare_token()
         # wake the loop on a signal
         threading.Thread(target=self._wake_on, args=(stop,), daemon=True).start()
         while not stop.is_set():
@@ -448,6 +459,8 @@ class PhysicsAdapter:
                 now = time.monotonic()
                 waiting_for = [i for i, lk in enumerate(links) if lk.alive and not lk.answered]
                 if not waiting_for:
+                    if not any(lk.alive for lk in links):
+                        return  # every vehicle was lost: the step stays pending until one is live again
                     break
                 next_wake = now + timeout
                 for i in waiting_for:

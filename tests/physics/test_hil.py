@@ -1,0 +1,130 @@
+"""HIL MAVLink: byte-identical to pymavlink, units and fields_updated bits, actuator parsing and rejection."""
+
+import math
+
+import pytest
+
+from services.common import vehicle
+from services.common.mavlink import MavEndpoint, mavlink as ml
+from services.physics import hil, world as w
+from services.physics.core import CoreConfig, PhysicsCore
+
+
+@pytest.fixture(scope="module")
+def drone():
+    c = PhysicsCore(w.generate(), [(-1.0, 5.0, 10.0)], CoreConfig())
+    d = c.drones[0]
+    d.motor[:] = [0.5] * 4
+    for _ in range(26):
+        c.set_motor_commands(0, [0.5] * 4)
+        c.step()
+    yield c, d
+    c.close()
+
+
+def _parse(data):
+    return MavEndpoint(1).parse(data)
+
+
+def test_sensor_frame_is_what_pymavlink_packs(drone):
+    c, d = drone
+    pk = hil.HilPacker(3, 1)
+    mine = pk.sensor(c.time_usec, d)
+    ref = ml.MAVLink(None, srcSystem=3, srcComponent=1)
+    p, palt, temp = d.baro
+    bits = hil.FIELDS_ACCEL | hil.FIELDS_GYRO | (hil.FIELDS_MAG | hil.FIELDS_BARO if d.updated & 2 else 0)
+    theirs = ml.MAVLink_hil_sensor_message(c.time_usec, *d.imu, *d.mag, p, 0.0, palt, temp, bits, 0).pack(ref)
+    assert mine == theirs
+
+
+def test_sensor_fields_and_units(drone):
+    c, d = drone
+    pk = hil.HilPacker(1, 1)
+    (m,) = _parse(pk.sensor(c.time_usec, d))
+    assert m.get_type() == "HIL_SENSOR" and m.time_usec == c.time_usec == c.step_count * 4000
+    assert m.fields_updated & 0x3F == 0x3F
+    assert (m.fields_updated & hil.FIELDS_BARO == hil.FIELDS_BARO) == bool(d.updated & 2)
+    assert 900 < m.abs_pressure < 1000 and 490 < m.pressure_alt < 510 and 0 < m.temperature < 20
+    assert 0.3 < math.sqrt(m.xmag ** 2 + m.ymag ** 2 + m.zmag ** 2) < 0.6
+    assert m.zacc < -5  # thrust up: FRD z negative
+
+
+def test_baro_mag_bits_only_when_updated(drone):
+    c, d = drone
+    pk = hil.HilPacker(1, 1)
+    seen = set()
+    for _ in range(10):
+        c.step()
+        (m,) = _parse(pk.sensor(c.time_usec, d))
+        seen.add(m.fields_updated)
+    assert seen == {0x3F, 0x3F | hil.FIELDS_MAG | hil.FIELDS_BARO}
+
+
+def test_gps_and_state_units(drone):
+    c, d = drone
+    pk = hil.HilPacker(1, 1)
+    (g,) = _parse(pk.gps(c.time_usec, d))
+    assert g.fix_type == 3 and g.satellites_visible >= 6
+    lat, lon, alt, vn, ve, vd = d.gps
+    assert g.lat == round(lat * 1e7) and g.lon == round(lon * 1e7) and g.alt == round(alt * 1000)
+    assert g.vn == round(vn * 100) and g.vd == round(vd * 100)
+    (s,) = _parse(pk.state(c.time_usec, d, 47.0, 8.0, 500.0))
+    assert s.lat == 470000000 and s.alt == 500000
+    q = s.attitude_quaternion
+    assert sum(x * x for x in q) == pytest.approx(1.0, abs=1e-6)
+    assert q[0] == pytest.approx(1.0, abs=1e-3)  # level and facing north: identity FRD->NED
+    assert s.vz == round(-d.vel[2] * 100)
+    assert s.zacc == pytest.approx(d.imu[2] * 1000 / 9.80665, abs=1)
+
+
+def test_obstacle_distance(drone):
+    c, d = drone
+    pk = hil.HilPacker(1, 1)
+    (o,) = _parse(pk.obstacles(c.time_usec, [5.0, math.inf] + [10.0] * 14, 30.0))
+    assert o.distances[0] == 500 and o.distances[1] == 3001 and o.distances[16] == 65535
+    assert o.increment_f == 22.5 and o.frame == ml.MAV_FRAME_BODY_FRD and o.max_distance == 3000
+
+
+def test_actuator_roundtrip_and_defaults():
+    pk = hil.HilPacker(2, 1)
+    parser = hil.ActuatorParser()
+    cmd, err = parser.parse(hil.pack_actuator(pk, 123_456, [0.1, 0.2, 0.3, 0.4]))
+    assert err is None and cmd.time_usec == 123_456 and cmd.armed and cmd.lockstep
+    assert cmd.motors == pytest.approx((0.1, 0.2, 0.3, 0.4), abs=1e-6)
+    # pymavlink-packed (e.g. the autopilot's) frames parse too, zero-truncated payloads included
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = ml.MAVLink_hil_actuator_controls_message(8000, [0.0] * 16, 0, 0)
+    cmd, err = parser.parse(msg.pack(mav))
+    assert err is None and cmd.motors == (0.0,) * 4 and not cmd.armed and not cmd.lockstep
+    # disarmed: motors forced to 0; out of range clamped
+    cmd, _ = parser.parse(hil.pack_actuator(pk, 1, [0.5] * 4, armed=False))
+    assert cmd.motors == (0.0,) * 4
+    cmd, _ = parser.parse(hil.pack_actuator(pk, 1, [1.5, -1, 0.5, 0.5]))
+    assert cmd.motors[:2] == (1.0, 0.0)
+
+
+@pytest.mark.parametrize("payload,reason", [
+    (b"", "no HIL_ACTUATOR"), (b"garbage" * 5, "no HIL_ACTUATOR"), (b"\xfd\x05", "no HIL_ACTUATOR"),
+])
+def test_malformed_actuator_payloads_are_reasons_not_exceptions(payload, reason):
+    cmd, err = hil.ActuatorParser().parse(payload)
+    assert cmd is None and reason in err
+
+
+def test_bad_crc_and_wrong_message_rejected():
+    pk = hil.HilPacker(2, 1)
+    good = bytearray(hil.pack_actuator(pk, 1, [0.5] * 4))
+    good[-1] ^= 0xFF
+    cmd, err = hil.ActuatorParser().parse(bytes(good))
+    assert cmd is None and "CRC" in err
+    hb = ml.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(ml.MAVLink(None, 1, 1))
+    cmd, err = hil.ActuatorParser().parse(hb)
+    assert cmd is None and "HEARTBEAT" in err
+    nan = hil.pack_actuator(pk, 1, [float("nan")] * 4)
+    cmd, err = hil.ActuatorParser().parse(nan)
+    assert cmd is None and "NaN" in err
+
+
+def test_hover_command_order_is_px4s():
+    # the autopilot's mixer and physics agree through vehicle.allocation_matrix(); motor 1 is front-right
+    assert vehicle.ROTORS[0][0] > 0 and vehicle.ROTORS[0][1] > 0
