@@ -62,7 +62,7 @@ _TABLE = (
     Param("MC_YR_I", 1.0, 0.0, 50.0, "1/s^2", "yaw rate integral gain"),
     Param("MC_RATE_INT_LIM", 8.0, 0.0, 50.0, "rad/s^2", "rate integrator limit (angular acceleration)"),
     # --- estimator ---
-    Param("EKF_ATT_KP", 1.0, 0.0, 10.0, "1/s", "attitude: accelerometer tilt correction gain"),
+    Param("EKF_ATT_KP", 0.3, 0.0, 10.0, "1/s", "attitude: accelerometer tilt correction gain"),
     Param("EKF_ATT_KI", 0.05, 0.0, 1.0, "1/s^2", "attitude: gyro bias correction gain"),
     Param("EKF_MAG_KP", 0.5, 0.0, 10.0, "1/s", "attitude: magnetometer heading correction gain"),
     Param("EKF_GPS_POS_K", 0.15, 0.0, 1.0, "-", "position correction per GPS fix (fraction of innovation)"),
