@@ -242,3 +242,25 @@ def test_recorder_adopts_the_control_planes_current_run_at_start(hub, session, t
         assert proc.stop() == 0
     _, meta = _messages(tmp_path / "out" / "current.mcap")
     assert meta["scenario"]["scenario_json"] == '{"n": 1}'
+
+
+def test_recorder_with_a_tiny_queue_drops_counts_and_still_closes_a_valid_file(hub, session, tmp_path):
+    s, watch = session
+    run = "tiny"
+    proc = _start_recorder(hub, tmp_path, run, "--queue-messages", "1")
+    n = 3000
+    try:
+        assert watch.wait_for({RECORDER_TOKEN}, 30)
+        key = keys.uav_key(run, 0, "sim_actuator")
+        pub = _matched_publisher(s, key)
+        frame = synthetic.hil_actuator(0, 1)
+        for _ in range(n):
+            pub.put(frame)
+        _wait(lambda: _status(s).get("totals", {}).get("received") == n, what="all counted as received")
+    finally:
+        assert proc.stop() == 0
+    msgs, meta = _messages(tmp_path / "out" / f"{run}.mcap")
+    row = json.loads(meta["counts"][key])
+    assert row["received"] == n and row["written"] + row["dropped"] == n and row["rejected"] == 0
+    assert row["dropped"] > 0  # a burst into a 1-slot queue
+    assert len(msgs) == row["written"]
