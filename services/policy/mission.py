@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
-from services.common.mavlink import mavlink
+from services.common.mavlink import mavlink, ned_from_gps
 from services.common.scenario import DroneSpec
 from services.policy import link
 from services.policy.controller import VehicleObservation, VelocityCommand
@@ -50,6 +50,10 @@ TIMEOUT_MARGIN_S = 20.0
 TIMEOUT_FACTOR = 3.0
 #: Descent speed assumed for the landing timeout (PX4 MPC_LAND_SPEED is 0.7 m/s).
 LAND_SPEED_ASSUMED_MPS = 0.5
+#: Before take-off, a vehicle whose GPS origin (GLOBAL_POSITION_INT projected on the world origin)
+#: is farther than this from the scenario's start_enu_m is not flown: its local-NED waypoints would
+#: be offset by the difference (e.g. physics spawned it somewhere else).
+START_MISMATCH_M = 5.0
 
 IDLE, ARMING, TAKEOFF, ENROUTE, LANDING, DONE, FAILED, ABORTED = (
     "idle", "arming", "takeoff", "enroute", "landing", "done", "failed", "aborted")
@@ -112,6 +116,7 @@ class DroneMission:
         self.heartbeat = None
         self.landed_state = mavlink.MAV_LANDED_STATE_UNDEFINED
         self.setpoints_sent = 0
+        self.gps_start_enu_m: tuple[float, float] | None = None  # measured origin (GLOBAL_POSITION_INT)
         # step state
         self._streaming = False
         self._stream_t0: float | None = None
@@ -169,6 +174,19 @@ class DroneMission:
         elif mtype == "ATTITUDE":
             if self.step in ("wait_link", "prestream", "offboard", "arm") and math.isfinite(msg.yaw):
                 self.yaw_rad = msg.yaw
+        elif mtype == "GLOBAL_POSITION_INT":
+            if self.step in ("wait_link", "prestream") and self.pos_ned_m is not None:
+                origin = self._gps_origin_enu(msg)
+                first = self.gps_start_enu_m is None
+                self.gps_start_enu_m = origin
+                off = math.hypot(origin[0] - self.start_enu_m[0], origin[1] - self.start_enu_m[1])
+                if first and off <= START_MISMATCH_M:
+                    self.detail += f" (GPS origin {off:.1f} m from start_enu_m)"
+                    self.changed = True
+                if off > START_MISMATCH_M:
+                    return out + self._fail(
+                        f"vehicle origin by GPS ({origin[0]:.1f}, {origin[1]:.1f}) is {off:.1f} m from the "
+                        f"scenario start_enu_m ({self.start_enu_m[0]:g}, {self.start_enu_m[1]:g}): not flying")
         elif mtype == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
             if self.step == "land":
@@ -176,7 +194,7 @@ class DroneMission:
         elif mtype == "COMMAND_ACK":
             self._on_ack(msg)
         if self.t_s is not None:  # also when finished: an e-stopped vehicle must not see a data-link loss
-            if self._last_hb_sent_t is None or self.t_s - self._last_hb_sent_t >= GCS_HEARTBEAT_PERIOD_S:
+            if self._last_hb_sent_t is None or not 0 <= self.t_s - self._last_hb_sent_t < GCS_HEARTBEAT_PERIOD_S:
                 self._last_hb_sent_t = self.t_s
                 out.append(link.gcs_heartbeat())
         if self.finished:
@@ -185,6 +203,11 @@ class DroneMission:
         if mtype == "LOCAL_POSITION_NED" and self._streaming and not self.finished:
             out += self._setpoint()
         return out
+
+    def _gps_origin_enu(self, gpi) -> tuple[float, float]:
+        """World ENU (x, y) of this vehicle's local-NED origin, from a GPS fix and the local position."""
+        north, east = ned_from_gps(gpi.lat / 1e7, gpi.lon / 1e7)
+        return east - self.pos_ned_m[1], north - self.pos_ned_m[0]
 
     def on_collision(self, other: str) -> list:
         """A CollisionEvent for this vehicle. Ground contact is expected on the ground and while landing."""

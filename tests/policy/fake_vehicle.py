@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 from services.common.mavlink import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, PX4_SUB_AUTO_LAND,
-                                     PX4_SUB_AUTO_LOITER, MavEndpoint, mavlink, px4_custom_mode, px4_mode_parts)
+                                     PX4_SUB_AUTO_LOITER, MavEndpoint, gps_from_ned, mavlink, px4_custom_mode, px4_mode_parts)
 
 OFFBOARD_STREAM_TIMEOUT_S = 0.5
 VELOCITY_TAU_S = 0.3
@@ -27,7 +27,7 @@ AUTO_LOITER = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
 class FakeVehicle:
     def __init__(self, uav_id: int, disturbance_ned_mps=(0.0, 0.0, 0.0), deny_offboard: int = 0,
                  deny_arm: int = 0, ignore_commands: bool = False, ack_arm: bool = True,
-                 horizontal_gain: float = 1.0):
+                 horizontal_gain: float = 1.0, gps_start_enu_m=None):
         self.uav_id = uav_id
         self.ep = MavEndpoint(1 + uav_id, 1)
         self.t = 0.0
@@ -41,6 +41,8 @@ class FakeVehicle:
         self.ignore_commands = ignore_commands
         self.ack_arm = ack_arm
         self.horizontal_gain = horizontal_gain  # 0: a vehicle stuck in the horizontal plane
+        self.gps_start_enu_m = gps_start_enu_m  # where it really is in the world (None: no GPS telemetry)
+        self._next_gps = 0.0
         self.sp_vel = (0.0, 0.0, 0.0)
         self.last_sp_t = -math.inf
         self.last_sp_ms = -1
@@ -138,6 +140,12 @@ class FakeVehicle:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             msgs.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
                                                           self.mode, mavlink.MAV_STATE_ACTIVE, 3))
+        if self.gps_start_enu_m is not None and self.t >= self._next_gps:
+            self._next_gps += 0.2
+            s = self.gps_start_enu_m
+            lat, lon = gps_from_ned(s[1] + self.pos[0], s[0] + self.pos[1])
+            msgs.append(mavlink.MAVLink_global_position_int_message(
+                ms, int(round(lat * 1e7)), int(round(lon * 1e7)), 488000, int(-self.pos[2] * 1000), 0, 0, 0, 0))
         if self.t >= self._next_ext:
             self._next_ext += 0.5
             if self.on_ground:

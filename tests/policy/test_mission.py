@@ -179,6 +179,20 @@ def test_arming_not_ready_is_retried_without_using_up_attempts_then_times_out():
     assert sends[-1][0] - sends[0][0] == pytest.approx(M.COMMAND_NOT_READY_TIMEOUT_S, abs=M.COMMAND_RETRY_DELAY_S + 0.1)
 
 
+def test_a_vehicle_spawned_away_from_the_scenario_start_is_not_flown():
+    # given GPS telemetry that puts the vehicle 2 m from its scenario start: flown
+    f, v = make_fleet(), FakeVehicle(0, gps_start_enu_m=(START[0] + 1.2, START[1] - 1.6, 0.0))
+    fly(f, {0: v}, 120)
+    assert f.missions[0].success
+    assert f.missions[0].gps_start_enu_m == pytest.approx((START[0] + 1.2, START[1] - 1.6), abs=0.05)
+    # given a vehicle the physics spawned 30 m east of its scenario start: refused before arming
+    f, v = make_fleet(), FakeVehicle(0, gps_start_enu_m=(START[0] + 30.0, START[1], 0.0))
+    fly(f, {0: v}, 60)
+    m = f.missions[0]
+    assert m.phase == "failed" and "30.0 m from the scenario start_enu_m" in m.detail
+    assert v.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == [] and not v.armed
+
+
 def test_speed_is_capped_at_the_autopilot_limit():
     f, v = make_fleet(speed_mps=15.0), FakeVehicle(0)
     fly(f, {0: v}, 120)
