@@ -187,7 +187,7 @@ class SafetyMonitor:
         if not ok.all():
             pos, vel = pos[ok], vel[ok]
         ids = [v.uav_id for v, good in zip(ws.vehicles, ok.tolist()) if good]
-        self.stale.saw_world(ids, now_s)
+        self.stale.saw_world(ids, now_s, t)
         self._speed.update(zip(ids, np.sqrt((vel * vel).sum(axis=1)).tolist()))
         present = set(ids)
 
@@ -262,7 +262,7 @@ class SafetyMonitor:
         return out
 
     def heartbeat(self, uav_id: int, now_s: float) -> None:
-        self.stale.saw_heartbeat(uav_id, now_s)
+        self.stale.saw_heartbeat(uav_id, now_s, self.t_sim_s if self.samples else math.nan)
 
     def clock(self, paused: bool, now_s: float) -> None:
         if self._paused and not paused:
@@ -277,8 +277,9 @@ class SafetyMonitor:
         for uav in sorted(self.stale.known()):
             key = ("stale", uav)
             seen.add(key)
-            why = self.stale.reasons(uav, now_s)
-            clear = not self.stale.reasons(uav, now_s, self.config.stale_timeout_s / 2)
+            t_sim = self.t_sim_s if self.samples else math.nan
+            why = self.stale.reasons(uav, now_s, t_sim_s=t_sim)
+            clear = not self.stale.reasons(uav, now_s, self.config.stale_timeout_s / 2, t_sim)
             self._edge(out, self._stale_ep.update(key, bool(why), clear, now_s, "; ".join(why)), self.t_sim_s)
         out.extend(self._collision_ends(self.t_sim_s))
         return out

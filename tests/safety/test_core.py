@@ -123,18 +123,23 @@ def test_collisions_group_repeated_reports_and_ignore_soft_landings():
 
 
 def test_stale_when_world_state_or_heartbeat_stops_and_fresh_again():
+    # realtime run: sim time = wall - 100
     m = SafetyMonitor(MonitorConfig(stale_timeout_s=2.0), "r1")
-    m.world_state(world(0.0, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=100.0)
+
+    def sample(wall):
+        m.world_state(world(wall - 100, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=wall)
+
+    sample(100.0)
     m.heartbeat(0, 100.0)
     assert m.tick(101.0).events == []
     # uav 1 never sent a HEARTBEAT: stale after the timeout; uav 0 stays fresh with heartbeats + states
     m.heartbeat(0, 101.9)
-    m.world_state(world(0.04, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=101.9)
+    sample(102.1)
     ev = m.tick(102.2).events
     assert [(e.kind, e.uav_ids) for e in ev] == [("stale", [1])] and "no HEARTBEAT ever" in ev[0].detail
     assert m.tick(102.3).events == []  # no flood
     # uav 0's heartbeats stop: stale by heartbeat only
-    m.world_state(world(0.06, [(0, (0, 0, 5), (0, 0, 0)), (1, (20, 0, 5), (0, 0, 0))]), now_s=104.0)
+    sample(104.0)
     ev = m.tick(104.05).events
     assert [(e.kind, e.uav_ids) for e in ev] == [("stale", [0])]
     assert "no HEARTBEAT for 2.1" in ev[0].detail and "WorldState" not in ev[0].detail
@@ -143,6 +148,33 @@ def test_stale_when_world_state_or_heartbeat_stops_and_fresh_again():
     m.heartbeat(1, 104.1)
     ev = m.tick(104.2).events
     assert sorted((e.uav_ids[0], e.phase) for e in ev) == [(0, "end"), (1, "end")]
+    # WorldStates stop (the physics died): both stale by WorldState, whatever the heartbeats say
+    m.heartbeat(0, 106.5)
+    m.heartbeat(1, 106.5)
+    ev = m.tick(106.6).events
+    assert [(e.uav_ids, "no WorldState entry for 2.6 s" in e.detail) for e in ev] == [([0], True), ([1], True)]
+
+
+def test_heartbeat_staleness_needs_the_timeout_in_sim_time_too():
+    # a lockstep run at RTF 0.25: the autopilot's 1 Hz (sim) HEARTBEAT comes every 4 s of wall time
+    m = SafetyMonitor(MonitorConfig(stale_timeout_s=2.0), "r1")
+    wall = 0.0
+    events = []
+    for k in range(200):
+        wall = k * 0.08  # 50 Hz sim telemetry = 12.5 Hz wall
+        t_sim = k * 0.02
+        m.world_state(world(t_sim, [(0, (0, 0, 5), (0, 0, 0))]), now_s=wall)
+        if k % 50 == 0:
+            m.heartbeat(0, wall)
+        events += m.tick(wall).events
+    assert events == []
+    # the autopilot dies: 2 s of sim (8 s of wall) later it is stale
+    for k in range(200, 320):
+        wall, t_sim = k * 0.08, k * 0.02
+        m.world_state(world(t_sim, [(0, (0, 0, 5), (0, 0, 0))]), now_s=wall)
+        events += m.tick(wall).events
+    assert [(e.kind, e.uav_ids) for e in events] == [("stale", [0])]
+    assert events[0].t_sim_s == pytest.approx(150 * 0.02 + 2.0, abs=0.03)  # last HEARTBEAT at k=150
 
 
 def test_no_staleness_while_paused():
