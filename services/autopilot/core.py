@@ -148,7 +148,11 @@ class Autopilot:
         if not self.est.origin_set:
             h.inside_geofence = True
             return
+        # predictive, as PX4's GF_PREDICT: test the braking point, so a hold stops near the fence
         x, y, z = self.est.world_enu()
+        bn, be, bd = self._brake_point()
+        pos = self.est.pos
+        x, y, z = x + be - pos[1], y + bn - pos[0], z - (bd - pos[2])
         p = self.p
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M:
             h.inside_geofence, h.geofence_reason = False, f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
