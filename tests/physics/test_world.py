@@ -177,3 +177,9 @@ def test_world_cli(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "buildings   20" in text and "starts" in text
     assert world_cli.main(["generate", "--out", str(out), "--spacing", "25"]) == 2
+
+
+def test_committed_default_world_is_current():
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[2] / "deploy" / "worlds" / "default.sdf"
+    assert path.read_text() == w.to_sdf(w.generate()), "regenerate: skylane world generate --out deploy/worlds/default.sdf"
