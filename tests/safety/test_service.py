@@ -133,9 +133,12 @@ def test_run_announce_rebinds_and_takes_the_scenario_safety_spec(stack):
     scenario = Scenario(name="announce", drones=[DroneSpec(start_enu_m=(0, 0, 0), waypoints_enu_m=[(10, 0, 10)])],
                         geofence_xy_m=50.0, safety=SafetySpec(on_geofence="land", estop_behaviour="land"))
     announce = session.declare_publisher(keys.run_announce_key())
+    announce.put(b"\x93garbage")  # not a RunAnnounce: counted, ignored
+    announce.put(codec.encode(RunAnnounce(run_id="bad run", state="starting", scenario_json="", t_wall_s=0.0)))
     announce.put(codec.encode(RunAnnounce(run_id="t2", state="starting", scenario_json=scenario.to_json(),
                                           t_wall_s=0.0)))
     st = wait_status(session, lambda st: st["run_id"] == "t2")
+    assert st["rejects"]["by_key"][keys.run_announce_key()] == 2
     assert st["run_id"] == "t2" and st["config"]["geofence_xy_m"] == 50.0 and st["config"]["on_geofence"] == "land"
     assert st["config"]["on_loss_of_separation"] == "estop"  # the explicit CLI flag still wins
     assert st["monitor"]["estop_latched"] is False and st["metrics"]["samples"] == 0
