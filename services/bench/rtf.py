@@ -39,8 +39,14 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
     return armed
 
 
-def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float) -> dict:
-    with local_stack(drones=drones, clock=clock) as stack:
+ZENOH_MODES = {
+    "client": {},  # every service a client of the hub: two hops per message
+    "peer": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]},  # direct after discovery via the hub
+}
+
+
+def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float, zenoh_mode: str = "client") -> dict:
+    with local_stack(drones=drones, clock=clock, zenoh=ZENOH_MODES[zenoh_mode]) as stack:
         session = stack.session
         watch = ClockWatch(session, stack.cfg.run)
         alive = {}
@@ -67,7 +73,7 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float)
             c1, w1 = watch.last, watch.t_recv
             rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
             return {
-                "drones": drones, "clock": clock, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
+                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
                 "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
@@ -87,21 +93,23 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seconds", type=float, default=15.0, help="wall-clock measurement window")
     p.add_argument("--warmup-s", type=float, default=3.0, help="sim seconds to skip after take-off")
     p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
+    p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["client"],
+                   help="client: through the hub; peer: gossip discovery, then direct (measured side by side)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rows, results = [], []
-    for n in args.drones:
-        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s)
+    for n, mode in [(n, m) for n in args.drones for m in args.zenoh_mode]:
+        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode)
         results.append(r)
         holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
-        rows.append([n, r["clock"], f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
+        rows.append([n, r["clock"], mode, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
                      f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
                      f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
-        print(table(rows[-1:], ["drones", "clock", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB",
+        print(table(rows[-1:], ["drones", "clock", "zenoh", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB",
                                 "RTF>=1"]), flush=True)
     print()
-    print(table(rows, ["drones", "clock", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]))
+    print(table(rows, ["drones", "clock", "zenoh", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]))
     print("CPU is percent of one core summed over every process of the stack (hub, physics, autopilots).")
     write_json(args.json, {"bench": "rtf", "results": results})
     return 0

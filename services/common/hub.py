@@ -1,4 +1,8 @@
-"""The embedded Zenoh hub: a Python session in router mode (no zenohd binary is needed)."""
+"""The embedded Zenoh hub: a Python session in router mode (no zenohd binary is needed).
+
+Gossip is on so that services configured as peers discover each other through the hub and
+then talk directly (one hop instead of two); clients are unaffected.
+"""
 
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     runtime.setup_logging(args.log_level)
-    settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB])
+    settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB], gossip=True)
     stop = runtime.shutdown_event()
     with runtime.session_scope(settings) as session, runtime.liveliness(session, "hub", "main"):
         log.info("hub up, listening on %s", ", ".join(settings.listen))

@@ -9,14 +9,15 @@ from typing import Iterator
 
 from services.common import procs
 from services.deploy.config import LaunchConfig
-from services.deploy.launcher import Launcher, ensure_world, plan
+from services.deploy.launcher import Launcher, ensure_world, plan, write_zenoh_file
 
 
 @contextlib.contextmanager
 def local_stack(drones: int = 3, clock: str = "realtime", services: tuple[str, ...] = ("physics", "autopilots"),
                 work_dir: str | Path | None = None, udp: bool = False, extra: dict | None = None,
                 log_level: str = "WARNING", seed: int = 0, world: str | None = None,
-                control_port: int | None = None, ready_timeout_s: float = 90.0) -> Iterator[Launcher]:
+                control_port: int | None = None, ready_timeout_s: float = 90.0,
+                zenoh: dict | None = None) -> Iterator[Launcher]:
     """Start hub + ``services`` on a free port; yields the running Launcher (its ``session`` is a
     connected Zenoh client for the caller). Everything is stopped (SIGINT, then kill) on exit."""
     tmp = None
@@ -30,9 +31,9 @@ def local_stack(drones: int = 3, clock: str = "realtime", services: tuple[str, .
         udp_local_base=procs.free_udp_port() if udp else 14580,
         udp_gcs_port=procs.free_udp_port() if udp else 14550,
         control_port=control_port or procs.free_port(), work_dir=str(work_dir), log_level=log_level, seed=seed,
-        world=world)
+        world=world, zenoh=zenoh or {})
     world_file = ensure_world(cfg) if "physics" in services else ""
-    launcher = Launcher(cfg, plan(cfg, world_file, extra), Path(work_dir) / "logs", ready_timeout_s=ready_timeout_s)
+    launcher = Launcher(cfg, plan(cfg, world_file, extra, write_zenoh_file(cfg)), Path(work_dir) / "logs", ready_timeout_s=ready_timeout_s)
     launcher.start()
     try:
         yield launcher

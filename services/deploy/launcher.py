@@ -6,6 +6,7 @@ liveliness token means each one is ready. ``Launcher`` runs a plan.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -36,10 +37,20 @@ def zenoh_args(settings: ZenohSettings) -> list[str]:
     return out
 
 
-def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None = None) -> list[ProcessSpec]:
-    """The processes of this host, in start order. ``extra`` appends arguments per service name."""
+def write_zenoh_file(cfg: LaunchConfig) -> str:
+    """The services' Zenoh settings as a JSON file in work_dir (passed as --zenoh-config)."""
+    path = Path(cfg.work_dir) / "zenoh.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"zenoh": cfg.zenoh_settings().to_dict()}, indent=2) + "\n")
+    return str(path)
+
+
+def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None = None,
+         zenoh_file: str | None = None) -> list[ProcessSpec]:
+    """The processes of this host, in start order. ``extra`` appends arguments per service name;
+    ``zenoh_file`` (see ``write_zenoh_file``) carries every Zenoh setting, else mode/endpoints go as flags."""
     extra = extra or {}
-    z = zenoh_args(cfg.zenoh_settings())
+    z = ["--zenoh-config", zenoh_file] if zenoh_file else zenoh_args(cfg.zenoh_settings())
     common = ["--log-level", cfg.log_level]
     specs: list[ProcessSpec] = []
     if cfg.hub_listen:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from services.common import runtime
 from services.deploy.config import SERVICES, ConfigError, LaunchConfig
-from services.deploy.launcher import LaunchError, Launcher, ensure_world, plan
+from services.deploy.launcher import LaunchError, Launcher, ensure_world, plan, write_zenoh_file
 
 log = logging.getLogger("skylane.up")
 
@@ -60,7 +60,7 @@ def main(argv: list[str]) -> int:
         return 2
     log_dir = Path(cfg.work_dir) / "logs"
     stop = runtime.shutdown_event()
-    launcher = Launcher(cfg, plan(cfg, world), log_dir)
+    launcher = Launcher(cfg, plan(cfg, world, zenoh_file=write_zenoh_file(cfg)), log_dir)
     try:
         launcher.start()
     except LaunchError as exc:
