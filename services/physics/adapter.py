@@ -44,6 +44,12 @@ RTF_WINDOW_S = 1.0
 REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
 CTL_REPLY_TIMEOUT_S = 20.0
 VERBS = ("pause", "resume", "status", "start", "stop")
+_packer = msgpack.Packer(use_bin_type=True)
+
+
+def _pack(wire: dict) -> bytes:
+    """A message's wire map as msgpack, as ``codec.encode`` would (tests check the bytes)."""
+    return _packer.pack(wire)
 
 
 @dataclass
@@ -114,6 +120,18 @@ class Run:
     rt_base_wall: float = 0.0
     rt_base_step: int = 0
     collisions: int = 0
+
+
+def vehicle_wire(run: Run, i: int) -> dict:
+    """messages.VehicleState of vehicle ``i`` as its wire map (what codec.encode produces; built directly
+    because it is on the hot path)."""
+    core = run.core
+    d = core.drones[i]
+    q = d.quat
+    return {"uav_id": i, "t_sim_s": core.t_sim_s, "pos_enu_m": d.pos, "vel_enu_mps": d.vel,
+            "quat_wxyz": (q[3], q[0], q[1], q[2]), "ang_vel_flu_radps": d.ang_vel_flu(),
+            "motor_cmd": tuple(d.cmd), "airspeed_mps": d.airspeed_mps, "collided": d.collided,
+            "alive": run.links[i].alive}
 
 
 class PhysicsAdapter:
@@ -544,22 +562,13 @@ class PhysicsAdapter:
         if core.step_count % self._every_tel == 0:
             self._publish_telemetry(run)
 
-    def _vehicle_state(self, run: Run, i: int) -> messages.VehicleState:
-        core = run.core
-        d = core.drones[i]
-        return messages.VehicleState(
-            uav_id=i, t_sim_s=core.t_sim_s, pos_enu_m=tuple(d.pos), vel_enu_mps=tuple(d.vel),
-            quat_wxyz=(d.quat[3], d.quat[0], d.quat[1], d.quat[2]), ang_vel_flu_radps=d.ang_vel_flu(),
-            motor_cmd=tuple(d.cmd), airspeed_mps=d.airspeed_mps, collided=d.collided, alive=run.links[i].alive)
-
     def _publish_telemetry(self, run: Run) -> None:
         core = run.core
-        states = [self._vehicle_state(run, i) for i in range(len(run.links))]
+        states = [vehicle_wire(run, i) for i in range(len(run.links))]
         for i, st in enumerate(states):
-            run.state_pubs[i].put(codec.encode(st))
-        run.world_pub.put(codec.encode(messages.WorldState(
-            run_id=run.spec.run_id, t_sim_s=core.t_sim_s, step=core.step_count, wind_enu_mps=tuple(core.wind),
-            vehicles=states)))
+            run.state_pubs[i].put(_pack(st))
+        run.world_pub.put(_pack({"run_id": run.spec.run_id, "t_sim_s": core.t_sim_s, "step": core.step_count,
+                                 "wind_enu_mps": tuple(core.wind), "vehicles": states}))
         now = time.monotonic()
         run.rtf_hist.append((now, core.t_sim_s))
         while len(run.rtf_hist) > 2 and now - run.rtf_hist[1][0] >= RTF_WINDOW_S:
@@ -575,6 +584,6 @@ class PhysicsAdapter:
 
     def _publish_clock(self, run: Run) -> None:
         core = run.core
-        run.clock_pub.put(codec.encode(messages.Clock(
-            run_id=run.spec.run_id, t_sim_s=core.t_sim_s, step=core.step_count, t_wall_s=time.time(),
-            rtf=0.0 if self.paused else self._rtf(run), mode=run.spec.clock, paused=self.paused)))
+        run.clock_pub.put(_pack({"run_id": run.spec.run_id, "t_sim_s": core.t_sim_s, "step": core.step_count,
+                                 "t_wall_s": time.time(), "rtf": 0.0 if self.paused else self._rtf(run),
+                                 "mode": run.spec.clock, "paused": self.paused}))
