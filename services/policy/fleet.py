@@ -114,5 +114,11 @@ class Fleet:
         return all(m.finished for m in self.missions.values())
 
     @property
+    def safe_to_leave(self) -> bool:
+        """Finished, and no aborted/failed vehicle still in the air (leaving drops the GCS link, and a
+        PX4-like autopilot answers a data-link loss with NAV_DLL_ACT, e.g. return to launch)."""
+        return self.finished and all(m.step == "done" or m.on_ground for m in self.missions.values())
+
+    @property
     def all_succeeded(self) -> bool:
         return all(m.success for m in self.missions.values())

@@ -2,7 +2,9 @@
 
 With ``--scenario`` it flies run ``--run`` at once; it also follows run announcements (a new run
 id is flown from its announced scenario, "stopped" stops sending). ``--exit-when-done`` exits once
-every drone is done, failed or aborted: exit code 0 when every drone succeeded, 1 otherwise.
+every drone is done, failed or aborted and none of the failed/aborted ones is still in the air
+(leaving drops the GCS heartbeat, and the autopilot answers a data-link loss by returning to launch):
+exit code 0 when every drone succeeded, 1 otherwise.
 Bad arguments or an unflyable scenario exit with code 2 and the field at fault.
 """
 

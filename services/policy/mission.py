@@ -142,6 +142,13 @@ class DroneMission:
         return self.step == "done" and not self.collided and self.waypoint_index >= self.waypoint_count
 
     @property
+    def on_ground(self) -> bool:
+        """The autopilot reports it on the ground or disarmed (or it never showed up)."""
+        if self.heartbeat is None:
+            return True
+        return not link.is_armed(self.heartbeat) or self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    @property
     def streaming(self) -> bool:
         return self._streaming
 

@@ -228,13 +228,16 @@ class PolicyService:
                 self.publish_progress()
             fleet = self.fleet
             if fleet is not None and fleet.finished:
-                with self._lock:
-                    self._publish_changes(self._binding)
                 ok = fleet.all_succeeded
                 if not self.runs_finished or self.runs_finished[-1][0] != fleet.run_id:
                     self.runs_finished.append((fleet.run_id, ok))
-                    log.info("run %s: every drone finished (%s)", fleet.run_id, "all succeeded" if ok else "not all succeeded")
-                if exit_when_done:
+                    log.info("run %s: every drone finished (%s)", fleet.run_id,
+                             "all succeeded" if ok else "not all succeeded")
+                    if exit_when_done and not fleet.safe_to_leave:
+                        log.warning("run %s: staying up (GCS heartbeat) until the aborted/failed drones are on "
+                                    "the ground; leaving now would trigger their data-link-loss failsafe",
+                                    fleet.run_id)
+                if exit_when_done and fleet.safe_to_leave:
                     self.publish_progress()
                     return ok
             elif exit_when_done and self.runs_finished and fleet is None:

@@ -247,7 +247,15 @@ def test_estop_aborts_and_stops_setpoints():
     assert vs[0].sp_count > n0 and phase(f, 0) == "enroute"
     # an e-stop with no ids aborts everyone
     f.on_estop(EstopCommand("r1", "req-2", 0.0))
-    assert phase(f, 0) == "aborted"
+    assert phase(f, 0) == "aborted" and f.finished
+    # the service must not leave (dropping the GCS link) while they are in the air
+    assert not f.safe_to_leave
+    hbs = len(vs[0].received("HEARTBEAT"))
+    for v in vs.values():
+        v.mode = AUTO_LAND  # the autopilots land them
+    fly(f, vs, 60, until=lambda: f.safe_to_leave)
+    assert f.safe_to_leave and all(v.on_ground for v in vs.values())
+    assert len(vs[0].received("HEARTBEAT")) > hbs  # the GCS heartbeat went on meanwhile
 
 
 def test_leaving_offboard_in_flight_fails_and_stops_streaming():

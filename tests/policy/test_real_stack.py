@@ -8,6 +8,7 @@ prints how the flight went (phases, sim/wall time, separations, street deviation
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -17,10 +18,11 @@ import time
 from pathlib import Path
 
 import msgpack
+import psutil
 import pytest
 
 from services.common import codec, keys, procs
-from services.common.messages import CollisionEvent, WorldState
+from services.common.messages import CollisionEvent, EstopCommand, WorldState
 from services.common.scenario import load_scenario
 from services.common.zenoh_settings import ZenohSettings
 from tests.policy.zenoh_vehicles import ProgressWatch
@@ -41,6 +43,8 @@ class Flight:
         self.collisions: list[CollisionEvent] = []
         self.t_sim_s = 0.0
         self.n = 0
+        self.speeds: list[float] = []
+        self.alts: list[float] = []
         self._subs = [session.declare_subscriber(keys.run_key(run, "world_state"), self._on_ws),
                       session.declare_subscriber(keys.run_key(run, "world_collision"), self._on_col)]
 
@@ -50,6 +54,8 @@ class Flight:
             self.n += 1
             self.t_sim_s = ws.t_sim_s
             ps = [v.pos_enu_m for v in ws.vehicles]
+            self.speeds = [math.sqrt(sum(c * c for c in v.vel_enu_mps)) for v in ws.vehicles]
+            self.alts = [p[2] for p in ps]
             for a in range(len(ps)):
                 p = ps[a]
                 self.max_alt_m = max(self.max_alt_m, p[2])
@@ -72,7 +78,10 @@ class Flight:
             s.undeclare()
 
 
-def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0) -> dict:
+def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0, estop_at_s: float | None = None,
+             estop_watch_s: float = 15.0, exit_when_done: bool = True) -> dict:
+    """Fly the demo; with ``estop_at_s`` publish an e-stop (hover, physics keeps running) at that sim time
+    and watch ``estop_watch_s`` sim seconds more."""
     run = "demoflight"
     port = procs.free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -103,15 +112,33 @@ def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0) -
         assert reply.get("ok"), reply
         result["starts_enu_m"] = reply.get("starts_enu_m")
         t0 = time.monotonic()
-        pol = procs.ServiceProcess("policy", ["policy", "--scenario", "demo", "--run", run, "--exit-when-done", *z],
-                                   log_dir=log_dir)
+        pol = procs.ServiceProcess("policy", ["policy", "--scenario", "demo", "--run", run, *z] +
+                                   (["--exit-when-done"] if exit_when_done else []), log_dir=log_dir)
         started.append(pol)
-        try:
-            code = pol.proc.wait(timeout=timeout_s)
-        except Exception:
-            code = None
+        ps = psutil.Process(pol.pid)
+        cpu_s = 0.0
+        estop_sent = None
+        while (pol.alive() or estop_sent is not None) and time.monotonic() - t0 < timeout_s:
+            with contextlib.suppress(psutil.Error):
+                c = ps.cpu_times()
+                cpu_s = c.user + c.system
+            if estop_at_s is not None and estop_sent is None and flight.t_sim_s >= estop_at_s:
+                estop_sent = flight.t_sim_s
+                session.put(keys.run_key(run, "safety_estop"), codec.encode(EstopCommand(
+                    run_id=run, request_id="flight-estop", t_wall_s=time.time(), behaviour="hover",
+                    pause_physics=False, reason="test e-stop")))
+            if estop_sent is not None and flight.t_sim_s >= estop_sent + estop_watch_s:
+                break
+            time.sleep(0.2)
+        code = pol.proc.poll()
         result["wall_s"] = round(time.monotonic() - t0, 1)
         result["policy_exit"] = code
+        result["policy_cpu_s"] = round(cpu_s, 1)
+        if estop_sent is not None:
+            result["estop_at_s"] = round(estop_sent, 1)
+            with flight.lock:
+                result["speeds_after_estop_mps"] = [round(s, 2) for s in flight.speeds]
+                result["alts_after_estop_m"] = [round(a, 1) for a in flight.alts]
         with flight.lock:
             result.update(t_sim_s=round(flight.t_sim_s, 1), min_separation_m=round(flight.min_sep_m, 2),
                           min_separation_at=flight.min_sep_at, max_street_deviation_m=round(flight.max_street_dev_m, 2),
@@ -146,23 +173,28 @@ def main(argv=None) -> int:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--log-dir", default=None)
+    p.add_argument("--estop-at-s", type=float, default=None, help="e-stop (hover) at this sim time, watch 15 s more")
+    p.add_argument("--policy-stays", action="store_true", help="run the policy without --exit-when-done")
     a = p.parse_args(argv)
     log_dir = Path(a.log_dir or tempfile.mkdtemp(prefix="skylane-demoflight-"))
-    r = fly_demo(log_dir, a.clock)
+    r = fly_demo(log_dir, a.clock, estop_at_s=a.estop_at_s, exit_when_done=not a.policy_stays)
     r["log_dir"] = str(log_dir)
     rows = [("clock", r["clock"]), ("policy exit", r["policy_exit"]), ("sim s", r["t_sim_s"]), ("wall s", r["wall_s"]),
-            ("RTF", r["rtf"]), ("min separation m", r["min_separation_m"]),
+            ("RTF", r["rtf"]), ("policy CPU s", r["policy_cpu_s"]), ("min separation m", r["min_separation_m"]),
             ("max street deviation m", r["max_street_deviation_m"]), ("collisions", len(r["collisions"]))]
     for i, d in r["drones"].items():
         last = d["last"] or {}
         rows.append((f"uav {i}", f"{last.get('phase')} success={last.get('success')} "
                                  f"t={last.get('t_sim_s', 0):.1f} {last.get('detail', '')}"))
+    if "estop_at_s" in r:
+        rows += [("e-stop at sim s", r["estop_at_s"]), ("speeds 15 s later", r["speeds_after_estop_mps"]),
+                 ("altitudes 15 s later", r["alts_after_estop_m"])]
     w = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{w}}  {v}")
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1, default=str))
-    return 0 if r["policy_exit"] == 0 else 1
+    return 0 if r["policy_exit"] == 0 or "estop_at_s" in r else 1
 
 
 if __name__ == "__main__":
