@@ -93,7 +93,10 @@ class MavEndpoint:
         self.bad_frames = 0
 
     def pack(self, msg) -> bytes:
-        return msg.pack(self.mav)
+        """Frame bytes; the sequence number goes up by one per frame (as pymavlink's ``send`` does)."""
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return data
 
     def parse(self, data: bytes) -> list:
         out = []
