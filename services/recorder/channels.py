@@ -123,3 +123,35 @@ def looks_like_mavlink2(payload: bytes) -> str | None:
     if payload[0] != MAVLINK2_STX:
         return f"first byte 0x{payload[0]:02x} is not the MAVLink 2 start 0xfd"
     return None
+
+
+class SeqTracker:
+    """MAVLink 2 frames lost before the recorder on one key, from sequence numbers per (sysid, compid).
+
+    A sender's sequence number goes up by one per frame (mod 256); a forward jump of ``k`` (< 128)
+    counts ``k`` lost frames, a backward one is a duplicate or reordering (counted apart). An
+    estimate: more than 127 frames lost in a row look like reordering.
+    """
+
+    __slots__ = ("_next", "gaps", "reordered")
+
+    def __init__(self) -> None:
+        self._next: dict[int, int] = {}
+        self.gaps = 0
+        self.reordered = 0
+
+    def feed(self, payload: bytes) -> None:
+        n, i, nxt = len(payload), 0, self._next
+        while i + MAVLINK2_MIN_FRAME <= n and payload[i] == MAVLINK2_STX:
+            seq, src = payload[i + 4], payload[i + 5] << 8 | payload[i + 6]
+            expected = nxt.get(src)
+            if expected is None or seq == expected:
+                nxt[src] = (seq + 1) & 0xFF
+            else:
+                gap = (seq - expected) & 0xFF
+                if gap < 128:
+                    self.gaps += gap
+                    nxt[src] = (seq + 1) & 0xFF
+                else:
+                    self.reordered += 1
+            i += MAVLINK2_MIN_FRAME + payload[i + 1] + (13 if payload[i + 2] & 1 else 0)

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from services.recorder.writer import McapRecording, count_table
+from services.recorder.channels import SeqTracker, spec_for_key
+from services.recorder.writer import TOTAL_FIELDS, McapRecording, count_table
 
 log = logging.getLogger("skylane.recorder")
 
@@ -31,12 +32,18 @@ class Sink:
         self.run_id = run_id
         self.received: dict[str, int] = {}
         self.dropped: dict[str, int] = {}
+        self._seq: dict[str, SeqTracker | None] = {}  # MAVLink keys: frames lost before us
 
     def offer(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Queue one message; False (and counted as dropped) if the queue is full. Never blocks."""
         p = self._p
         with p._cond:
             self.received[key] = self.received.get(key, 0) + 1
+            tracker = self._seq.get(key, False)
+            if tracker is False:
+                tracker = self._seq[key] = SeqTracker() if spec_for_key(key).kind == "mavlink" else None
+            if tracker is not None:
+                tracker.feed(payload)
             if len(p._queue) >= p.max_messages:
                 self.dropped[key] = self.dropped.get(key, 0) + 1
                 p.dropped_total += 1
@@ -45,6 +52,10 @@ class Sink:
             if p._writer_waiting:
                 p._cond.notify()
         return True
+
+    def seq_gaps(self) -> dict[str, int]:
+        """Per MAVLink key: frames missing in the sequence numbers (lost before the recorder)."""
+        return {k: t.gaps for k, t in list(self._seq.items()) if t is not None}
 
 
 @dataclass
@@ -124,9 +135,9 @@ class Pipeline:
             depth = len(self._queue)
             received = dict(sink.received) if sink else {}
             dropped = dict(sink.dropped) if sink else {}
-        table = count_table(dict(rec.counts) if rec else {}, received, dropped) if (rec or sink) else {}
-        totals = {name: sum(row[name] for row in table.values()) for name in ("received", "written", "rejected",
-                                                                              "dropped")}
+            gaps = sink.seq_gaps() if sink else {}
+        table = count_table(dict(rec.counts) if rec else {}, received, dropped, gaps) if (rec or sink) else {}
+        totals = {name: sum(row.get(name, 0) for row in table.values()) for name in TOTAL_FIELDS}
         return {
             "state": "recording" if rec is not None else "idle",
             "run_id": rec.run_id if rec else None,
@@ -194,12 +205,13 @@ class Pipeline:
         with self._cond:
             received = dict(sink.received) if sink else {}
             dropped = dict(sink.dropped) if sink else {}
-        path = rec.close(received, dropped)
-        counts = count_table(rec.counts, received, dropped)
+            gaps = sink.seq_gaps() if sink else {}
+        path = rec.close(received, dropped, gaps)
+        counts = count_table(rec.counts, received, dropped, gaps)
         with self._cond:  # status shows "idle" only once the file is complete and listed
             self.closed_files.append(ClosedFile(rec.run_id, str(path), counts))
             self._current, self._current_sink = None, None
-        totals = {n: sum(r[n] for r in counts.values()) for n in ("received", "written", "rejected", "dropped")}
+        totals = {n: sum(r.get(n, 0) for r in counts.values()) for n in TOTAL_FIELDS}
         log.info("closed %s: %s", path, ", ".join(f"{k} {v}" for k, v in totals.items()))
 
 

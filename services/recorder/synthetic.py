@@ -28,14 +28,25 @@ def safety_event_nan(run: str) -> SafetyEvent:
     return SafetyEvent(run_id=run, t_sim_s=1.0, kind="stale", uav_ids=[0], severity="info", detail="x")
 
 
+_ENDPOINTS: dict[tuple[int, str], MavEndpoint] = {}
+
+
+def _endpoint(uav_id: int, channel: str) -> MavEndpoint:
+    """One MAVLink sender per vehicle and channel, so frames on a key have consecutive sequence numbers."""
+    ep = _ENDPOINTS.get((uav_id, channel))
+    if ep is None:
+        ep = _ENDPOINTS[(uav_id, channel)] = MavEndpoint(system_id=1 + uav_id)
+    return ep
+
+
 def hil_actuator(uav_id: int, i: int) -> bytes:
-    ep = MavEndpoint(system_id=1 + uav_id)
+    ep = _endpoint(uav_id, "sim_actuator")
     msg = mavlink.MAVLink_hil_actuator_controls_message(i * 4000, [0.1 * (i % 10)] * 16, 0, 0)
     return ep.pack(msg)
 
 
 def heartbeat(uav_id: int) -> bytes:
-    ep = MavEndpoint(system_id=1 + uav_id)
+    ep = _endpoint(uav_id, "mavlink_out")
     return ep.pack(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3))
 
 
@@ -49,14 +60,14 @@ def run_keys(run: str) -> dict[str, str]:
 
 
 def hil_sensor(uav_id: int, i: int) -> bytes:
-    ep = MavEndpoint(system_id=1 + uav_id)
+    ep = _endpoint(uav_id, "sim_sensor")
     msg = mavlink.MAVLink_hil_sensor_message(i * 4000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.01 * i, 0.21, 0.0, 0.42,
                                              1013.0, 0.0, 10.0, 20.0, 0x1FFF)
     return ep.pack(msg)
 
 
 def attitude(uav_id: int, i: int) -> bytes:
-    ep = MavEndpoint(system_id=1 + uav_id)
+    ep = _endpoint(uav_id, "mavlink_out")
     return ep.pack(mavlink.MAVLink_attitude_message(i * 10, 0.01, 0.02, 0.03, 0.0, 0.0, 0.0))
 
 
@@ -66,7 +77,9 @@ RUN_RATES_HZ = {"world_state": 50, "clock": 50}
 
 
 def nominal_second(run: str, n_uav: int = 3) -> list[tuple[float, str, bytes]]:
-    """One second of a run's traffic at real time: (offset s, key, payload), sorted by offset."""
+    """One second of a run's traffic at real time: (offset s, key, payload), sorted by offset.
+
+    MAVLink sequence numbers continue from the previous call, so consecutive seconds join up."""
     out = []
     for uav in range(n_uav):
         for channel, hz in UAV_RATES_HZ.items():

@@ -36,6 +36,7 @@ DEFAULT_CHUNK_BYTES = 1024 * 1024
 PART_SUFFIX = ".part"
 PROFILE = "skylane"
 COUNT_FIELDS = ("received", "written", "rejected", "dropped")
+TOTAL_FIELDS = COUNT_FIELDS + ("seq_gaps",)
 MAX_SIM_TIME_S = 9.2e9  # publish time is a uint64 of ns
 
 
@@ -202,12 +203,13 @@ class McapRecording:
         return False
 
     # -- close -----------------------------------------------------------------------------------
-    def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None) -> Path:
+    def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None,
+              seq_gaps: dict[str, int] | None = None) -> Path:
         """Write the ``counts`` metadata, finish the MCAP (summary, footer) and rename ``.part`` away."""
         if self.closed:
             return self.path
-        table = count_table(self.counts, received or {}, dropped or {})
-        record = {f"total_{name}": str(sum(row[name] for row in table.values())) for name in COUNT_FIELDS}
+        table = count_table(self.counts, received or {}, dropped or {}, seq_gaps)
+        record = {f"total_{name}": str(sum(row.get(name, 0) for row in table.values())) for name in TOTAL_FIELDS}
         record.update({key: json.dumps(row, separators=(",", ":")) for key, row in table.items()})
         self._writer.add_metadata("counts", record)
         self._writer.finish()
@@ -219,12 +221,16 @@ class McapRecording:
         return self.path
 
 
-def count_table(written: dict[str, ChannelCounts], received: dict[str, int],
-                dropped: dict[str, int]) -> dict[str, dict[str, int]]:
-    """Per key: received, written, rejected, dropped (received = written + rejected + dropped)."""
+def count_table(written: dict[str, ChannelCounts], received: dict[str, int], dropped: dict[str, int],
+                seq_gaps: dict[str, int] | None = None) -> dict[str, dict[str, int]]:
+    """Per key: received, written, rejected, dropped (received = written + rejected + dropped), and for
+    MAVLink keys seen by a live subscriber ``seq_gaps``: frames missing before the recorder."""
+    seq_gaps = seq_gaps or {}
     out = {}
     for key in sorted(set(written) | set(received) | set(dropped)):
         c = written.get(key) or ChannelCounts()
-        out[key] = {"received": received.get(key, c.written + c.rejected + dropped.get(key, 0)),
-                    "written": c.written, "rejected": c.rejected, "dropped": dropped.get(key, 0)}
+        row = out[key] = {"received": received.get(key, c.written + c.rejected + dropped.get(key, 0)),
+                          "written": c.written, "rejected": c.rejected, "dropped": dropped.get(key, 0)}
+        if key in seq_gaps:
+            row["seq_gaps"] = seq_gaps[key]
     return out

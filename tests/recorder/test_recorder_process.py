@@ -106,13 +106,17 @@ def test_recorder_writes_exactly_what_was_published(hub, session, tmp_path):
     try:
         assert watch.wait_for({RECORDER_TOKEN}, 30), "recorder never came up"
         sent = _payloads(run)
+        gappy = keys.uav_key(run, 2, "mavlink_in")  # 5 frames never published: seq_gaps 5
+        frames = [synthetic.hil_actuator(2, i) for i in range(N + 5)]
+        sent[gappy] = frames[:10] + frames[15:]
         pubs = {key: _matched_publisher(s, key) for key in sent}
         for i in range(N):
             for key, payloads in sent.items():
                 pubs[key].put(payloads[i])
-        _wait(lambda: _status(s).get("totals", {}).get("written") == 5 * N, what="recorder to write all")
+        _wait(lambda: _status(s).get("totals", {}).get("written") == 6 * N, what="recorder to write all")
         st = _status(s)
         assert st["state"] == "recording" and st["run_id"] == run and st["totals"]["dropped"] == 0
+        assert st["channels"][gappy]["seq_gaps"] == 5 and st["totals"]["seq_gaps"] == 5
     finally:
         rc = proc.stop()
     assert rc == 0
@@ -133,7 +137,11 @@ def test_recorder_writes_exactly_what_was_published(hub, session, tmp_path):
                    [codec.decode(cls, p) for p in payloads]
     counts = meta["counts"]
     for key in sent:
-        assert json.loads(counts[key]) == {"received": N, "written": N, "rejected": 0, "dropped": 0}
+        want = {"received": N, "written": N, "rejected": 0, "dropped": 0}
+        if keys.parse_key(key).channel not in ("world_state", "clock"):
+            want["seq_gaps"] = 5 if key == gappy else 0
+        assert json.loads(counts[key]) == want
+    assert counts["total_seq_gaps"] == "5"
     assert meta["skylane"]["run_id"] == run
 
 

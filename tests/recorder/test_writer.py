@@ -217,3 +217,24 @@ def test_pipeline_rebind_puts_each_run_in_its_own_file(tmp_path):
         assert len(msgs) == n and meta["scenario"]["scenario_json"] == scen
         assert all(WorldState is not None and json.loads(m.data)["run_id"] == name for _, _, m in msgs)
     assert not list(tmp_path.glob("*.part"))
+
+
+def test_seq_tracker_counts_missing_frames_per_sender():
+    from services.common.mavlink import MavEndpoint, mavlink
+    a, b = MavEndpoint(system_id=1), MavEndpoint(system_id=2)
+    hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3)
+    fa = [a.pack(hb) for _ in range(300)]  # wraps past 255
+    fb = [b.pack(hb) for _ in range(10)]
+    tracker = channels.SeqTracker()
+    for i, f in enumerate(fa):
+        if i not in (5, 6, 7, 260):
+            tracker.feed(f)
+        if i < 10 and i != 3:
+            tracker.feed(fb[i])
+    assert tracker.gaps == 5 and tracker.reordered == 0
+    tracker.feed(fa[290])  # an older frame again: a duplicate, not 246 lost
+    assert tracker.gaps == 5 and tracker.reordered == 1
+    two = channels.SeqTracker()
+    two.feed(fa[0] + fa[1])  # several frames in one payload
+    two.feed(fa[3])
+    assert two.gaps == 1
