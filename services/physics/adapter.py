@@ -9,9 +9,10 @@ Lockstep: step k+1 happens once every live vehicle answered step k. A vehicle be
 its token ``@live/autopilot/<i>`` appears or a reply arrives; it is lost (alive=False, motors
 off) when its token goes (then only a new token revives it) or it does not answer within
 ``lockstep_timeout_s`` wall seconds (then its next reply revives it). A
-vehicle that becomes live while a step is pending gets that step's sensor frames (again); the
-same bytes are re-sent every ``RESEND_S`` to a live vehicle that has not answered, so an
-autopilot must answer a repeated ``time_usec`` again (without integrating it twice).
+vehicle that becomes live while a step is pending gets that step's sensor frames (again), and
+the same bytes are re-sent once to a live vehicle that has not answered after half the timeout,
+so an autopilot should answer a repeated ``time_usec`` again with the same reply (without
+integrating it twice). Only the first reply carrying the pending ``time_usec`` counts.
 Real time: steps on absolute wall deadlines, holding each vehicle's latest command.
 
 Threads: Zenoh callbacks only record replies, tokens and requests under one Condition; the
@@ -38,7 +39,7 @@ from .core import CoreConfig, PhysicsCore
 
 log = logging.getLogger("skylane.physics")
 
-RESEND_S = 0.1  # re-send a pending step's sensor frames to a live vehicle that has not answered
+RESEND_FRACTION = 0.5  # re-send a pending step's frames once, after this fraction of the lockstep timeout
 IDLE_CLOCK_S = 0.5  # Clock heartbeat (wall) while paused or waiting for autopilots
 RTF_WINDOW_S = 1.0
 REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
@@ -91,6 +92,8 @@ class Link:
     alive: bool = False
     latest: hil.ActuatorCommand | None = None
     answered: bool = False  # for the pending lockstep step
+    step_cmd: hil.ActuatorCommand | None = None  # the first reply to the pending step
+    resent: bool = False  # the one timed re-send of the pending step is done
     sent_wall: float = 0.0  # last (re)send of the pending step
     since_wall: float = 0.0  # when it became responsible for the pending step
     resend: bool = False  # became live while a step was pending
@@ -273,6 +276,7 @@ class PhysicsAdapter:
                 self._set_alive(run, uav, True, "it answered")
             if cmd.time_usec == run.awaiting_usec and not link.answered:
                 link.answered = True
+                link.step_cmd = cmd
                 if all(lk.answered or not lk.alive for lk in run.links):
                     self._cv.notify_all()
             elif link.resend:
@@ -456,6 +460,7 @@ class PhysicsAdapter:
                 for lk in links:
                     lk.answered = False
                     lk.resend = False
+                    lk.resent = False
                     lk.sent_wall = now
                     lk.since_wall = now
             for i, pl in enumerate(payloads):
@@ -468,6 +473,7 @@ class PhysicsAdapter:
                         lk.since_wall = now
                         lk.resend = True
         timeout = self.s.lockstep_timeout_s
+        resend_after = timeout * RESEND_FRACTION
         while True:
             resend = []
             lost = []
@@ -486,11 +492,13 @@ class PhysicsAdapter:
                     if now - lk.since_wall >= timeout:
                         lost.append(i)
                         continue
-                    if lk.resend or now - lk.sent_wall >= RESEND_S:
+                    if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
+                        lk.resent = lk.resent or not lk.resend
                         lk.resend = False
                         lk.sent_wall = now
                         resend.append(i)
-                    next_wake = min(next_wake, lk.since_wall + timeout, lk.sent_wall + RESEND_S)
+                    next_wake = min(next_wake, lk.since_wall + timeout,
+                                    lk.sent_wall + resend_after if not lk.resent else next_wake)
                 for i in lost:
                     self._set_alive(run, i, False, f"no answer to t={t_usec} us within {timeout} s")
                 if not resend and not lost:
@@ -501,8 +509,8 @@ class PhysicsAdapter:
         # every live vehicle answered: apply and step
         with self._cv:
             for i, lk in enumerate(links):
-                if lk.alive and lk.latest is not None:
-                    core.set_motor_commands(i, lk.latest.motors)
+                if lk.alive and lk.answered and lk.step_cmd is not None:
+                    core.set_motor_commands(i, lk.step_cmd.motors)
                 else:
                     core.set_motor_commands(i, (0.0, 0.0, 0.0, 0.0))
         self._step(run)
