@@ -245,7 +245,7 @@ class SafetyAdapter:
         for msg in rx.parse(frames):
             if msg.get_msgId() == commands.HEARTBEAT_ID:
                 self.counters["heartbeats"] += 1
-                self._ensure_vehicle(uav)
+                self._ensure_vehicle(uav, "HEARTBEAT")
                 self.monitor.heartbeat(uav, now)
             elif msg.get_msgId() == commands.COMMAND_ACK_ID:
                 self._command_ack(uav, msg)
@@ -280,10 +280,11 @@ class SafetyAdapter:
         self._unbind()
         self._bind(ann.run_id, config)
 
-    def _ensure_vehicle(self, uav: int) -> None:
+    def _ensure_vehicle(self, uav: int, source: str = "WorldState") -> None:
         if uav not in self._mavlink_in:
             try:
                 self._mavlink_in[uav] = self.session.declare_publisher(keys.uav_key(self.run, uav, "mavlink_in"))
+                log.info("run %s: uav %d first seen (%s)", self.run, uav, source)
             except keys.KeyError_ as exc:
                 log.warning("vehicle %r: %s", uav, exc)
 
