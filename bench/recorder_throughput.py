@@ -4,7 +4,8 @@ Per mode the bench announces a fresh run (the recorder rebinds, one file per mod
 the nominal load (per drone 250 Hz sim_sensor + 250 Hz sim_actuator + 100 Hz mavlink_out +
 50 Hz state, plus 50 Hz world_state and clock: 2050 msg/s at 1x) paced at the mode's speed,
 then waits until the recorder has accounted for every message (status queryable) and closes
-the file. A last row times the writer core alone (no Zenoh). Prints a table; ``--json FILE``.
+the file. "seq gaps" are MAVLink frames missing in the sequence numbers the recorder saw (lost
+between publisher and recorder); exit code 1 if anything was dropped or lost. A last row times the writer core alone (no Zenoh). Prints a table; ``--json FILE``.
 
     .venv/bin/python bench/recorder_throughput.py [--seconds 5] [--max-messages 100000] [--json out.json]
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 import threading
@@ -57,12 +59,12 @@ def announce(pub, run: str, state: str) -> None:
     pub.put(codec.encode(RunAnnounce(run_id=run, state=state, scenario_json='{"bench": true}', t_wall_s=time.time())))
 
 
-def publish_paced(pubs, second, speed: float | None, seconds: float, max_messages: int) -> tuple[int, float]:
-    """Publish repeated nominal seconds at ``speed`` (None: as fast as possible). Returns (count, wall s)."""
+def publish_paced(pubs, seconds_of_traffic, speed: float | None, seconds: float,
+                  max_messages: int) -> tuple[int, float]:
+    """Publish consecutive nominal seconds at ``speed`` (None: as fast as possible). Returns (count, wall s)."""
     n = 0
     t0 = time.monotonic()
-    rep = 0
-    while True:
+    for rep, second in enumerate(seconds_of_traffic):
         for offset, key, payload in second:
             if speed is not None:
                 due = t0 + (rep + offset) / speed
@@ -75,7 +77,7 @@ def publish_paced(pubs, second, speed: float | None, seconds: float, max_message
                 return n, time.monotonic() - t0
             pubs[key].put(payload)
             n += 1
-        rep += 1
+    return n, time.monotonic() - t0
 
 
 def bench_mode(session, ann_pub, rec_proc: psutil.Process, name: str, speed: float | None, seconds: float,
@@ -83,16 +85,17 @@ def bench_mode(session, ann_pub, rec_proc: psutil.Process, name: str, speed: flo
     run = f"bench-{name}"
     announce(ann_pub, run, "running")
     wait_until(lambda: status(session).get("run_id") == run, 20, f"recorder to bind {run}")
-    second = synthetic.nominal_second(run, N_UAV)
+    n_seconds = math.ceil(max_messages / 2050) + 1 if speed is None else math.ceil(seconds * speed) + 1
+    traffic = [synthetic.nominal_second(run, N_UAV) for _ in range(n_seconds)]  # sequence numbers continue
     pubs = {}
-    for _, key, _ in second:
+    for _, key, _ in traffic[0]:
         if key not in pubs:
             pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     for key, pub in pubs.items():
         wait_until(lambda: pub.matching_status.matching, 20, f"recorder subscriber on {key}")
     cpu0 = rec_proc.cpu_times()
     t_start = time.monotonic()
-    published, pub_wall = publish_paced(pubs, second, speed, seconds, max_messages)
+    published, pub_wall = publish_paced(pubs, traffic, speed, seconds, max_messages)
 
     def settled():
         st = status(session)
@@ -126,6 +129,7 @@ def bench_mode(session, ann_pub, rec_proc: psutil.Process, name: str, speed: flo
         "received": t.get("received", 0),
         "written": t.get("written", 0),
         "dropped": t.get("dropped", 0),
+        "seq_gaps": t.get("seq_gaps", 0),
         "file_written": int(meta["counts"]["total_written"]),
         "recorder_msgs_per_s": round(t.get("written", 0) / max(t_done - t_start, 1e-9)),
         "lag_after_publish_s": round(t_done - t_start - pub_wall, 3),
@@ -148,15 +152,15 @@ def bench_core(n: int, out_dir: Path) -> dict:
     rec.close()
     dt = time.perf_counter() - t0
     return {"mode": "core-only", "target_msgs_per_s": None, "published": n, "publish_msgs_per_s": None,
-            "received": n, "written": n, "dropped": 0, "file_written": n, "recorder_msgs_per_s": round(n / dt),
+            "received": n, "written": n, "dropped": 0, "seq_gaps": None, "file_written": n, "recorder_msgs_per_s": round(n / dt),
             "lag_after_publish_s": None, "recorder_cpu_pct": None,
             "file_mb": round((out_dir / "core.mcap").stat().st_size / 1e6, 2)}
 
 
 def print_table(rows: list[dict]) -> None:
     cols = ["mode", "target_msgs_per_s", "published", "publish_msgs_per_s", "received", "written", "dropped",
-            "file_written", "recorder_msgs_per_s", "lag_after_publish_s", "recorder_cpu_pct", "file_mb"]
-    heads = ["mode", "target/s", "published", "pub/s", "received", "written", "dropped", "in file", "rec/s",
+            "seq_gaps", "file_written", "recorder_msgs_per_s", "lag_after_publish_s", "recorder_cpu_pct", "file_mb"]
+    heads = ["mode", "target/s", "published", "pub/s", "received", "written", "dropped", "seq gaps", "in file", "rec/s",
              "lag s", "cpu %", "MB"]
     widths = [max(len(h), *(len(str(r.get(c, "-") if r.get(c) is not None else "-")) for r in rows))
               for h, c in zip(heads, cols)]
@@ -209,7 +213,7 @@ def main(argv: list[str]) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"bench": "recorder_throughput", "n_uav": N_UAV, "rows": rows},
                                               indent=2) + "\n")
-    return 0 if all(r["dropped"] == 0 and r["written"] == r["published"] for r in rows) else 1
+    return 0 if all(r["dropped"] == 0 and not r["seq_gaps"] and r["written"] == r["published"] for r in rows) else 1
 
 
 if __name__ == "__main__":
