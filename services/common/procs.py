@@ -100,11 +100,19 @@ class LivelinessWatch:
         with self._cond:
             return set(self._alive)
 
+    def _has(self, key: str) -> bool:
+        if key in self._alive:
+            return True
+        if "*" not in key:
+            return False
+        ke = zenoh.KeyExpr(key)
+        return any(ke.intersects(zenoh.KeyExpr(k)) for k in self._alive)
+
     def wait_for(self, wanted: set[str], timeout_s: float = 30.0) -> bool:
-        """Wait until every key in ``wanted`` is alive."""
+        """Wait until every key in ``wanted`` is alive (a wanted key may be a wildcard)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while not wanted <= self._alive:
+            while not all(self._has(k) for k in wanted):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False

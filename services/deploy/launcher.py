@@ -85,7 +85,7 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
         specs.append(ProcessSpec("control", [
             "control", "--host", cfg.control_host, "--port", str(cfg.control_port),
             "--recordings-dir", str(work / "recordings"), *z, *common, *extra.get("control", [])],
-            keys.liveliness_key("control", "main")))
+            keys.liveliness_wildcard("control")))
     return specs
 
 
