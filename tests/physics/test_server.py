@@ -210,3 +210,26 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert r["ok"], r
     d = _record(stack, "other", 50)
     assert d[0][1:] != a[0][1:50]
+
+
+def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path):
+    s = Stack(tmp_path, "--drones", "1", "--clock", "realtime", "--world", "deploy/worlds/default.sdf")
+    try:
+        clock = Collect(s.session, keys.run_key("default", "clock"), messages.Clock)
+        ap = FakeAutopilots(s.session, "default", [0], answer_limit=25)  # answers 0.1 s worth, then holds
+        states = Collect(s.session, keys.uav_key("default", 0, "state"), messages.VehicleState)
+        t0 = time.monotonic()
+        assert clock.wait(lambda xs: len(xs) > 5 and xs[-1].t_sim_s - xs[0].t_sim_s >= 2.0, timeout=30)
+        wall = time.monotonic() - t0
+        c = clock.items[-1]
+        assert c.mode == "realtime" and not c.paused
+        assert 0.6 < c.rtf < 1.2, c.rtf
+        assert c.t_sim_s <= wall + 0.5  # never ahead of the wall clock
+        # the last command (climb) is held after the autopilot stops answering, until it is declared lost
+        assert states.wait(lambda xs: any(v.pos_enu_m[2] > 0.36 for v in xs))
+        assert states.wait(lambda xs: not xs[-1].alive)
+        ap.close()
+        states.close()
+        clock.close()
+    finally:
+        assert s.close() == [0, 0], s.log()
