@@ -130,10 +130,6 @@ class McapRecording:
         self._scenario_written = True
         return True
 
-    @property
-    def has_scenario(self) -> bool:
-        return self._scenario_written
-
     # -- channels --------------------------------------------------------------------------------
     def _schema_id(self, cls) -> int:
         name = cls.__name__
@@ -143,8 +139,6 @@ class McapRecording:
         return self._schemas[name]
 
     def _channel(self, key: str) -> _Channel:
-        if self.closed:
-            raise RuntimeError("recording is closed")
         ch = self._channels.get(key)
         if ch is None:
             spec = channels.spec_for_key(key)
@@ -174,6 +168,8 @@ class McapRecording:
     # -- messages --------------------------------------------------------------------------------
     def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
+        if self.closed:
+            raise RuntimeError(f"recording {self.path} is closed")
         ch = self._channels.get(key) or self._channel(key)
         counts = ch.counts
         if ch.transcode is not None:  # typed msgpack channel -> JSON
