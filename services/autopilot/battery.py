@@ -27,8 +27,12 @@ class Battery:
 
     def power(self, motor_cmds) -> float:
         t_max = vehicle.MAX_THRUST_N
-        k = self._k
-        return self.p.BAT_AVIONICS_W + sum(k * (u * t_max) ** 1.5 for u in motor_cmds if u > 0.0)
+        total = 0.0
+        for u in motor_cmds:
+            if u > 0.0:
+                t = u * t_max
+                total += t * math.sqrt(t)
+        return self.p.BAT_AVIONICS_W + self._k * total
 
     def update(self, dt: float, motor_cmds) -> float:
         self.power_w = self.power(motor_cmds)

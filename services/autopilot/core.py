@@ -22,6 +22,7 @@ MOTOR_IDLE = 0.05  # armed on the ground (PX4 spins the motors at idle)
 BRAKE_DECEL_MPS2 = 3.0  # hold: stop at the braking point, not the current point
 TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
+GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
 
 
 class LandDetector:
@@ -94,6 +95,7 @@ class Autopilot:
         self._transitions_seen = 0
         self._hold_pos = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
+        self._hold_sp = None
         self._rtl_phase = ""
         self._rtl_alt_z = 0.0
         self.steps = 0
@@ -115,7 +117,8 @@ class Autopilot:
         h.converged = est.converged
         h.gps_ok = est.gps_ok()
         h.battery = self.battery.remaining
-        self._check_geofence(h)
+        if self.steps % GEOFENCE_EVERY == 1 or not cmd.armed:
+            self._check_geofence(h)
         h.landed = self.land.update(t_us, cmd.armed, est.pos, est.vel, self.ctl.collective)
         cmd.update(t_us, h)
         if cmd.transitions != self._transitions_seen:
@@ -180,6 +183,7 @@ class Autopilot:
         if prev is State.DISARMED and state is not State.DISARMED:
             self.home = tuple(est.pos)
             self.land.reset(est.pos[2])
+        self._hold_sp = None
         if state is State.HOLD or state is State.LAND:
             self._hold_pos = self._brake_point() if state is State.HOLD else tuple(est.pos)
             self._hold_yaw = est.yaw
@@ -201,7 +205,10 @@ class Autopilot:
         if state is State.OFFBOARD:
             return self.offboard_sp
         if state is State.HOLD:
-            return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+            sp = self._hold_sp
+            if sp is None or sp.pos is not self._hold_pos:
+                sp = self._hold_sp = Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+            return sp
         if state is State.TAKEOFF:
             if est.pos[2] <= self._hold_pos[2] + TAKEOFF_DONE_M:
                 target = self._hold_pos

@@ -62,6 +62,7 @@ class MavlinkInterface:
         self.act = fastmav.FramePacker(self.system_id)
         self._due_us = {name: 0 for name in STREAM_RATES_HZ}
         self._period_us = {name: int(1e6 / hz) for name, hz in STREAM_RATES_HZ.items()}
+        self._next_due_us = 0
         self.counts = {"sim_payloads": 0, "hil_sensor": 0, "hil_gps": 0, "commands": 0,
                        "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0}
         self.boot_us = None
@@ -106,6 +107,8 @@ class MavlinkInterface:
         return max(0, int(self.ap.now_us // 1000)) & 0xFFFFFFFF
 
     def telemetry(self, now_us: int) -> list[bytes]:
+        if now_us < self._next_due_us and not self.ap.cmd.events:
+            return []
         out = []
         due, period = self._due_us, self._period_us
         for name in STREAM_RATES_HZ:
@@ -115,6 +118,7 @@ class MavlinkInterface:
                 msg = getattr(self, "_msg_" + name.lower())()
                 if msg is not None:
                     out.append(self.ep.pack(msg))
+        self._next_due_us = min(due.values())
         out.extend(self.drain_events())
         return out
 

@@ -46,38 +46,42 @@ class Mixer:
     def mix(self, thrust_n: float, torque) -> tuple:
         tx, ty, tz = torque
         ct, cr, cp, cy = self.col_t, self.col_r, self.col_p, self.col_y
-        rp = [cr[i] * tx + cp[i] * ty for i in range(4)]
+        r0 = cr[0] * tx + cp[0] * ty
+        r1 = cr[1] * tx + cp[1] * ty
+        r2 = cr[2] * tx + cp[2] * ty
+        r3 = cr[3] * tx + cp[3] * ty
         sat_rp = False
-        lo, hi = min(rp), max(rp)
+        lo, hi = min(r0, r1, r2, r3), max(r0, r1, r2, r3)
         if hi - lo > 1.0:  # roll/pitch alone exceed the motor range: scale them
             k = 1.0 / (hi - lo)
-            rp = [v * k for v in rp]
+            r0, r1, r2, r3 = r0 * k, r1 * k, r2 * k, r3 * k
             sat_rp = True
-        u = [ct[i] * thrust_n + rp[i] for i in range(4)]
-        hi, lo = max(u), min(u)
+        u0, u1, u2, u3 = ct[0] * thrust_n + r0, ct[1] * thrust_n + r1, ct[2] * thrust_n + r2, ct[3] * thrust_n + r3
+        hi, lo = max(u0, u1, u2, u3), min(u0, u1, u2, u3)
         shift = 0.0
         if hi > 1.0:
             shift = 1.0 - hi
         elif lo < 0.0:
             shift = -lo
         if shift:
-            u = [v + shift for v in u]
+            u0, u1, u2, u3 = u0 + shift, u1 + shift, u2 + shift, u3 + shift
         self.thrust_reduced = shift < 0.0
         # yaw last: largest k in [0, 1] keeping every motor in [0, 1]
-        y = [cy[i] * tz for i in range(4)]
+        u = (u0, u1, u2, u3)
+        y = (cy[0] * tz, cy[1] * tz, cy[2] * tz, cy[3] * tz)
         k = 1.0
         for i in range(4):
             yi = y[i]
-            if yi > 0.0 and u[i] + yi > 1.0:
-                k = min(k, max(0.0, 1.0 - u[i]) / yi)
-            elif yi < 0.0 and u[i] + yi < 0.0:
-                k = min(k, max(0.0, u[i]) / -yi)
-        out = []
-        for i in range(4):
-            v = u[i] + k * y[i]
-            out.append(0.0 if v < 0.0 else 1.0 if v > 1.0 else v)
+            ui = u[i]
+            if yi > 0.0:
+                if ui + yi > 1.0:
+                    k = min(k, max(0.0, 1.0 - ui) / yi)
+            elif yi < 0.0 and ui + yi < 0.0:
+                k = min(k, max(0.0, ui) / -yi)
+        v0, v1, v2, v3 = u0 + k * y[0], u1 + k * y[1], u2 + k * y[2], u3 + k * y[3]
         self.saturated = (sat_rp, sat_rp, k < 1.0)
-        return tuple(out)
+        return (0.0 if v0 < 0.0 else 1.0 if v0 > 1.0 else v0, 0.0 if v1 < 0.0 else 1.0 if v1 > 1.0 else v1,
+                0.0 if v2 < 0.0 else 1.0 if v2 > 1.0 else v2, 0.0 if v3 < 0.0 else 1.0 if v3 > 1.0 else v3)
 
     def achieved(self, u) -> tuple:
         """(thrust N, tx, ty, tz) that motor commands ``u`` produce (the physics' forward map)."""
