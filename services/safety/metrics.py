@@ -22,8 +22,8 @@ Rules (the control plane's GET /runs/{id}/metrics and the demo print these):
 * **Mission success** of a drone: its latest MissionProgress says ``success`` AND it had no
   collision. Run ``mission_success``: every drone (seen in WorldState or MissionProgress)
   succeeded. ``success_rate`` = successes / drones.
-* **Mission time** of a drone: sim time from the run's first sample (first message of any kind)
-  to its first MissionProgress with ``success``; ``None`` if it never succeeded. Run
+* **Mission time** of a drone: sim time from the run's start (``start_t_sim_s``, else the first
+  message of any kind) to its first MissionProgress with ``success``; ``None`` if it never succeeded. Run
   ``mission_time_s``: the longest, only when every drone succeeded, else ``None``.
 """
 
@@ -82,26 +82,31 @@ class RunSummary:
         return asdict(self)
 
     def format_table(self) -> str:
-        """A short human-readable table (what the demo prints)."""
+        """A short human-readable table (what the demo prints); see ``format_summary``."""
+        return format_summary(self.to_dict())
 
-        def f(v, fmt="{:.2f}"):
-            return "-" if v is None else fmt.format(v)
 
-        lines = [
-            f"run {self.run_id}: {self.drones} drones, {self.samples} samples, {self.sim_time_s:.1f} s sim",
-            f"  mission success {self.mission_success} ({self.successes}/{self.drones}), "
-            f"mission time {f(self.mission_time_s, '{:.1f} s')}",
-            f"  separation compliance {f(self.separation_compliance, '{:.1%}')} of {self.counted_samples} samples "
-            f"(>= {self.separation_m:g} m), min distance {f(self.min_distance_m, '{:.2f} m')}",
-            f"  collisions {self.collisions} {self.collisions_by_kind}, safety events {self.safety_events}",
-            "  uav  success  phase     wp      time_s  min_dist_m  compliance  collisions",
-        ]
-        for d in self.per_drone:
-            wp = "-" if d.waypoint_count is None else f"{d.waypoints_reached}/{d.waypoint_count}"
-            lines.append(f"  {d.uav_id:<4} {str(d.success):<8} {str(d.phase or '-'):<9} {wp:<7} "
-                         f"{f(d.mission_time_s, '{:.1f}'):<7} {f(d.min_distance_m):<11} "
-                         f"{f(d.separation_compliance, '{:.1%}'):<11} {d.collisions}")
-        return "\n".join(lines)
+def format_summary(d: dict) -> str:
+    """Print form of ``RunSummary.to_dict()`` (also of the JSON the control plane serves)."""
+
+    def f(v, fmt="{:.2f}"):
+        return "-" if v is None else fmt.format(v)
+
+    lines = [
+        f"run {d['run_id']}: {d['drones']} drones, {d['samples']} samples, {d['sim_time_s']:.1f} s sim",
+        f"  mission success {d['mission_success']} ({d['successes']}/{d['drones']}), "
+        f"mission time {f(d['mission_time_s'], '{:.1f} s')}",
+        f"  separation compliance {f(d['separation_compliance'], '{:.1%}')} of {d['counted_samples']} samples "
+        f"(>= {d['separation_m']:g} m), min distance {f(d['min_distance_m'], '{:.2f} m')}",
+        f"  collisions {d['collisions']} {d['collisions_by_kind']}, safety events {d['safety_events']}",
+        "  uav  success  phase     wp      time_s  min_dist_m  compliance  collisions",
+    ]
+    for p in d["per_drone"]:
+        wp = "-" if p["waypoint_count"] is None else f"{p['waypoints_reached']}/{p['waypoint_count']}"
+        lines.append(f"  {p['uav_id']:<4} {str(p['success']):<8} {str(p['phase'] or '-'):<9} {wp:<7} "
+                     f"{f(p['mission_time_s'], '{:.1f}'):<7} {f(p['min_distance_m']):<11} "
+                     f"{f(p['separation_compliance'], '{:.1%}'):<11} {p['collisions']}")
+    return "\n".join(lines)
 
 
 @dataclass
@@ -124,7 +129,9 @@ class RunMetrics:
     """Accumulates one run's samples; see the module docstring for every rule."""
 
     def __init__(self, run_id: str = "", separation_m: float = 5.0, airborne_alt_m: float = rules.AIRBORNE_ALT_M,
-                 collision_quiet_s: float = 1.0, ground_crash_speed_mps: float = rules.GROUND_CRASH_SPEED_MPS):
+                 collision_quiet_s: float = 1.0, ground_crash_speed_mps: float = rules.GROUND_CRASH_SPEED_MPS,
+                 start_t_sim_s: float | None = None):
+        """``start_t_sim_s``: sim time the run started (mission times count from it); default: the first message."""
         if not separation_m > 0:
             raise ValueError(f"separation_m: must be > 0, got {separation_m}")
         self.run_id = run_id
@@ -141,7 +148,7 @@ class RunMetrics:
         self.collisions_by_kind = {"drone": 0, "obstacle": 0, "ground": 0}
         self._last_contact: dict[tuple, float] = {}
         self.safety_events: dict[str, int] = {}
-        self.t0: float | None = None
+        self.t0: float | None = start_t_sim_s
         self.t_last: float | None = None
         self._last_sample: tuple | None = None
 

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from services.common.messages import CollisionEvent, MissionProgress, SafetyEvent
-from services.safety.metrics import RunMetrics
+from services.safety.metrics import RunMetrics, format_summary
 
 from .helpers import world
 
@@ -77,6 +77,14 @@ def test_all_succeeding_gives_run_mission_time_as_the_longest():
     assert s.mission_success and s.mission_time_s == pytest.approx(55.5) and s.success_rate == 1.0
 
 
+def test_mission_time_counts_from_the_given_run_start():
+    m = RunMetrics("r1", start_t_sim_s=0.0)
+    m.add_world_state(world(12.0, [(0, (0, 0, 0.3), (0, 0, 0))]))  # joined late
+    m.add_progress(progress(40.0, 0, "done", 2, 2, True))
+    s = m.summary()
+    assert s.mission_time_s == pytest.approx(40.0) and s.sim_time_s == pytest.approx(40.0)
+
+
 def test_collision_episodes_landings_and_drone_pairs():
     m = RunMetrics("r1", collision_quiet_s=1.0, ground_crash_speed_mps=3.0)
     m.add_world_state(world(0.0, [(0, (0, 0, 0.4), (0, 0, -0.6)), (1, (10, 0, 5), (0, 0, -7)), (2, (30, 0, 5), (1, 0, 0))]))
@@ -105,7 +113,9 @@ def test_safety_events_are_counted_by_start_and_summary_is_plain_json():
     d = json.loads(json.dumps(s.to_dict()))
     assert d["per_drone"][0]["path_length_m"] == pytest.approx(1.0)
     assert d["per_drone"][0]["airborne_time_s"] == pytest.approx(1.0)
-    assert "separation compliance 100.0% of 2 samples" in s.format_table()
+    table = s.format_table()
+    assert "separation compliance 100.0% of 2 samples" in table and table == format_summary(d)
+    assert table.splitlines()[-1].split()[:3] == ["1", "False", "-"]
 
 
 def test_by_default_every_ground_collision_event_counts_as_the_physics_already_filters_landings():
