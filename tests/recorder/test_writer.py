@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.common import codec, keys
-from services.common.messages import ALL_MESSAGES, Clock, SafetyEvent, WorldState
+from services.common.messages import ALL_MESSAGES, Clock
 from services.recorder import channels, synthetic
 from services.recorder.pipeline import Pipeline, open_in_dir
 from services.recorder.writer import McapRecording, WriterSettings, final_path_for
@@ -215,7 +215,7 @@ def test_pipeline_rebind_puts_each_run_in_its_own_file(tmp_path):
     for name, n, scen in (("a", 5, '{"s": 1}'), ("b", 7, '{"s": 2}')):
         _, msgs, meta = _read(tmp_path / f"{name}.mcap")
         assert len(msgs) == n and meta["scenario"]["scenario_json"] == scen
-        assert all(WorldState is not None and json.loads(m.data)["run_id"] == name for _, _, m in msgs)
+        assert all(json.loads(m.data)["run_id"] == name for _, _, m in msgs)
     assert not list(tmp_path.glob("*.part"))
 
 
