@@ -305,13 +305,16 @@ def step_rules(
 WINDOW = 2 * PAD + 1  # 5 x 5 neighbourhood
 CELLS = WINDOW * WINDOW
 SELF_DIM = 5  # position (2), goal (2), cumulative travel (1)
+ACTION_FEATS = 5  # per action: blocked, BFS delta, occupied, wanted by a drone with / without right of way
 OTHER_DIM = 5  # visible flag, relative row/col, other's goal direction (2)
-OBS_DIM = SELF_DIM + 3 * CELLS + (N_DRONES - 1) * OTHER_DIM  # 95
+_A0 = SELF_DIM + 3 * CELLS
+OBS_DIM = _A0 + N_ACTIONS * ACTION_FEATS + (N_DRONES - 1) * OTHER_DIM  # 120
 SLICE_SELF = slice(0, SELF_DIM)
 SLICE_OBSTACLES = slice(SELF_DIM, SELF_DIM + CELLS)
 SLICE_DRONES = slice(SELF_DIM + CELLS, SELF_DIM + 2 * CELLS)
-SLICE_BFS = slice(SELF_DIM + 2 * CELLS, SELF_DIM + 3 * CELLS)
-SLICE_OTHERS = slice(SELF_DIM + 3 * CELLS, OBS_DIM)
+SLICE_BFS = slice(SELF_DIM + 2 * CELLS, _A0)
+SLICE_ACTIONS = slice(_A0, _A0 + N_ACTIONS * ACTION_FEATS)
+SLICE_OTHERS = slice(SLICE_ACTIONS.stop, OBS_DIM)
 TRAVEL_NORM = 2.0 * GRID
 _DR, _DC = np.meshgrid(np.arange(-PAD, PAD + 1), np.arange(-PAD, PAD + 1), indexing="ij")
 _OTHERS = np.array([[j for j in range(N_DRONES) if j != i] for i in range(N_DRONES)])
@@ -323,8 +326,11 @@ def observe(state: GridState, extra: bool = True, rows: np.ndarray | None = None
     The paper's part: normalised position and goal, cumulative travel, and the 5 x 5
     neighbourhood as two channels (obstacles incl. off-grid; other active drones).
     ``extra`` adds our documented deviations, zeros otherwise: a 5 x 5 channel of BFS
-    distance-to-goal relative to the drone's own cell, and one token per other drone that is
+    distance-to-goal relative to the drone's own cell; per action, the target cell's
+    [blocked, BFS delta, occupied by a flying drone, on a shortest step of a neighbour with
+    right of way (lower index), ... of a neighbour without]; and one token per other drone
     inside the 5 x 5 neighbourhood (relative position and the direction to its goal).
+    All of it is computed from the 5 x 5 neighbourhood and the neighbours' goals.
     """
     rows = np.arange(state.batch) if rows is None else np.asarray(rows)
     pos = state.pos[rows]
@@ -355,6 +361,26 @@ def observe(state: GridState, extra: bool = True, rows: np.ndarray | None = None
         rel = np.clip(win - own, -2 * PAD, 2 * PAD) / (2 * PAD)
         rel = np.where(win >= UNREACHABLE, 1.0, rel)
         out[..., SLICE_BFS] = rel.reshape(k, N_DRONES, CELLS)
+
+        # per-action features of the five target cells
+        cand = pos[:, :, None, :] + MOVES + PAD  # (k, N, 5, 2), padded coordinates
+        brr = rows[:, None, None]
+        blocked = state.obstacles_pad[brr, cand[..., 0], cand[..., 1]]
+        dn = np.arange(N_DRONES)[None, :, None]
+        d_c = state.dist_pad[brr, dn, cand[..., 0], cand[..., 1]].astype(np.float32)
+        d_own = d_c[..., STAY:STAY + 1]
+        delta = np.where(blocked | (d_c >= UNREACHABLE), 1.0, np.clip(d_c - d_own, -1, 1))
+        occupied = occ[np.arange(k)[:, None, None], cand[..., 0], cand[..., 1]] > 0
+        occupied[..., STAY] = False
+        # cells each flying drone would enter on a shortest step (its BFS drops by one)
+        want = (d_c[..., :STAY] == d_own - 1) & active[..., None]  # (k, N, 4)
+        wcell = cand[..., :STAY, :]  # (k, N, 4, 2)
+        hit = (cand[:, :, :, None, None, :] == wcell[:, None, None, :, :, :]).all(-1) & want[:, None, None]
+        hit = hit.any(-1)  # (k, N_i, 5, N_j): drone j wants the cell of i's action a
+        hit &= ~np.eye(N_DRONES, dtype=bool)[None, :, None, :]
+        prio = np.tril(np.ones((N_DRONES, N_DRONES), dtype=bool), -1)[None, :, None, :]  # j < i
+        feats = np.stack([blocked, delta, occupied, (hit & prio).any(-1), (hit & ~prio).any(-1)], -1)
+        out[..., SLICE_ACTIONS] = feats.reshape(k, N_DRONES, -1)
 
         opos = pos[:, _OTHERS]  # (k, N, N-1, 2)
         oact = active[:, _OTHERS]

@@ -195,3 +195,22 @@ def test_observation_channels():
     paper = E.observe(state, extra=False)[0, 0]
     assert (paper[E.SLICE_BFS] == 0).all() and (paper[E.SLICE_OTHERS] == 0).all()
     assert (paper[: E.SLICE_BFS.start] == obs[: E.SLICE_BFS.start]).all()
+
+
+def test_action_features():
+    # drone 0 at (5,5) heads for (7,7): down and right are shortest steps, up is an obstacle.
+    # drone 1 at (5,7) heads for (13,13): down and right. Drone 0 has right of way over 1.
+    state = make_state([(5, 5), (5, 7), (19, 0), (19, 19)], obstacles=[(4, 5)])
+    obs = E.observe(state)[0]
+    f0 = obs[0][E.SLICE_ACTIONS].reshape(E.N_ACTIONS, E.ACTION_FEATS)
+    f1 = obs[1][E.SLICE_ACTIONS].reshape(E.N_ACTIONS, E.ACTION_FEATS)
+    assert f0[:, 0].tolist() == [1, 0, 0, 0, 0]  # blocked
+    assert f0[:, 1].tolist() == [1, -1, 1, -1, 0]  # BFS delta (blocked counts as +1)
+    assert f0[:, 2:].sum() == 0  # nothing occupied, nobody wants drone 0's cells
+    # drone 1 moving left would enter (5,6), a shortest step of drone 0 (right of way)
+    assert f1[:, 3].tolist() == [0, 0, 1, 0, 0] and f1[:, 4].sum() == 0
+    state.pos[0, 0] = (5, 6)  # now drone 0 sits next to drone 1
+    f1 = E.observe(state)[0, 1][E.SLICE_ACTIONS].reshape(E.N_ACTIONS, E.ACTION_FEATS)
+    assert f1[:, 2].tolist() == [0, 0, 1, 0, 0]  # occupied
+    f0 = E.observe(state)[0, 0][E.SLICE_ACTIONS].reshape(E.N_ACTIONS, E.ACTION_FEATS)
+    assert f0[E.STAY, 4] == 0 and f0[E.RIGHT, 2] == 1

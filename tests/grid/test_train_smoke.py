@@ -5,6 +5,7 @@ import json
 
 import torch
 
+from services.grid import env as E
 from services.grid.evaluate import load_checkpoint
 from services.grid.train import CSV_COLUMNS, Args, train
 
@@ -25,4 +26,4 @@ def test_trainer_smoke(tmp_path):
     meta = json.loads((run / "run.json").read_text())
     assert meta["seed"] == 1 and meta["wall_time_s"] > 0 and meta["git_commit"]
     qnet, ckpt = load_checkpoint(run / "model.pt")
-    assert ckpt["arch"] == "attention" and qnet(torch.zeros(3, 95)).shape == (3, 5)
+    assert ckpt["arch"] == "attention" and qnet(torch.zeros(3, E.OBS_DIM)).shape == (3, 5)
