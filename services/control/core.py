@@ -224,7 +224,7 @@ class RunRecord:
 class RunBook:
     """Every run the control plane started, and which one is active. Not thread-safe: the adapter locks."""
 
-    def __init__(self, accumulator_factory: Callable[[Scenario], Accumulator] = new_accumulator,
+    def __init__(self, accumulator_factory: Callable[[str, Scenario], Accumulator] = new_accumulator,
                  max_runs: int = 200):
         self._factory = accumulator_factory
         self._runs: dict[str, RunRecord] = {}
@@ -273,8 +273,9 @@ class RunBook:
         active = self.active()
         if active is not None:
             raise RunBusy(f"run {active.run_id} is {active.state}; stop it first (POST /runs/{active.run_id}/stop)")
-        rec = RunRecord(run_id=self.allocate_id(t_wall_s), scenario=scenario, t_created_wall_s=t_wall_s,
-                        accumulator=self._factory(scenario), clock_mode=scenario.clock)
+        run_id = self.allocate_id(t_wall_s)
+        rec = RunRecord(run_id=run_id, scenario=scenario, t_created_wall_s=t_wall_s,
+                        accumulator=self._factory(run_id, scenario), clock_mode=scenario.clock)
         self._runs[rec.run_id] = rec
         self.active_id = rec.run_id
         self._trim()

@@ -12,7 +12,6 @@ from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopComm
                                       VehicleState, WorldState)
 from services.common.scenario import load_scenario, parse_scenario
 from services.control import core
-from services.control.summary import RunMetrics
 
 T0 = 1_800_000_000.0
 
@@ -217,30 +216,18 @@ def test_world_state_frame_is_json_safe():
 
 
 # -- summary ------------------------------------------------------------------------------------
-def test_summary_separation_path_and_loss_of_separation():
-    m = RunMetrics(_scenario(drones=3))  # separation 5 m
-    for k in range(11):  # 1 s at 10 Hz: drone 1 walks from 10 m to 2 m of drone 0
-        t = k * 0.1
-        ws = WorldState(run_id="r", t_sim_s=t, step=k, wind_enu_mps=(0.0, 0.0, 0.0), vehicles=[
-            _vs(0, (0.0, 0.0, 10.0)), _vs(1, (10.0 - 0.8 * k, 0.0, 10.0)), _vs(2, (0.0, 50.0, 10.0))])
-        m.on_world_state(ws)
-    m.on_collision(CollisionEvent("r", 0.5, 2, "building_1", (0.0, 50.0, 10.0)))
-    m.on_safety_event(SafetyEvent("r", 0.6, "loss_of_separation", [0, 1], "warning", ""))
-    m.on_progress(_mp("r", 0, "done", t=0.9, success=True))
-    s = m.summary()
-    assert s["min_separation_m"] == pytest.approx(2.0) and s["min_separation_pair"] == [0, 1]
-    assert s["per_uav"][1]["path_length_m"] == pytest.approx(8.0)
-    assert s["per_uav"][0]["path_length_m"] == 0.0
-    # distance < 5 m from k = 7 (4.4 m) on: 4 intervals of 0.1 s (k = 7..10)
-    assert s["loss_of_separation_s"] == pytest.approx(0.4)
-    assert s["collisions"] == 1 and s["collision_events"][0]["other"] == "building_1"
-    assert s["safety_events"] == {"loss_of_separation": 1}
-    assert s["missions_succeeded"] == 1 and s["success_rate"] == pytest.approx(1 / 3)
-    assert s["sim_time_s"] == pytest.approx(1.0)
-
-
-def test_summary_of_an_empty_run_is_json_safe():
+def test_run_summary_is_fed_by_the_run_and_json_safe():
     import json
-    s = RunMetrics(load_scenario("dense")).summary()
+    book, rec, _ = _running(drones=3)
+    json.dumps(rec.summary(), allow_nan=False)  # empty run
+    for k in range(11):  # drone 1 walks from 10 m to 2 m of drone 0, both airborne
+        ws = WorldState(run_id=rec.run_id, t_sim_s=k * 0.1, step=k, wind_enu_mps=(0.0, 0.0, 0.0), vehicles=[
+            _vs(0, (0.0, 0.0, 10.0)), _vs(1, (10.0 - 0.8 * k, 0.0, 10.0)), _vs(2, (0.0, 50.0, 10.0))])
+        book.on_world_state(rec.run_id, ws)
+    book.on_progress(rec.run_id, _mp(rec.run_id, 0, "done", t=0.9, success=True))
+    s = rec.summary()
     json.dumps(s, allow_nan=False)
-    assert s["frames"] == 0 and s["min_separation_m"] is None and len(s["per_uav"]) == 3
+    assert s["run_id"] == rec.run_id and s["samples"] == 11
+    assert s["min_distance_m"] == pytest.approx(2.0) and s["min_distance_pair"] == [0, 1]
+    assert s["successes"] == 1
+    assert rec.view()["metrics"] == s

@@ -1,0 +1,345 @@
+"""The REST API under TestClient, its Zenoh session a real client of a real hub process.
+
+The test plays physics and the autopilots (services.control.standin) and publishes what they would.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import msgpack
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from services.common import codec, keys
+from services.common.messages import (Clock, EstopAck, MissionProgress, RunAnnounce, SafetyEvent, VehicleState,
+                                      WorldState)
+from services.common.procs import LivelinessWatch
+from services.common.scenario import load_scenario
+
+from .conftest import AUTH, TOKEN, wait_until
+
+pytestmark = pytest.mark.integration
+
+INLINE = {"name": "inline", "duration_s": 30.0, "drones": [
+    {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 20, 12]]},
+    {"start_enu_m": [10, 0, 0], "waypoints_enu_m": [[10, 20, 12]]},
+]}
+
+
+def _start(client, scenario="dense") -> str:
+    r = client.post("/runs", json={"scenario": scenario}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return r.json()["run_id"]
+
+
+def _vs(uav, pos):
+    return VehicleState(uav_id=uav, t_sim_s=0.0, pos_enu_m=pos, vel_enu_mps=(0.0, 0.0, 0.0),
+                        quat_wxyz=(1.0, 0.0, 0.0, 0.0), ang_vel_flu_radps=(0.0, 0.0, 0.0),
+                        motor_cmd=(0.5, 0.5, 0.5, 0.5), airspeed_mps=0.0, collided=False, alive=True)
+
+
+def _world(run, k, n=3):
+    return WorldState(run_id=run, t_sim_s=k * 0.02, step=k * 5, wind_enu_mps=(2.5, 0.0, 0.0),
+                      vehicles=[_vs(i, (i * 4.0, k * 0.1, 12.0)) for i in range(n)])
+
+
+# -- security and validation ----------------------------------------------------------------------
+MUTATING = [("post", "/runs", {"scenario": "dense"}), ("post", "/runs/some-run/stop", None),
+            ("post", "/estop", None), ("post", "/runs/some-run/estop", None)]
+
+
+@pytest.mark.parametrize("method,path,body", MUTATING)
+def test_every_mutating_endpoint_needs_the_bearer_token(client, method, path, body):
+    for headers in ({}, {"Authorization": "Bearer wrong-token-xxxx"}, {"Authorization": f"Basic {TOKEN}"},
+                    {"Authorization": TOKEN}):
+        r = client.request(method.upper(), path, json=body, headers=headers)
+        assert r.status_code == 401, (headers, r.status_code, r.text)
+        assert r.headers.get("www-authenticate") == "Bearer"
+    assert client.get("/runs").json()["runs"] == []  # nothing happened
+
+
+def test_invalid_inline_scenario_is_422_naming_the_field(client):
+    bad = json.loads(json.dumps(INLINE))
+    bad["drones"][0]["waypoints_enu_m"] = []
+    r = client.post("/runs", json={"scenario": bad}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    fields = [d["field"] for d in r.json()["detail"]]
+    assert "drones.0.waypoints_enu_m" in fields
+    assert r.json()["detail"][0]["loc"] == ["body", "scenario", "drones", "0", "waypoints_enu_m"]
+
+    bad = json.loads(json.dumps(INLINE))
+    bad["drones"][1]["start_enu_m"] = [500, 0, 0]
+    r = client.post("/runs", json={"scenario": bad}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "drones.1.start_enu_m"
+
+
+@pytest.mark.parametrize("body,loc", [
+    ({}, ["body", "scenario"]),
+    ({"scenario": 5}, ["body", "scenario"]),
+    ({"scenario": "dense", "extra": 1}, ["body", "extra"]),
+])
+def test_malformed_body_is_422_naming_the_field(client, body, loc):
+    r = client.post("/runs", json=body, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert any(d["loc"][:len(loc)] == loc for d in r.json()["detail"]), r.json()
+
+
+def test_not_json_body_is_422_not_500(client):
+    r = client.post("/runs", content=b"{not json", headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422
+
+
+def test_unknown_builtin_name_is_422_and_paths_are_not_loaded(client, tmp_path):
+    for name in ("no-such", str(tmp_path / "x.yaml"), "../deploy/scenarios/dense"):
+        r = client.post("/runs", json={"scenario": name}, headers=AUTH)
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["field"] == "scenario" and "dense" in r.json()["detail"][0]["msg"]
+
+
+def test_unknown_run_is_404(client):
+    for path in ("/runs/nope", "/runs/nope/metrics", "/runs/nope/recording"):
+        assert client.get(path).status_code == 404, path
+    assert client.post("/runs/nope/stop", headers=AUTH).status_code == 404
+    assert client.post("/runs/nope/estop", headers=AUTH).status_code == 404
+    with client.websocket_connect("/runs/nope/telemetry") as ws:
+        with pytest.raises(Exception) as err:
+            ws.receive_json()
+        assert getattr(err.value, "code", None) == 4404
+
+
+def test_estop_body_is_validated(client, standin):
+    standin()
+    run = _start(client)
+    r = client.post(f"/runs/{run}/estop", json={"behaviour": "crash"}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "behaviour"]
+    r = client.post(f"/runs/{run}/estop", json={"uav_ids": [7]}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "uav_ids"]
+
+
+def test_docs_and_openapi(client):
+    assert client.get("/docs").status_code == 200
+    spec = client.get("/openapi.json").json()
+    for path in ("/runs", "/runs/{run_id}", "/runs/{run_id}/stop", "/estop", "/runs/{run_id}/estop",
+                 "/runs/{run_id}/metrics", "/runs/{run_id}/recording", "/services", "/healthz", "/metrics"):
+        assert path in spec["paths"], path
+
+
+# -- run lifecycle ----------------------------------------------------------------------------------
+def test_run_lifecycle_over_zenoh(client, standin, zsession):
+    s = standin()
+    announces = []
+    sub = zsession.declare_subscriber(keys.run_announce_key(),
+                                      lambda smp: announces.append(codec.decode(RunAnnounce, smp.payload.to_bytes())))
+    try:
+        run = _start(client, "dense")
+        # physics got the run id and the full scenario
+        assert s.starts[-1]["run_id"] == run
+        assert s.starts[-1]["scenario"] == load_scenario("dense").model_dump(mode="json")
+        wait_until(lambda: any(a.run_id == run and a.state == "running" for a in announces), what="announce")
+        assert json.loads(announces[-1].scenario_json)["name"] == "dense"
+        # a late joiner gets the current run from the queryable
+        replies = list(zsession.get(keys.ctl_key("control", "run"), timeout=2.0))
+        late = codec.decode(RunAnnounce, replies[0].ok.payload.to_bytes())
+        assert (late.run_id, late.state) == (run, "running")
+        # one run at a time
+        r = client.post("/runs", json={"scenario": "sparse"}, headers=AUTH)
+        assert r.status_code == 409 and run in r.json()["detail"]
+        # clock -> sim time and RTF
+        clock_pub = zsession.declare_publisher(keys.run_key(run, "clock"))
+        clock_pub.put(codec.encode(Clock(run_id=run, t_sim_s=12.5, step=3125, t_wall_s=0.0, rtf=0.98,
+                                         mode="realtime", paused=False)))
+        view = wait_until(lambda: (v := client.get(f"/runs/{run}").json())["t_sim_s"] == 12.5 and v, what="clock")
+        assert view["state"] == "running" and view["rtf"] == pytest.approx(0.98) and view["scenario"] == "dense"
+        listing = client.get("/runs").json()
+        assert listing["active"] == run and [x["run_id"] for x in listing["runs"]] == [run]
+        # every drone finishes -> the run ends by itself, physics is told to stop
+        prog_pub = zsession.declare_publisher(keys.run_key(run, "mission_progress"))
+        for uav in range(3):
+            prog_pub.put(codec.encode(MissionProgress(run_id=run, t_sim_s=30.0, uav_id=uav, phase="done",
+                                                      waypoint_index=2, waypoint_count=2, success=uav != 1)))
+        view = wait_until(lambda: (v := client.get(f"/runs/{run}").json())["state"] == "stopped" and v, what="stop")
+        assert view["end_reason"] == "missions_finished"
+        assert s.stops and s.stops[-1]["run_id"] == run
+        wait_until(lambda: any(a.run_id == run and a.state == "stopped" for a in announces), what="stopped announce")
+        summary = client.get(f"/runs/{run}/metrics").json()
+        assert summary["final"] is True and summary["summary"]["successes"] == 2
+        # ... and another run starts without restarting anything
+        run2 = _start(client, INLINE)
+        assert run2 != run and s.starts[-1]["run_id"] == run2
+        r = client.post(f"/runs/{run2}/stop", headers=AUTH)
+        assert r.status_code == 200 and r.json()["state"] == "stopped" and r.json()["end_reason"] == "stop_requested"
+        assert client.post(f"/runs/{run2}/stop", headers=AUTH).json()["state"] == "stopped"  # idempotent
+        assert s.stops[-1]["run_id"] == run2
+        clock_pub.undeclare()
+        prog_pub.undeclare()
+    finally:
+        sub.undeclare()
+
+
+def test_run_ends_when_sim_time_passes_the_duration(client, standin, zsession):
+    standin()
+    run = _start(client, INLINE)  # duration 30 s
+    pub = zsession.declare_publisher(keys.run_key(run, "clock"))
+    pub.put(codec.encode(Clock(run_id=run, t_sim_s=30.5, step=1, t_wall_s=0.0, rtf=1.0, mode="lockstep",
+                               paused=False)))
+    view = wait_until(lambda: (v := client.get(f"/runs/{run}").json())["state"] == "stopped" and v, what="stop")
+    assert view["end_reason"] == "duration_elapsed"
+    pub.undeclare()
+
+
+def test_no_physics_is_504_and_refusal_is_502(client, standin):
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 504 and "physics" in r.json()["detail"]
+    s = standin(start_reply={"ok": False, "error": "world failed to load"})
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 502 and "world failed to load" in r.json()["detail"]
+    runs = client.get("/runs").json()
+    assert runs["active"] is None and [x["state"] for x in runs["runs"]] == ["failed", "failed"]
+    s.start_reply = {"ok": True, "error": ""}
+    _start(client)
+
+
+# -- e-stop -------------------------------------------------------------------------------------------
+def test_estop_collects_every_acknowledgement(client, standin):
+    s = standin()
+    run = _start(client)
+    assert s.wait_bound(run)
+    r = client.post(f"/runs/{run}/estop", headers=AUTH)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["complete"] is True and body["missing"] == []
+    assert sorted(body["acked"]) == ["autopilot-0", "autopilot-1", "autopilot-2", "physics"]
+    assert body["run_id"] == run and body["behaviour"] == "hover"  # dense: safety.estop_behaviour
+    assert 0 < body["latency_ms"] < 500 and body["latency_ms"] == max(body["ack_latency_ms"].values())
+    cmds = [c for _, c in s.estops if c.request_id == body["request_id"]]
+    assert len(cmds) == 4 and all(c.pause_physics and c.uav_ids == [] for c in cmds)
+    # POST /estop (every vehicle) reaches the active run; the body picks the behaviour
+    r = client.post("/estop", json={"behaviour": "land", "reason": "test"}, headers=AUTH)
+    body = r.json()
+    assert body["complete"] and body["run_id"] == run and body["behaviour"] == "land"
+    assert {c.behaviour for _, c in s.estops if c.request_id == body["request_id"]} == {"land"}
+    # who acked is on the run
+    assert client.get(f"/runs/{run}").json()["estops"][-1]["request_id"] == body["request_id"]
+
+
+def test_estop_reports_who_did_not_acknowledge(client, standin, settings):
+    s = standin(silent={"autopilot-2"})
+    run = _start(client)
+    assert s.wait_bound(run)
+    r = client.post(f"/runs/{run}/estop", headers=AUTH)
+    body = r.json()
+    assert r.status_code == 200 and body["complete"] is False
+    assert body["missing"] == ["autopilot-2"] and body["latency_ms"] is None
+    assert sorted(body["acked"]) == ["autopilot-0", "autopilot-1", "physics"]
+    # only some vehicles, without pausing physics: only their autopilots are expected
+    r = client.post(f"/runs/{run}/estop", json={"uav_ids": [0, 1], "pause_physics": False}, headers=AUTH)
+    body = r.json()
+    assert body["complete"] and body["expected"] == ["autopilot-0", "autopilot-1"]
+
+
+def test_estop_ignores_malformed_acks_and_counts_them(client, standin, zsession):
+    s = standin()
+    run = _start(client)
+    assert s.wait_bound(run)
+    pub = zsession.declare_publisher(keys.run_key(run, "safety_estop_ack"))
+    pub.put(b"\xc1garbage")
+    pub.put(msgpack.packb({"run_id": run, "request_id": 3}))
+    pub.put(codec.encode(EstopAck(run_id=run, request_id="not-a-request", source="physics", t_wall_s=0.0)))
+    wait_until(lambda: client.get("/healthz").json()["rejected_payloads"] >= 2, what="rejects")
+    assert client.post(f"/runs/{run}/estop", headers=AUTH).json()["complete"] is True
+    pub.undeclare()
+
+
+# -- services, telemetry, recording, metrics ------------------------------------------------------------
+def test_services_reflect_liveliness_tokens(client, zsession):
+    key = keys.liveliness_key("testsvc", "42")
+    assert "testsvc" not in client.get("/services").json()["services"]
+    token = zsession.liveliness().declare_token(key)
+    got = wait_until(lambda: "testsvc" in (v := client.get("/services").json())["services"] and v, what="token")
+    assert got["services"]["testsvc"] == ["42"] and key in got["tokens"]
+    assert "hub" in got["services"] and "control" in got["services"]  # the real hub, and the app itself
+    token.undeclare()
+    wait_until(lambda: "testsvc" not in client.get("/services").json()["services"], what="token gone")
+
+
+def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, standin, zsession):
+    standin()
+    run = _start(client)
+    ws_pub = zsession.declare_publisher(keys.run_key(run, "world_state"))
+    ev_pub = zsession.declare_publisher(keys.run_key(run, "safety_event"))
+    stop = threading.Event()
+
+    def publish():  # 50 Hz, like physics
+        k = 0
+        while not stop.is_set():
+            ws_pub.put(codec.encode(_world(run, k)))
+            k += 1
+            stop.wait(0.02)
+
+    frames = []
+    with client.websocket_connect(f"/runs/{run}/telemetry") as ws:
+        hello = ws.receive_json()
+        assert hello["type"] == "hello" and hello["run"]["run_id"] == run
+        thread = threading.Thread(target=publish)
+        thread.start()
+        try:
+            while sum(f["type"] == "world_state" for f in frames) < 10:
+                frames.append(ws.receive_json())
+            ev_pub.put(codec.encode(SafetyEvent(run_id=run, t_sim_s=1.0, kind="conflict", uav_ids=[0, 1],
+                                                severity="warning", detail="cpa 3 m in 4 s", distance_m=3.0)))
+            while not any(f["type"] == "safety_event" for f in frames):
+                frames.append(ws.receive_json())
+        finally:
+            stop.set()
+            thread.join()
+        client.post(f"/runs/{run}/stop", headers=AUTH)
+        while frames[-1].get("type") != "run_state":
+            frames.append(ws.receive_json())
+        assert frames[-1]["state"] == "stopped"
+    worlds = [f for f in frames if f["type"] == "world_state"]
+    assert worlds[0]["run_id"] == run and len(worlds[0]["vehicles"]) == 3
+    assert worlds[0]["vehicles"][1]["pos_enu_m"][0] == 4.0
+    # downsampled: 50 Hz in, <= ~10 Hz out (steps between frames ~5 samples of 5 steps)
+    steps = [f["step"] for f in worlds]
+    gaps = [b - a for a, b in zip(steps, steps[1:])]
+    assert sorted(gaps)[len(gaps) // 2] >= 15, steps
+    ev = next(f for f in frames if f["type"] == "safety_event")
+    assert ev["kind"] == "conflict" and ev["uav_ids"] == [0, 1] and ev["t_cpa_s"] is None  # NaN -> null
+    # the summary saw every sample, not just the streamed ones
+    assert client.get(f"/runs/{run}/metrics").json()["summary"]["samples"] > len(worlds)
+    ws_pub.undeclare()
+    ev_pub.undeclare()
+
+
+def test_recording_is_served_from_the_recordings_dir(client, standin, settings):
+    standin()
+    run = _start(client)
+    r = client.get(f"/runs/{run}/recording")
+    assert r.status_code == 404 and str(settings.recordings_dir) in r.json()["detail"]
+    settings.recordings_dir.mkdir(parents=True)
+    data = b"\x89MCAP0\r\n" + bytes(range(256)) * 10
+    (settings.recordings_dir / f"{run}.mcap").write_bytes(data)
+    r = client.get(f"/runs/{run}/recording")
+    assert r.status_code == 200 and r.content == data
+    assert r.headers["content-type"] == "application/octet-stream"
+
+
+def test_prometheus_metrics_parse_and_count(client, standin, zsession):
+    s = standin()
+    run = _start(client)
+    assert s.wait_bound(run)
+    client.post("/estop", headers=AUTH)
+    zsession.put(keys.run_key(run, "world_state"), b"not msgpack")
+    wait_until(lambda: client.get("/healthz").json()["rejected_payloads"] >= 1, what="reject")
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    fams = {f.name: f for f in text_string_to_metric_families(r.text)}
+    value = {(s.name, tuple(sorted(s.labels.items()))): s.value for f in fams.values() for s in f.samples}
+    assert value[("skylane_control_runs_started_total", ())] == 1
+    assert value[("skylane_control_estops_total", (("outcome", "complete"),))] == 1
+    assert value[("skylane_control_estop_latency_seconds_count", ())] == 1
+    assert value[("skylane_control_rejected_payloads_total", (("channel", "world_state"),))] == 1
+    assert value[("skylane_control_services_alive", (("service", "autopilot"),))] == 3
+    assert value[("skylane_control_run_active", ())] == 1
