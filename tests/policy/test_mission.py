@@ -8,6 +8,7 @@ from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import CollisionEvent, EstopCommand
 from services.common.scenario import parse_scenario
 from services.policy import link, mission as M
+from services.policy.controller import VelocityCommand
 from services.policy.fleet import Fleet
 from tests.policy.fake_vehicle import AUTO_LAND, OFFBOARD, POSCTL, FakeVehicle, fly
 
@@ -305,3 +306,33 @@ def test_frames_from_another_system_and_garbage_are_dropped():
     assert (out, n) == (b"", 0)
     assert f.links[0].foreign == 1
     assert phase(f) == "idle"
+
+
+class _LandAtOnce:
+    """A stand-in learned controller: sees every vehicle, reports its route finished right away."""
+
+    def __init__(self):
+        self.calls = []
+
+    def waypoint_count(self, uav_id):
+        return 1
+
+    def act(self, observations, uav_ids):
+        self.calls.append((sorted(observations), list(uav_ids)))
+        return {i: VelocityCommand((0.0, 0.0, 0.0), 0.0, 1, True) for i in uav_ids}
+
+
+def test_any_controller_plugs_into_the_fleet():
+    sc = parse_scenario({"name": "t", "drones": [
+        {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 8], [50, 0, 8]]},
+        {"start_enu_m": [0, 10, 0], "waypoints_enu_m": [[0, 10, 8], [50, 10, 8]]}]})
+    ctl = _LandAtOnce()
+    f = Fleet("r1", sc, controller=ctl)
+    vs = {0: FakeVehicle(0), 1: FakeVehicle(1)}
+    fly(f, vs, 120)
+    assert [m.phase for m in f.missions.values()] == ["done", "done"]
+    assert all(m.success for m in f.missions.values())  # its own route definition: 1 of 1
+    # it was asked one vehicle at a time, with the observations of both
+    assert ctl.calls and all(len(ids) == 1 for _, ids in ctl.calls)
+    assert any(obs == [0, 1] for obs, _ in ctl.calls)
+    assert all(math.hypot(v.pos[0], v.pos[1]) < 1.0 for v in vs.values())  # landed where it climbed

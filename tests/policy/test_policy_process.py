@@ -85,6 +85,8 @@ def test_announced_run_is_flown_and_estop_aborts_it(hub, tmp_path):
         while not progress.wait(lambda last: len(last) == 3, 0.5):  # re-announce until it is bound
             assert time.monotonic() < deadline, log_of(tmp_path)
             announce.put(codec.encode(ann))
+        # garbage on a vehicle's MAVLink key is rejected (logged, counted), not fatal
+        session.put(keys.uav_key(run, 0, "mavlink_out"), b"not mavlink at all")
         vehicles.start()
         assert progress.wait(lambda last: all(p.phase == "enroute" for p in last.values()), 60), progress.last
         estop.put(codec.encode(EstopCommand(run_id=run, request_id="t-1", t_wall_s=time.time(), reason="test")))
@@ -119,6 +121,7 @@ def test_announced_run_is_flown_and_estop_aborts_it(hub, tmp_path):
     assert code == 0  # SIGINT -> clean exit
     text = log_of(tmp_path)
     assert "rejected payload on skylane/@v1/@ctl/run" in text
+    assert f"rejected payload on {keys.uav_key(run, 0, 'mavlink_out')} (1 so far): 1 bad MAVLink 2 frame(s)" in text
     assert "flying run poltest3" in text
 
 
