@@ -44,6 +44,7 @@ IDLE_CLOCK_S = 0.5  # Clock heartbeat (wall) while paused or waiting for autopil
 RTF_WINDOW_S = 1.0
 REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
 CTL_REPLY_TIMEOUT_S = 20.0
+SUMMARY_EVERY_S = 10.0  # an INFO line with step, sim time, RTF and live vehicles
 VERBS = ("pause", "resume", "status", "start", "stop")
 _packer = msgpack.Packer(use_bin_type=True)
 
@@ -155,6 +156,7 @@ class PhysicsAdapter:
         self._every_state = settings.rate_hz // settings.state_hz
         self._every_gps = settings.rate_hz // settings.gps_hz
         self._last_idle_clock = 0.0
+        self._last_summary = time.monotonic()
 
     # -- declarations ----------------------------------------------------------------------------
     def declare(self) -> None:
@@ -582,6 +584,11 @@ class PhysicsAdapter:
         while len(run.rtf_hist) > 2 and now - run.rtf_hist[1][0] >= RTF_WINDOW_S:
             run.rtf_hist.popleft()
         self._publish_clock(run)
+        if now - self._last_summary >= SUMMARY_EVERY_S:
+            self._last_summary = now
+            log.info("run %s: step %d, t=%.1f s, RTF %.2f, live %s, collisions %d, rejects %d", run.spec.run_id,
+                     core.step_count, core.t_sim_s, self._rtf(run), [i for i, lk in enumerate(run.links) if lk.alive],
+                     run.collisions, self.rejects.total)
 
     @staticmethod
     def _rtf(run: Run) -> float:
