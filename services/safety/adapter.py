@@ -29,7 +29,7 @@ import zenoh
 from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
-                                      SafetyEvent, SafetyMetrics, WorldState)
+                                      SafetyMetrics, WorldState)
 from services.common.scenario import ScenarioError, parse_scenario
 from services.safety import commands
 from services.safety.core import Action, Output, SafetyMonitor
@@ -70,7 +70,7 @@ class SafetyAdapter:
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
         self._worker.start()
-        if self.settings.follow_announce:  # a control plane that answers queries on @ctl/run
+        if self.settings.follow_announce:  # the control plane answers the current run on @ctl/control/run
             threading.Thread(target=self._query_announce, name="safety-announce-query", daemon=True).start()
 
     def close(self) -> None:

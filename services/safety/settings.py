@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from services.common import keys
-from services.common.scenario import Scenario, ScenarioError, load_scenario
+from services.common.scenario import Scenario, load_scenario
 from services.common.zenoh_settings import SettingsError, ZenohSettings
 from services.safety.core import ACTIONS, MonitorConfig
 from services.safety.cpa import MODES
@@ -103,5 +103,3 @@ class SafetySettings:
                    metrics_period_s=args.metrics_period_s, follow_announce=not args.no_follow_announce,
                    zenoh=ZenohSettings.from_args(args), log_level=args.log_level)
 
-
-__all__ = ["SafetySettings", "ScenarioError"]
