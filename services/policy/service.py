@@ -94,7 +94,8 @@ class PolicyService:
                 return
             b.fleet.stop(why)
             self._publish_changes(b)
-            b.close()
+            b.active = False  # callbacks still running return at once
+        b.close()  # outside the lock: undeclaring may wait for a callback that waits for the lock
         log.info("run %s: stopped sending (%s)", b.run_id, why)
 
     @property
