@@ -261,8 +261,13 @@ class SafetyAdapter:
         except keys.KeyError_ as exc:
             self.rejects.reject(key, str(exc))
             return
-        if ann.run_id == self.run and ann.scenario_json == self._announce_json:
+        if ann.run_id == self.run and ann.state == "stopped":
+            if not self.monitor.stopped:
+                log.info("run %s stopped: staleness checks off", ann.run_id)
+                self.monitor.run_stopped()
             return
+        if ann.run_id == self.run and ann.scenario_json == self._announce_json and not self.monitor.stopped:
+            return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()
         try:
             scenario = parse_scenario(json.loads(ann.scenario_json)) if ann.scenario_json else None

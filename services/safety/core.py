@@ -17,7 +17,8 @@ Kinds, keys and rules:
 * ``collision`` (vehicle, or the pair for drone-drone): from CollisionEvent; a ground touch below
   ``ground_crash_speed_mps`` is a landing and ignored (default 0: the physics server already drops
   landings). Ends ``collision_quiet_s`` (sim) after the last contact report.
-* ``stale`` (vehicle): ``stale.py``; no action (SafetySpec has none), clock = monotonic seconds.
+* ``stale`` (vehicle): ``stale.py``; no action (SafetySpec has none), clock = monotonic seconds;
+  off while paused and once the run is stopped (``run_stopped``, RunAnnounce state "stopped").
 
 Geometry hysteresis runs on simulation time (``WorldState.t_sim_s``); a sim clock that jumps back
 (physics restarted) starts a new epoch: geometry episodes are dropped silently.
@@ -159,6 +160,7 @@ class SafetyMonitor:
         self._commanded: dict[int, tuple[int, set]] = {}  # uav -> (level, episode keys that caused it)
         self.estop_latched = False
         self._paused = False
+        self.stopped = False
         self.t_sim_s = 0.0
         self.last_step = -1
         self.samples = 0
@@ -268,7 +270,13 @@ class SafetyMonitor:
         if self._paused and not paused:
             self.estop_latched = False  # resumed after the e-stop pause: the monitor may stop again
         self._paused = paused
-        self.stale.set_paused(paused, now_s)
+        if not self.stopped:
+            self.stale.set_paused(paused, now_s)
+
+    def run_stopped(self) -> None:
+        """The control plane stopped the run: its vehicles falling silent is expected, not stale."""
+        self.stopped = True
+        self.stale.paused = True
 
     def tick(self, now_s: float) -> Output:
         """Periodic (e.g. 10 Hz, monotonic ``now_s``): staleness and collision ends."""
@@ -383,4 +391,4 @@ class SafetyMonitor:
                 active.append({"kind": key[0], "uav_ids": _ids(key), "since": ep.started_s})
         return {"run_id": self.run_id, "t_sim_s": self.t_sim_s, "samples": self.samples, "epochs": self.epochs,
                 "active": active, "event_counts": dict(self.counts), "actions": dict(self.actions_taken),
-                "estop_latched": self.estop_latched, "paused": self._paused}
+                "estop_latched": self.estop_latched, "paused": self._paused, "stopped": self.stopped}

@@ -187,6 +187,14 @@ def test_no_staleness_while_paused():
     assert [e.kind for e in m.tick(11.2).events] == ["stale"]
 
 
+def test_no_staleness_once_the_run_is_stopped():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, stale_timeout_s=1.0), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 5), (0, 0, 0))]), now_s=0.0)
+    m.run_stopped()
+    m.clock(False, 0.5)  # a late Clock does not switch the checks back on
+    assert m.tick(10.0).events == [] and m.snapshot()["stopped"]
+
+
 def test_sim_restart_starts_a_new_epoch():
     m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
     run_head_on(m, t_end=6.0)

@@ -166,6 +166,11 @@ def test_run_announce_rebinds_and_takes_the_scenario_safety_spec(stack):
         st = wait_status(session, lambda st: st["counters"]["commands_acked"])
         assert st["counters"]["commands_acked"] == 1 and st["pending_commands"] == 0
         assert st["counters"]["heartbeats"] >= 1
+        # the control plane stops the run: same run, staleness off, nothing re-bound
+        announce.put(codec.encode(RunAnnounce(run_id="t2", state="stopped", scenario_json=scenario.to_json(),
+                                              t_wall_s=1.0)))
+        st = wait_status(session, lambda st: st["monitor"]["stopped"])
+        assert st["monitor"]["stopped"] and st["run_id"] == "t2" and st["counters"]["run_changes"] == 2
     finally:
         for d in (cmd_sub, ev_sub, pub, out, announce):
             d.undeclare()
