@@ -103,7 +103,8 @@ class AutopilotAdapter:
         self.ap = Autopilot(p)
         self.iface = MavlinkInterface(self.ap, settings.vehicle_id)
         self.rejects = codec.Rejects(log)
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # the core: every link and the sim step
+        self._bind_lock = threading.Lock()  # run (re)binding
         self._stop = threading.Event()
         self._run_decl: list = []
         self._decl: list = []
@@ -186,8 +187,12 @@ class AutopilotAdapter:
             self.rejects.reject(str(sample.key_expr), err)
             return
         pub = self._act_pub
-        for r in replies:
-            pub.put(r)
+        try:
+            for r in replies:
+                pub.put(r)
+        except Exception as exc:  # rebinding or closing
+            log.debug("sim_actuator put failed: %s", exc)
+            return
         self.steps += len(replies)
         self._last_sim_wall = time.monotonic()
         if tele:
@@ -220,7 +225,10 @@ class AutopilotAdapter:
         log.warning("e-stop %s (%s): %s %s", cmd.request_id, cmd.reason, cmd.behaviour, res.name)
         ack = EstopAck(run_id=self.run, request_id=cmd.request_id, source=f"autopilot-{vid}",
                        t_wall_s=time.time(), uav_id=vid)
-        self._ack_pub.put(codec.encode(ack))
+        try:
+            self._ack_pub.put(codec.encode(ack))
+        except Exception as exc:  # rebinding or closing
+            log.debug("estop ack put failed: %s", exc)
         if out:
             self._broadcast(out)
 
@@ -237,8 +245,10 @@ class AutopilotAdapter:
             return
         if ann.state == "running" and ann.run_id != self.run:
             log.info("run %s running: rebinding from %s and resetting the vehicle", ann.run_id, self.run)
-            with self.lock:
+            # not under the lock: undeclaring a subscriber may wait for its running callback
+            with self._bind_lock:
                 self.bind_run(ann.run_id)
+            with self.lock:
                 self.ap.reset()
                 self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
         elif ann.state == "stopped" and ann.run_id == self.run:

@@ -138,3 +138,54 @@ def test_given_running_autopilot_when_fed_hil_and_mavlink_then_it_answers_and_ex
     log = (stack["tmp"] / "autopilot.log").read_text()
     assert "rejected payload" in log
     assert "autopilot 0 stopped" in log
+
+
+def test_given_running_autopilot_when_a_new_run_is_announced_then_it_rebinds_and_resets(stack):
+    from services.common.messages import RunAnnounce
+
+    session = stack["session"]
+    rx = MavEndpoint(200, 1)
+    tx = MavEndpoint(0, 0)
+    new_run = "aptest2"
+    replies: queue.Queue = queue.Queue()
+    old_replies: queue.Queue = queue.Queue()
+    sub_new = session.declare_subscriber(keys.uav_key(new_run, 0, "sim_actuator"),
+                                         lambda s: replies.put(s.payload.to_bytes()))
+    sub_old = session.declare_subscriber(keys.uav_key(RUN, 0, "sim_actuator"),
+                                         lambda s: old_replies.put(s.payload.to_bytes()))
+    pub_new = session.declare_publisher(keys.uav_key(new_run, 0, "sim_sensor"))
+    pub_old = session.declare_publisher(keys.uav_key(RUN, 0, "sim_sensor"))
+    ann_pub = session.declare_publisher(keys.run_announce_key())
+    try:
+        # given: answering on the old run
+        deadline = time.monotonic() + 30
+        while old_replies.empty() and time.monotonic() < deadline:
+            pub_old.put(_sensor_frame(tx, 1_000_000))
+            time.sleep(0.05)
+        assert not old_replies.empty()
+        # when: the control plane announces a new running run (re-sent until the autopilot follows)
+        ann = codec.encode(RunAnnounce(run_id=new_run, state="running", scenario_json="{}", t_wall_s=time.time()))
+        got = None
+        deadline = time.monotonic() + 30
+        t = 2_000_000
+        while got is None and time.monotonic() < deadline:
+            ann_pub.put(ann)
+            pub_new.put(_sensor_frame(tx, t))
+            try:
+                got = rx.parse(replies.get(timeout=0.3))[0]
+            except queue.Empty:
+                t += 4000
+        # then: it answers under the new run id, disarmed (reset)
+        assert got is not None and got.time_usec == t
+        assert not got.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        while not old_replies.empty():
+            old_replies.get_nowait()
+        pub_old.put(_sensor_frame(tx, 9_000_000))
+        pub_new.put(_sensor_frame(tx, t + 4000))
+        assert rx.parse(replies.get(timeout=10))[0].time_usec == t + 4000
+        with pytest.raises(queue.Empty):
+            old_replies.get(timeout=0.5)  # the old run's keys are undeclared
+    finally:
+        for d in (sub_new, sub_old, pub_new, pub_old, ann_pub):
+            d.undeclare()
+    assert stack["ap"].stop(grace_s=15) == 0
