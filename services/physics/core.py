@@ -55,6 +55,10 @@ class CoreConfig:
     ray_count: int = 16
     ray_range_m: float = 30.0
     ray_threads: int = 1
+    # "primitives": static models built from the world description as fixed rigid bodies (maximal
+    # coordinates: stepSimulation ~3x cheaper than loadSDF's 35 fixed multibodies); "sdf": pybullet.loadSDF
+    # of the generated SDF. Same geometry and names either way (tests compare them).
+    static_world: str = "primitives"
 
     def validate(self) -> None:
         if not isinstance(self.rate_hz, int) or self.rate_hz <= 0 or 1_000_000 % self.rate_hz:
@@ -65,6 +69,8 @@ class CoreConfig:
                 raise CoreError(f"{name}: {hz!r} must be a positive integer dividing rate_hz={self.rate_hz}")
         if self.ray_count < 1 or self.ray_range_m <= 1.0:
             raise CoreError("ray_count must be >= 1 and ray_range_m > 1")
+        if self.static_world not in ("primitives", "sdf"):
+            raise CoreError(f"static_world: {self.static_world!r} is not 'primitives' or 'sdf'")
 
 
 @dataclass
@@ -130,6 +136,34 @@ def _quiet_stdout():
         os.close(fd)
 
 
+def _load_sdf(world: world_mod.WorldDescription, cid: int) -> dict[int, str]:
+    with tempfile.TemporaryDirectory(prefix="skylane-world-") as tmp:
+        path = os.path.join(tmp, "world.sdf")
+        world_mod.write(world, path)
+        with _quiet_stdout():
+            bodies = pb.loadSDF(path, physicsClientId=cid)
+    return {b: pb.getBodyInfo(b, physicsClientId=cid)[1].decode() for b in bodies}
+
+
+def _build_static(world: world_mod.WorldDescription, cid: int) -> dict[int, str]:
+    """The SDF's collision geometry as fixed rigid bodies (roads have none: they are visual only)."""
+    names = {}
+
+    def add(name, shape, pos):
+        body = pb.createMultiBody(0.0, shape, -1, pos, useMaximalCoordinates=True, physicsClientId=cid)
+        names[body] = name
+
+    g = world_mod.GROUND_HALF_M
+    add(GROUND_NAME, pb.createCollisionShape(pb.GEOM_BOX, halfExtents=(g, g, 0.5), physicsClientId=cid), (0, 0, -0.5))
+    for m in (*world.buildings, *world.pedestrians):
+        half = (m.size_m[0] / 2, m.size_m[1] / 2, m.size_m[2] / 2)
+        add(m.name, pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=cid), m.center_enu_m)
+    for t in world.trees:
+        add(t.name, pb.createCollisionShape(pb.GEOM_CYLINDER, radius=t.radius_m, height=t.height_m,
+                                            physicsClientId=cid), t.center_enu_m)
+    return names
+
+
 class PhysicsCore:
     def __init__(self, world: world_mod.WorldDescription, starts: list, config: CoreConfig = CoreConfig(),
                  wind_enu_mps: tuple | None = None, start_yaw_enu_rad: float = math.pi / 2):
@@ -154,14 +188,7 @@ class PhysicsCore:
         self.cid = cid
         pb.setGravity(0, 0, -vehicle.GRAVITY_MPS2, physicsClientId=cid)
         pb.setTimeStep(self.dt, physicsClientId=cid)
-        with tempfile.TemporaryDirectory(prefix="skylane-world-") as tmp:
-            path = os.path.join(tmp, "world.sdf")
-            world_mod.write(world, path)
-            with _quiet_stdout():
-                bodies = pb.loadSDF(path, physicsClientId=cid)
-        self.names: dict[int, str] = {}
-        for b in bodies:
-            self.names[b] = pb.getBodyInfo(b, physicsClientId=cid)[1].decode()
+        self.names: dict[int, str] = (_load_sdf if config.static_world == "sdf" else _build_static)(world, cid)
         self.ground_body = next((b for b, n in self.names.items() if n == GROUND_NAME), -1)
 
         r = vehicle.COLLISION_RADIUS_M

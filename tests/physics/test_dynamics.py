@@ -188,3 +188,25 @@ def _trajectory(city, seed):
 def test_core_is_deterministic_per_seed(city):
     a, b, c = _trajectory(city, 4), _trajectory(city, 4), _trajectory(city, 5)
     assert a == b and a != c
+
+
+def test_primitive_static_world_matches_the_sdf(city):
+    """The fast static world (fixed rigid bodies from the description) has the SDF's geometry and names."""
+    starts = [(x, y, z) for x in (-60.0, -17.5, 20.0, 52.5) for y in (-35.0, 0.0, 30.0) for z in (0.0, 5.0)]
+    fast = PhysicsCore(city, starts, CoreConfig(static_world="primitives"))
+    sdf = PhysicsCore(city, starts, CoreConfig(static_world="sdf"))
+    try:
+        assert sorted(n for n in fast.names.values() if not n.startswith("uav_")) == sorted(
+            n for n in city.model_names() if not n.startswith("road"))
+        assert sorted(fast.names.values()) == sorted(n for n in sdf.names.values() if not n.startswith("road"))
+        hits = 0
+        for a, b in zip(fast.drones, sdf.drones):
+            for ra, rb in zip(a.ranges, b.ranges):
+                assert (ra == math.inf) == (rb == math.inf)
+                if ra != math.inf:
+                    hits += 1
+                    assert ra == pytest.approx(rb, abs=0.1)  # cylinders are hulls in the SDF path
+        assert hits > 50
+    finally:
+        fast.close()
+        sdf.close()
