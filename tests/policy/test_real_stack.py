@@ -22,6 +22,7 @@ import psutil
 import pytest
 
 from services.common import codec, keys, procs
+from services.common.mavlink import MavEndpoint
 from services.common.messages import CollisionEvent, EstopCommand, WorldState
 from services.common.scenario import load_scenario
 from services.common.zenoh_settings import ZenohSettings
@@ -45,8 +46,19 @@ class Flight:
         self.n = 0
         self.speeds: list[float] = []
         self.alts: list[float] = []
+        self.statustext: list[tuple[int, str]] = []  # (uav id, text) the autopilots sent
+        self._parsers = {i: MavEndpoint(255, 190) for i in range(3)}
         self._subs = [session.declare_subscriber(keys.run_key(run, "world_state"), self._on_ws),
                       session.declare_subscriber(keys.run_key(run, "world_collision"), self._on_col)]
+        self._subs += [session.declare_subscriber(keys.uav_key(run, i, "mavlink_out"), self._on_mav(i)) for i in range(3)]
+
+    def _on_mav(self, i):
+        def cb(sample):
+            for m in self._parsers[i].parse(sample.payload.to_bytes()):
+                if m.get_type() == "STATUSTEXT":
+                    with self.lock:
+                        self.statustext.append((i, m.text))
+        return cb
 
     def _on_ws(self, sample):
         ws = codec.decode(WorldState, sample.payload.to_bytes())
@@ -79,7 +91,7 @@ class Flight:
 
 
 def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0, estop_at_s: float | None = None,
-             estop_watch_s: float = 15.0, exit_when_done: bool = True) -> dict:
+             estop_watch_s: float = 15.0, exit_when_done: bool = True, stop_policy_after_estop: bool = False) -> dict:
     """Fly the demo; with ``estop_at_s`` publish an e-stop (hover, physics keeps running) at that sim time
     and watch ``estop_watch_s`` sim seconds more."""
     run = "demoflight"
@@ -127,6 +139,9 @@ def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0, e
                 session.put(keys.run_key(run, "safety_estop"), codec.encode(EstopCommand(
                     run_id=run, request_id="flight-estop", t_wall_s=time.time(), behaviour="hover",
                     pause_physics=False, reason="test e-stop")))
+                if stop_policy_after_estop:
+                    time.sleep(0.5)
+                    result["policy_stop_code"] = pol.stop()
             if estop_sent is not None and flight.t_sim_s >= estop_sent + estop_watch_s:
                 break
             time.sleep(0.2)
@@ -143,7 +158,8 @@ def fly_demo(log_dir: Path, clock: str = "lockstep", timeout_s: float = 400.0, e
             result.update(t_sim_s=round(flight.t_sim_s, 1), min_separation_m=round(flight.min_sep_m, 2),
                           min_separation_at=flight.min_sep_at, max_street_deviation_m=round(flight.max_street_dev_m, 2),
                           max_alt_m=round(flight.max_alt_m, 1),
-                          collisions=[(c.t_sim_s, c.uav_id, c.other) for c in flight.collisions])
+                          collisions=[(c.t_sim_s, c.uav_id, c.other) for c in flight.collisions],
+                          autopilot_statustext=list(flight.statustext))
         result["rtf"] = round(result["t_sim_s"] / result["wall_s"], 2) if result["wall_s"] else None
         result["drones"] = {i: {"phases": progress.phases(i), "last": vars(progress.last[i]) if i in progress.last
                                 else None} for i in range(3)}
@@ -175,9 +191,12 @@ def main(argv=None) -> int:
     p.add_argument("--log-dir", default=None)
     p.add_argument("--estop-at-s", type=float, default=None, help="e-stop (hover) at this sim time, watch 15 s more")
     p.add_argument("--policy-stays", action="store_true", help="run the policy without --exit-when-done")
+    p.add_argument("--stop-policy-after-estop", action="store_true",
+                   help="SIGINT the policy right after the e-stop (the GCS link goes away)")
     a = p.parse_args(argv)
     log_dir = Path(a.log_dir or tempfile.mkdtemp(prefix="skylane-demoflight-"))
-    r = fly_demo(log_dir, a.clock, estop_at_s=a.estop_at_s, exit_when_done=not a.policy_stays)
+    r = fly_demo(log_dir, a.clock, estop_at_s=a.estop_at_s, exit_when_done=not a.policy_stays,
+                 stop_policy_after_estop=a.stop_policy_after_estop)
     r["log_dir"] = str(log_dir)
     rows = [("clock", r["clock"]), ("policy exit", r["policy_exit"]), ("sim s", r["t_sim_s"]), ("wall s", r["wall_s"]),
             ("RTF", r["rtf"]), ("policy CPU s", r["policy_cpu_s"]), ("min separation m", r["min_separation_m"]),
@@ -187,7 +206,7 @@ def main(argv=None) -> int:
         rows.append((f"uav {i}", f"{last.get('phase')} success={last.get('success')} "
                                  f"t={last.get('t_sim_s', 0):.1f} {last.get('detail', '')}"))
     if "estop_at_s" in r:
-        rows += [("e-stop at sim s", r["estop_at_s"]), ("speeds 15 s later", r["speeds_after_estop_mps"]),
+        rows += [("autopilot STATUSTEXT", r["autopilot_statustext"]), ("e-stop at sim s", r["estop_at_s"]), ("speeds 15 s later", r["speeds_after_estop_mps"]),
                  ("altitudes 15 s later", r["alts_after_estop_m"])]
     w = max(len(k) for k, _ in rows)
     for k, v in rows:
