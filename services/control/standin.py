@@ -42,10 +42,11 @@ class _Acker:
         self._sub = None
         self._pub = None
         self.enabled = True
+        self._closed = False
 
     def bind(self, run_id: str) -> None:
         with self._lock:
-            if run_id == self.run_id:
+            if run_id == self.run_id or self._closed:
                 return
             self._unbind()
             self._pub = self._session.declare_publisher(keys.run_key(run_id, "safety_estop_ack"),
@@ -81,6 +82,7 @@ class _Acker:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             self._unbind()
 
 
@@ -146,13 +148,17 @@ class StandIn:
                 lambda: any(a.run_id == run_id and a.state == state for a in self.announces), timeout_s)
 
     def close(self) -> None:
-        for a in self.all_ackers():
-            a.close()
+        # Undeclare what rebinds the ackers first, so none declares a subscriber after it closed
+        # (a callback subscriber still referenced at interpreter exit keeps the process from exiting).
         for d in [*self._decl, *self._tokens]:
             try:
                 d.undeclare()
             except Exception:
                 pass
+        self._decl.clear()
+        self._tokens.clear()
+        for a in self.all_ackers():
+            a.close()
 
 
 def main(argv: list[str] | None = None) -> int:

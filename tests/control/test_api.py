@@ -259,7 +259,8 @@ def test_services_reflect_liveliness_tokens(client, zsession):
     token = zsession.liveliness().declare_token(key)
     got = wait_until(lambda: "testsvc" in (v := client.get("/services").json())["services"] and v, what="token")
     assert got["services"]["testsvc"] == ["42"] and key in got["tokens"]
-    assert "hub" in got["services"] and "control" in got["services"]  # the real hub, and the app itself
+    # the real hub and the app itself hold theirs too
+    wait_until(lambda: {"hub", "control"} <= set(client.get("/services").json()["services"]), what="hub, control")
     token.undeclare()
     wait_until(lambda: "testsvc" not in client.get("/services").json()["services"], what="token gone")
 
