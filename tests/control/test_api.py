@@ -321,8 +321,16 @@ def test_recording_is_served_from_the_recordings_dir(client, standin, settings):
     assert r.status_code == 404 and str(settings.recordings_dir) in r.json()["detail"]
     settings.recordings_dir.mkdir(parents=True)
     data = b"\x89MCAP0\r\n" + bytes(range(256)) * 10
-    (settings.recordings_dir / f"{run}.mcap").write_bytes(data)
+    part = settings.recordings_dir / f"{run}.mcap.part"
+    part.write_bytes(data)
+    r = client.get(f"/runs/{run}/recording")  # still running: being written
+    assert r.status_code == 409 and r.headers["retry-after"] == "1"
+    client.post(f"/runs/{run}/stop", headers=AUTH)
+    # the recorder renames the file when it sees the run stop: the request waits for that
+    renamer = threading.Timer(0.3, part.rename, args=(settings.recordings_dir / f"{run}.mcap",))
+    renamer.start()
     r = client.get(f"/runs/{run}/recording")
+    renamer.join()
     assert r.status_code == 200 and r.content == data
     assert r.headers["content-type"] == "application/octet-stream"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
@@ -16,6 +17,8 @@ from services.control.bus import TELEMETRY_QUEUE, StartError
 from services.control.deps import Authorized, BusDep, SettingsDep
 
 router = APIRouter(prefix="/runs", tags=["runs"])
+
+RECORDING_FINALISE_WAIT_S = 3.0
 
 
 class StartRunRequest(BaseModel):
@@ -96,11 +99,19 @@ def run_metrics(run_id: str, bus: BusDep) -> dict:
             response_class=FileResponse, responses={404: {"description": "unknown run or no recording"}})
 def run_recording(run_id: str, bus: BusDep, settings: SettingsDep) -> FileResponse:
     try:
-        bus.run_view(run_id, with_metrics=False)
+        state = bus.run_view(run_id, with_metrics=False)["state"]
     except core.UnknownRun:
         raise _unknown(run_id) from None
     path = settings.recordings_dir / f"{run_id}.mcap"
+    part = path.with_name(path.name + ".part")  # the recorder renames it when the run stops
+    if not path.is_file() and part.exists() and state not in core.ACTIVE_STATES:
+        deadline = time.monotonic() + RECORDING_FINALISE_WAIT_S
+        while not path.is_file() and time.monotonic() < deadline:
+            time.sleep(0.05)  # the recorder is closing the file; there is no event to wait on
     if not path.is_file():
+        if part.exists():
+            raise HTTPException(status.HTTP_409_CONFLICT, headers={"Retry-After": "1"},
+                                detail=f"the recording of run {run_id} is still being written ({part})")
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             detail=f"no recording {path} (is `skylane recorder` writing to {settings.recordings_dir}?)")
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
