@@ -1,0 +1,119 @@
+"""The transport ceiling of lockstep: how many physics -> N autopilots -> physics exchanges per
+second Zenoh carries between separate Python processes when nobody computes anything.
+
+A 'physics' loop puts one 200-byte payload per vehicle and waits until every 'autopilot' process
+has echoed it (as the real lockstep does), for client (through the hub) and peer (direct) modes.
+Lockstep RTF at 250 Hz can never exceed exchanges_per_s / 250.
+
+    python bench/zenoh_lockstep_ceiling.py [--drones 3] [--seconds 5] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import threading
+import time
+
+import zenoh
+
+from services.common import procs
+from services.common.zenoh_settings import ZenohSettings
+
+MODES = {"client": {}, "peer": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}}
+
+
+def _settings(hub: str, mode: str) -> ZenohSettings:
+    return ZenohSettings.from_dict({"connect": [hub], **MODES[mode]})
+
+
+def _echo(hub: str, mode: str, i: int, ready) -> None:
+    with _settings(hub, mode).open() as s:
+        pub = s.declare_publisher(f"bench/act/{i}")
+        sub = s.declare_subscriber(f"bench/sensor/{i}", lambda smp: pub.put(smp.payload))
+        tok = s.liveliness().declare_token(f"bench/live/{i}")
+        ready.set()
+        threading.Event().wait(3600)  # killed by the parent
+        tok.undeclare()
+        sub.undeclare()
+
+
+def measure(drones: int, mode: str, seconds: float) -> float:
+    port = procs.free_port()
+    hub_ep = f"tcp/127.0.0.1:{port}"
+    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING"])
+    kids = []
+    try:
+        procs.wait_tcp(hub_ep)
+        ctx = mp.get_context("spawn")
+        readies = []
+        for i in range(drones):
+            ev = ctx.Event()
+            p = ctx.Process(target=_echo, args=(hub_ep, mode, i, ev), daemon=True)
+            p.start()
+            kids.append(p)
+            readies.append(ev)
+        for ev in readies:
+            ev.wait(30)
+        with _settings(hub_ep, mode).open() as s:
+            cond = threading.Condition()
+            got = set()
+
+            def on_act(smp):
+                with cond:
+                    got.add(str(smp.key_expr))
+                    cond.notify()
+
+            subs = s.declare_subscriber("bench/act/*", on_act)
+            pubs = [s.declare_publisher(f"bench/sensor/{i}") for i in range(drones)]
+            want = {f"bench/act/{i}" for i in range(drones)}
+            payload = bytes(200)
+            # warm-up until every echo answers
+            for _ in range(200):
+                with cond:
+                    got.clear()
+                for p in pubs:
+                    p.put(payload)
+                with cond:
+                    if cond.wait_for(lambda: got >= want, 0.2):
+                        break
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                with cond:
+                    got.clear()
+                for p in pubs:
+                    p.put(payload)
+                with cond:
+                    cond.wait_for(lambda: got >= want, 1.0)
+                n += 1
+            rate = n / (time.perf_counter() - t0)
+            subs.undeclare()
+            for p in pubs:
+                p.undeclare()
+        return rate
+    finally:
+        for p in kids:
+            p.kill()
+        hub.stop()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--drones", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    rows = {}
+    for mode in MODES:
+        rows[mode] = measure(a.drones, mode, a.seconds)
+    print(f"{'zenoh mode':<10}  {'exchanges/s':>11}  {'max lockstep RTF @250 Hz':>24}")
+    for mode, r in rows.items():
+        print(f"{mode:<10}  {r:>11.0f}  {r / 250:>24.1f}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"drones": a.drones, "exchanges_per_s": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
