@@ -24,6 +24,9 @@ from services.physics import hil, world  # noqa: E402
 from services.physics.core import CoreConfig, PhysicsCore  # noqa: E402
 
 
+BLOCK = 50  # steps per block; the fastest block estimates the uncontended cost on a shared machine
+
+
 def start_grid(n: int) -> list[tuple[float, float, float]]:
     """N start positions in the open (streets and outside the city), 6 m apart."""
     w = world.generate()
@@ -46,10 +49,15 @@ def bench(n: int, seconds: float, rate_hz: int = 250) -> dict:
     t_phys = t_hil = 0.0
     t_end = time.perf_counter() + seconds
     cpu0, wall0 = time.process_time(), time.perf_counter()
+    best, block_t0, block = float("inf"), time.perf_counter(), 0
     while True:
         t0 = time.perf_counter()
+        if block == BLOCK:
+            best = min(best, (t0 - block_t0) / BLOCK)
+            block_t0, block = t0, 0
         if t0 >= t_end:
             break
+        block += 1
         k = core.step_count
         t_usec = core.time_usec
         for i, d in enumerate(core.drones):
@@ -76,7 +84,8 @@ def bench(n: int, seconds: float, rate_hz: int = 250) -> dict:
     core.close()
     wall = t_phys + t_hil
     return {"drones": n, "steps": steps, "steps_per_s": steps / wall, "rtf": steps / wall / rate_hz,
-            "cpu_us_per_step": 1e6 * cpu / steps, "cpu_share": cpu / wall_total,
+            "cpu_us_per_step": 1e6 * cpu / steps, "best_block_us_per_step": 1e6 * best,
+            "best_block_rtf": 1.0 / best / rate_hz, "cpu_share": cpu / wall_total,
             "steps_per_cpu_s": steps / cpu,
             "us_per_step": 1e6 * wall / steps, "us_physics": 1e6 * t_phys / steps, "us_hil": 1e6 * t_hil / steps}
 
@@ -89,12 +98,14 @@ def main() -> int:
     args = p.parse_args()
     rows = [bench(n, args.seconds) for n in args.drones]
     print(f"{'drones':>6} {'steps/s':>9} {'RTF':>7} {'us/step':>8} {'physics':>8} {'HIL':>7} {'CPU us':>7} "
-          f"{'steps/CPU-s':>11}")
+          f"{'best us':>8} {'best RTF':>8}")
     for r in rows:
         print(f"{r['drones']:>6} {r['steps_per_s']:>9.0f} {r['rtf']:>7.1f} {r['us_per_step']:>8.1f} "
-              f"{r['us_physics']:>8.1f} {r['us_hil']:>7.1f} {r['cpu_us_per_step']:>7.1f} {r['steps_per_cpu_s']:>11.0f}")
+              f"{r['us_physics']:>8.1f} {r['us_hil']:>7.1f} {r['cpu_us_per_step']:>7.1f} "
+              f"{r['best_block_us_per_step']:>8.1f} {r['best_block_rtf']:>8.1f}")
     print("(wall time; HIL = sim_sensor payload packing + one HIL_ACTUATOR_CONTROLS parse per vehicle; RTF at 250 Hz;")
-    print(f" CPU us = process CPU per step, less sensitive to other load; load average {os.getloadavg()[0]:.1f})")
+    print(f" CPU us = process CPU per step; best = fastest {BLOCK}-step block, the uncontended cost; "
+          f"load average {os.getloadavg()[0]:.1f})")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"bench": "physics_core", "python": platform.python_version(),

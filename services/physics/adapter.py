@@ -123,6 +123,7 @@ class Run:
     rtf_hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
     rt_base_wall: float = 0.0
     rt_base_step: int = 0
+    nudge_wall: float = 0.0  # last offer of the pending step while no vehicle is live
     collisions: int = 0
 
 
@@ -440,34 +441,30 @@ class PhysicsAdapter:
         core, links = run.core, run.links
         with self._cv:
             live = sum(lk.alive for lk in links)
-            if not run.started and (live == 0 or live < min(self.s.wait_for, len(links))):
+            waiting = live == 0 or (not run.started and live < min(self.s.wait_for, len(links)))
+            if waiting:
                 self._cv.wait(IDLE_CLOCK_S)
-                waiting = True
-            elif live == 0:
-                self._cv.wait(IDLE_CLOCK_S)
-                waiting = True
             else:
-                waiting = False
                 run.started = True
+        t_usec = core.time_usec
         if waiting:
+            # no step without live vehicles; but offer the pending step's frames at the idle rate, so an
+            # autopilot that was lost by a timeout (its token still there) or that has just rebound to
+            # this run's keys can answer and become live again
+            now = time.monotonic()
+            if now - run.nudge_wall >= IDLE_CLOCK_S:
+                run.nudge_wall = now
+                if run.awaiting_usec != t_usec:
+                    self._prepare_step(run, t_usec)
+                for i, lk in enumerate(links):
+                    if not lk.token_gone and not lk.answered:
+                        run.sensor_pubs[i].put(run.pending[i])
             self._idle_clock(run)
             return
-        t_usec = core.time_usec
         if run.awaiting_usec != t_usec:
-            payloads = [self._sensor_payload(run, i, t_usec) for i in range(len(links))]
-            now = time.monotonic()
-            with self._cv:
-                run.pending = dict(enumerate(payloads))
-                run.awaiting_usec = t_usec
-                for lk in links:
-                    lk.answered = False
-                    lk.resend = False
-                    lk.resent = False
-                    lk.sent_wall = now
-                    lk.since_wall = now
-            for i, pl in enumerate(payloads):
+            for i, pl in enumerate(self._prepare_step(run, t_usec)):
                 run.sensor_pubs[i].put(pl)
-        else:  # re-entering a pending step (after a pause): restart the timeouts, re-send
+        else:  # re-entering a pending step (after a pause or a wait): restart the timeouts, re-send
             now = time.monotonic()
             with self._cv:
                 for lk in links:
@@ -516,6 +513,21 @@ class PhysicsAdapter:
                 else:
                     core.set_motor_commands(i, (0.0, 0.0, 0.0, 0.0))
         self._step(run)
+
+    def _prepare_step(self, run: Run, t_usec: int) -> list[bytes]:
+        """Build (and cache) the sensor payloads of the step at ``t_usec``; it becomes the pending step."""
+        payloads = [self._sensor_payload(run, i, t_usec) for i in range(len(run.links))]
+        now = time.monotonic()
+        with self._cv:
+            run.pending = dict(enumerate(payloads))
+            run.awaiting_usec = t_usec
+            for lk in run.links:
+                lk.answered = False
+                lk.resend = False
+                lk.resent = False
+                lk.sent_wall = now
+                lk.since_wall = now
+        return payloads
 
     # -- real time ---------------------------------------------------------------------------------
     def _realtime_once(self, run: Run, stop: threading.Event) -> None:

@@ -30,7 +30,8 @@ class FakeAutopilots:
         self.command = command
         self.lock = threading.Lock()
         self.sensors: dict[int, dict[int, bytes]] = {i: {} for i in ids}  # uav -> time_usec -> first payload
-        self.answered = {i: 0 for i in ids}
+        self.answered = {i: 0 for i in ids}  # distinct steps answered
+        self._times: dict[int, set[int]] = {i: set() for i in ids}
         self.answer_limit = answer_limit
         self.paused = False
         self.closed = False
@@ -48,9 +49,12 @@ class FakeAutopilots:
             if self.closed:
                 return
             self.sensors[uav].setdefault(t, data)
-            if self.paused or (self.answer_limit is not None and self.answered[uav] >= self.answer_limit):
+            seen = self._times[uav]
+            if self.paused or (self.answer_limit is not None and t not in seen and len(seen) >= self.answer_limit):
                 return
-            self.answered[uav] += 1
+            if t not in seen:  # a repeated time_usec (a re-send) is answered again, counted once
+                seen.add(t)
+                self.answered[uav] += 1
             reply = hil.pack_actuator(self._pk[uav], t, self.command(uav, t))
             self._pubs[uav].put(reply)  # under the lock: close() must not undeclare it meanwhile
 

@@ -233,3 +233,22 @@ def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path):
         clock.close()
     finally:
         assert s.close() == [0, 0], s.log()
+
+
+def test_vehicle_lost_by_timeout_comes_back_when_it_answers_again(stack):
+    ap = FakeAutopilots(stack.session, "default", [0, 1])
+    try:
+        assert stack.wait_status(lambda s: s["step"] > 50)["step"] > 50
+        with ap.lock:
+            ap.paused = True  # both stop answering, tokens stay
+        st = stack.wait_status(lambda s: not any(v["alive"] for v in s["vehicles"]))
+        assert not any(v["alive"] for v in st["vehicles"])
+        step = st["step"]
+        time.sleep(0.3)
+        assert stack.query("status")["step"] == step
+        with ap.lock:
+            ap.paused = False  # the pending step is offered again at the idle rate; answering revives them
+        st = stack.wait_status(lambda s: s["step"] > step + 50 and all(v["alive"] for v in s["vehicles"]))
+        assert st["step"] > step + 50 and all(v["alive"] for v in st["vehicles"])
+    finally:
+        ap.close()
