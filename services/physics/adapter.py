@@ -8,7 +8,9 @@ with HIL_ACTUATOR_CONTROLS whose ``time_usec`` equals the HIL_SENSOR it answers.
 Lockstep: step k+1 happens once every live vehicle answered step k. A vehicle becomes live when
 its token ``@live/autopilot/<i>`` appears or a reply arrives; it is lost (alive=False, motors
 off) when its token goes (then only a new token revives it) or it does not answer within
-``lockstep_timeout_s`` wall seconds (then its next reply revives it). A
+``lockstep_timeout_s`` wall seconds (then its next reply revives it). While no vehicle is live
+nothing steps, but the pending step's frames are offered at ``IDLE_CLOCK_S`` to every vehicle whose
+token has not gone, so a timed-out (or just rebound) autopilot can answer and come back. A
 vehicle that becomes live while a step is pending gets that step's sensor frames (again), and
 the same bytes are re-sent once to a live vehicle that has not answered after half the timeout,
 so an autopilot should answer a repeated ``time_usec`` again with the same reply (without
