@@ -339,7 +339,10 @@ class ControlBus:
                     self.rejects.reject(key, f"run_id {msg.run_id!r} on the key of run {run_id!r}")
                     self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
                     return
-                fn(run_id, msg)
+                try:
+                    fn(run_id, msg)
+                except Exception:  # a bug must not kill the Zenoh callback thread
+                    log.exception("handling %s on %s failed", type(msg).__name__, key)
         return on_sample
 
     def _on_world_state(self, run_id: str, ws: WorldState) -> None:
