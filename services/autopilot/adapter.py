@@ -168,6 +168,8 @@ class AutopilotAdapter:
             link.close()
         log.info("autopilot %d stopped: %d steps, counts %s, rejects %d", self.s.vehicle_id, self.steps,
                  self.iface.counts, self.rejects.total)
+        log.info("autopilot %d estimator vs ground truth (HIL_STATE_QUATERNION): %s", self.s.vehicle_id,
+                 self.iface.truth.summary())
 
     @staticmethod
     def _undeclare(items: list) -> None:

@@ -129,6 +129,9 @@ by the wound-up drag compensation.
     def reset(self) -> None:
         self.int = [0.0, 0.0, 0.0]
 
+    def reset_xy(self) -> None:
+        self.int[0] = self.int[1] = 0.0
+
     def update(self, dt: float) -> tuple:
         p = self.p
         kp_xy, ki_xy, kd_xy = p.MPC_XY_VEL_P_ACC, p.MPC_XY_VEL_I_ACC, p.MPC_XY_VEL_D_ACC
@@ -194,8 +197,12 @@ by the wound-up drag compensation.
         px, py = tx * k, ty * k
         if req_x * req_x + req_y * req_y > (px * px + py * py) * 1.0001 + 1e-6:
             err[0] = err[1] = 0.0
-        it[0] += err[0] * ki_xy * dt
-        it[1] += err[1] * ki_xy * dt
+        ix, iy = it[0] + err[0] * ki_xy * dt, it[1] + err[1] * ki_xy * dt
+        n = math.hypot(ix, iy)
+        lim = p.MPC_XY_INT_LIM
+        if n > lim:
+            ix, iy = ix * lim / n, iy * lim / n
+        it[0], it[1] = ix, iy
         it[2] = clamp(it[2] + err[2] * ki_z * dt, -G, G)
         return self.thr_sp
 

@@ -183,6 +183,10 @@ class Autopilot:
         if prev is State.DISARMED and state is not State.DISARMED:
             self.home = tuple(est.pos)
             self.land.reset(est.pos[2])
+        if state in (State.HOLD, State.RTL, State.LAND) and prev is not state:
+            # a new setpoint source: drop the horizontal integrator the last one wound up (e.g. a
+            # vehicle pinned against a wall by an unreachable offboard target could not climb away)
+            self.ctl.vel_ctl.reset_xy()
         self._hold_sp = None
         if state is State.HOLD or state is State.LAND:
             self._hold_pos = self._brake_point() if state is State.HOLD else tuple(est.pos)

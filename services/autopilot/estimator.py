@@ -27,6 +27,7 @@ GPS_TIMEOUT_US = 1_000_000  # a GPS older than this is lost
 GPS_MIN_FIX = 3  # 3D fix
 GPS_MIN_SATS = 6
 GPS_MAX_EPH_M = 5.0
+ORIGIN_FIXES = 10  # good fixes averaged into the local origin
 ACC_TRUST_BAND = 0.25  # accelerometer tilt correction fades out beyond |f|/g - 1 of this
 MAX_SENSOR_DT_S = 0.05  # a larger gap between HIL_SENSORs is not integrated
 # HIL_SENSOR fields_updated bits
@@ -69,6 +70,7 @@ class Estimator:
         self.baro_alt = NAN
         self._gps_acc = (0.0, 0.0, 0.0)
         self._last_gps_vel = None
+        self._origin_acc = [0.0, 0.0, 0.0, 0]
         self.sensor_count = 0
         self.gps_count = 0
 
@@ -189,9 +191,21 @@ class Estimator:
         lat, lon, alt = lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3
         vel_m = (vn_cms * 0.01, ve_cms * 0.01, vd_cms * 0.01)
         if not self.origin_set:
-            self.set_origin(lat, lon, alt)
+            # the origin is the mean of the first ORIGIN_FIXES good fixes (the vehicle rests on its
+            # start point): one noisy fix would offset the whole local frame by its error
+            acc = self._origin_acc
+            acc[0] += lat
+            acc[1] += lon
+            acc[2] += alt
+            acc[3] += 1
+            if acc[3] < ORIGIN_FIXES:
+                self.gps_t_us = t_us
+                return
+            n_fix = acc[3]
+            self.set_origin(acc[0] / n_fix, acc[1] / n_fix, acc[2] / n_fix)
             self.pos[:] = [0.0, 0.0, 0.0]
             self.vel[:] = list(vel_m)
+            self.gps_good_since_us = -1
         n, e = mavdefs.ned_from_gps(lat, lon, self.origin_lat_deg, self.origin_lon_deg)
         d = self.origin_alt_m - alt
         if self.gps_t_us >= 0 and self._last_gps_vel is not None:
@@ -213,11 +227,13 @@ class Estimator:
         pos, vel = self.pos, self.vel
         meas = (n, e, d)
         innov2 = 0.0
+        kz = p.EKF_GPS_Z_K
         for i in range(3):
             ep = meas[i] - pos[i]
             innov2 += ep * ep
-            pos[i] += kp * ep
-            vel[i] += kv * (vel_m[i] - vel[i]) + 0.5 * kp * ep
+            k = kp if i < 2 else kz
+            pos[i] += k * ep
+            vel[i] += kv * (vel_m[i] - vel[i]) + 0.5 * k * ep
         self.gps_innov_m = math.sqrt(innov2)
         if self.baro_offset != self.baro_offset and self.baro_alt == self.baro_alt:
             self.baro_offset = self.baro_alt + pos[2]

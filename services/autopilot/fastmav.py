@@ -43,6 +43,8 @@ def _spec(cls) -> tuple[struct.Struct, int, int]:
 _SENSOR, _SENSOR_LEN, _SENSOR_CRC = _spec(mavlink.MAVLink_hil_sensor_message)
 _GPS, _GPS_LEN, _GPS_CRC = _spec(mavlink.MAVLink_hil_gps_message)
 _ACT, _ACT_LEN, _ACT_CRC = _spec(mavlink.MAVLink_hil_actuator_controls_message)
+_STATE, _STATE_LEN, _STATE_CRC = _spec(mavlink.MAVLink_hil_state_quaternion_message)
+HIL_STATE_QUATERNION_ID = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 _CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
 
 
@@ -94,6 +96,11 @@ def decode_hil_sensor(payload: bytes) -> tuple:
 def decode_hil_gps(payload: bytes) -> tuple:
     """Wire order: (time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix_type, sats, id, yaw)."""
     return _GPS.unpack(_pad(payload, _GPS_LEN))
+
+
+def decode_hil_state_quaternion(payload: bytes) -> tuple:
+    """(time_usec, qw, qx, qy, qz, p, q, r, lat, lon, alt, vx, vy, vz, ias, tas, xacc, yacc, zacc)."""
+    return _STATE.unpack(_pad(payload, _STATE_LEN))
 
 
 class FramePacker:

@@ -66,6 +66,8 @@ class MavlinkInterface:
         self.counts = {"sim_payloads": 0, "hil_sensor": 0, "hil_gps": 0, "commands": 0,
                        "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0}
         self.boot_us = None
+        self.truth = TruthCheck()
+        self._state_logged = State.DISARMED
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
@@ -87,6 +89,8 @@ class MavlinkInterface:
                 self.counts["hil_gps"] += 1
             elif msgid == fastmav.HIL_SENSOR_ID:
                 sensors.append(body)
+            elif msgid == fastmav.HIL_STATE_QUATERNION_ID:
+                self.truth.update(self.ap.est, fastmav.decode_hil_state_quaternion(body))
         tele: list[bytes] = []
         for body in sensors:
             s = fastmav.decode_hil_sensor(body)
@@ -107,7 +111,7 @@ class MavlinkInterface:
         return max(0, int(self.ap.now_us // 1000)) & 0xFFFFFFFF
 
     def telemetry(self, now_us: int) -> list[bytes]:
-        if now_us < self._next_due_us and not self.ap.cmd.events:
+        if now_us < self._next_due_us and not self.ap.cmd.events and self.ap.cmd.state is self._state_logged:
             return []
         out = []
         due, period = self._due_us, self._period_us
@@ -125,8 +129,14 @@ class MavlinkInterface:
     def drain_events(self) -> list[bytes]:
         ev = self.ap.cmd.events
         out = []
+        st = self.ap.cmd.state
+        if st is not self._state_logged:
+            log.info("vehicle %d: %s -> %s at t=%.3f s", self.vehicle_id, self._state_logged.value, st.value,
+                     self.ap.now_us * 1e-6)
+            self._state_logged = st
         while ev:
             sev, text = ev.pop(0)
+            log.log(logging.WARNING if sev <= 4 else logging.INFO, "vehicle %d: %s", self.vehicle_id, text)
             out.append(self.ep.pack(mavlink.MAVLink_statustext_message(sev, text[:50].encode())))
         return out
 
@@ -331,6 +341,44 @@ class MavlinkInterface:
             log.warning("setpoint rejected (%d so far): %s", n, why)
             out.append(self.ep.pack(mavlink.MAVLink_statustext_message(
                 mavlink.MAV_SEVERITY_WARNING, ("setpoint rejected: " + why)[:50].encode())))
+
+
+class TruthCheck:
+    """Diagnostics only: estimator error against HIL_STATE_QUATERNION (ground truth), never fed back."""
+
+    def __init__(self):
+        self.n = 0
+        self.att_max_deg = self.pos_max_m = self.vel_max_mps = 0.0
+        self._att2 = self._pos2 = self._vel2 = 0.0
+
+    def update(self, est, s: tuple) -> None:
+        if not est.origin_set or not est.att_ok:
+            return
+        qt = (s[1], s[2], s[3], s[4])
+        q = est.q
+        d = abs(q[0] * qt[0] + q[1] * qt[1] + q[2] * qt[2] + q[3] * qt[3])
+        att = math.degrees(2.0 * math.acos(min(1.0, d)))
+        n, e = mavdefs.ned_from_gps(s[8] * 1e-7, s[9] * 1e-7, est.origin_lat_deg, est.origin_lon_deg)
+        dd = est.origin_alt_m - s[10] * 1e-3
+        p = est.pos
+        pos = math.sqrt((p[0] - n) ** 2 + (p[1] - e) ** 2 + (p[2] - dd) ** 2)
+        v = est.vel
+        vel = math.sqrt((v[0] - s[11] * 0.01) ** 2 + (v[1] - s[12] * 0.01) ** 2 + (v[2] - s[13] * 0.01) ** 2)
+        self.n += 1
+        self.att_max_deg = max(self.att_max_deg, att)
+        self.pos_max_m = max(self.pos_max_m, pos)
+        self.vel_max_mps = max(self.vel_max_mps, vel)
+        self._att2 += att * att
+        self._pos2 += pos * pos
+        self._vel2 += vel * vel
+
+    def summary(self) -> dict:
+        if not self.n:
+            return {"samples": 0}
+        return {"samples": self.n, "att_rms_deg": round(math.sqrt(self._att2 / self.n), 3),
+                "att_max_deg": round(self.att_max_deg, 3), "pos_rms_m": round(math.sqrt(self._pos2 / self.n), 3),
+                "pos_max_m": round(self.pos_max_m, 3), "vel_rms_mps": round(math.sqrt(self._vel2 / self.n), 3),
+                "vel_max_mps": round(self.vel_max_mps, 3)}
 
 
 def setpoint_from_mavlink(m) -> Setpoint | None:
