@@ -48,7 +48,11 @@ def create_app(settings: ControlSettings, zenoh_session_factory: Callable[[], ze
                 session.close()
 
     app = FastAPI(title="Skylane control plane", version="1", lifespan=lifespan,
-                  description="Runs, e-stop, live telemetry and service health of a Skylane simulation.")
+                  description="Runs, e-stop, live telemetry and service health of a Skylane simulation. "
+                              "POST endpoints need `Authorization: Bearer <token>`. Live telemetry: "
+                              "WebSocket `/runs/{run_id}/telemetry` (JSON frames: hello, world_state at "
+                              f"{settings.telemetry_hz:g} Hz, mission_progress, collision, safety_event, estop, "
+                              "run_state).")
     app.state.settings = settings
     app.state.metrics = ControlMetrics()
     app.state.bus = None
