@@ -12,9 +12,9 @@ GPS_EVERY = 25
 
 class Loop:
     def __init__(self, params: Params | None = None, noise: float = 0.0, pos=(0.0, 0.0, 0.0), yaw=0.0,
-                 seed: int = 0, world_ne=(0.0, 0.0)):
+                 seed: int = 0, world_ne=(0.0, 0.0), wall_north_m=None):
         self.ap = Autopilot(params or Params())
-        self.quad = Quad(pos=pos, yaw=yaw, seed=seed, noise=noise)
+        self.quad = Quad(pos=pos, yaw=yaw, seed=seed, noise=noise, wall_north_m=wall_north_m)
         self.t_us = 1_000_000
         self.k = 0
         self.world_ne = world_ne

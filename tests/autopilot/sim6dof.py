@@ -19,7 +19,7 @@ G = V.GRAVITY_MPS2
 
 
 class Quad:
-    def __init__(self, pos=(0.0, 0.0, 0.0), yaw=0.0, seed=0, noise=0.0):
+    def __init__(self, pos=(0.0, 0.0, 0.0), yaw=0.0, seed=0, noise=0.0, wall_north_m=None, wall_mu=1.0):
         self.pos = list(pos)
         self.vel = [0.0, 0.0, 0.0]
         self.q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
@@ -30,6 +30,9 @@ class Quad:
         self.rng = random.Random(seed)
         self.noise = noise
         self.A = V.allocation_matrix()
+        self.wall_north_m = wall_north_m  # a vertical wall at this north coordinate (Coulomb friction)
+        self.wall_mu = wall_mu
+        self.wall_contact = False
 
     def step(self, u, dt=0.004, wind=(0.0, 0.0, 0.0)):
         a = dt / (V.MOTOR_TAU_S + dt)
@@ -52,9 +55,23 @@ class Quad:
         if on_ground:  # ground friction and levelling
             acc[0] -= 5.0 * self.vel[0]
             acc[1] -= 5.0 * self.vel[1]
+        self.wall_contact = False
+        if self.wall_north_m is not None and self.pos[0] >= self.wall_north_m and acc[0] > 0.0:
+            # pressed on the wall: the normal force stops x, friction resists vertical motion
+            self.wall_contact = True
+            fric = self.wall_mu * acc[0]
+            acc[0] = 0.0
+            self.vel[0] = min(self.vel[0], 0.0)
+            if abs(self.vel[2]) < 1e-3 and abs(acc[2]) <= fric:
+                acc[2] = 0.0
+                self.vel[2] = 0.0
+            else:
+                acc[2] -= math.copysign(fric, self.vel[2] if self.vel[2] else acc[2])
         for i in range(3):
             self.vel[i] += acc[i] * dt
             self.pos[i] += self.vel[i] * dt
+        if self.wall_north_m is not None and self.pos[0] > self.wall_north_m:
+            self.pos[0] = self.wall_north_m
         if self.pos[2] > 0.0:
             self.pos[2] = 0.0
             if self.vel[2] > 0.0:

@@ -166,3 +166,21 @@ def test_given_setpoints_rejected_when_in_offboard_then_previous_setpoint_kept_a
         lp.step()
     assert lp.ap.cmd.state is State.HOLD  # bad setpoints are not a stream
     assert math.hypot(lp.quad.pos[0], lp.quad.pos[1]) < 1.0
+
+
+def test_given_vehicle_pinned_on_a_wall_by_an_unreachable_target_when_rtl_then_it_climbs_away_and_lands():
+    # given: an offboard target just behind a wall 5 m north; the vehicle presses on it for 20 s
+    lp = airborne(wall_north_m=5.0, params=Params(RTL_RETURN_ALT=20.0))
+    sp = Setpoint(pos=(5.6, 0.0, -10.0), yaw=0.0)
+    stream(lp, sp, 0.2)
+    lp.ap.offboard()
+    # (pybullet's contact once pinned a vehicle this way until the xy integrator was reset on RTL;
+    # this simple Coulomb wall does not reproduce that pinning, it checks the climb-away and return)
+    stream(lp, sp, 20.0)
+    assert lp.quad.wall_contact
+    # when: return to launch
+    assert lp.ap.rtl()[0] is Result.ACCEPTED
+    # then: it climbs along the wall (friction does not pin it), comes home and lands
+    assert lp.run(25, lambda l: -l.quad.pos[2] > 19.0), "stuck on the wall"
+    assert lp.run(60, lambda l: l.ap.cmd.state is State.DISARMED)
+    assert math.hypot(lp.quad.pos[0], lp.quad.pos[1]) < 1.5
