@@ -177,6 +177,10 @@ class PhysicsAdapter:
     def close(self) -> None:
         with self._cv:
             run, self._run = self._run, None
+            while self._commands:  # answer requests still queued, so their callbacks return at once
+                _verb, _payload, done, box = self._commands.popleft()
+                box.update({"ok": False, "error": "physics is shutting down"})
+                done.set()
         if run:
             self._end_run(run)
         for d in reversed(self._decl):
