@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import msgpack
 import pytest
+import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
 from services.common import codec, keys
@@ -268,33 +270,54 @@ def test_services_reflect_liveliness_tokens(client, zsession):
 def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, standin, zsession):
     standin()
     run = _start(client)
-    ws_pub = zsession.declare_publisher(keys.run_key(run, "world_state"))
+    ws_pub = zsession.declare_publisher(keys.run_key(run, "world_state"),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)  # no drops in the burst
     ev_pub = zsession.declare_publisher(keys.run_key(run, "safety_event"))
     stop = threading.Event()
+    published = []
 
     def publish():  # 50 Hz, like physics
         k = 0
         while not stop.is_set():
             ws_pub.put(codec.encode(_world(run, k)))
+            published.append(k)
             k += 1
             stop.wait(0.02)
 
-    frames = []
+    def marker(kind):
+        ev_pub.put(codec.encode(SafetyEvent(run_id=run, t_sim_s=1.0, kind=kind, uav_ids=[0, 1],
+                                            severity="warning", detail="cpa 3 m in 4 s", distance_m=3.0)))
+
+    def read_until_event(kind):
+        got = []
+        while not (got and got[-1]["type"] == "safety_event" and got[-1]["kind"] == kind):
+            got.append(ws.receive_json())
+        return got
+
     with client.websocket_connect(f"/runs/{run}/telemetry") as ws:
         hello = ws.receive_json()
         assert hello["type"] == "hello" and hello["run"]["run_id"] == run
         thread = threading.Thread(target=publish)
         thread.start()
+        frames = []
         try:
-            while sum(f["type"] == "world_state" for f in frames) < 10:
-                frames.append(ws.receive_json())
-            ev_pub.put(codec.encode(SafetyEvent(run_id=run, t_sim_s=1.0, kind="conflict", uav_ids=[0, 1],
-                                                severity="warning", detail="cpa 3 m in 4 s", distance_m=3.0)))
-            while not any(f["type"] == "safety_event" for f in frames):
+            while sum(f["type"] == "world_state" for f in frames) < 5:
                 frames.append(ws.receive_json())
         finally:
             stop.set()
             thread.join()
+        marker("conflict")
+        frames += read_until_event("conflict")
+        # a burst of 200 samples within a fraction of a second: at most a few get through at 10 Hz
+        n_before = client.get(f"/runs/{run}/metrics").json()["summary"]["samples"]
+        t0 = time.monotonic()
+        for k in range(200):
+            ws_pub.put(codec.encode(_world(run, 1000 + k)))  # t_sim 20-24 s: inside the duration
+        burst_s = time.monotonic() - t0
+        wait_until(lambda: client.get(f"/runs/{run}/metrics").json()["summary"]["samples"] == n_before + 200,
+                   what="the burst reaching the control plane")
+        marker("geofence")
+        burst = [f for f in read_until_event("geofence") if f["type"] == "world_state"]
         client.post(f"/runs/{run}/stop", headers=AUTH)
         while frames[-1].get("type") != "run_state":
             frames.append(ws.receive_json())
@@ -302,14 +325,9 @@ def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, 
     worlds = [f for f in frames if f["type"] == "world_state"]
     assert worlds[0]["run_id"] == run and len(worlds[0]["vehicles"]) == 3
     assert worlds[0]["vehicles"][1]["pos_enu_m"][0] == 4.0
-    # downsampled: 50 Hz in, <= ~10 Hz out (steps between frames ~5 samples of 5 steps)
-    steps = [f["step"] for f in worlds]
-    gaps = [b - a for a, b in zip(steps, steps[1:])]
-    assert sorted(gaps)[len(gaps) // 2] >= 15, steps
+    assert 1 <= len(burst) <= 2 + 10 * (burst_s + 0.2), (len(burst), burst_s)  # the 200 were downsampled
     ev = next(f for f in frames if f["type"] == "safety_event")
     assert ev["kind"] == "conflict" and ev["uav_ids"] == [0, 1] and ev["t_cpa_s"] is None  # NaN -> null
-    # the summary saw every sample, not just the streamed ones
-    assert client.get(f"/runs/{run}/metrics").json()["summary"]["samples"] > len(worlds)
     ws_pub.undeclare()
     ev_pub.undeclare()
 
