@@ -201,9 +201,9 @@ class AutopilotAdapter:
             self._broadcast(tele)
 
     def _on_mavlink_in(self, sample: zenoh.Sample) -> None:
-        self._client_frames(sample.payload.to_bytes(), str(sample.key_expr))
+        self._client_frames(sample.payload.to_bytes(), str(sample.key_expr), None)
 
-    def _client_frames(self, data: bytes, where: str) -> None:
+    def _client_frames(self, data: bytes, where: str, origin: "_UdpLink | None") -> None:
         with self.lock:
             bad0 = self.iface.counts["bad_frames"]
             out = self.iface.handle_mavlink(data)
@@ -211,7 +211,7 @@ class AutopilotAdapter:
         if bad:
             self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
         if out:
-            self._broadcast(out)
+            self._broadcast(out, origin)
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -284,13 +284,17 @@ class AutopilotAdapter:
                 time.sleep(0.01)  # ICMP error of an earlier send: retry
                 continue
             link.client = addr
-            self._client_frames(data, f"udp:{link.name}")
+            self._client_frames(data, f"udp:{link.name}", link)
 
-    def _broadcast(self, frames: list[bytes]) -> None:
+    def _broadcast(self, frames: list[bytes], origin: "_UdpLink | None" = None) -> None:
+        """Every link gets the frames; the link a command came from first (ACK / echo latency)."""
         data = b"".join(frames)
+        if origin is not None:
+            origin.send(data)
         try:
             self._out_pub.put(data)
         except Exception as exc:  # session closing
             log.debug("mavlink_out put failed: %s", exc)
         for link in self.links:
-            link.send(data)
+            if link is not origin:
+                link.send(data)
