@@ -316,7 +316,7 @@ class MavlinkInterface:
             return
         main, sub = mavdefs.px4_mode_parts(m.custom_mode)
         res, reason = self._set_mode(main, sub)
-        self._ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE, res, reason, out)
+        self._ack(m, mavlink.MAV_CMD_DO_SET_MODE, res, reason, out)  # PX4 acks SET_MODE as DO_SET_MODE
 
     def _on_set_position_target_local_ned(self, m, out) -> None:
         if not self._for_us(m):

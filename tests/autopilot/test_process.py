@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import signal
 import time
 
 import pytest
@@ -185,7 +186,19 @@ def test_given_running_autopilot_when_a_new_run_is_announced_then_it_rebinds_and
         assert rx.parse(replies.get(timeout=10))[0].time_usec == t + 4000
         with pytest.raises(queue.Empty):
             old_replies.get(timeout=0.5)  # the old run's keys are undeclared
+        # when: malformed msgpack arrives on the announce and e-stop keys, then rejected, no crash
+        ann_pub.put(b"\xc1not msgpack")
+        estop = session.declare_publisher(keys.run_key(new_run, "safety_estop"))
+        estop.put(codec.encode(RunAnnounce(run_id="x", state="running", scenario_json="", t_wall_s=0.0)))
+        pub_new.put(_sensor_frame(tx, t + 8000))
+        assert rx.parse(replies.get(timeout=10))[0].time_usec == t + 8000
+        estop.undeclare()
     finally:
         for d in (sub_new, sub_old, pub_new, pub_old, ann_pub):
             d.undeclare()
-    assert stack["ap"].stop(grace_s=15) == 0
+    # then: SIGTERM exits 0 as well
+    proc = stack["ap"].proc
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=15) == 0
+    log = (stack["tmp"] / "autopilot.log").read_text()
+    assert log.count("rejected payload") >= 2 and "autopilot 0 stopped" in log
