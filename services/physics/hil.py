@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from pymavlink.generator.mavcrc import x25crc
 
@@ -125,12 +125,15 @@ class HilPacker:
             ml.MAV_FRAME_BODY_FRD))
 
 
-@dataclass(frozen=True)
-class ActuatorCommand:
+class ActuatorCommand(NamedTuple):
     time_usec: int
     motors: tuple[float, float, float, float]  # normalised 0..1, PX4 motor order (0 when disarmed)
     armed: bool
     lockstep: bool
+
+
+_ACT_HEAD = struct.Struct("<QQffff")  # time_usec, flags, controls[0:4]
+_ACT_MODE_AT = 10 + 8 + 8 + 16 * 4  # offset of ``mode`` in a full-length frame
 
 
 class ActuatorParser:
@@ -144,19 +147,21 @@ class ActuatorParser:
         self._slow.robust_parsing = True
 
     def parse(self, data: bytes) -> tuple[ActuatorCommand | None, str | None]:
-        data = bytes(data)
+        if not isinstance(data, bytes):
+            data = bytes(data)
         n = len(data)
-        if n >= 12 and data[0] == 0xFD and data[2] == 0:
+        if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1] and data[7] == _ACT_ID0 \
+                and data[8] == _ACT_ID1 and data[9] == 0:
             plen = data[1]
-            msg_id = data[7] | (data[8] << 8) | (data[9] << 16)
-            if n == 12 + plen and msg_id == _ACT.id:
-                body = data[1:10 + plen]
-                if _crc(body, _ACT.crc_extra) != _CRC.unpack_from(data, 10 + plen)[0]:
-                    return None, "bad CRC"
-                payload = data[10:10 + plen] + bytes(max(0, _ACT_LEN - plen))
-                return _command(_ACT.unpacker.unpack(payload[:_ACT_LEN]))
+            if _crc(data[1:10 + plen], _ACT.crc_extra) != data[10 + plen] | (data[11 + plen] << 8):
+                return None, "bad CRC"
+            if plen == _ACT_LEN:
+                t, flags, c0, c1, c2, c3 = _ACT_HEAD.unpack_from(data, 10)
+                return _command(t, flags, c0, c1, c2, c3, data[_ACT_MODE_AT])
+            v = _ACT.unpacker.unpack(data[10:10 + plen] + bytes(_ACT_LEN - plen))  # zero-truncated
+            return _command(v[0], v[1], v[2], v[3], v[4], v[5], v[18])
         try:
-            msgs = self._slow.parse_buffer(data) or []
+            msgs = self._slow.parse_buffer(bytes(data)) or []
         except Exception as exc:  # pymavlink raises several types on garbage
             return None, f"not MAVLink: {exc}"
         acts = [m for m in msgs if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
@@ -164,19 +169,22 @@ class ActuatorParser:
             kinds = sorted({m.get_type() for m in msgs})
             return None, f"no HIL_ACTUATOR_CONTROLS in payload (got {kinds or 'nothing'})"
         m = acts[-1]
-        return _command((m.time_usec, m.flags, *m.controls, m.mode))
+        return _command(m.time_usec, m.flags, *m.controls[:4], m.mode)
 
 
-def _command(v) -> tuple[ActuatorCommand | None, str | None]:
-    time_usec, flags = v[0], v[1]
-    controls, mode = v[2:18], v[18]
+_ACT_ID0, _ACT_ID1 = _ACT.id & 0xFF, (_ACT.id >> 8) & 0xFF
+
+
+def _clamp01(c: float) -> float:
+    return 0.0 if c < 0.0 else 1.0 if c > 1.0 else c
+
+
+def _command(t, flags, c0, c1, c2, c3, mode) -> tuple[ActuatorCommand | None, str | None]:
+    if c0 != c0 or c1 != c1 or c2 != c2 or c3 != c3:
+        return None, "NaN motor command"
     armed = bool(mode & ARMED)
-    motors = []
-    for c in controls[:4]:
-        if c != c:
-            return None, "NaN motor command"
-        motors.append(0.0 if c < 0.0 or not armed else 1.0 if c > 1.0 else float(c))
-    return ActuatorCommand(int(time_usec), tuple(motors), armed, bool(flags & FLAG_LOCKSTEP)), None
+    motors = (_clamp01(c0), _clamp01(c1), _clamp01(c2), _clamp01(c3)) if armed else (0.0, 0.0, 0.0, 0.0)
+    return ActuatorCommand(t, motors, armed, bool(flags & FLAG_LOCKSTEP)), None
 
 
 def pack_actuator(packer: HilPacker, time_usec: int, motors, armed: bool = True, lockstep: bool = True) -> bytes:
