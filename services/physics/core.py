@@ -9,7 +9,7 @@ the sensors that are due. Rates (validated to divide the physics rate):
     IMU (accel, gyro)             every step (rate_hz, 250 Hz)
     barometer, magnetometer       baro_mag_hz (50 Hz)
     GPS                           gps_hz (10 Hz)
-    proximity (16 rays, 30 m)     ray_hz (10 Hz)
+    proximity (16 rays, 30 m)     ray_hz (10 Hz), vehicle i on steps k % (rate/ray_hz) == i % (rate/ray_hz)
 
 Positions are the body centre in world ENU; a vehicle resting on the ground has its centre at
 ``z = vehicle.COLLISION_RADIUS_M`` (a start position z is the ground under it).
@@ -213,6 +213,8 @@ class PhysicsCore:
         n = config.ray_count
         self._ray_dirs = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n)]
         self._ray_r0 = r + 0.15
+        self._ray_groups = [[d for d in self.drones if d.uav_id % self._every_ray == ph]
+                            for ph in range(self._every_ray)]
         pb.performCollisionDetection(physicsClientId=cid)  # build the broadphase: the first rays hit
         self._sense(first=True)
 
@@ -308,8 +310,7 @@ class PhysicsCore:
         dt = self.dt
         bm = first or k % self._every_bm == 0
         gps = first or k % self._every_gps == 0
-        rays = first or k % self._every_ray == 0
-        flags = UPD_IMU | (UPD_BARO_MAG if bm else 0) | (UPD_GPS if gps else 0) | (UPD_RANGES if rays else 0)
+        flags = UPD_IMU | (UPD_BARO_MAG if bm else 0) | (UPD_GPS if gps else 0)
         wx, wy, wz = self.wind
         for d in self.drones:
             s = d.suite
@@ -323,14 +324,17 @@ class PhysicsCore:
             if gps:
                 d.gps = s.gps(d.pos, d.vel)
             d.updated = flags
-        if rays:
-            self._cast_rays()
+        # rays are staggered: vehicle i casts on the steps k with k % every == i % every, so the cost is
+        # spread over the steps (each vehicle still at ray_hz)
+        due = self.drones if first else self._ray_groups[k % self._every_ray]
+        if due:
+            self._cast_rays(due)
 
-    def _cast_rays(self) -> None:
+    def _cast_rays(self, drones: list[Drone]) -> None:
         n = self.config.ray_count
         rng, r0 = self.config.ray_range_m, self._ray_r0
         froms, tos = [], []
-        for d in self.drones:
+        for d in drones:
             r = d.rot
             h = math.hypot(r[0], r[3])
             ca, sa = (r[0] / h, r[3] / h) if h > 1e-6 else (1.0, 0.0)  # heading in the horizontal plane
@@ -342,7 +346,8 @@ class PhysicsCore:
         hits = pb.rayTestBatch(froms, tos, numThreads=self.config.ray_threads, physicsClientId=self.cid)
         sigma = self.config.noise.range_m
         span = rng - r0
-        for i, d in enumerate(self.drones):
+        for i, d in enumerate(drones):
+            d.updated |= UPD_RANGES
             out = d.ranges
             z = d.suite.ranges.take(n)
             for k in range(n):
