@@ -71,7 +71,8 @@ class WorldParams:
             bad("spacing_m", f"leaves less than {self.min_clearance_m} m between {self.building_size_m} m buildings")
         half = self.half_extent_m()
         if half > self.geofence_xy_m:
-            bad("spacing_m", f"puts buildings {half:.1f} m from the centre, outside the {self.geofence_xy_m} m geofence")
+            bad("spacing_m", f"puts buildings {half:.1f} m from the centre, "
+                             f"outside the {self.geofence_xy_m} m geofence")
         if not 0 <= self.tree_count <= 200:
             bad("tree_count", "must be in [0, 200]")
         lo, hi = self.rand_tree_count
@@ -225,7 +226,8 @@ def grid_axes(p: WorldParams) -> tuple[list[float], list[float]]:
 
 def _streets(centres: list[float], spacing: float) -> list[float]:
     """Street centre lines: between neighbouring building lines and one outside each end."""
-    return [centres[0] - spacing / 2] + [(a + b) / 2 for a, b in zip(centres, centres[1:])] + [centres[-1] + spacing / 2]
+    inner = [(a + b) / 2 for a, b in zip(centres, centres[1:])]
+    return [centres[0] - spacing / 2] + inner + [centres[-1] + spacing / 2]
 
 
 def generate(params: WorldParams | None = None) -> WorldDescription:
@@ -406,7 +408,8 @@ def to_sdf(world: WorldDescription) -> str:
         "  <physics name=\"default\" type=\"ode\"><max_step_size>0.004</max_step_size>"
         "<real_time_factor>1</real_time_factor><real_time_update_rate>250</real_time_update_rate></physics>\n",
         f"  <wind><linear_velocity>{_vec(*world.wind_enu_mps)}</linear_velocity></wind>\n",
-        f"  <scene><ambient>{amb}</ambient><background>{bg}</background><shadows>{int(world.shadows)}</shadows></scene>\n",
+        f"  <scene><ambient>{amb}</ambient><background>{bg}</background>"
+        f"<shadows>{int(world.shadows)}</shadows></scene>\n",
         "  <spherical_coordinates><surface_model>EARTH_WGS84</surface_model>"
         f"<latitude_deg>{world.origin_lat_deg}</latitude_deg><longitude_deg>{world.origin_lon_deg}</longitude_deg>"
         f"<elevation>{_f(world.origin_alt_m)}</elevation><heading_deg>0</heading_deg></spherical_coordinates>\n",

@@ -49,7 +49,8 @@ def summary(world: w.WorldDescription, n_starts: int = 3) -> str:
         f"  buildings   {len(world.buildings)}  ({world.params.get('cols')}x{world.params.get('rows')}, "
         f"spacing {world.params.get('spacing_m')} m, height {min(hs):.1f}..{max(hs):.1f} m)" if hs else "  buildings 0",
         f"  trees       {len(world.trees)}",
-        f"  roads       {len(world.roads)}  crossing at {world.roads[0].center_enu_m[:2]}" if world.roads else "  roads 0",
+        (f"  roads       {len(world.roads)}  crossing at {world.roads[0].center_enu_m[:2]}" if world.roads
+         else "  roads 0"),
         f"  pedestrians {len(world.pedestrians)}",
         f"  wind        {world.wind_enu_mps} m/s (ENU)",
         f"  geofence    |x|,|y| <= {world.geofence_xy_m} m, ceiling {world.ceiling_m} m",

@@ -182,4 +182,5 @@ def test_world_cli(tmp_path, capsys):
 def test_committed_default_world_is_current():
     from pathlib import Path
     path = Path(__file__).resolve().parents[2] / "deploy" / "worlds" / "default.sdf"
-    assert path.read_text() == w.to_sdf(w.generate()), "regenerate: skylane world generate --out deploy/worlds/default.sdf"
+    assert path.read_text() == w.to_sdf(w.generate()), \
+        "regenerate: skylane world generate --out deploy/worlds/default.sdf"
