@@ -36,6 +36,7 @@ from services.control.settings import ControlSettings
 log = logging.getLogger("skylane.control")
 
 SHUTDOWN_STOP_TIMEOUT_S = 1.0
+CLOCK_FRAME_HZ = 1.0  # WebSocket clock frames (sim time, RTF, paused)
 TELEMETRY_QUEUE = 256
 
 Listener = Callable[[dict], None]
@@ -117,6 +118,7 @@ class ControlBus:
         self._estop: dict[str, _EstopChannel] = {}
         self._listeners: dict[str, set[Listener]] = {}
         self._limiters: dict[str, core.RateLimiter] = {}
+        self._clock_limiters: dict[str, core.RateLimiter] = {}
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control-stop")
         self._decl: list = []
         self._closed = False
@@ -323,6 +325,7 @@ class ControlBus:
             subs.append(s.declare_subscriber(key, self._callback(run_id, key, cls, fn)))
         self._run_subs[run_id] = subs
         self._limiters[run_id] = core.RateLimiter(self._settings.telemetry_hz)
+        self._clock_limiters[run_id] = core.RateLimiter(CLOCK_FRAME_HZ)
 
     def _close_run_subs(self, run_id: str) -> None:
         for sub in self._run_subs.pop(run_id, []):
@@ -355,7 +358,13 @@ class ControlBus:
 
     def _on_clock(self, run_id: str, clock: Clock) -> None:
         with self._lock:
+            rec = self.book.runs_get(run_id)
+            was_paused = rec.paused if rec else clock.paused
             reason = self.book.on_clock(run_id, clock)
+            send = bool(self._listeners.get(run_id)) and (
+                clock.paused != was_paused or self._clock_limiters[run_id].accept(time.monotonic()))
+        if send:  # 1 Hz, and at once when physics pauses or resumes
+            self._push(run_id, core.event_frame("clock", clock))
         self._end_soon(run_id, reason)
 
     def _on_progress(self, run_id: str, mp: MissionProgress) -> None:

@@ -239,6 +239,9 @@ class RunBook:
         except KeyError:
             raise UnknownRun(run_id) from None
 
+    def runs_get(self, run_id: str) -> RunRecord | None:
+        return self._runs.get(run_id)
+
     def all(self) -> list[RunRecord]:
         return list(self._runs.values())
 

@@ -51,7 +51,7 @@ def create_app(settings: ControlSettings, zenoh_session_factory: Callable[[], ze
                   description="Runs, e-stop, live telemetry and service health of a Skylane simulation. "
                               "POST endpoints need `Authorization: Bearer <token>`. Live telemetry: "
                               "WebSocket `/runs/{run_id}/telemetry` (JSON frames: hello, world_state at "
-                              f"{settings.telemetry_hz:g} Hz, mission_progress, collision, safety_event, estop, "
+                              f"{settings.telemetry_hz:g} Hz, mission_progress, clock, collision, safety_event, estop, "
                               "run_state).")
     app.state.settings = settings
     app.state.metrics = ControlMetrics()

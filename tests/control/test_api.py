@@ -17,7 +17,6 @@ from prometheus_client.parser import text_string_to_metric_families
 from services.common import codec, keys
 from services.common.messages import (Clock, EstopAck, MissionProgress, RunAnnounce, SafetyEvent, VehicleState,
                                       WorldState)
-from services.common.procs import LivelinessWatch
 from services.common.scenario import load_scenario
 
 from .conftest import AUTH, TOKEN, wait_until
@@ -318,6 +317,18 @@ def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, 
                    what="the burst reaching the control plane")
         marker("geofence")
         burst = [f for f in read_until_event("geofence") if f["type"] == "world_state"]
+        # clock frames: at 1 Hz, and at once when physics pauses (an e-stop)
+        clock_pub = zsession.declare_publisher(keys.run_key(run, "clock"))
+        for paused in (False, True):
+            clock_pub.put(codec.encode(Clock(run_id=run, t_sim_s=24.0, step=6000, t_wall_s=0.0, rtf=0.99,
+                                             mode="realtime", paused=paused)))
+        clocks = []
+        while not (clocks and clocks[-1]["paused"]):
+            f = ws.receive_json()
+            if f["type"] == "clock":
+                clocks.append(f)
+        assert clocks[-1]["rtf"] == pytest.approx(0.99) and clocks[-1]["t_sim_s"] == 24.0
+        clock_pub.undeclare()
         client.post(f"/runs/{run}/stop", headers=AUTH)
         while frames[-1].get("type") != "run_state":
             frames.append(ws.receive_json())

@@ -8,9 +8,9 @@ import math
 import pytest
 
 from services.common import keys
-from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, SafetyEvent,
+from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress,
                                       VehicleState, WorldState)
-from services.common.scenario import load_scenario, parse_scenario
+from services.common.scenario import parse_scenario
 from services.control import core
 
 T0 = 1_800_000_000.0

@@ -119,8 +119,9 @@ def run_recording(run_id: str, bus: BusDep, settings: SettingsDep) -> FileRespon
 
 @router.websocket("/{run_id}/telemetry")
 async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
-    """JSON frames: hello (the run), world_state (downsampled), mission_progress (on change), collision,
-    safety_event, estop, run_state; closes after the run stopped (code 1000), or 4404 for an unknown run."""
+    """JSON frames: hello (the run), world_state (downsampled), mission_progress (on change), clock (1 Hz and
+    on pause/resume), collision, safety_event, estop, run_state; closes after the run stopped (code 1000),
+    or 4404 for an unknown run."""
     await ws.accept()
     try:
         view = bus.run_view(run_id, with_metrics=False)
