@@ -73,6 +73,7 @@ class PhysicsSettings:
     wait_for: int = 0
     gusts: bool = False
     service: str = "physics"
+    express: bool = True  # sim_sensor puts: no batching, blocking congestion control, real-time priority
 
     def validate(self) -> None:
         if self.clock not in runspec.CLOCKS:
@@ -198,8 +199,10 @@ class PhysicsAdapter:
                                                            for i in range(n)],
                   [hil.ActuatorParser() for _ in range(n)])
         s, rid = self.session, spec.run_id
+        qos = dict(express=True, congestion_control=zenoh.CongestionControl.BLOCK,
+                   priority=zenoh.Priority.REAL_TIME) if self.s.express else {}
         for i in range(n):
-            run.sensor_pubs.append(s.declare_publisher(keys.uav_key(rid, i, "sim_sensor")))
+            run.sensor_pubs.append(s.declare_publisher(keys.uav_key(rid, i, "sim_sensor"), **qos))
             run.state_pubs.append(s.declare_publisher(keys.uav_key(rid, i, "state")))
         run.world_pub = s.declare_publisher(keys.run_key(rid, "world_state"))
         run.collision_pub = s.declare_publisher(keys.run_key(rid, "world_collision"))

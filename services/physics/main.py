@@ -32,6 +32,8 @@ def parser() -> argparse.ArgumentParser:
                    help="lockstep: do not start stepping before this many autopilots are live")
     p.add_argument("--gusts", action="store_true", help="seeded wind gusts on top of the steady wind")
     p.add_argument("--idle", action="store_true", help="start with no run (wait for @ctl/physics/start)")
+    p.add_argument("--no-express", dest="express", action="store_false",
+                   help="default Zenoh QoS for sim_sensor (else express, blocking, real-time priority)")
     p.add_argument("--log-level", default="INFO")
     ZenohSettings.add_arguments(p)
     return p
@@ -45,7 +47,8 @@ def main(argv: list[str]) -> int:
         settings = PhysicsSettings(
             drones=args.drones, world_file=args.world, clock=args.clock, run_id=args.run, rate_hz=args.rate_hz,
             telemetry_hz=args.telemetry_hz, gps_hz=args.gps_hz, state_hz=args.state_hz,
-            lockstep_timeout_s=args.lockstep_timeout_s, seed=args.seed, wait_for=args.wait_for, gusts=args.gusts)
+            lockstep_timeout_s=args.lockstep_timeout_s, seed=args.seed, wait_for=args.wait_for, gusts=args.gusts,
+            express=args.express)
         settings.validate()
         world = world_mod.load(args.world) if args.world else world_mod.generate(world_mod.WorldParams(seed=args.seed))
         initial = None if args.idle else runspec.default_spec(settings.run_id, world, settings.drones, settings.clock,
