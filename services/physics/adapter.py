@@ -78,6 +78,7 @@ class PhysicsSettings:
     def validate(self) -> None:
         if self.clock not in runspec.CLOCKS:
             raise ValueError(f"clock: {self.clock!r} is not one of {runspec.CLOCKS}")
+        CoreConfig(rate_hz=self.rate_hz, gps_hz=self.gps_hz).validate()
         for name in ("telemetry_hz", "state_hz", "gps_hz"):
             hz = getattr(self, name)
             if hz <= 0 or self.rate_hz % hz:
