@@ -125,6 +125,7 @@ by the wound-up drag compensation.
         self.acc_sp = (0.0, 0.0, 0.0)
         self.thr_sp = (0.0, 0.0, -params.MPC_THR_HOVER)
         self.tilt_max = math.radians(params.MPC_TILTMAX_AIR)
+        self.cos_tilt_max = math.cos(self.tilt_max)
 
     def reset(self) -> None:
         self.int = [0.0, 0.0, 0.0]
@@ -167,7 +168,7 @@ by the wound-up drag compensation.
         bx, by, bz = -acc[0], -acc[1], G
         n = math.sqrt(bx * bx + by * by + bz * bz)
         bx, by, bz = bx / n, by / n, bz / n
-        if math.acos(clamp(bz, -1.0, 1.0)) > self.tilt_max:
+        if bz < self.cos_tilt_max:
             rn = math.hypot(bx, by)
             if rn < 1e-9:
                 bx, by, rn = 1.0, 0.0, 1.0

@@ -227,8 +227,19 @@ class Autopilot:
         return Setpoint(pos=tuple(est.pos), yaw=est.yaw)
 
     def _land_sp(self) -> Setpoint:
-        hp = self._hold_pos
-        return Setpoint(pos=(hp[0], hp[1], NAN), vel=(NAN, NAN, self.p.MPC_LAND_SPEED), yaw=self._hold_yaw)
+        """PX4's land speed profile on the height above home: fast above MPC_LAND_ALT1, MPC_LAND_SPEED
+        below MPC_LAND_ALT2 (a rooftop below home is not known: it lands at the slow speed from ALT2)."""
+        p, hp = self.p, self._hold_pos
+        h = self.home[2] - self.est.pos[2]
+        slow, fast = p.MPC_LAND_SPEED, max(p.MPC_LAND_SPEED, p.MPC_Z_VEL_MAX_DN)
+        a1, a2 = max(p.MPC_LAND_ALT1, p.MPC_LAND_ALT2), p.MPC_LAND_ALT2
+        if h >= a1:
+            v = fast
+        elif h <= a2 or a1 <= a2:
+            v = slow
+        else:
+            v = slow + (fast - slow) * (h - a2) / (a1 - a2)
+        return Setpoint(pos=(hp[0], hp[1], NAN), vel=(NAN, NAN, v), yaw=self._hold_yaw)
 
     def _rtl_sp(self) -> Setpoint:
         p, est, home = self.p, self.est, self.home

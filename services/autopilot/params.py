@@ -46,7 +46,9 @@ _TABLE = (
     Param("MPC_THR_MIN", 0.12, 0.05, 0.5, "norm", "minimum collective thrust in flight"),
     Param("MPC_THR_MAX", 1.0, 0.5, 1.0, "norm", "maximum collective thrust"),
     Param("MPC_TKO_SPEED", 1.5, 0.5, 5.0, "m/s", "takeoff climb rate"),
-    Param("MPC_LAND_SPEED", 0.7, 0.2, 3.0, "m/s", "landing descent rate"),
+    Param("MPC_LAND_SPEED", 0.7, 0.2, 3.0, "m/s", "landing descent rate near the ground"),
+    Param("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m", "above home: land descends at MPC_Z_VEL_MAX_DN"),
+    Param("MPC_LAND_ALT2", 5.0, 0.0, 122.0, "m", "below it (above home): land descends at MPC_LAND_SPEED"),
     Param("MIS_TAKEOFF_ALT", 2.5, 0.5, 100.0, "m", "default takeoff altitude above home"),
     Param("POS_ABS_MAX_M", 10_000.0, 100.0, 100_000.0, "m", "absolute local position beyond which a setpoint is absurd"),
     # --- attitude / rate control (mc_att_control, mc_rate_control) ---

@@ -184,3 +184,22 @@ def test_given_vehicle_pinned_on_a_wall_by_an_unreachable_target_when_rtl_then_i
     assert lp.run(25, lambda l: -l.quad.pos[2] > 19.0), "stuck on the wall"
     assert lp.run(60, lambda l: l.ap.cmd.state is State.DISARMED)
     assert math.hypot(lp.quad.pos[0], lp.quad.pos[1]) < 1.5
+
+
+def test_given_high_vehicle_when_landing_then_descends_fast_high_and_slow_near_the_ground():
+    lp = airborne(alt=20.0)
+    lp.ap.do_land()
+    speeds = {}
+
+    def rec(l):
+        h = -l.quad.pos[2]
+        if 12.0 < h < 14.0:
+            speeds.setdefault("high", []).append(l.quad.vel[2])
+        if 1.0 < h < 3.0:
+            speeds.setdefault("low", []).append(l.quad.vel[2])
+        return l.ap.cmd.state is State.DISARMED
+
+    assert lp.run(40, rec)
+    p = lp.ap.p
+    assert max(speeds["high"]) == pytest.approx(p.MPC_Z_VEL_MAX_DN, abs=0.2)
+    assert max(speeds["low"]) == pytest.approx(p.MPC_LAND_SPEED, abs=0.15)
