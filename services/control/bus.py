@@ -206,7 +206,7 @@ class ControlBus:
 
     # -- physics RPC ------------------------------------------------------------------------------
     def _query_physics(self, verb: str, payload: dict, timeout_s: float) -> tuple[dict | None, str]:
-        """(reply dict, "") on an ok reply, else (reply or None, the reason)."""
+        """(reply, "") on an ok reply; else (the reply, or None if nobody answered, and the reason)."""
         key = keys.ctl_key(self._settings.physics_service, verb)
         try:
             replies = list(self._session.get(key, payload=msgpack.packb(payload, use_bin_type=True),
@@ -224,13 +224,13 @@ class ControlBus:
                 err = err.get("error", err) if isinstance(err, dict) else err
             except Exception:
                 err = raw.decode(errors="replace")
-            return None, f"{self._settings.physics_service} refused {verb!r}: {err}"
+            return {"ok": False, "error": str(err)}, f"{self._settings.physics_service} refused {verb!r}: {err}"
         try:
             data = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
         except Exception as exc:
-            return None, f"{self._settings.physics_service} answered {verb!r} with a non-msgpack reply: {exc}"
+            return {}, f"{self._settings.physics_service} answered {verb!r} with a non-msgpack reply: {exc}"
         if not isinstance(data, dict) or not isinstance(data.get("ok"), bool):
-            return None, f"{self._settings.physics_service} answered {verb!r} without a boolean 'ok': {data!r:.200}"
+            return {}, f"{self._settings.physics_service} answered {verb!r} without a boolean 'ok': {data!r:.200}"
         if not data["ok"]:
             return data, f"{self._settings.physics_service} refused {verb!r}: {data.get('error', '')}"
         return data, ""
@@ -241,16 +241,17 @@ class ControlBus:
         with self._lock:
             rec = self.book.begin(scenario, time.time())
             run_id = rec.run_id
-            self._open_run(run_id)
+            try:
+                self._open_run(run_id)
+            except Exception as exc:  # Zenoh refused a declaration: the run never starts
+                self._fail_start(run_id, f"cannot declare the run's keys: {exc}")
+                raise StartError(503, f"cannot declare the run's keys: {exc}") from None
         reply, err = self._query_physics("start", {"run_id": run_id, "scenario": scenario.model_dump(mode="json")},
                                          self._settings.start_timeout_s)
         with self._lock:
             if err:
-                self.book.start_failed(run_id, err, time.time())
-                self._close_run_subs(run_id)
-                self._metrics.runs_failed.inc()
-                log.warning("run %s did not start: %s", run_id, err)
-                raise StartError(504 if reply is None and "did not answer" in err else 502, err)
+                self._fail_start(run_id, err)
+                raise StartError(502 if reply is not None else 504, err)
             ann = self.book.started(run_id, time.time())
             self._announce(ann)
             self._metrics.runs_started.inc()
@@ -258,6 +259,13 @@ class ControlBus:
         self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.RUNNING})
         log.info("run %s started (%s, %d drones)", run_id, scenario.name, len(scenario.drones))
         return view
+
+    def _fail_start(self, run_id: str, err: str) -> None:
+        """With the lock held."""
+        self.book.start_failed(run_id, err, time.time())
+        self._close_run_subs(run_id)
+        self._metrics.runs_failed.inc()
+        log.warning("run %s did not start: %s", run_id, err)
 
     def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None) -> dict:
         """Stop a running run (idempotent); raises core.UnknownRun; returns its view."""

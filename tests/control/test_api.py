@@ -381,3 +381,20 @@ def test_prometheus_metrics_parse_and_count(client, standin, zsession):
     assert value[("skylane_control_rejected_payloads_total", (("channel", "world_state"),))] == 1
     assert value[("skylane_control_services_alive", (("service", "autopilot"),))] == 3
     assert value[("skylane_control_run_active", ())] == 1
+
+
+@pytest.mark.parametrize("answer", ["garbage", "no-ok", "reply_err"])
+def test_malformed_physics_replies_are_502_and_free_the_slot(client, zsession, answer):
+    def on_query(q):
+        if answer == "reply_err":
+            q.reply_err(msgpack.packb({"error": "busy"}))
+        else:
+            q.reply(keys.ctl_key("physics", "start"), b"\xc1" if answer == "garbage" else msgpack.packb({"x": 1}))
+
+    qbl = zsession.declare_queryable(keys.ctl_key("physics", "start"), on_query)
+    try:
+        r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+        assert r.status_code == 502 and "physics" in r.json()["detail"], r.text
+        assert client.get("/runs").json()["active"] is None
+    finally:
+        qbl.undeclare()
