@@ -22,6 +22,7 @@ MOTOR_IDLE = 0.05  # armed on the ground (PX4 spins the motors at idle)
 BRAKE_DECEL_MPS2 = 3.0  # hold: stop at the braking point, not the current point
 TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
+SIM_RESTART_US = 1_000_000  # sim time going back more than this: a new simulation, reset
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
 
 
@@ -75,6 +76,7 @@ class Autopilot:
         self.battery = Battery(self.p)
         self.land = LandDetector(self.p)
         self.health = Health()
+        self.restarts = 0
         self.reset()
 
     def reset(self) -> None:
@@ -106,6 +108,12 @@ class Autopilot:
 
     def step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
         """One HIL_SENSOR: estimate, decide, control, mix. Returns motor commands (PX4 order, 0..1)."""
+        if self.steps:
+            if t_us == self.now_us:  # a re-sent HIL_SENSOR (lockstep retry): same answer, no step
+                return self.motors
+            if t_us < self.now_us - SIM_RESTART_US:  # the simulation started over: so do we
+                self.reset()
+                self.restarts += 1
         dt = (t_us - self.now_us) * 1e-6 if self.steps else 0.004
         dt = clamp(dt, 0.0, MAX_STEP_DT_S)
         self.now_us = t_us

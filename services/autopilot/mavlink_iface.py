@@ -68,6 +68,7 @@ class MavlinkInterface:
         self.boot_us = None
         self.truth = TruthCheck()
         self._state_logged = State.DISARMED
+        self._restarts_seen = autopilot.restarts
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
@@ -102,6 +103,12 @@ class MavlinkInterface:
             mode = (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             replies.append(self.act.hil_actuator_controls(t_us, (m[0], m[1], m[2], m[3]) + _ZEROS12, mode, 1))
             self.counts["hil_sensor"] += 1
+        if ap.restarts != self._restarts_seen:
+            self._restarts_seen = ap.restarts
+            log.warning("vehicle %d: sim time went back to %.3f s: new simulation, vehicle reset",
+                        self.vehicle_id, ap.now_us * 1e-6)
+            self._due_us = {name: 0 for name in STREAM_RATES_HZ}
+            self._next_due_us = 0
         if sensors:
             tele = self.telemetry(self.ap.now_us)
         return replies, tele, None

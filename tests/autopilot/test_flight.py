@@ -203,3 +203,20 @@ def test_given_high_vehicle_when_landing_then_descends_fast_high_and_slow_near_t
     p = lp.ap.p
     assert max(speeds["high"]) == pytest.approx(p.MPC_Z_VEL_MAX_DN, abs=0.2)
     assert max(speeds["low"]) == pytest.approx(p.MPC_LAND_SPEED, abs=0.15)
+
+
+def test_given_flying_when_the_same_hil_sensor_is_resent_then_same_motors_and_no_extra_step():
+    lp = airborne(alt=5.0)
+    acc, gyro, mag, pres = lp.quad.sensors()
+    t = lp.t_us
+    u1 = lp.ap.step(t, acc, gyro, mag, pres, 0x1FFF)
+    steps = lp.ap.steps
+    u2 = lp.ap.step(t, acc, gyro, mag, pres, 0x1FFF)
+    assert u2 == u1 and lp.ap.steps == steps and max(u1) > 0.2
+
+
+def test_given_flying_when_sim_time_jumps_back_then_the_vehicle_resets_disarmed():
+    lp = airborne(alt=5.0)
+    acc, gyro, mag, pres = lp.quad.sensors()
+    lp.ap.step(1000, acc, gyro, mag, pres, 0x1FFF)
+    assert lp.ap.cmd.state is State.DISARMED and lp.ap.restarts == 1 and not lp.ap.est.origin_set

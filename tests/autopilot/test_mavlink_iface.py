@@ -281,3 +281,11 @@ def test_given_fast_framer_when_compared_with_pymavlink_then_crc_and_frames_agre
     rx = MavEndpoint(1)
     (m,) = rx.parse(packed)
     assert rx.bad_frames == 0 and m.time_usec == 99 and list(m.controls[:4]) == [0.5] * 4 and m.get_srcSystem() == 7
+
+
+def test_given_sim_restarts_when_time_goes_back_then_telemetry_resumes_at_once(rig):
+    rig.t = 1_000_000  # back from ~3 s to 1 s
+    rig.tele.clear()
+    rig.run(0.1)
+    assert rig.ap.restarts == 1
+    assert rig.telemetry("HEARTBEAT") and rig.telemetry("ATTITUDE")
