@@ -36,6 +36,7 @@ from services.control.settings import ControlSettings
 log = logging.getLogger("skylane.control")
 
 SHUTDOWN_STOP_TIMEOUT_S = 1.0
+PHYSICS_STATUS_TIMEOUT_S = 0.25
 CLOCK_FRAME_HZ = 1.0  # WebSocket clock frames (sim time, RTF, paused)
 TELEMETRY_QUEUE = 256
 
@@ -414,8 +415,18 @@ class ControlBus:
                 log.exception("telemetry listener failed")
 
     # -- e-stop -----------------------------------------------------------------------------------
+    def _physics_run_id(self) -> str:
+        """The run physics is simulating (asked when the control plane knows none, e.g. after a restart)."""
+        data, err = self._query_physics("status", {}, PHYSICS_STATUS_TIMEOUT_S)
+        run_id = data.get("run_id") if data and not err else None
+        try:
+            return keys.check_chunk(run_id, "run")
+        except keys.KeyError_:
+            return keys.DEFAULT_RUN
+
     def _prepare_estop(self, run_id: str | None, behaviour: str | None, uav_ids: list[int], reason: str,
-                       pause_physics: bool) -> tuple[_EstopChannel, EstopCommand, set[str]]:
+                       pause_physics: bool, unknown_run: str = keys.DEFAULT_RUN,
+                       ) -> tuple[_EstopChannel, EstopCommand, set[str]]:
         with self._lock:
             rec = self.book.get(run_id) if run_id is not None else self.book.latest()
             if rec is not None:
@@ -425,8 +436,8 @@ class ControlBus:
                     raise EstopTargetError(f"uav_ids {bad} are not drones of run {target} (0..{len(rec.uav_ids) - 1})")
                 behaviour = behaviour or rec.scenario.safety.estop_behaviour
                 expected = core.expected_sources(uav_ids or rec.uav_ids, pause_physics)
-            else:  # no run yet: whoever is alive
-                target = keys.DEFAULT_RUN
+            else:  # no run known: the one physics simulates, acknowledged by whoever is alive
+                target = unknown_run
                 behaviour = behaviour or "hover"
                 expected = core.expected_from_liveliness(self._alive, pause_physics)
                 if uav_ids:
@@ -456,7 +467,11 @@ class ControlBus:
     async def estop(self, *, t_request_s: float, run_id: str | None = None, behaviour: str | None = None,
                     uav_ids: list[int] | None = None, reason: str = "", pause_physics: bool = True) -> core.EstopResult:
         """Publish an e-stop and wait (without blocking the event loop) for every acknowledgement."""
-        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics)
+        unknown_run = keys.DEFAULT_RUN
+        if run_id is None and self.book.latest() is None:
+            unknown_run = await asyncio.to_thread(self._physics_run_id)
+        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics,
+                                                     unknown_run)
         loop = asyncio.get_running_loop()
         done = asyncio.Event()
         collector = channel.send(cmd, expected, t_request_s, lambda: loop.call_soon_threadsafe(done.set))
@@ -464,16 +479,6 @@ class ControlBus:
             await asyncio.wait_for(done.wait(), timeout=self._settings.estop_timeout_s)
         except asyncio.TimeoutError:
             pass
-        return self._finish_estop(channel, collector)
-
-    def estop_blocking(self, *, t_request_s: float, run_id: str | None = None, behaviour: str | None = None,
-                       uav_ids: list[int] | None = None, reason: str = "",
-                       pause_physics: bool = True) -> core.EstopResult:
-        """The same, for callers without an event loop."""
-        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics)
-        done = threading.Event()
-        collector = channel.send(cmd, expected, t_request_s, done.set)
-        done.wait(self._settings.estop_timeout_s)
         return self._finish_estop(channel, collector)
 
 

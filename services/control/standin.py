@@ -2,7 +2,7 @@
 when the real services are not there: the Zenoh side of them that the control plane talks to,
 and nothing more (no simulation).
 
-- physics: queryables ``ctl_key("physics", "start" | "stop")`` replying ``{"ok": true, "error": ""}``;
+- physics: queryables ``ctl_key("physics", "start" | "stop" | "status")`` replying ``{"ok": true, ...}``;
   on start it binds to the run and acknowledges e-stops as ``physics``;
 - autopilot i: follows RunAnnounce and acknowledges e-stops as ``autopilot-<i>``;
 - each holds its liveliness token (physics/standin, autopilot/<i>), like the real ones.
@@ -90,7 +90,7 @@ class StandIn:
     """Stand-in physics (unless ``physics=False``) and autopilots ``0..drones-1`` on one session."""
 
     def __init__(self, session: zenoh.Session, drones: int = 3, physics: bool = True,
-                 start_reply: dict | None = None, silent: set[str] | None = None):
+                 start_reply: dict | None = None, silent: set[str] | None = None, current_run: str | None = None):
         self.session = session
         self.rejects = Rejects(log)
         self.estops: list[tuple[str, EstopCommand]] = []
@@ -108,10 +108,14 @@ class StandIn:
         if physics:
             self._decl.append(session.declare_queryable(keys.ctl_key("physics", "start"), self._on_start))
             self._decl.append(session.declare_queryable(keys.ctl_key("physics", "stop"), self._on_stop))
+            self._decl.append(session.declare_queryable(keys.ctl_key("physics", "status"), self._on_status))
             self._tokens.append(session.liveliness().declare_token(keys.liveliness_key("physics", "standin")))
         for i in range(drones):
             self._tokens.append(session.liveliness().declare_token(keys.liveliness_key("autopilot", str(i))))
         self._decl.append(session.declare_subscriber(keys.run_announce_key(), self._on_announce))
+        if current_run is not None:  # already simulating a run (the control plane restarted, say)
+            for a in self.all_ackers():
+                a.bind(current_run)
 
     def all_ackers(self) -> list[_Acker]:
         return [*self.ackers, *([self.physics] if self.physics else [])]
@@ -127,6 +131,11 @@ class StandIn:
         req = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else {}
         self.stops.append(req)
         query.reply(keys.ctl_key("physics", "stop"), msgpack.packb({"ok": True, "error": ""}))
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        run_id = self.physics.run_id if self.physics else None
+        query.reply(keys.ctl_key("physics", "status"),
+                    msgpack.packb({"ok": True, "state": "running" if run_id else "idle", "run_id": run_id or ""}))
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = decode(RunAnnounce, sample.payload.to_bytes())

@@ -398,3 +398,13 @@ def test_malformed_physics_replies_are_502_and_free_the_slot(client, zsession, a
         assert client.get("/runs").json()["active"] is None
     finally:
         qbl.undeclare()
+
+
+def test_estop_with_no_known_run_reaches_the_run_physics_simulates(client, standin):
+    """After a control-plane restart it knows no run: the e-stop goes to the run physics reports."""
+    standin(current_run="orphan-run")
+    wait_until(lambda: client.get("/services").json()["services"].get("autopilot") == ["0", "1", "2"],
+               what="the autopilots' tokens")  # who is expected to acknowledge comes from liveliness
+    body = client.post("/estop", headers=AUTH).json()
+    assert body["run_id"] == "orphan-run" and body["complete"], body
+    assert sorted(body["acked"]) == ["autopilot-0", "autopilot-1", "autopilot-2", "physics"]
