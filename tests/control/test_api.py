@@ -371,6 +371,7 @@ def test_prometheus_metrics_parse_and_count(client, standin, zsession):
     client.post("/estop", headers=AUTH)
     zsession.put(keys.run_key(run, "world_state"), b"not msgpack")
     wait_until(lambda: client.get("/healthz").json()["rejected_payloads"] >= 1, what="reject")
+    wait_until(lambda: len(client.get("/services").json()["services"].get("autopilot", [])) == 3, what="tokens")
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     fams = {f.name: f for f in text_string_to_metric_families(r.text)}
