@@ -35,6 +35,10 @@ STREAM_RATES_HZ = {
     "GLOBAL_POSITION_INT": 10.0,
     "POSITION_TARGET_LOCAL_NED": 5.0,
 }
+_STREAM_BY_ID = {getattr(mavlink, "MAVLINK_MSG_ID_" + name): name for name in STREAM_RATES_HZ}
+_NEVER_US = 1 << 62
+MIN_STREAM_INTERVAL_US = 4000  # one HIL step: streams are produced per control step
+AUTOPILOT_SW_VERSION = (1 << 24) | (15 << 16) | (0xFF)  # reported like PX4 v1.15 (major.minor.patch.type)
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
 TM_X, TM_Y, TM_Z = 1, 2, 4
 TM_VX, TM_VY, TM_VZ = 8, 16, 32
@@ -69,6 +73,7 @@ class MavlinkInterface:
         self.truth = TruthCheck()
         self._state_logged = State.DISARMED
         self._restarts_seen = autopilot.restarts
+        self._pending: list = []
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
@@ -267,6 +272,8 @@ class MavlinkInterface:
         self.counts["commands"] += 1
         res, reason = self._command(m.command, (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7))
         self._ack(m, m.command, res, reason, out)
+        while self._pending:  # requested messages follow their ACK, as in PX4
+            out.append(self.ep.pack(self._pending.pop(0)))
 
     def _command(self, c: int, p: tuple) -> tuple[Result, str]:
         ap = self.ap
@@ -287,7 +294,45 @@ class MavlinkInterface:
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return Result.UNSUPPORTED, "only PX4 custom modes are supported"
             return self._set_mode(int(p[1]), int(p[2]))
+        if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_interval(p[0], p[1])
+        if c in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = int(p[0]) if c == mavlink.MAV_CMD_REQUEST_MESSAGE else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            name = _STREAM_BY_ID.get(msg_id)
+            if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._pending.append(self._msg_autopilot_version())
+            elif name is not None:
+                msg = getattr(self, "_msg_" + name.lower())()
+                if msg is None:
+                    return Result.TEMPORARILY_REJECTED, f"{name} not available yet"
+                self._pending.append(msg)
+            else:
+                return Result.UNSUPPORTED, f"message {msg_id} cannot be requested"
+            return Result.ACCEPTED, ""
         return Result.UNSUPPORTED, ""
+
+    def _set_interval(self, msg_id: float, interval_us: float) -> tuple[Result, str]:
+        """MAV_CMD_SET_MESSAGE_INTERVAL on the streams above: -1 stops, 0 restores the default."""
+        name = _STREAM_BY_ID.get(int(msg_id)) if msg_id == msg_id else None
+        if name is None:
+            return Result.UNSUPPORTED, f"message {msg_id} is not a stream"
+        if interval_us == -1:
+            self._period_us[name] = _NEVER_US
+        elif interval_us == 0:
+            self._period_us[name] = int(1e6 / STREAM_RATES_HZ[name])
+        elif interval_us > 0 and interval_us == interval_us:
+            self._period_us[name] = max(MIN_STREAM_INTERVAL_US, int(interval_us))
+        else:
+            return Result.DENIED, f"interval {interval_us} us is invalid"
+        self._due_us[name] = _NEVER_US if interval_us == -1 else self.ap.now_us
+        self._next_due_us = 0
+        return Result.ACCEPTED, ""
+
+    def _msg_autopilot_version(self):
+        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+        return mavlink.MAVLink_autopilot_version_message(
+            caps, AUTOPILOT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.system_id)
 
     def _takeoff_alt(self, param7: float) -> float | None:
         """PX4: param7 is the AMSL altitude (NaN: MIS_TAKEOFF_ALT). Convenience: a value below the

@@ -289,3 +289,31 @@ def test_given_sim_restarts_when_time_goes_back_then_telemetry_resumes_at_once(r
     rig.run(0.1)
     assert rig.ap.restarts == 1
     assert rig.telemetry("HEARTBEAT") and rig.telemetry("ATTITUDE")
+
+
+def test_given_message_interval_command_when_set_then_stream_rate_follows(rig):
+    ack = rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    rig.tele.clear()
+    rig.run(1.0)
+    assert abs(len(rig.telemetry("ATTITUDE")) - 10) <= 1
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
+    rig.tele.clear()
+    rig.run(0.5)
+    assert rig.telemetry("ATTITUDE") == []
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)
+    rig.tele.clear()
+    rig.run(1.0)
+    assert abs(len(rig.telemetry("ATTITUDE")) - 50) <= 1
+    assert rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_given_request_message_when_autopilot_version_asked_then_acked_and_sent(rig):
+    out = rig.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+    kinds = [m.get_type() for m in out]
+    assert kinds == ["COMMAND_ACK", "AUTOPILOT_VERSION"]
+    assert out[1].capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    out = rig.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0, 0, 0, 0, 0, 0))
+    assert [m.get_type() for m in out] == ["COMMAND_ACK", "LOCAL_POSITION_NED"]
