@@ -73,7 +73,7 @@ class PhysicsSettings:
     wait_for: int = 0
     gusts: bool = False
     service: str = "physics"
-    express: bool = True  # sim_sensor puts: no batching, blocking congestion control, real-time priority
+    express: bool = False  # sim_sensor puts: no batching, blocking congestion control, real-time priority
 
     def validate(self) -> None:
         if self.clock not in runspec.CLOCKS:
@@ -162,6 +162,7 @@ class PhysicsAdapter:
         self._every_gps = settings.rate_hz // settings.gps_hz
         self._last_idle_clock = 0.0
         self._last_summary = time.monotonic()
+        self._summary_mark = (0, time.process_time(), time.thread_time())  # steps, process CPU, main-thread CPU
 
     # -- declarations ----------------------------------------------------------------------------
     def declare(self) -> None:
@@ -584,6 +585,7 @@ class PhysicsAdapter:
     def _step(self, run: Run) -> None:
         core = run.core
         events = core.step()
+        self._steps += 1
         for e in events:
             run.collisions += 1
             log.warning("run %s: t=%.3f s vehicle %d collided with %s at %s", run.spec.run_id, core.t_sim_s,
@@ -608,9 +610,14 @@ class PhysicsAdapter:
         self._publish_clock(run)
         if now - self._last_summary >= SUMMARY_EVERY_S:
             self._last_summary = now
-            log.info("run %s: step %d, t=%.1f s, RTF %.2f, live %s, collisions %d, rejects %d", run.spec.run_id,
-                     core.step_count, core.t_sim_s, self._rtf(run), [i for i, lk in enumerate(run.links) if lk.alive],
-                     run.collisions, self.rejects.total)
+            steps0, proc0, main0 = self._summary_mark
+            proc, main = time.process_time(), time.thread_time()
+            n = max(1, self._steps - steps0)
+            self._summary_mark = (self._steps, proc, main)
+            log.info("run %s: step %d, t=%.1f s, RTF %.2f, live %s, collisions %d, rejects %d; CPU per step: "
+                     "%.0f us process, %.0f us main thread", run.spec.run_id, core.step_count, core.t_sim_s,
+                     self._rtf(run), [i for i, lk in enumerate(run.links) if lk.alive], run.collisions,
+                     self.rejects.total, 1e6 * (proc - proc0) / n, 1e6 * (main - main0) / n)
 
     @staticmethod
     def _rtf(run: Run) -> float:

@@ -32,8 +32,9 @@ def parser() -> argparse.ArgumentParser:
                    help="lockstep: do not start stepping before this many autopilots are live")
     p.add_argument("--gusts", action="store_true", help="seeded wind gusts on top of the steady wind")
     p.add_argument("--idle", action="store_true", help="start with no run (wait for @ctl/physics/start)")
-    p.add_argument("--no-express", dest="express", action="store_false",
-                   help="default Zenoh QoS for sim_sensor (else express, blocking, real-time priority)")
+    p.add_argument("--express", action="store_true",
+                   help="sim_sensor puts express (unbatched), blocking, real-time priority; measured no faster "
+                        "on a loaded 2-core machine, so off by default")
     p.add_argument("--log-level", default="INFO")
     ZenohSettings.add_arguments(p)
     return p
