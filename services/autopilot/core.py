@@ -16,7 +16,6 @@ from services.autopilot.estimator import Estimator
 from services.autopilot.mathx import NAN, clamp
 from services.autopilot.mixer import Mixer
 from services.autopilot.params import Params
-from services.common.vehicle import GRAVITY_MPS2
 
 MOTOR_IDLE = 0.05  # armed on the ground (PX4 spins the motors at idle)
 BRAKE_DECEL_MPS2 = 3.0  # hold: stop at the braking point, not the current point
@@ -339,7 +338,3 @@ class Autopilot:
         if s is State.LAND or (s is State.RTL and self._rtl_phase == "land"):
             return 4
         return 2
-
-    @property
-    def hover_accel(self) -> float:
-        return GRAVITY_MPS2

@@ -55,6 +55,9 @@ def main(argv: list[str]) -> int:
             adapter.start()
             while not stop.wait(HOUSEKEEPING_PERIOD_S):
                 adapter.housekeeping()
+        except OSError as exc:  # e.g. the UDP port is taken by another instance
+            log.error("autopilot %d cannot run: %s", settings.vehicle_id, exc)
+            return 1
         finally:
             adapter.close()
     return 0
