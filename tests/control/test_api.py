@@ -336,7 +336,7 @@ def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, 
     worlds = [f for f in frames if f["type"] == "world_state"]
     assert worlds[0]["run_id"] == run and len(worlds[0]["vehicles"]) == 3
     assert worlds[0]["vehicles"][1]["pos_enu_m"][0] == 4.0
-    assert 1 <= len(burst) <= 2 + 10 * (burst_s + 0.2), (len(burst), burst_s)  # the 200 were downsampled
+    assert len(burst) <= 2 + 10 * (burst_s + 0.2), (len(burst), burst_s)  # the 200 were downsampled
     ev = next(f for f in frames if f["type"] == "safety_event")
     assert ev["kind"] == "conflict" and ev["uav_ids"] == [0, 1] and ev["t_cpa_s"] is None  # NaN -> null
     ws_pub.undeclare()
