@@ -272,10 +272,9 @@ class PhysicsAdapter:
             log.warning("run %s: vehicle %d lost (%s); its motors stop, the others go on", run.spec.run_id, uav, why)
 
     def _on_actuator(self, run: Run, uav: int, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
         cmd, err = run.parsers[uav].parse(sample.payload.to_bytes())
         if err is not None:
-            self.rejects.reject(key, err)
+            self.rejects.reject(str(sample.key_expr), err)
             return
         with self._cv:
             if run is not self._run:
