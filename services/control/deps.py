@@ -48,3 +48,6 @@ def require_token(settings: SettingsDep,
 
 
 Authorized = Depends(require_token)
+
+#: OpenAPI documentation of the 401 every mutating endpoint can answer.
+AUTH_RESPONSES = {401: {"description": "missing or invalid bearer token"}}

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.control import core
 from services.control.bus import EstopTargetError
-from services.control.deps import Authorized, BusDep
+from services.control.deps import AUTH_RESPONSES, Authorized, BusDep
 
 router = APIRouter(tags=["estop"])
 
@@ -50,13 +50,14 @@ async def _estop(bus, t0: float, run_id: str | None, body: EstopRequest | None) 
     return EstopResponse(**core.jsonable(result))
 
 
-@router.post("/estop", dependencies=[Authorized], response_model=EstopResponse,
+@router.post("/estop", dependencies=[Authorized], response_model=EstopResponse, responses=AUTH_RESPONSES,
              summary="E-stop every vehicle of the active (else the latest) run")
 async def estop_all(bus: BusDep, body: EstopRequest | None = None) -> EstopResponse:
     return await _estop(bus, time.perf_counter(), None, body)
 
 
 @router.post("/runs/{run_id}/estop", dependencies=[Authorized], response_model=EstopResponse,
+             responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}},
              summary="E-stop the vehicles of one run")
 async def estop_run(run_id: str, bus: BusDep, body: EstopRequest | None = None) -> EstopResponse:
     return await _estop(bus, time.perf_counter(), run_id, body)

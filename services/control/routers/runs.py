@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.common.scenario import Scenario, ScenarioError, builtin_names, load_scenario, parse_scenario
 from services.control import core
 from services.control.bus import TELEMETRY_QUEUE, StartError
-from services.control.deps import Authorized, BusDep, SettingsDep
+from services.control.deps import AUTH_RESPONSES, Authorized, BusDep, SettingsDep
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -54,6 +54,10 @@ def _unknown(run_id: str) -> HTTPException:
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, dependencies=[Authorized],
+             responses={**AUTH_RESPONSES, 409: {"description": "another run is active"},
+                        422: {"description": "invalid scenario; detail[i].field names the field"},
+                        502: {"description": "physics refused the run"},
+                        504: {"description": "physics did not answer"}},
              summary="Start a run from a built-in or inline scenario")
 def start_run(body: StartRunRequest, bus: BusDep) -> dict:
     scenario = _scenario(body)
@@ -79,7 +83,8 @@ def get_run(run_id: str, bus: BusDep) -> dict:
         raise _unknown(run_id) from None
 
 
-@router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)")
+@router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)",
+             responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}})
 def stop_run(run_id: str, bus: BusDep) -> dict:
     try:
         return bus.stop_run(run_id)
