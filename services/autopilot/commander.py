@@ -8,6 +8,7 @@ failsafes and auto-disarm on sim time. Failsafe meanings follow PX4's defaults:
 * data link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen) -> NAV_DLL_ACT (return)
 * geofence breach -> GF_ACTION (hold)
 * battery low -> return, critical -> land
+* GPS lost (position estimate gone) -> land
 """
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ class Commander:
         self._gf_latched = False
         self._bat_low = False
         self._bat_crit = False
+        self._pos_lost = False
         self.transitions = 0
 
     # -- helpers ---------------------------------------------------------------------------
@@ -165,6 +167,8 @@ class Commander:
                 return Result.DENIED, f"takeoff altitude {alt_above_home_m:.1f} m out of range"
         if not self.armed:
             return Result.DENIED, "takeoff denied: not armed"
+        if not health.gps_ok:
+            return Result.DENIED, "takeoff denied: no position estimate"
         self.takeoff_alt_m = alt_above_home_m if alt_above_home_m is not None else self.p.MIS_TAKEOFF_ALT
         self.failsafe = ""
         self._set(State.TAKEOFF)
@@ -185,6 +189,8 @@ class Commander:
             return Result.DENIED, "return denied: not armed"
         if health.landed and not self.ever_in_air:
             return Result.DENIED, "return denied: on the ground"
+        if not health.gps_ok:
+            return Result.DENIED, "return denied: no position estimate"
         self._set(State.RTL)
         return Result.ACCEPTED, ""
 
@@ -192,6 +198,8 @@ class Commander:
         if not self.armed:
             self.selected = State.HOLD
             return Result.ACCEPTED, ""
+        if not health.gps_ok and not health.landed:
+            return Result.DENIED, "hold denied: no position estimate"
         self.failsafe = ""
         self._set(State.IDLE if health.landed and not self.ever_in_air else State.HOLD)
         return Result.ACCEPTED, ""
@@ -202,6 +210,8 @@ class Commander:
         if not self.armed:
             self.selected = State.OFFBOARD
             return Result.ACCEPTED, ""
+        if not health.gps_ok:
+            return Result.DENIED, "offboard denied: no position estimate"
         self.failsafe = ""
         self._set(State.OFFBOARD)
         return Result.ACCEPTED, ""
@@ -260,6 +270,13 @@ class Commander:
                     and now_us - self.armed_at_us >= p.COM_DISARM_PRFLT * 1e6):
                 self._disarm("auto-disarmed: no takeoff")
                 return
+        # position loss (GPS gone): land, as PX4 does without a position estimate
+        if not health.gps_ok:
+            if not self._pos_lost:
+                self._pos_lost = True
+                self._failsafe(ACT_LAND, "position lost (no GPS)", health)
+        else:
+            self._pos_lost = False
         # battery
         if health.battery <= p.BAT_CRIT_THR and not self._bat_crit:
             self._bat_crit = True

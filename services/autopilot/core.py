@@ -42,7 +42,7 @@ class LandDetector:
         self._since_us = -1
         self.ground_z = z
 
-    def update(self, now_us: int, armed: bool, pos, vel, collective: float) -> bool:
+    def update(self, now_us: int, armed: bool, pos, vel, collective: float, horizontal_ok: bool = True) -> bool:
         p = self.p
         if not armed:
             self.landed = True
@@ -53,7 +53,7 @@ class LandDetector:
                 self.landed = False
                 self._since_us = -1
             return self.landed
-        maybe = (abs(vel[2]) < p.LNDMC_Z_VEL_MAX and math.hypot(vel[0], vel[1]) < 1.0
+        maybe = (abs(vel[2]) < p.LNDMC_Z_VEL_MAX and (not horizontal_ok or math.hypot(vel[0], vel[1]) < 1.0)
                  and collective < self.THRUST_LANDED * p.MPC_THR_HOVER)
         if not maybe:
             self._since_us = -1
@@ -126,7 +126,7 @@ class Autopilot:
         h.battery = self.battery.remaining
         if self.steps % GEOFENCE_EVERY == 1 or not cmd.armed:
             self._check_geofence(h)
-        h.landed = self.land.update(t_us, cmd.armed, est.pos, est.vel, self.ctl.collective)
+        h.landed = self.land.update(t_us, cmd.armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
         cmd.update(t_us, h)
         if cmd.transitions != self._transitions_seen:
             self._enter(cmd.state)
@@ -155,7 +155,7 @@ class Autopilot:
 
     # -- navigation ------------------------------------------------------------------------
     def _check_geofence(self, h: Health) -> None:
-        if not self.est.origin_set:
+        if not self.est.origin_set or not h.gps_ok:  # no position, no fence (position loss lands)
             h.inside_geofence = True
             return
         # predictive, as PX4's GF_PREDICT: test the braking point, so a hold stops near the fence
@@ -246,6 +246,8 @@ class Autopilot:
             v = slow
         else:
             v = slow + (fast - slow) * (h - a2) / (a1 - a2)
+        if not self.health.gps_ok:  # no horizontal position: descend level (PX4's "descend")
+            return Setpoint(pos=(NAN, NAN, NAN), vel=(NAN, NAN, v), acc=(0.0, 0.0, NAN), yaw=self._hold_yaw)
         return Setpoint(pos=(hp[0], hp[1], NAN), vel=(NAN, NAN, v), yaw=self._hold_yaw)
 
     def _rtl_sp(self) -> Setpoint:

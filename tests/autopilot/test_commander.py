@@ -238,3 +238,23 @@ def test_given_unknown_estop_behaviour_when_requested_then_denied():
     c, t = in_state(State.HOLD)
     assert c.estop("explode", health(landed=False))[0] is Result.DENIED
     assert c.state is State.HOLD
+
+
+def test_given_flying_when_gps_lost_then_land_and_regained_does_not_retrigger():
+    c, t = in_state(State.OFFBOARD, Params(COM_OF_LOSS_T=60))
+    c.update(t + 1000, health(landed=False, gps_ok=False))
+    assert c.state is State.LAND and "position lost" in c.failsafe
+    c.update(t + 2000, health(landed=False, gps_ok=False))
+    assert c.state is State.LAND
+
+
+@pytest.mark.parametrize("request_", ["takeoff", "rtl", "hold", "offboard"])
+def test_given_no_position_estimate_in_air_when_position_mode_requested_then_denied(request_):
+    c, t = in_state(State.LAND)
+    c.offboard_setpoint(t - 100_000)
+    c.offboard_setpoint(t)
+    h = health(landed=False, gps_ok=False)
+    fn = {"takeoff": lambda: c.takeoff(t, h, 5.0), "rtl": lambda: c.rtl(t, h), "hold": lambda: c.hold(t, h),
+          "offboard": lambda: c.offboard(t, h)}[request_]
+    res, reason = fn()
+    assert res is Result.DENIED and "position" in reason and c.state is State.LAND

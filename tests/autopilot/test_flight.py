@@ -220,3 +220,11 @@ def test_given_flying_when_sim_time_jumps_back_then_the_vehicle_resets_disarmed(
     acc, gyro, mag, pres = lp.quad.sensors()
     lp.ap.step(1000, acc, gyro, mag, pres, 0x1FFF)
     assert lp.ap.cmd.state is State.DISARMED and lp.ap.restarts == 1 and not lp.ap.est.origin_set
+
+
+def test_given_flying_when_gps_stops_then_lands_on_the_imu_and_baro():
+    lp = airborne(alt=6.0)
+    lp.gps_on = False
+    assert lp.run(3.0, lambda l: l.ap.cmd.state is State.LAND)
+    assert lp.run(30, lambda l: l.ap.cmd.state is State.DISARMED)
+    assert lp.quad.pos[2] == 0.0 and math.hypot(*lp.quad.vel) < 0.5
