@@ -231,6 +231,8 @@ class Commander:
             return
         if target is State.RTL and self.state is State.LAND:
             return  # never climb away from a landing
+        if not health.gps_ok:
+            target = State.LAND  # hold and return need a position
         self.failsafe = reason
         self._event(2, f"failsafe: {reason} -> {target.value}")
         self._set(target)
@@ -245,7 +247,7 @@ class Commander:
         elif behaviour == "hover":
             self.failsafe = "estop"
             if not (health.landed and not self.ever_in_air):
-                self._set(State.HOLD)
+                self._set(State.HOLD if health.gps_ok else State.LAND)
         else:
             return Result.DENIED, f"unknown e-stop behaviour {behaviour!r}"
         self._event(2, f"e-stop: {behaviour}")

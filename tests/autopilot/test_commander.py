@@ -258,3 +258,13 @@ def test_given_no_position_estimate_in_air_when_position_mode_requested_then_den
           "offboard": lambda: c.offboard(t, h)}[request_]
     res, reason = fn()
     assert res is Result.DENIED and "position" in reason and c.state is State.LAND
+
+
+def test_given_no_position_when_failsafe_or_estop_hover_then_land_instead():
+    c, t = in_state(State.OFFBOARD)
+    c._pos_lost = True  # already handled the loss itself
+    c.update(t + 1000, health(landed=False, gps_ok=False, battery=0.1))
+    assert c.state is State.LAND
+    c, t = in_state(State.OFFBOARD)
+    assert c.estop("hover", health(landed=False, gps_ok=False))[0] is Result.ACCEPTED
+    assert c.state is State.LAND
