@@ -34,6 +34,7 @@ STREAM_RATES_HZ = {
     "LOCAL_POSITION_NED": 30.0,
     "GLOBAL_POSITION_INT": 10.0,
     "POSITION_TARGET_LOCAL_NED": 5.0,
+    "HOME_POSITION": 0.5,
 }
 _STREAM_BY_ID = {getattr(mavlink, "MAVLINK_MSG_ID_" + name): name for name in STREAM_RATES_HZ}
 _NEVER_US = 1 << 62
@@ -211,6 +212,15 @@ class MavlinkInterface:
         return mavlink.MAVLink_global_position_int_message(
             self._boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
             int(round((self.ap.home[2] - e.pos[2]) * 1000)), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
+
+    def _msg_home_position(self):
+        e, h = self.ap.est, self.ap.home
+        if not e.origin_set:
+            return None
+        lat, lon = mavdefs.gps_from_ned(h[0], h[1], e.origin_lat_deg, e.origin_lon_deg)
+        return mavlink.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(self.ap.home_amsl_m * 1000)),
+            h[0], h[1], h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.ap.now_us))
 
     def _msg_position_target_local_ned(self):
         if self.ap.cmd.state is not State.OFFBOARD:
