@@ -108,11 +108,11 @@ class Autopilot:
     def step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
         """One HIL_SENSOR: estimate, decide, control, mix. Returns motor commands (PX4 order, 0..1)."""
         if self.steps:
-            if t_us == self.now_us:  # a re-sent HIL_SENSOR (lockstep retry): same answer, no step
-                return self.motors
             if t_us < self.now_us - SIM_RESTART_US:  # the simulation started over: so do we
                 self.reset()
                 self.restarts += 1
+            elif t_us <= self.now_us:  # re-sent (lockstep retry) or late: same answer, no step
+                return self.motors
         dt = (t_us - self.now_us) * 1e-6 if self.steps else 0.004
         dt = clamp(dt, 0.0, MAX_STEP_DT_S)
         self.now_us = t_us
