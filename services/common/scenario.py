@@ -44,7 +44,8 @@ class WorldSpec(_Strict):
 
     rows: int = Field(4, ge=1, le=20, description="building rows along Y")
     cols: int = Field(5, ge=1, le=20, description="building columns along X")
-    spacing_m: float = Field(35.0, ge=20.0, le=200.0, description="centre-to-centre building spacing")
+    spacing_m: float = Field(35.0, ge=35.0, le=200.0,
+                             description="centre-to-centre building spacing (>= 15 m buildings + 20 m streets)")
     seed: int | None = Field(None, description="world seed (default: the scenario seed)")
     randomize: bool = Field(False, description="apply domain randomization (heights, trees, wind)")
 

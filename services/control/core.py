@@ -6,7 +6,8 @@ Run lifecycle (one run is active at a time; the services serve one run)::
     begin() -> starting --started()--> running --request_stop()--> stopping --finished()--> stopped
                   \\--start_failed()--> failed
 
-A running run ends when every drone's MissionProgress is terminal (done/failed/aborted), when
+A running run ends when every drone's MissionProgress is done or failed (an e-stop's "aborted"
+holds the run, paused, for the operator to stop), when
 sim time exceeds the scenario's ``duration_s``, or on a stop request; the ``on_*`` handlers
 return the end reason the first time one of these holds, and the adapter then stops the run.
 """
@@ -34,6 +35,7 @@ END_REQUEST = "stop_requested"
 END_SHUTDOWN = "control_shutdown"
 
 PHYSICS_SOURCE = "physics"
+ABORTED = "aborted"  # the policy's phase after an e-stop
 
 
 class UnknownRun(LookupError):
@@ -382,7 +384,11 @@ class RunBook:
         if rec.state != RUNNING or rec.end_signalled is not None:
             return None
         ids = rec.uav_ids
-        if ids and all(i in rec.progress and rec.progress[i].phase in TERMINAL_PHASES for i in ids):
+        phases = [rec.progress[i].phase for i in ids if i in rec.progress]
+        # An e-stop aborts the missions but does not end the run: the vehicles hold, the physics
+        # stays paused, and the operator decides (stop the run). Only done/failed end it by themselves.
+        if ids and len(phases) == len(ids) and all(p in TERMINAL_PHASES for p in phases) \
+                and ABORTED not in phases:
             rec.end_signalled = END_MISSIONS
         elif rec.t_sim_s > rec.scenario.duration_s:
             rec.end_signalled = END_DURATION

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import secrets
 import sys
 from pathlib import Path
 
@@ -18,6 +20,24 @@ from services.deploy.config import SERVICES, ConfigError, LaunchConfig
 from services.deploy.launcher import LaunchError, Launcher, ensure_world, plan, write_zenoh_file
 
 log = logging.getLogger("skylane.up")
+
+
+TOKEN_ENV = "SKYLANE_API_TOKEN"
+
+
+def ensure_api_token(work_dir: Path) -> None:
+    """The control plane's bearer token: SKYLANE_API_TOKEN if set, else a new one written to
+    work_dir/api-token (mode 0600) and exported to the children."""
+    if os.environ.get(TOKEN_ENV):
+        return
+    path = work_dir / "api-token"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(24)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    os.environ[TOKEN_ENV] = token
+    log.info("no %s set: generated one in %s", TOKEN_ENV, path)
 
 
 def build_config(args: argparse.Namespace) -> LaunchConfig:
@@ -59,6 +79,8 @@ def main(argv: list[str]) -> int:
         print(f"skylane up: {exc}", file=sys.stderr)
         return 2
     log_dir = Path(cfg.work_dir) / "logs"
+    if "control" in cfg.services:
+        ensure_api_token(Path(cfg.work_dir))
     stop = runtime.shutdown_event()
     launcher = Launcher(cfg, plan(cfg, world, zenoh_file=write_zenoh_file(cfg)), log_dir)
     try:

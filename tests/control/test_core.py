@@ -87,7 +87,7 @@ def test_unknown_run():
         core.RunBook().get("nope")
 
 
-def test_run_ends_once_every_drone_is_terminal_whatever_the_order():
+def test_run_ends_once_every_drone_is_done_or_failed_whatever_the_order():
     for phases in itertools.product(["done", "failed", "aborted"], repeat=3):
         for order in itertools.permutations(range(3)):
             book, rec, _ = _running()
@@ -95,7 +95,10 @@ def test_run_ends_once_every_drone_is_terminal_whatever_the_order():
             for k, uav in enumerate(order):
                 assert book.on_progress(rec.run_id, _mp(rec.run_id, uav, "enroute")) is None
                 reasons.append(book.on_progress(rec.run_id, _mp(rec.run_id, uav, phases[uav])))
-            assert reasons == [None, None, core.END_MISSIONS], (phases, order)
+            if "aborted" in phases:  # e-stopped: the run holds for the operator
+                assert reasons == [None, None, None], (phases, order)
+            else:
+                assert reasons == [None, None, core.END_MISSIONS], (phases, order)
 
 
 def test_non_terminal_phases_never_end_the_run():

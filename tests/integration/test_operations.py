@@ -1,0 +1,164 @@
+"""Operations end to end: the deploy launcher's stack, a dense run over REST, telemetry over the
+WebSocket, e-stop, stop, and the run's MCAP recording."""
+
+import io
+import json
+import math
+import os
+import threading
+import time
+
+import httpx
+import msgpack
+import pytest
+from mcap.reader import make_reader
+from websockets.sync.client import connect as ws_connect
+
+from services.common import codec, keys
+from services.common.mavclient import ZenohMavClient
+from services.common.messages import Clock
+from services.deploy.config import SERVICES
+from services.deploy.harness import local_stack
+
+pytestmark = pytest.mark.integration
+TOKEN = "test-token-" + os.urandom(4).hex()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    os.environ["SKYLANE_API_TOKEN"] = TOKEN
+    with local_stack(drones=3, clock="realtime", services=SERVICES, work_dir=tmp_path_factory.mktemp("ops")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def http(stack):
+    with httpx.Client(base_url=f"http://127.0.0.1:{stack.cfg.control_port}", timeout=30.0) as c:
+        yield c
+
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def test_mutating_calls_without_a_token_get_401(http):
+    for path, body in [("/runs", {"scenario": "dense"}), ("/estop", None), ("/runs/x/stop", None),
+                       ("/runs/x/estop", None)]:
+        assert http.post(path, json=body).status_code == 401, path
+        assert http.post(path, json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401, path
+
+
+def test_invalid_scenario_gets_422_naming_the_field(http):
+    bad = {"name": "bad", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10], [0, 0, -3]]}]}
+    r = http.post("/runs", json={"scenario": bad}, headers=AUTH)
+    assert r.status_code == 422
+    assert "drones.0.waypoints_enu_m" in r.text
+    r = http.post("/runs", json={"scenario": "no-such-scenario"}, headers=AUTH)
+    assert r.status_code == 422 and "no-such-scenario" in r.text
+
+
+def test_services_are_listed_from_liveliness(http):
+    r = http.get("/services")
+    assert r.status_code == 200
+    text = json.dumps(r.json())
+    for name in ("physics", "autopilot", "safety", "recorder", "policy", "control"):
+        assert name in text
+
+
+def test_dense_run_watch_estop_stop_and_download_the_recording(stack, http):
+    r = http.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+
+    # watch it over the WebSocket until every drone is airborne
+    url = f"ws://127.0.0.1:{stack.cfg.control_port}/runs/{run_id}/telemetry"
+    kinds, airborne = set(), False
+    with ws_connect(url, open_timeout=10) as ws:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not airborne:
+            frame = json.loads(ws.recv(timeout=30))
+            kinds.add(frame["type"])
+            if frame["type"] == "world_state":
+                vs = frame["vehicles"]
+                airborne = len(vs) == 3 and all(v["pos_enu_m"][2] > 4.0 for v in vs)
+    assert airborne, f"drones never all airborne; frame types seen {kinds}"
+
+    # e-stop: every autopilot and the physics acknowledge
+    r = http.post(f"/runs/{run_id}/estop", json={"behaviour": "hover"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert res["missing"] == [], res
+    assert set(res["acked"]) >= {"physics", "autopilot-0", "autopilot-1", "autopilot-2"}
+    assert res["latency_ms"] is not None and res["latency_ms"] < 1000
+
+    # the physics is paused: the clock says so and sim time stands still
+    clocks = []
+    cond = threading.Condition()
+
+    def on_clock(sample):
+        with cond:
+            clocks.append(codec.decode(Clock, sample.payload.to_bytes()))
+            cond.notify_all()
+
+    session = stack.session
+    sub = session.declare_subscriber(keys.run_key(run_id, "clock"), on_clock)
+    try:
+        with cond:
+            assert cond.wait_for(lambda: len(clocks) >= 3, 10), f"no clock while paused: {http.get(f'/runs/{run_id}').json()}"
+        assert all(c.paused for c in clocks[-3:])
+        assert clocks[-1].t_sim_s == clocks[-3].t_sim_s
+        view = http.get(f"/runs/{run_id}").json()
+        assert view["paused"] is True
+
+        # every vehicle halts: resumed, they brake to a hover where they were
+        reply = list(session.get(keys.ctl_key("physics", "resume"), timeout=5.0))
+        assert reply and reply[0].ok is not None
+        clients = [ZenohMavClient(session, run_id, i) for i in range(3)]
+        try:
+            for c in clients:
+                assert c.wait_for(lambda cl: "LOCAL_POSITION_NED" in cl.last, 10)
+            t_end = time.monotonic() + 20
+            speeds = None
+            while time.monotonic() < t_end:
+                time.sleep(0.5)  # sample cadence while braking
+                speeds = [math.sqrt(c.last["LOCAL_POSITION_NED"].vx ** 2 + c.last["LOCAL_POSITION_NED"].vy ** 2 +
+                                    c.last["LOCAL_POSITION_NED"].vz ** 2) for c in clients]
+                if max(speeds) < 0.3:
+                    break
+            assert max(speeds) < 0.3, f"vehicles did not brake to a hover: speeds {speeds}"
+            assert all(-c.last["LOCAL_POSITION_NED"].z > 3.0 for c in clients), "a vehicle fell or landed"
+        finally:
+            for c in clients:
+                c.close()
+    finally:
+        sub.undeclare()
+
+    # stop, then the summary and the recording
+    r = http.post(f"/runs/{run_id}/stop", headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert http.get(f"/runs/{run_id}").json()["state"] == "stopped"
+    summary = http.get(f"/runs/{run_id}/metrics").json()["summary"]
+    assert summary["drones"] == 3 and summary["collisions"] == 0
+
+    deadline, rec = time.monotonic() + 30, None
+    while time.monotonic() < deadline:
+        rec = http.get(f"/runs/{run_id}/recording")
+        if rec.status_code == 200:
+            break
+        time.sleep(0.5)  # the recorder finalises the file after the stop announcement
+    assert rec is not None and rec.status_code == 200, rec.text if rec else None
+    reader = make_reader(io.BytesIO(rec.content))
+    summ = reader.get_summary()
+    topics = {ch.topic: ch for ch in summ.channels.values()}
+    counts = {summ.channels[cid].topic: n for cid, n in summ.statistics.channel_message_counts.items()}
+    for i in range(3):
+        for ch in ("sim_sensor", "sim_actuator", "mavlink_out", "mavlink_in"):
+            key = keys.uav_key(run_id, i, ch)
+            assert counts.get(key, 0) > 0, f"nothing recorded on {key}"
+            assert topics[key].message_encoding == "mavlink2"
+    ws_key = keys.run_key(run_id, "world_state")
+    assert topics[ws_key].message_encoding == "json" and summ.schemas[topics[ws_key].schema_id].encoding == "jsonschema"
+    sim_s = clocks[-1].t_sim_s
+    assert counts[ws_key] >= 0.9 * 50 * sim_s, (counts[ws_key], sim_s)  # 50 Hz world state, nothing lost
+    meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert json.loads(meta["scenario"]["scenario_json"])["name"] == "dense"
+    assert int(meta["counts"]["total_dropped"]) == 0
