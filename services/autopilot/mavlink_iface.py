@@ -383,13 +383,19 @@ class MavlinkInterface:
     def _on_set_position_target_local_ned(self, m, out) -> None:
         if not self._for_us(m):
             return
-        if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
-            self._reject_sp(f"coordinate frame {m.coordinate_frame} not supported (MAV_FRAME_LOCAL_NED only)", out)
+        frame = m.coordinate_frame
+        if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
+            self._reject_sp(f"frame {frame} not supported (LOCAL_NED, BODY_NED)", out)
             return
         sp = setpoint_from_mavlink(m)
         if sp is None:
             self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)
             return
+        if frame == mavlink.MAV_FRAME_BODY_NED:  # PX4: velocity/acceleration rotated by the heading
+            if any(v == v for v in sp.pos):
+                self._reject_sp("BODY_NED position setpoints are not supported", out)
+                return
+            sp = rotate_by_yaw(sp, self.ap.est.yaw)
         why = self.ap.set_offboard_setpoint(sp, m.type_mask)
         if why is not None:
             self._reject_sp(why, out)
@@ -456,6 +462,16 @@ def setpoint_from_mavlink(m) -> Setpoint | None:
                     vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
                     acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
                     yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
+
+
+def rotate_by_yaw(sp: Setpoint, yaw: float) -> Setpoint:
+    """Body-heading (FRD, level) velocity and acceleration into local NED."""
+    c, s_ = math.cos(yaw), math.sin(yaw)
+
+    def rot(v):
+        return (c * v[0] - s_ * v[1], s_ * v[0] + c * v[1], v[2])
+
+    return Setpoint(pos=sp.pos, vel=rot(sp.vel), acc=rot(sp.acc), yaw=sp.yaw, yawspeed=sp.yawspeed)
 
 
 def _i16(v: float) -> int:

@@ -317,3 +317,12 @@ def test_given_request_message_when_autopilot_version_asked_then_acked_and_sent(
     out = rig.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                                                         mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0, 0, 0, 0, 0, 0))
     assert [m.get_type() for m in out] == ["COMMAND_ACK", "LOCAL_POSITION_NED"]
+
+
+def test_given_body_ned_velocity_when_received_then_rotated_by_heading_into_local_ned(rig):
+    rig.ap.est.yaw = math.pi / 2  # facing east
+    out = rig.send(sp_msg(VEL_ONLY | 1024, vx=2.0, vy=0.0, vz=-0.5, frame=mavlink.MAV_FRAME_BODY_NED))
+    (echo,) = out
+    assert echo.vx == pytest.approx(0.0, abs=1e-6) and echo.vy == pytest.approx(2.0) and echo.vz == pytest.approx(-0.5)
+    out = rig.send(sp_msg(POS_ONLY, frame=mavlink.MAV_FRAME_BODY_NED))
+    assert [m.get_type() for m in out] == ["STATUSTEXT"]
