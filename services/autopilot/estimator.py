@@ -73,6 +73,7 @@ class Estimator:
         self._origin_acc = [0.0, 0.0, 0.0, 0]
         self.sensor_count = 0
         self.gps_count = 0
+        self.gps_raw = None  # the last HIL_GPS as received (GPS_RAW_INT telemetry)
 
     # -- inputs ----------------------------------------------------------------------------
     def on_sensor(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> None:
@@ -181,6 +182,7 @@ class Estimator:
     def on_gps(self, t_us: int, fix_type: int, lat_e7: int, lon_e7: int, alt_mm: int,
                eph_cm: int, vn_cms: int, ve_cms: int, vd_cms: int, sats: int) -> None:
         """One HIL_GPS (lat/lon degE7, alt mm AMSL, NED velocity cm/s)."""
+        self.gps_raw = (t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn_cms, ve_cms, vd_cms, sats)
         eph_m = eph_cm * 0.01 if eph_cm != 0xFFFF else 99.0
         good = fix_type >= GPS_MIN_FIX and sats >= GPS_MIN_SATS and eph_m <= GPS_MAX_EPH_M
         self.gps_fix = fix_type

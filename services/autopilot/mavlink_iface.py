@@ -35,6 +35,7 @@ STREAM_RATES_HZ = {
     "GLOBAL_POSITION_INT": 10.0,
     "POSITION_TARGET_LOCAL_NED": 5.0,
     "HOME_POSITION": 0.5,
+    "GPS_RAW_INT": 5.0,
 }
 _STREAM_BY_ID = {getattr(mavlink, "MAVLINK_MSG_ID_" + name): name for name in STREAM_RATES_HZ}
 _NEVER_US = 1 << 62
@@ -212,6 +213,15 @@ class MavlinkInterface:
         return mavlink.MAVLink_global_position_int_message(
             self._boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
             int(round((self.ap.home[2] - e.pos[2]) * 1000)), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
+
+    def _msg_gps_raw_int(self):
+        g = self.ap.est.gps_raw
+        if g is None:
+            return None
+        t_us, fix, lat, lon, alt, eph, vn, ve, vd, sats = g
+        vel = min(65534, int(math.hypot(vn, ve)))
+        cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if vel > 20 else 65535
+        return mavlink.MAVLink_gps_raw_int_message(t_us, fix, lat, lon, alt, eph, 65535, vel, cog, sats)
 
     def _msg_home_position(self):
         e, h = self.ap.est, self.ap.home

@@ -114,12 +114,14 @@ def test_given_stream_when_running_then_px4_heartbeat_and_telemetry_at_sim_rates
     assert not hb[0].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert mavdefs.px4_mode_parts(hb[0].custom_mode) == (mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER)
     for kind, hz in (("ATTITUDE", 50), ("LOCAL_POSITION_NED", 30), ("GLOBAL_POSITION_INT", 10),
-                     ("SYS_STATUS", 2), ("EXTENDED_SYS_STATE", 5)):
+                     ("SYS_STATUS", 2), ("EXTENDED_SYS_STATE", 5), ("GPS_RAW_INT", 5), ("HOME_POSITION", 0.5)):
         n = len(rig.telemetry(kind))
         assert abs(n - 2 * hz) <= 1, (kind, n)
     ss = rig.telemetry("SYS_STATUS")[-1]
     assert ss.battery_remaining == 100 and ss.voltage_battery > 16000
     assert rig.telemetry("EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    raw = rig.telemetry("GPS_RAW_INT")[-1]
+    assert raw.fix_type == 3 and raw.satellites_visible == 12 and raw.lat == int(LAT * 1e7)
     g = rig.telemetry("GLOBAL_POSITION_INT")[-1]
     assert g.lat == pytest.approx(LAT * 1e7, abs=30) and g.lon == pytest.approx(LON * 1e7, abs=30)
     lp = rig.telemetry("LOCAL_POSITION_NED")[-1]
