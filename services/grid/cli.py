@@ -75,6 +75,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="extra checkpoints for the table (repeatable; default: the committed ablations)")
     e.add_argument("--no-ablations", action="store_true", help="only the main checkpoint (and planner)")
     e.add_argument("--no-planner", action="store_true", help="skip the A* reservation-table planner")
+    e.add_argument("--no-rule", action="store_true", help="skip the hand-written feature rule baseline")
     e.add_argument("--episodes", type=_positive_int, default=1000, help="held-out layouts (default 1000)")
     e.add_argument("--seed", type=_seed, default=0, help="seed of the held-out (eval) layout stream")
     e.add_argument("--json", dest="json_path", default=None, help="write the numbers to this file")
@@ -105,7 +106,8 @@ def _train(ns: argparse.Namespace) -> int:
 
 
 def _eval(ns: argparse.Namespace) -> int:
-    from services.grid.evaluate import as_dicts, evaluate_checkpoint, format_table, heldout_layouts
+    from services.grid.evaluate import (as_dicts, evaluate_checkpoint, format_table, heldout_layouts,
+                                        rule_result)
     from services.grid.planner import planner_result
 
     paths = [ns.checkpoint]
@@ -120,6 +122,8 @@ def _eval(ns: argparse.Namespace) -> int:
     results = []
     if not ns.no_planner:
         results.append(planner_result(obstacles, dist))
+    if not ns.no_rule:
+        results.append(rule_result(obstacles, dist))
     for pth in paths:
         log.info("evaluating %s", pth)
         results.append(evaluate_checkpoint(pth, obstacles, dist))

@@ -106,3 +106,17 @@ def format_table(results: list[EvalResult], seed: int) -> str:
 
 def as_dicts(results: list[EvalResult]) -> list[dict]:
     return [asdict(r) for r in results]
+
+
+def rule_policy(env: VecGridEnv) -> np.ndarray:
+    """Hand-written rule on the extra per-action features (a baseline, no learning): take the
+    action whose target cell is free, not wanted by a neighbour with right of way, and lowest
+    in BFS distance; prefer moving over staying on ties. Shows how much those features give away."""
+    f = env.obs[..., E.SLICE_ACTIONS].reshape(env.num_envs, E.N_DRONES, E.N_ACTIONS, E.ACTION_FEATS)
+    cost = f[..., 1] + 10 * f[..., 0] + 10 * f[..., 2] + 5 * f[..., 3] + 0.01 * np.arange(E.N_ACTIONS)
+    return cost.argmin(-1)
+
+
+def rule_result(obstacles: np.ndarray, dist: np.ndarray) -> EvalResult:
+    res, _ = rollout(rule_policy, obstacles, dist, "hand rule on extra features")
+    return res

@@ -31,7 +31,7 @@ def test_eval_writes_table_and_json(tmp_path, capsys):
     assert main(["eval", "--checkpoint", str(ckpt), "--no-ablations", "--episodes", "4", "--seed", "9",
                  "--json", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "planner" in table and "held-out layouts: 4" in table
+    assert "planner" in table and "hand rule" in table and "held-out layouts: 4" in table
     data = json.loads(out.read_text())
-    assert data["seed"] == 9 and [r["episodes"] for r in data["results"]] == [4, 4]
+    assert data["seed"] == 9 and [r["episodes"] for r in data["results"]] == [4, 4, 4]
     assert data["results"][0]["success_all"] == 1.0
