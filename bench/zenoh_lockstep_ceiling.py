@@ -21,7 +21,9 @@ import zenoh
 from services.common import procs
 from services.common.zenoh_settings import ZenohSettings
 
-MODES = {"client": {}, "peer": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}}
+MODES = {"client": {}, "peer": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]},
+         "client-lowlatency": {"low_latency": True},
+         "peer-lowlatency": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"], "low_latency": True}}
 
 
 def _settings(hub: str, mode: str) -> ZenohSettings:
@@ -42,7 +44,8 @@ def _echo(hub: str, mode: str, i: int, ready) -> None:
 def measure(drones: int, mode: str, seconds: float) -> float:
     port = procs.free_port()
     hub_ep = f"tcp/127.0.0.1:{port}"
-    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING"])
+    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING",
+                                       *(["--low-latency"] if MODES[mode].get("low_latency") else [])])
     kids = []
     try:
         procs.wait_tcp(hub_ep)

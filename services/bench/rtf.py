@@ -17,6 +17,7 @@ from services.common import codec, keys
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
 from services.common.messages import WorldState
+from services.deploy.config import PEER_MODE
 from services.deploy.harness import local_stack
 from services.deploy.resources import ResourceMeter, table
 
@@ -40,8 +41,8 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
 
 
 ZENOH_MODES = {
-    "client": {},  # every service a client of the hub: two hops per message
-    "peer": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]},  # direct after discovery via the hub
+    "client": {"mode": "client"},  # every service a client of the hub: two hops per message
+    "peer": PEER_MODE,  # the launcher's default: discovery through the hub, then direct
 }
 
 
@@ -93,7 +94,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seconds", type=float, default=15.0, help="wall-clock measurement window")
     p.add_argument("--warmup-s", type=float, default=3.0, help="sim seconds to skip after take-off")
     p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
-    p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["client"],
+    p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["peer"],
                    help="client: through the hub; peer: gossip discovery, then direct (measured side by side)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)

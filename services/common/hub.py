@@ -19,10 +19,13 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="skylane hub", description=__doc__)
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help=f"endpoint to listen on (repeatable; default {DEFAULT_HUB})")
+    p.add_argument("--low-latency", action="store_true",
+                   help="Zenoh low-latency transport (every session must use it too)")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     runtime.setup_logging(args.log_level)
-    settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB], gossip=True)
+    settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB], gossip=True,
+                             low_latency=args.low_latency)
     stop = runtime.shutdown_event()
     with runtime.session_scope(settings) as session, runtime.liveliness(session, "hub", "main"):
         log.info("hub up, listening on %s", ", ".join(settings.listen))

@@ -34,6 +34,8 @@ class ZenohSettings:
     multicast_scouting: off by default (tests and shared machines must not find strangers).
     gossip: peer gossip scouting (peers that connect to one router then find each other).
     connect_timeout_ms: -1 waits and retries for the router forever; >=0 fails after that long.
+    low_latency: Zenoh's low-latency unicast transport (no batching pipeline, no QoS priorities);
+        every session of a deployment must agree, the hub included.
     """
 
     mode: str = "client"
@@ -42,6 +44,7 @@ class ZenohSettings:
     multicast_scouting: bool = False
     gossip: bool = False
     connect_timeout_ms: int = 10_000
+    low_latency: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -62,7 +65,7 @@ class ZenohSettings:
             raise SettingsError("zenoh.listen: a router needs at least one endpoint to listen on")
         if not isinstance(self.connect_timeout_ms, int) or self.connect_timeout_ms < -1:
             raise SettingsError("zenoh.connect_timeout_ms: must be an integer >= -1")
-        for name in ("multicast_scouting", "gossip"):
+        for name in ("multicast_scouting", "gossip", "low_latency"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"zenoh.{name}: must be true or false")
 
@@ -119,6 +122,9 @@ class ZenohSettings:
         conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
+        if self.low_latency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         if self.mode != "router":
             conf.insert_json5("connect/timeout_ms", json.dumps(self.connect_timeout_ms))
             conf.insert_json5("connect/exit_on_failure", json.dumps(self.connect_timeout_ms >= 0))

@@ -15,6 +15,9 @@ from pathlib import Path
 from services.common.keys import DEFAULT_RUN, check_chunk
 from services.common.zenoh_settings import DEFAULT_HUB, SettingsError, ZenohSettings
 
+#: Services as gossiping peers: they find each other through the hub, then talk directly (one hop
+#: instead of two; the lockstep exchange is latency-bound). Measured in bench/zenoh_lockstep_ceiling.py.
+PEER_MODE = {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}
 SERVICES = ("physics", "autopilots", "safety", "recorder", "policy", "control")
 
 
@@ -33,7 +36,7 @@ class LaunchConfig:
     """
 
     hub_listen: list[str] = field(default_factory=lambda: [DEFAULT_HUB])
-    zenoh: dict = field(default_factory=dict)
+    zenoh: dict = field(default_factory=lambda: dict(PEER_MODE))
     run: str = DEFAULT_RUN
     drones: int = 3
     autopilot_ids: list[int] | None = None

@@ -31,7 +31,7 @@ def local_stack(drones: int = 3, clock: str = "realtime", services: tuple[str, .
         udp_local_base=procs.free_udp_port() if udp else 14580,
         udp_gcs_port=procs.free_udp_port() if udp else 14550,
         control_port=control_port or procs.free_port(), work_dir=str(work_dir), log_level=log_level, seed=seed,
-        world=world, zenoh=zenoh or {})
+        world=world, **({} if zenoh is None else {"zenoh": zenoh}))
     world_file = ensure_world(cfg) if "physics" in services else ""
     launcher = Launcher(cfg, plan(cfg, world_file, extra, write_zenoh_file(cfg)), Path(work_dir) / "logs", ready_timeout_s=ready_timeout_s)
     launcher.start()

@@ -61,3 +61,17 @@ def test_bad_scenarios_name_the_field(over, field):
     with pytest.raises(ScenarioError) as err:
         parse_scenario(_scenario(**over))
     assert field in str(err.value)
+
+
+def test_low_latency_transport_is_accepted_by_zenoh_and_validated():
+    assert ZenohSettings(low_latency=True).to_config() is not None
+    with pytest.raises(SettingsError, match=r"zenoh\.low_latency"):
+        ZenohSettings.from_dict({"low_latency": "on"})
+
+
+def test_launcher_default_is_gossiping_peers_through_the_hub():
+    from services.deploy.config import LaunchConfig
+
+    s = LaunchConfig().zenoh_settings()
+    assert (s.mode, s.gossip, s.connect) == ("peer", True, ["tcp/127.0.0.1:7447"])
+    assert s.multicast_scouting is False
