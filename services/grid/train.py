@@ -78,9 +78,13 @@ class Args:
 
 
 def git_commit() -> str:
+    """HEAD, with '+dirty' if services/grid has uncommitted changes (call it at the start)."""
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                               check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "services/grid"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -126,6 +130,7 @@ def train(args: Args, progress: bool = True) -> dict:
     run_name = args.resolved_run_name()
     run_dir = Path(args.out_dir) / run_name
     run_dir.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()  # the code this run starts from (others commit to the branch meanwhile)
     log.info("run %s -> %s\n%s", run_name, run_dir, json.dumps(asdict(args), indent=1))
 
     # seeding, in one block
@@ -260,7 +265,7 @@ def train(args: Args, progress: bool = True) -> dict:
         "run_name": run_name,
         "command": " ".join(["skylane", "grid", "train"] + sys.argv[3:]) if sys.argv[1:2] == ["grid"]
         else " ".join(sys.argv),
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "seed": args.seed,
         "wall_time_s": round(wall, 1),
         "training_budget_s": 60.0 * args.minutes,
