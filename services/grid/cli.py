@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     try:
         return {"train": _train, "eval": _eval, "view": _view}[ns.cmd](ns)
-    except (CliError, FileNotFoundError, ValueError) as exc:
+    except (CliError, FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"skylane grid {ns.cmd}: error: {exc}", file=sys.stderr)
         return 2
 

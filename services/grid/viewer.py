@@ -106,7 +106,10 @@ def view_episode(checkpoint: str | None, seed: int = 0, index: int = 0, headless
     trails = [[tuple(p)] for p in env.state.pos[0].tolist()]
 
     pygame = _pygame(headless)
-    screen = None if headless else pygame.display.set_mode(frame_size())
+    try:
+        screen = None if headless else pygame.display.set_mode(frame_size())
+    except pygame.error as exc:
+        raise RuntimeError(f"cannot open a window ({exc}); use --headless with --gif or --frames") from None
     if screen is not None:
         pygame.display.set_caption("skylane grid")
     clock = pygame.time.Clock()
