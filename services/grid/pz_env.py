@@ -33,7 +33,7 @@ class GridParallelEnv(ParallelEnv):
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0 + 50.0, shape=(E.OBS_DIM,), dtype=np.float32)
+        return spaces.Box(-1.0, E.MAX_STEPS / E.TRAVEL_NORM, shape=(E.OBS_DIM,), dtype=np.float32)
 
     @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Discrete:

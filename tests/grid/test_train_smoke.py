@@ -27,3 +27,13 @@ def test_trainer_smoke(tmp_path):
     assert meta["seed"] == 1 and meta["wall_time_s"] > 0 and meta["git_commit"]
     qnet, ckpt = load_checkpoint(run / "model.pt")
     assert ckpt["arch"] == "attention" and qnet(torch.zeros(3, E.OBS_DIM)).shape == (3, 5)
+
+
+def test_trainer_smoke_prioritized_nstep_mlp(tmp_path):
+    args = Args(out_dir=str(tmp_path), run_name="per", arch="mlp", prioritized=True, n_step=3,
+                minutes=2.0, max_episodes=6, num_envs=2, max_steps=40, buffer_size=2000,
+                batch_size=32, learning_starts=64, valid_episodes=4)
+    summary = train(args, progress=False)
+    assert summary["gradient_steps"] > 0 and summary["episodes"] >= 6
+    _, ckpt = load_checkpoint(tmp_path / "per" / "model.pt")
+    assert ckpt["arch"] == "mlp" and ckpt["args"]["n_step"] == 3
