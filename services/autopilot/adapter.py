@@ -119,9 +119,10 @@ class AutopilotAdapter:
     def start(self) -> None:
         s = self.session
         vid = self.s.vehicle_id
-        self._decl.append(s.liveliness().declare_token(keys.liveliness_key("autopilot", str(vid))))
         self._decl.append(s.declare_subscriber(keys.run_announce_key(), self._on_announce))
         self.bind_run(self.s.run)
+        # the token last: physics and the launcher take it to mean "ready to answer"
+        self._decl.append(s.liveliness().declare_token(keys.liveliness_key("autopilot", str(vid))))
         if self.s.udp:
             self.links.append(_UdpLink("offboard", self.s.udp_host, self.s.udp_local_port, self.s.udp_offboard_port))
             if self.s.udp_gcs_port is not None:
@@ -245,14 +246,18 @@ class AutopilotAdapter:
         except keys.KeyError_ as exc:
             self.rejects.reject(keys.run_announce_key(), str(exc))
             return
-        if ann.state == "running" and ann.run_id != self.run:
-            log.info("run %s running: rebinding from %s and resetting the vehicle", ann.run_id, self.run)
-            # not under the lock: undeclaring a subscriber may wait for its running callback
+        if ann.state == "running":
+            # check and rebind under the bind lock (the announce callback and the start-up query
+            # thread both get here); not under self.lock: undeclaring a subscriber may wait for
+            # its running callback, which takes self.lock
             with self._bind_lock:
+                if ann.run_id == self.run:
+                    return
+                log.info("run %s running: rebinding from %s and resetting the vehicle", ann.run_id, self.run)
+                with self.lock:  # reset before the new run's frames can arrive
+                    self.ap.reset()
+                    self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
                 self.bind_run(ann.run_id)
-            with self.lock:
-                self.ap.reset()
-                self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
         elif ann.state == "stopped" and ann.run_id == self.run:
             log.info("run %s stopped: vehicle idle (disarmed, reset)", ann.run_id)
             with self.lock:

@@ -249,6 +249,10 @@ class ControlBus:
                 raise StartError(503, f"cannot declare the run's keys: {exc}") from None
         reply, err = self._query_physics("start", {"run_id": run_id, "scenario": scenario.model_dump(mode="json")},
                                          self._settings.start_timeout_s)
+        if err and reply is None:
+            # physics did not answer in time but may still carry the start out later: tell it to
+            # stop that run, so no run nobody announced is left simulating
+            self._query_physics("stop", {"run_id": run_id}, 1.0)
         with self._lock:
             if err:
                 self._fail_start(run_id, err)

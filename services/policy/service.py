@@ -125,7 +125,8 @@ class PolicyService:
         elif ann.state == "stopped":
             if ann.run_id == self.run_id:
                 self.unbind("run stopped")
-                self.runs_finished.append((ann.run_id, False))
+                if all(r != ann.run_id for r, _ in self.runs_finished):  # not already finished
+                    self.runs_finished.append((ann.run_id, False))
         else:
             self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} is not starting/running/stopped")
 

@@ -120,7 +120,7 @@ def test_announced_run_is_flown_and_estop_aborts_it(hub, tmp_path):
         progress.close()
     assert code == 0  # SIGINT -> clean exit
     text = log_of(tmp_path)
-    assert "rejected payload on skylane/@v1/@ctl/run" in text
+    assert f"rejected payload on {keys.run_announce_key()}" in text
     assert f"rejected payload on {keys.uav_key(run, 0, 'mavlink_out')} (1 so far): 1 bad MAVLink 2 frame(s)" in text
     assert "flying run poltest3" in text
 
