@@ -15,6 +15,7 @@ DEFAULT_ABLATIONS = (
     "results/grid/degenerate_extraobs_s1/model.pt",
     "results/grid/mlp_extraobs_s1/model.pt",
     "results/grid/attention_paperobs_s1/model.pt",
+    "results/grid/attention_paperobs_25min_s1/model.pt",
 )
 
 
