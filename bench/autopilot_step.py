@@ -54,10 +54,14 @@ def pct(xs, p):
 def main() -> int:
     ap_ = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap_.add_argument("--steps", type=int, default=20000)
+    ap_.add_argument("--outer-divider", type=int, default=None,
+                     help="position/velocity loop divider (default: control.OUTER_LOOP_DIVIDER)")
     ap_.add_argument("--json", metavar="FILE")
     args = ap_.parse_args()
     data = payloads(args.steps + 500)
     ap = Autopilot()
+    if args.outer_divider is not None:
+        ap.ctl.outer_divider = args.outer_divider
     iface = MavlinkInterface(ap, 0)
     for d in data[:500]:  # converge, then arm and take off (the cascade runs from here on)
         iface.handle_sim(d)

@@ -319,10 +319,15 @@ class RateControl:
         return self.torque
 
 
+#: Position/velocity loops run at the IMU rate / this (250 Hz / 2 = 125 Hz; PX4's EKF2 output,
+#: which drives mc_pos_control, is ~100 Hz); attitude and rate loops at the IMU rate.
+OUTER_LOOP_DIVIDER = 2
+
+
 class Cascade:
     """The whole cascade for one vehicle: feed state and a setpoint, get (thrust N, torque N m)."""
 
-    def __init__(self, params: Params):
+    def __init__(self, params: Params, outer_divider: int = OUTER_LOOP_DIVIDER):
         self.p = params
         self.pos_ctl = PositionControl(params)
         self.vel_ctl = VelocityControl(params)
@@ -331,29 +336,46 @@ class Cascade:
         self.yaw_sp = 0.0
         self.thrust_n = 0.0
         self.collective = 0.0
+        self.outer_divider = max(1, int(outer_divider))
+        self._calls = 0
+        self._dt_outer = 0.0
+        self._thr = (0.0, 0.0, 0.0)
+        self._q_sp = (1.0, 0.0, 0.0, 0.0)
 
     def reset(self) -> None:
         self.vel_ctl.reset()
         self.rate_ctl.reset()
+        self._calls = 0  # the next update runs the outer loops at once
+        self._dt_outer = 0.0
 
     def update(self, dt: float, sp: Setpoint, pos, vel, acc, q, rates, yaw: float) -> tuple:
-        """One control step. ``sp`` must have passed ``check_setpoint``; returns (thrust N, (tx, ty, tz) N m)."""
+        """One control step. ``sp`` must have passed ``check_setpoint``; returns (thrust N, (tx, ty, tz) N m).
+
+        Position and velocity control (and the thrust-vector attitude setpoint) run every
+        ``outer_divider``-th call, as PX4 runs mc_pos_control at the estimator's output rate;
+        attitude and rate control run on every call (the IMU rate)."""
         pc, vc, ac, rc = self.pos_ctl, self.vel_ctl, self.att_ctl, self.rate_ctl
-        pc.pos = pos
-        pc.pos_sp = sp.pos
-        pc.vel_ff = sp.vel
-        vel_sp = pc.update(dt)
-        vc.vel = vel
-        vc.vel_dot = acc
-        vc.vel_sp = vel_sp
-        vc.acc_ff = sp.acc
-        thr = vc.update(dt)
+        self._dt_outer += dt
         if sp.yaw == sp.yaw:
             self.yaw_sp = sp.yaw
         elif sp.yawspeed == sp.yawspeed:
             self.yaw_sp += sp.yawspeed * dt
+        if self._calls % self.outer_divider == 0:
+            dto, self._dt_outer = self._dt_outer, 0.0
+            pc.pos = pos
+            pc.pos_sp = sp.pos
+            pc.vel_ff = sp.vel
+            vel_sp = pc.update(dto)
+            vc.vel = vel
+            vc.vel_dot = acc
+            vc.vel_sp = vel_sp
+            vc.acc_ff = sp.acc
+            self._thr = vc.update(dto)
+            self._q_sp = thrust_to_attitude(self._thr, self.yaw_sp)
+        self._calls += 1
+        thr = self._thr
         ac.q = q
-        ac.q_sp = thrust_to_attitude(thr, self.yaw_sp)
+        ac.q_sp = self._q_sp
         ac.yawspeed_sp = sp.yawspeed
         rc.rate_sp = ac.update(dt)
         rc.rates = rates
