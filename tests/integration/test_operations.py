@@ -162,3 +162,21 @@ def test_dense_run_watch_estop_stop_and_download_the_recording(stack, http):
     meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert json.loads(meta["scenario"]["scenario_json"])["name"] == "dense"
     assert int(meta["counts"]["total_dropped"]) == 0
+
+
+def test_another_run_starts_on_the_same_services_and_is_flown(stack, http, world_watch):
+    """No service restarts between runs: a second run rebinds physics, autopilots and policy."""
+    pids = {n: c.pid for n, c in stack.children.items()}
+    r = http.post("/runs", json={"scenario": "sparse"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    ww = world_watch(stack.session, run_id)
+    assert ww.wait(lambda ws: len(ws.vehicles) == 3 and all(v.pos_enu_m[2] > 3.0 for v in ws.vehicles), 120), \
+        "the second run's drones never took off"
+    view = http.get(f"/runs/{run_id}").json()
+    assert view["state"] == "running"
+    assert all(p["phase"] in ("takeoff", "enroute") for p in view["progress"].values()), view["progress"]
+    assert http.post(f"/runs/{run_id}/stop", headers=AUTH).status_code == 200
+    assert http.get(f"/runs/{run_id}").json()["state"] == "stopped"
+    assert {n: c.pid for n, c in stack.children.items()} == pids
+    assert all(c.alive() for c in stack.children.values())
