@@ -35,7 +35,9 @@ class ZenohSettings:
     gossip: peer gossip scouting (peers that connect to one router then find each other).
     connect_timeout_ms: -1 waits and retries for the router forever; >=0 fails after that long.
     low_latency: Zenoh's low-latency unicast transport (no batching pipeline, no QoS priorities);
-        every session of a deployment must agree, the hub included.
+        every session of a deployment must agree, the hub included. Experimental: faster in
+        bench/zenoh_lockstep_ceiling.py, but in our test of the whole stack as peers with it
+        the launcher never saw physics' liveliness token, so nothing uses it by default.
     """
 
     mode: str = "client"

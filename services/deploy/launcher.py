@@ -54,7 +54,8 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
     common = ["--log-level", cfg.log_level]
     specs: list[ProcessSpec] = []
     if cfg.hub_listen:
-        hub_argv = ["hub", *sum((["--listen", e] for e in cfg.hub_listen), []), *common]
+        hub_argv = ["hub", *sum((["--listen", e] for e in cfg.hub_listen), []), *common,
+                    *(["--low-latency"] if cfg.zenoh_settings().low_latency else [])]
         specs.append(ProcessSpec("hub", hub_argv, keys.liveliness_key("hub", "main")))
     run = ["--run", cfg.run]
     if "physics" in cfg.services:
