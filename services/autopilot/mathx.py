@@ -7,16 +7,9 @@ from __future__ import annotations
 
 import math
 
+from services.common.quat import qmul  # noqa: F401  (re-exported for the autopilot)
+
 NAN = float("nan")
-
-
-def qmul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
 
 
 def qconj(q):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 
+from services.common.quat import qmul
+
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]  # row-major
 
@@ -58,14 +60,7 @@ def rotate_t(r: Mat3, v: Vec3) -> Vec3:
             r[2] * v[0] + r[5] * v[1] + r[8] * v[2])
 
 
-def quat_mul(a, b):
-    """Hamilton product of (w, x, y, z) quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
+quat_mul = qmul  # Hamilton product of (w, x, y, z) quaternions (services.common.quat)
 
 
 def xyzw_to_wxyz(q) -> tuple[float, float, float, float]:
