@@ -272,6 +272,20 @@ class ControlBus:
         self._metrics.runs_failed.inc()
         log.warning("run %s did not start: %s", run_id, err)
 
+    def resume_run(self, run_id: str) -> dict:
+        """Un-pause the physics of a running run (after an e-stop); the vehicles keep holding where
+        they braked. Raises core.UnknownRun, core.BadState (not running) or StartError (physics)."""
+        with self._lock:
+            rec = self.book.get(run_id)
+            if rec.state != core.RUNNING:
+                raise core.BadState(f"run {run_id} is {rec.state}, not running")
+        reply, err = self._query_physics("resume", {"run_id": run_id}, 2.0)
+        if err:
+            raise StartError(502 if reply is not None else 504, err)
+        with self._lock:
+            rec.paused = False
+            return rec.view()
+
     def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None) -> dict:
         """Stop a running run (idempotent); raises core.UnknownRun; returns its view."""
         with self._lock:

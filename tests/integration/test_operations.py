@@ -42,7 +42,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 def test_mutating_calls_without_a_token_get_401(http):
     for path, body in [("/runs", {"scenario": "dense"}), ("/estop", None), ("/runs/x/stop", None),
-                       ("/runs/x/estop", None)]:
+                       ("/runs/x/estop", None), ("/runs/x/resume", None)]:
         assert http.post(path, json=body).status_code == 401, path
         assert http.post(path, json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401, path
 
@@ -110,8 +110,12 @@ def test_dense_run_watch_estop_stop_and_download_the_recording(stack, http):
         assert view["paused"] is True
 
         # every vehicle halts: resumed, they brake to a hover where they were
-        reply = list(session.get(keys.ctl_key("physics", "resume"), timeout=5.0))
-        assert reply and reply[0].ok is not None
+        r = http.post(f"/runs/{run_id}/resume", headers=AUTH)
+        assert r.status_code == 200, r.text
+        assert r.json()["paused"] is False
+        with cond:
+            n = len(clocks)
+            assert cond.wait_for(lambda: len(clocks) > n and not clocks[-1].paused, 10), "physics did not resume"
         clients = [ZenohMavClient(session, run_id, i) for i in range(3)]
         try:
             for c in clients:

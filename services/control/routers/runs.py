@@ -83,6 +83,20 @@ def get_run(run_id: str, bus: BusDep) -> dict:
         raise _unknown(run_id) from None
 
 
+@router.post("/{run_id}/resume", dependencies=[Authorized],
+             summary="Resume the physics after an e-stop (the vehicles keep holding where they braked)",
+             responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}, 409: {"description": "not running"}})
+def resume_run(run_id: str, bus: BusDep) -> dict:
+    try:
+        return bus.resume_run(run_id)
+    except core.UnknownRun:
+        raise _unknown(run_id) from None
+    except core.BadState as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    except StartError as exc:
+        raise HTTPException(exc.status, detail=exc.detail) from None
+
+
 @router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)",
              responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}})
 def stop_run(run_id: str, bus: BusDep) -> dict:
