@@ -10,6 +10,7 @@ import pytest
 
 from services.common import codec, keys, messages, procs
 from services.common.zenoh_settings import ZenohSettings
+from services.physics.adapter import IDLE_CLOCK_S
 from services.physics import world as world_mod
 
 from .fake_autopilot import FakeAutopilots
@@ -103,7 +104,7 @@ def test_lockstep_steps_only_when_answered(stack):
         # 200 answers per vehicle = exactly 200 steps; then both stop answering, are lost, and time stops
         assert st["step"] == 200 and st["t_sim_s"] == pytest.approx(0.8)
         assert sorted(ap.sensors[0]) == [k * 4000 for k in range(201)]
-        time.sleep(0.3)
+        time.sleep(2.2 * IDLE_CLOCK_S)  # longer than the idle nudge: nothing may revive or step
         assert stack.query("status")["step"] == 200
     finally:
         ap.close()
@@ -147,7 +148,7 @@ def test_control_pause_resume_stop_start_and_estop(stack):
         assert stack.wait_status(lambda s: s["step"] > 50)["step"] > 50
         assert stack.query("pause")["paused"] is True
         s1 = stack.query("status")["step"]
-        time.sleep(0.3)
+        time.sleep(2.2 * IDLE_CLOCK_S)  # longer than the idle nudge: nothing may revive or step
         s2 = stack.query("status")
         assert s2["step"] == s1 and s2["state"] == "paused"
         assert stack.query("resume")["paused"] is False
@@ -244,7 +245,7 @@ def test_vehicle_lost_by_timeout_comes_back_when_it_answers_again(stack):
         st = stack.wait_status(lambda s: not any(v["alive"] for v in s["vehicles"]))
         assert not any(v["alive"] for v in st["vehicles"])
         step = st["step"]
-        time.sleep(0.3)
+        time.sleep(2.2 * IDLE_CLOCK_S)  # longer than the idle nudge: nothing may revive or step
         assert stack.query("status")["step"] == step
         with ap.lock:
             ap.paused = False  # the pending step is offered again at the idle rate; answering revives them
