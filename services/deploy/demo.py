@@ -117,7 +117,7 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
                         else f"none ({rec.status_code})")
     print()
     print(report(view, summary, usage, wall_s))
-    print(f"\nrecording: {rec_note} (runs/demo/recordings/{run_id}.mcap)")
+    print(f"\nrecording: {rec_note} ({work_dir / 'recordings' / (run_id + '.mcap')})")
     ok = bool(summary.get("mission_success"))
     result = {"run_id": run_id, "view": view, "summary": summary, "wall_s": wall_s,
               "services": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb} for u in usage}}
