@@ -91,12 +91,17 @@ def test_announced_run_is_flown_and_estop_aborts_it(hub, tmp_path):
         assert progress.wait(lambda last: all(p.phase == "enroute" for p in last.values()), 60), progress.last
         estop.put(codec.encode(EstopCommand(run_id=run, request_id="t-1", t_wall_s=time.time(), reason="test")))
         assert progress.wait(lambda last: all(p.phase == "aborted" for p in last.values()), 10), progress.last
-        counts = [v.sp_count for v in vehicles.vehicles.values()]
-        t_abort = vehicles.t
         deadline = time.monotonic() + 10
-        while vehicles.t < t_abort + 1.0:  # one more sim second
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+
+        def sim_wait(dt):  # until the test-side vehicles' sim time advanced by dt
+            t0 = vehicles.t
+            while vehicles.t < t0 + dt:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+
+        sim_wait(0.2)  # a setpoint sent just before the e-stop may still be in flight on another key
+        counts = [v.sp_count for v in vehicles.vehicles.values()]
+        sim_wait(1.0)  # one more sim second
         assert [v.sp_count for v in vehicles.vehicles.values()] == counts  # no setpoint after the e-stop
         assert pol.alive()  # long-running mode stays up
         # the run is announced stopped, a new run is flown: the service stays up and rebinds
