@@ -55,3 +55,14 @@ def session_scope(settings) -> Iterator[zenoh.Session]:
     finally:
         with contextlib.suppress(Exception):
             session.close()
+
+
+def undeclare_all(entities: list) -> None:
+    """Undeclare Zenoh entities (subscribers, publishers, queryables, tokens) in reverse order of
+    declaration, ignoring failures (the session may already be closing), and empty the list."""
+    for ent in reversed(entities):
+        try:
+            ent.undeclare()
+        except Exception:
+            pass
+    entities.clear()

@@ -24,7 +24,7 @@ from typing import Any, Callable
 import msgpack
 import zenoh
 
-from services.common import keys
+from services.common import keys, runtime
 from services.common.codec import Rejects, encode
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyEvent, WorldState)
@@ -150,12 +150,7 @@ class ControlBus:
             for ch in self._estop.values():
                 ch.close()
             self._estop.clear()
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decl.clear()
+        runtime.undeclare_all(self._decl)
 
     # -- decoding ---------------------------------------------------------------------------------
     def _decode(self, cls, key: str, payload: bytes):

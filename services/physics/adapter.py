@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
-from services.common import codec, keys, messages
+from services.common import codec, keys, messages, runtime
 from services.common import mavlink as mav
 
 from . import hil, runspec
@@ -186,12 +186,7 @@ class PhysicsAdapter:
                 done.set()
         if run:
             self._end_run(run)
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decl.clear()
+        runtime.undeclare_all(self._decl)
 
     def _begin_run(self, spec: runspec.RunSpec) -> Run:
         cfg = CoreConfig(rate_hz=self.s.rate_hz, seed=spec.seed, gusts=spec.gusts, gps_hz=self.s.gps_hz)
@@ -228,12 +223,7 @@ class PhysicsAdapter:
         return run
 
     def _end_run(self, run: Run) -> None:
-        for d in reversed(run.decl):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        run.decl.clear()
+        runtime.undeclare_all(run.decl)
         run.core.close()
         log.info("run %s ended at t=%.3f s (step %d)", run.spec.run_id, run.core.t_sim_s, run.core.step_count)
 
