@@ -241,11 +241,6 @@ class AutopilotAdapter:
             self.apply_announce(ann)
 
     def apply_announce(self, ann: RunAnnounce) -> None:
-        try:
-            keys.check_chunk(ann.run_id, "run")
-        except keys.KeyError_ as exc:
-            self.rejects.reject(keys.run_announce_key(), str(exc))
-            return
         if ann.state == "running":
             # check and rebind under the bind lock (the announce callback and the start-up query
             # thread both get here); not under self.lock: undeclaring a subscriber may wait for
@@ -263,8 +258,6 @@ class AutopilotAdapter:
             with self.lock:
                 self.ap.reset()
                 self.iface = MavlinkInterface(self.ap, self.s.vehicle_id)
-        elif ann.state not in ("starting", "running", "stopped"):
-            self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} unknown")
 
     def _query_current_run(self) -> None:
         try:

@@ -96,7 +96,11 @@ def _from_wire(cls: type[M], obj: Any, where: str) -> M:
                 raise DecodeError(f"{where}.{name}: missing field")
             continue
         kwargs[name] = _check(obj[name], tp, f"{where}.{name}")
-    return cls(**kwargs)
+    msg = cls(**kwargs)
+    reason = msg.check()
+    if reason:
+        raise DecodeError(f"{where}: {reason}")
+    return msg
 
 
 def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:

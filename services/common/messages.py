@@ -14,6 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from services.common import keys
+
+RUN_STATES = ("starting", "running", "stopped")  # RunAnnounce.state
+
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
@@ -21,6 +25,10 @@ Quat = tuple[float, float, float, float]
 @dataclass
 class Message:
     """Base of every msgpack wire message (see ``services.common.codec``)."""
+
+    def check(self) -> str | None:
+        """Why this well-typed message is still invalid (``codec.decode`` rejects it), or None."""
+        return None
 
 
 @dataclass
@@ -122,6 +130,15 @@ class RunAnnounce(Message):
     state: str  # "starting" | "running" | "stopped"
     scenario_json: str  # the full scenario, JSON text
     t_wall_s: float
+
+    def check(self) -> str | None:
+        if self.state not in RUN_STATES:
+            return f"state {self.state!r} is not one of {RUN_STATES}"
+        try:
+            keys.check_chunk(self.run_id, "run_id")
+        except keys.KeyError_ as exc:
+            return str(exc)
+        return None
 
 
 @dataclass

@@ -109,11 +109,6 @@ class PolicyService:
         return b.fleet if b is not None else None
 
     def handle_announce(self, ann: RunAnnounce) -> None:
-        try:
-            keys.check_chunk(ann.run_id, "run_id")
-        except keys.KeyError_ as exc:
-            self.rejects.reject(keys.run_announce_key(), str(exc))
-            return
         if ann.state in BIND_STATES:
             if ann.run_id == self.run_id:
                 return
@@ -127,8 +122,6 @@ class PolicyService:
                 self.unbind("run stopped")
                 if all(r != ann.run_id for r, _ in self.runs_finished):  # not already finished
                     self.runs_finished.append((ann.run_id, False))
-        else:
-            self.rejects.reject(keys.run_announce_key(), f"state {ann.state!r} is not starting/running/stopped")
 
     def query_current_run(self) -> None:
         """Pick up a run the control plane announced before this process started (if any)."""

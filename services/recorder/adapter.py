@@ -79,11 +79,6 @@ class RecorderAdapter:
         self._run_id = None
 
     def handle_announce(self, ann: RunAnnounce) -> None:
-        try:
-            keys.check_chunk(ann.run_id, "run_id")
-        except keys.KeyError_ as exc:
-            self.rejects.reject(keys.run_announce_key(), str(exc))
-            return
         if ann.state in REBIND_STATES:
             if ann.run_id != self._run_id:
                 log.info("run announce %s (%s): switching recording", ann.run_id, ann.state)

@@ -256,19 +256,11 @@ class SafetyAdapter:
         ann = self.rejects.decode(RunAnnounce, key, payload)
         if ann is None or not self.settings.follow_announce:
             return
-        try:
-            keys.check_chunk(ann.run_id, "run_id")
-        except keys.KeyError_ as exc:
-            self.rejects.reject(key, str(exc))
-            return
         if ann.state == "stopped":
             if ann.run_id == self.run and not self.monitor.stopped:
                 log.info("run %s stopped: staleness checks off", ann.run_id)
                 self.monitor.run_stopped()
             return  # another run's stop (e.g. a late-start answer) is not a run to watch
-        if ann.state not in ("starting", "running"):
-            self.rejects.reject(key, f"RunAnnounce.state {ann.state!r} is not starting/running/stopped")
-            return
         if ann.run_id == self.run and ann.scenario_json == self._announce_json and not self.monitor.stopped:
             return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()

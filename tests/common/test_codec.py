@@ -83,3 +83,17 @@ def test_rejects_counts_and_logs(caplog):
 def test_every_message_has_a_json_schema(name):
     schema = codec.json_schema(ALL_MESSAGES[name])
     assert schema["title"] == name and schema["type"] == "object" and schema["properties"]
+
+
+@pytest.mark.parametrize("over, reason", [
+    ({"run_id": "a/b"}, "RunAnnounce: run_id"),
+    ({"run_id": ""}, "RunAnnounce: run_id"),
+    ({"state": "paused"}, "RunAnnounce: state 'paused'"),
+])
+def test_run_announce_with_bad_run_id_or_state_is_rejected(over, reason):
+    from services.common.messages import RunAnnounce
+
+    good = {"run_id": "r-1", "state": "running", "scenario_json": "{}", "t_wall_s": 0.0}
+    assert codec.decode(RunAnnounce, msgpack.packb(good)).run_id == "r-1"
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(RunAnnounce, msgpack.packb({**good, **over}))
