@@ -28,13 +28,7 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
     """Arm and take off every vehicle; returns how many acknowledged the arm."""
     armed = 0
     for c in clients:
-        ok = False
-        deadline = time.monotonic() + timeout_s
-        while not ok and time.monotonic() < deadline:
-            c.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            ack = c.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
-            ok = ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
-        if ok:
+        if c.arm(timeout_s):
             armed += 1
             c.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), alt_m)
     return armed

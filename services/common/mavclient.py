@@ -54,6 +54,17 @@ class ZenohMavClient:
         p = list(params) + [0.0] * (7 - len(params))
         self.send(mavlink.MAVLink_command_long_message(self.target_system, 1, command, 0, *p))
 
+    def arm(self, timeout_s: float = 60.0) -> bool:
+        """Send ARM until the vehicle accepts it (its arming checks pass once the estimator converged)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            ack = self.wait_message("COMMAND_ACK", 1.0,
+                                    where=lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+            if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+                return True
+        return False
+
     def wait_for(self, predicate: Callable[["ZenohMavClient"], bool], timeout_s: float = 10.0) -> bool:
         deadline = time.monotonic() + timeout_s
         with self._cond:

@@ -8,22 +8,12 @@ import time
 import pytest
 
 from services.common.mavclient import ZenohMavClient
-from services.common.mavlink import PX4_MAIN_OFFBOARD, mavlink, px4_custom_mode, px4_mode_parts
+from services.common.mavlink import PX4_MAIN_OFFBOARD, mavlink, px4_mode_parts
 from services.deploy.harness import local_stack
 
 pytestmark = pytest.mark.integration
 
 VELOCITY_ONLY = 0b0000_1101_1100_0111  # PX4 type_mask: velocity setpoint, ignore the rest
-
-
-def _arm(client, timeout_s=60.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        ack = client.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
-        if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
-            return True
-    return False
 
 
 def test_stack_comes_up_with_every_vehicle_on_the_ground_and_live(world_watch):
@@ -47,7 +37,7 @@ def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch):
         try:
             assert ww.wait(lambda ws: ws.vehicles and ws.vehicles[0].alive, 30)
             assert ww.last.wind_enu_mps[0] == pytest.approx(2.5, abs=0.01), "default world wind is 2.5 m/s along X"
-            assert _arm(client)
+            assert client.arm()
             client.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, target)
             assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] > target - 0.5, 120), "never reached altitude"
             t_reached = ww.last.t_sim_s

@@ -9,7 +9,6 @@ import threading
 import time
 
 import httpx
-import msgpack
 import pytest
 from mcap.reader import make_reader
 from websockets.sync.client import connect as ws_connect
