@@ -112,7 +112,8 @@ class AutopilotAdapter:
         self.links: list[_UdpLink] = []
         self.run = None
         self._act_pub = self._out_pub = self._ack_pub = None
-        self._last_sim_wall = 0.0
+        self._sim_payloads = 0  # sim payloads received (housekeeping: is the simulation paused?)
+        self._sim_payloads_seen = 0
         self.steps = 0
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -153,11 +154,14 @@ class AutopilotAdapter:
         ]
 
     def housekeeping(self) -> None:
-        """Called about once a second from the main thread: HEARTBEAT while the simulation is paused."""
-        if time.monotonic() - self._last_sim_wall >= HEARTBEAT_FALLBACK_S:
+        """Called every HEARTBEAT_FALLBACK_S (main.py) from the main thread: HEARTBEAT while the simulation is
+        paused, i.e. no sim payload arrived since the last call (so the sim path reads no clock)."""
+        n = self._sim_payloads
+        if n == self._sim_payloads_seen:
             with self.lock:
                 hb = self.iface.heartbeat()
             self._broadcast([hb])
+        self._sim_payloads_seen = n
 
     def close(self) -> None:
         self._stop.set()
@@ -183,21 +187,26 @@ class AutopilotAdapter:
 
     # -- Zenoh callbacks -------------------------------------------------------------------
     def _on_sensor(self, sample: zenoh.Sample) -> None:
+        # the lockstep critical path: the physics server waits for this reply before stepping, so it
+        # goes on the wire first; telemetry, diagnostics and counters follow (sim_after)
         data = sample.payload.to_bytes()
+        self._sim_payloads += 1
         with self.lock:
-            replies, tele, err = self.iface.handle_sim(data)
+            replies, err = self.iface.sim_reply(data)
         if err is not None:
             self.rejects.reject(str(sample.key_expr), err)
             return
-        pub = self._act_pub
-        try:
-            for r in replies:
-                pub.put(r)
-        except Exception as exc:  # rebinding or closing
-            log.debug("sim_actuator put failed: %s", exc)
-            return
+        if replies:
+            try:
+                put = self._act_pub.put
+                for r in replies:
+                    put(r)
+            except Exception as exc:  # rebinding or closing
+                log.debug("sim_actuator put failed: %s", exc)
+                return
+        with self.lock:
+            tele = self.iface.sim_after()
         self.steps += len(replies)
-        self._last_sim_wall = time.monotonic()
         if tele:
             self._broadcast(tele)
 

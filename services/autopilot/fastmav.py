@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import binascii
 import struct
+from array import array
 
 from services.common.mavlink import mavlink
 
@@ -25,9 +26,14 @@ def _rev16(v: int) -> int:
     return (_REV8[v & 0xFF] << 8) | _REV8[v >> 8]
 
 
+_REV16 = array("H", map(_rev16, range(1 << 16)))  # 128 KiB: one index instead of a call per frame
+_REV8_1 = [bytes((_REV8[i],)) for i in range(256)]  # a CRC_EXTRA byte, already bit-reversed
+crc_hqx = binascii.crc_hqx
+
+
 def crc_mcrf4xx(data: bytes, crc_extra: int) -> int:
     """MAVLink's X.25 CRC of ``data`` followed by the message's CRC_EXTRA byte (C speed)."""
-    return _rev16(binascii.crc_hqx((data + bytes((crc_extra,))).translate(_REV8), 0xFFFF))
+    return _REV16[crc_hqx(data.translate(_REV8) + _REV8_1[crc_extra], 0xFFFF)]
 
 
 HIL_SENSOR_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
@@ -123,3 +129,91 @@ class FramePacker:
     def hil_actuator_controls(self, time_usec: int, controls: tuple, mode: int, flags: int) -> bytes:
         """``controls``: 16 floats (wire order: time_usec, flags, controls[16], mode)."""
         return self._frame(HIL_ACTUATOR_CONTROLS_ID, _ACT.pack(time_usec, flags, *controls, mode), _ACT_CRC)
+
+    def motors(self, time_usec: int, m0: float, m1: float, m2: float, m3: float, mode: int) -> bytes:
+        """HIL_ACTUATOR_CONTROLS with controls[0:4] = motors, the other 12 zero, flags 1: the same bytes as
+        ``hil_actuator_controls(time_usec, (m0, m1, m2, m3) + (0.0,) * 12, mode, 1)``, packed in one go.
+
+        ``mode`` must be non-zero (it always carries MAV_MODE_FLAG_CUSTOM_MODE_ENABLED): the last payload
+        byte is then never zero and the payload is never truncated."""
+        if not mode & 0xFF:
+            return self.hil_actuator_controls(time_usec, (m0, m1, m2, m3) + (0.0,) * 12, mode, 1)
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFF
+        frame = _MOTORS.pack(STX2, _ACT_LEN, 0, 0, seq, self.system_id, self.component_id, HIL_ACTUATOR_CONTROLS_ID,
+                             0, time_usec, 1, m0, m1, m2, m3, mode)
+        crc = _REV16[crc_hqx(frame[1:].translate(_REV8) + _ACT_CRC_REV, 0xFFFF)]
+        return frame + _CRC_BYTES.pack(crc)
+
+
+# HIL_ACTUATOR_CONTROLS as header + payload with controls[4:16] as zero padding (0.0f is four zero bytes)
+assert _ACT.format == "<QQ16fB" and HIL_ACTUATOR_CONTROLS_ID < 0x10000
+_MOTORS = struct.Struct("<BBBBBBBHBQQ4f48xB")
+_CRC_BYTES = struct.Struct("<H")
+_ACT_CRC_REV = _REV8_1[_ACT_CRC]
+
+
+class TelemetryPacker:
+    """The high-rate telemetry (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT) packed with precompiled
+    ``struct`` and the C CRC, byte for byte what pymavlink's ``msg.pack(mav)`` gives (trailing-zero
+    truncation included), on the sequence number of the pymavlink ``mav`` it shares with the slower messages
+    (each frame takes ``mav.seq`` and increments it, as ``MavEndpoint.pack`` does). Falls back to pymavlink
+    when the link signs its frames."""
+
+    def __init__(self, mav):
+        self.mav = mav
+
+    def _frame(self, msgid: int, payload: bytes, crc_extra_rev: bytes) -> bytes:
+        mav = self.mav
+        plen = len(payload)
+        if payload[plen - 1] == 0:
+            payload = payload.rstrip(b"\0") or b"\0"
+            plen = len(payload)
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        hdr = _HDR.pack(STX2, plen, 0, 0, seq, mav.srcSystem & 0xFF, mav.srcComponent & 0xFF, msgid, 0)
+        crc = _REV16[crc_hqx((hdr[1:] + payload).translate(_REV8) + crc_extra_rev, 0xFFFF)]
+        return hdr + payload + _CRC_BYTES.pack(crc)
+
+    def attitude(self, time_boot_ms: int, roll: float, pitch: float, yaw: float,
+                 rollspeed: float, pitchspeed: float, yawspeed: float) -> bytes:
+        if self.mav.signing.sign_outgoing:
+            return self._slow(mavlink.MAVLink_attitude_message(time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed,
+                                                               yawspeed))
+        return self._frame(_ATTITUDE_ID, _ATTITUDE.pack(time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed,
+                                                        yawspeed), _ATTITUDE_CRC_REV)
+
+    def local_position_ned(self, time_boot_ms: int, x: float, y: float, z: float,
+                           vx: float, vy: float, vz: float) -> bytes:
+        if self.mav.signing.sign_outgoing:
+            return self._slow(mavlink.MAVLink_local_position_ned_message(time_boot_ms, x, y, z, vx, vy, vz))
+        return self._frame(_LOCAL_ID, _LOCAL.pack(time_boot_ms, x, y, z, vx, vy, vz), _LOCAL_CRC_REV)
+
+    def global_position_int(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int,
+                            vx: int, vy: int, vz: int, hdg: int) -> bytes:
+        if self.mav.signing.sign_outgoing:
+            return self._slow(mavlink.MAVLink_global_position_int_message(time_boot_ms, lat, lon, alt, relative_alt,
+                                                                          vx, vy, vz, hdg))
+        return self._frame(_GLOBAL_ID, _GLOBAL.pack(time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg),
+                           _GLOBAL_CRC_REV)
+
+    def _slow(self, msg) -> bytes:
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return data
+
+
+def _telemetry_spec(cls, fields: list[str]) -> tuple[struct.Struct, int, bytes]:
+    # the fast packers take their arguments in wire order: make sure it is the declaration order
+    assert list(cls.ordered_fieldnames) == fields == list(cls.fieldnames), cls.msgname
+    assert cls.id < 0x10000
+    return struct.Struct(cls.unpacker.format), cls.id, _REV8_1[cls.crc_extra]
+
+
+_ATTITUDE, _ATTITUDE_ID, _ATTITUDE_CRC_REV = _telemetry_spec(
+    mavlink.MAVLink_attitude_message, ["time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"])
+_LOCAL, _LOCAL_ID, _LOCAL_CRC_REV = _telemetry_spec(
+    mavlink.MAVLink_local_position_ned_message, ["time_boot_ms", "x", "y", "z", "vx", "vy", "vz"])
+_GLOBAL, _GLOBAL_ID, _GLOBAL_CRC_REV = _telemetry_spec(
+    mavlink.MAVLink_global_position_int_message,
+    ["time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg"])

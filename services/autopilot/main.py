@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import logging
 
-from services.autopilot.adapter import AutopilotAdapter, AutopilotSettings
+from services.autopilot.adapter import HEARTBEAT_FALLBACK_S, AutopilotAdapter, AutopilotSettings
 from services.autopilot.params import Params
 from services.common import keys, runtime
 from services.common.zenoh_settings import SettingsError, ZenohSettings
 
 log = logging.getLogger("skylane.autopilot")
-HOUSEKEEPING_PERIOD_S = 1.0
+HOUSEKEEPING_PERIOD_S = HEARTBEAT_FALLBACK_S  # adapter.housekeeping: one call per period
 
 
 def build_parser() -> argparse.ArgumentParser:

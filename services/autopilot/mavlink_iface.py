@@ -76,49 +76,93 @@ class MavlinkInterface:
         self._state_logged = State.DISARMED
         self._restarts_seen = autopilot.restarts
         self._pending: list = []
+        self.tele = fastmav.TelemetryPacker(self.ep.mav)
+        self._stream_frames = self._stream_frame_fns()
+        # sim payload work left for sim_after (after the reply is on the wire)
+        self._after_payloads = self._after_sensors = self._after_gps = 0
+        self._truth_pending: list = []
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
-        """Returns (actuator reply frames, telemetry frames, rejection reason or None)."""
+        """Returns (actuator reply frames, telemetry frames, rejection reason or None):
+        ``sim_reply`` then ``sim_after``, for callers that need not put the reply on the wire first."""
+        replies, err = self.sim_reply(payload)
+        if err is not None:
+            return [], [], err
+        return replies, self.sim_after(), None
+
+    def sim_reply(self, payload: bytes) -> tuple[list[bytes], str | None]:
+        """The lockstep critical path: one control step per HIL_SENSOR in ``payload``; returns the
+        HIL_ACTUATOR_CONTROLS reply frames (or a rejection reason). Only what the motor outputs need
+        happens here; call ``sim_after`` (under the same lock) once the replies are on the wire."""
         try:
             frames = fastmav.split_frames(payload)
         except fastmav.FrameError as exc:
             self.counts["bad_frames"] += 1
-            return [], [], str(exc)
-        self.counts["sim_payloads"] += 1
+            return [], str(exc)
         ap = self.ap
-        replies = []
-        sensors = []
-        for msgid, _sys, _comp, body, _raw in frames:
-            if msgid == fastmav.HIL_GPS_ID:
-                g = fastmav.decode_hil_gps(body)
+        sensors = None
+        n_gps = 0
+        for frame in frames:
+            msgid = frame[0]
+            if msgid == _HIL_SENSOR_ID:
+                if sensors is None:
+                    sensors = [frame[3]]
+                else:
+                    sensors.append(frame[3])
+            elif msgid == _HIL_GPS_ID:
+                g = _decode_gps(frame[3])
                 # wire order: time_usec lat lon alt eph epv vel vn ve vd cog fix sats id yaw
                 ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
-                self.counts["hil_gps"] += 1
-            elif msgid == fastmav.HIL_SENSOR_ID:
-                sensors.append(body)
-            elif msgid == fastmav.HIL_STATE_QUATERNION_ID:
-                self.truth.update(self.ap.est, fastmav.decode_hil_state_quaternion(body))
-        tele: list[bytes] = []
+                n_gps += 1
+            elif msgid == _HIL_STATE_QUATERNION_ID:
+                est = ap.est
+                if est.origin_set and est.att_ok:  # compared after the reply, with the estimate of now
+                    p, v = est.pos, est.vel
+                    self._truth_pending.append((frame[3], est.q, (p[0], p[1], p[2]), (v[0], v[1], v[2]),
+                                                est.origin_lat_deg, est.origin_lon_deg, est.origin_alt_m))
+        self._after_gps += n_gps
+        if sensors is None:
+            self._after_payloads += 1
+            return [], None
+        replies = []
+        step = ap.step
+        pack = self.act.motors
         for body in sensors:
-            s = fastmav.decode_hil_sensor(body)
+            s = _decode_sensor(body)
             t_us = s[0]
-            if self.boot_us is None:
-                self.boot_us = t_us
-            m = ap.step(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]), s[10], s[14])
-            armed = ap.cmd.armed
-            mode = (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0) | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            replies.append(self.act.hil_actuator_controls(t_us, (m[0], m[1], m[2], m[3]) + _ZEROS12, mode, 1))
-            self.counts["hil_sensor"] += 1
+            m = step(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]), s[10], s[14])
+            replies.append(pack(t_us, m[0], m[1], m[2], m[3], _MODE_ARMED if ap.cmd.state is not _DISARMED else _MODE))
+        if self.boot_us is None:
+            self.boot_us = _decode_sensor(sensors[0])[0]
+        self._after_payloads += 1
+        self._after_sensors += len(sensors)
+        return replies, None
+
+    def sim_after(self) -> list[bytes]:
+        """Everything of the sim payloads since the last call that the reply did not need: counters,
+        the estimator-vs-truth check, restart handling and the telemetry due (returned)."""
+        c = self.counts
+        n_sensors = self._after_sensors
+        c["sim_payloads"] += self._after_payloads
+        c["hil_sensor"] += n_sensors
+        c["hil_gps"] += self._after_gps
+        self._after_payloads = self._after_sensors = self._after_gps = 0
+        if self._truth_pending:
+            truth = self.truth
+            for body, *estimate in self._truth_pending:
+                truth.compare(fastmav.decode_hil_state_quaternion(body), *estimate)
+            self._truth_pending.clear()
+        ap = self.ap
         if ap.restarts != self._restarts_seen:
             self._restarts_seen = ap.restarts
             log.warning("vehicle %d: sim time went back to %.3f s: new simulation, vehicle reset",
                         self.vehicle_id, ap.now_us * 1e-6)
             self._due_us = {name: 0 for name in STREAM_RATES_HZ}
             self._next_due_us = 0
-        if sensors:
-            tele = self.telemetry(self.ap.now_us)
-        return replies, tele, None
+        if n_sensors:
+            return self.telemetry(ap.now_us)
+        return []
 
     # -- telemetry -------------------------------------------------------------------------
     def _boot_ms(self) -> int:
@@ -129,16 +173,48 @@ class MavlinkInterface:
             return []
         out = []
         due, period = self._due_us, self._period_us
-        for name in STREAM_RATES_HZ:
-            if now_us >= due[name]:
-                nxt = due[name] + period[name]
+        for name, frame in self._stream_frames:
+            d = due[name]
+            if now_us >= d:
+                nxt = d + period[name]
                 due[name] = nxt if nxt > now_us else now_us + period[name]
-                msg = getattr(self, "_msg_" + name.lower())()
-                if msg is not None:
-                    out.append(self.ep.pack(msg))
+                f = frame()
+                if f is not None:
+                    out.append(f)
         self._next_due_us = min(due.values())
         out.extend(self.drain_events())
         return out
+
+    def _stream_frame_fns(self) -> list:
+        """(stream name, () -> frame bytes or None) in STREAM_RATES_HZ order; the high-rate streams are
+        packed by ``fastmav.TelemetryPacker`` (the same bytes as pymavlink's packer), the rest by pymavlink."""
+        fast = {"ATTITUDE": self._frame_attitude, "LOCAL_POSITION_NED": self._frame_local_position_ned,
+                "GLOBAL_POSITION_INT": self._frame_global_position_int}
+        pack = self.ep.pack
+
+        def slow(make):
+            def frame():
+                msg = make()
+                return None if msg is None else pack(msg)
+            return frame
+
+        return [(name, fast.get(name) or slow(getattr(self, "_msg_" + name.lower()))) for name in STREAM_RATES_HZ]
+
+    def _frame_attitude(self) -> bytes:
+        e = self.ap.est
+        r = e.rates
+        return self.tele.attitude(self._boot_ms(), e.roll, e.pitch, e.yaw, r[0], r[1], r[2])
+
+    def _frame_local_position_ned(self) -> bytes | None:
+        e = self.ap.est
+        if not e.origin_set:
+            return None
+        p, v = e.pos, e.vel
+        return self.tele.local_position_ned(self._boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _frame_global_position_int(self) -> bytes | None:
+        args = self._global_position_int_fields()
+        return None if args is None else self.tele.global_position_int(*args)
 
     def drain_events(self) -> list[bytes]:
         ev = self.ap.cmd.events
@@ -204,15 +280,19 @@ class MavlinkInterface:
         return mavlink.MAVLink_local_position_ned_message(self._boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _msg_global_position_int(self):
+        args = self._global_position_int_fields()
+        return None if args is None else mavlink.MAVLink_global_position_int_message(*args)
+
+    def _global_position_int_fields(self) -> tuple | None:
         e = self.ap.est
         if not e.origin_set:
             return None
         lat, lon, alt = e.global_position()
         v = e.vel
         hdg = int(round(math.degrees(e.yaw) * 100)) % 36000
-        return mavlink.MAVLink_global_position_int_message(
-            self._boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round((self.ap.home[2] - e.pos[2]) * 1000)), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg)
+        return (self._boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                int(round((self.ap.home[2] - e.pos[2]) * 1000)), _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
+                hdg)
 
     def _msg_gps_raw_int(self):
         g = self.ap.est.gps_raw
@@ -432,15 +512,16 @@ class TruthCheck:
     def update(self, est, s: tuple) -> None:
         if not est.origin_set or not est.att_ok:
             return
+        self.compare(s, est.q, est.pos, est.vel, est.origin_lat_deg, est.origin_lon_deg, est.origin_alt_m)
+
+    def compare(self, s: tuple, q, p, v, origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float) -> None:
+        """``s`` (decoded HIL_STATE_QUATERNION) against an estimate: attitude ``q``, local NED ``p``, ``v``."""
         qt = (s[1], s[2], s[3], s[4])
-        q = est.q
         d = abs(q[0] * qt[0] + q[1] * qt[1] + q[2] * qt[2] + q[3] * qt[3])
         att = math.degrees(2.0 * math.acos(min(1.0, d)))
-        n, e = mavdefs.ned_from_gps(s[8] * 1e-7, s[9] * 1e-7, est.origin_lat_deg, est.origin_lon_deg)
-        dd = est.origin_alt_m - s[10] * 1e-3
-        p = est.pos
+        n, e = mavdefs.ned_from_gps(s[8] * 1e-7, s[9] * 1e-7, origin_lat_deg, origin_lon_deg)
+        dd = origin_alt_m - s[10] * 1e-3
         pos = math.sqrt((p[0] - n) ** 2 + (p[1] - e) ** 2 + (p[2] - dd) ** 2)
-        v = est.vel
         vel = math.sqrt((v[0] - s[11] * 0.01) ** 2 + (v[1] - s[12] * 0.01) ** 2 + (v[2] - s[13] * 0.01) ** 2)
         self.n += 1
         self.att_max_deg = max(self.att_max_deg, att)
@@ -489,7 +570,14 @@ def _i16(v: float) -> int:
     return -32767 if v < -32767 else 32767 if v > 32767 else v
 
 
-_ZEROS12 = (0.0,) * 12
+_HIL_SENSOR_ID = fastmav.HIL_SENSOR_ID
+_HIL_GPS_ID = fastmav.HIL_GPS_ID
+_HIL_STATE_QUATERNION_ID = fastmav.HIL_STATE_QUATERNION_ID
+_decode_sensor = fastmav.decode_hil_sensor
+_decode_gps = fastmav.decode_hil_gps
+_DISARMED = State.DISARMED
+_MODE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | _MODE
 _HANDLERS = {
     "HEARTBEAT": MavlinkInterface._on_heartbeat,
     "COMMAND_LONG": MavlinkInterface._on_command_long,
