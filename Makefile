@@ -32,3 +32,8 @@ bench: install
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# libsdformat12 (Gazebo Fortress's SDFormat parser) check of the generated worlds; see services/physics/README.md
+.PHONY: sdfcheck
+sdfcheck: install
+	bash tools/sdfcheck/check_worlds.sh $(BIN)
