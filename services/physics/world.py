@@ -3,7 +3,8 @@
 ``generate(WorldParams(...))`` returns a ``WorldDescription`` (plain dataclasses: buildings,
 trees, roads, pedestrians, wind, geofence, ceiling); ``to_sdf`` writes it as an SDF 1.6 world
 that Gazebo accepts and that ``pybullet.loadSDF`` loads with every model fixed
-(``<static>1</static>``; ``true`` is ignored by pybullet). The SDF carries the description as
+(``<static>1</static>``; ``true`` is ignored by pybullet; the Gazebo side is checked with
+libsdformat12 by ``make sdfcheck`` and tests/physics/test_sdf_sdformat.py). The SDF carries the description as
 JSON in a leading ``<!-- skylane-world: ... -->`` comment, so ``load(path)`` needs only the
 SDF file (a ``.json`` file written by ``write_json`` loads too).
 
