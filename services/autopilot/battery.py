@@ -8,6 +8,8 @@ from services.autopilot.params import Params
 from services.common import vehicle
 
 AIR_DENSITY_KGM3 = 1.225
+_MAX_THRUST_N = vehicle.MAX_THRUST_N
+_sqrt = math.sqrt
 
 
 class Battery:
@@ -26,18 +28,19 @@ class Battery:
         self.power_w = 0.0
 
     def power(self, motor_cmds) -> float:
-        t_max = vehicle.MAX_THRUST_N
+        t_max = _MAX_THRUST_N
         total = 0.0
         for u in motor_cmds:
             if u > 0.0:
                 t = u * t_max
-                total += t * math.sqrt(t)
+                total += t * _sqrt(t)
         return self.p.BAT_AVIONICS_W + self._k * total
 
     def update(self, dt: float, motor_cmds) -> float:
-        self.power_w = self.power(motor_cmds)
-        self.energy_j = max(0.0, self.energy_j - self.power_w * dt)
-        return self.remaining
+        self.power_w = w = self.power(motor_cmds)
+        e = self.energy_j - w * dt
+        self.energy_j = e if e > 0.0 else 0.0  # max(0.0, e)
+        return self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0  # remaining
 
     @property
     def remaining(self) -> float:

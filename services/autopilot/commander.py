@@ -256,19 +256,21 @@ class Commander:
     # -- periodic --------------------------------------------------------------------------
     def update(self, now_us: int, health: Health) -> None:
         p = self.p
-        if not self.armed:
+        state = self.state
+        if state is _DISARMED:
             return
-        if not health.landed:
+        landed = health.landed
+        if not landed:
             self.ever_in_air = True
             self.landed_since_us = -1
         elif self.landed_since_us < 0:
             self.landed_since_us = now_us
         # auto-disarm
-        if health.landed and self.landed_since_us >= 0:
+        if landed and self.landed_since_us >= 0:
             if self.ever_in_air and now_us - self.landed_since_us >= p.COM_DISARM_LAND * 1e6:
                 self._disarm("auto-disarmed after landing")
                 return
-            if (not self.ever_in_air and self.state is not State.TAKEOFF and p.COM_DISARM_PRFLT > 0
+            if (not self.ever_in_air and state is not _TAKEOFF and p.COM_DISARM_PRFLT > 0
                     and now_us - self.armed_at_us >= p.COM_DISARM_PRFLT * 1e6):
                 self._disarm("auto-disarmed: no takeoff")
                 return
@@ -280,10 +282,11 @@ class Commander:
         else:
             self._pos_lost = False
         # battery
-        if health.battery <= p.BAT_CRIT_THR and not self._bat_crit:
+        battery = health.battery
+        if battery <= p.BAT_CRIT_THR and not self._bat_crit:
             self._bat_crit = True
             self._failsafe(ACT_LAND, "battery critical", health)
-        elif health.battery <= p.BAT_LOW_THR and not self._bat_low:
+        elif battery <= p.BAT_LOW_THR and not self._bat_low:
             self._bat_low = True
             self._failsafe(ACT_RETURN, "battery low", health)
         # geofence
@@ -294,11 +297,15 @@ class Commander:
         else:
             self._gf_latched = False
         # offboard loss
-        if self.state is State.OFFBOARD and (self.last_sp_us < 0 or now_us - self.last_sp_us > p.COM_OF_LOSS_T * 1e6):
+        if self.state is _OFFBOARD and (self.last_sp_us < 0 or now_us - self.last_sp_us > p.COM_OF_LOSS_T * 1e6):
             self._failsafe(int(p.COM_OBL_ACT), "offboard setpoints lost", health)
-            if self.state is State.OFFBOARD:  # action none / on ground: still leave offboard
+            if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)
         # data link loss
         if self.gcs_seen and not self._dl_lost and now_us - self.last_gcs_us > p.COM_DL_LOSS_T * 1e6:
             self._dl_lost = True
             self._failsafe(int(p.NAV_DLL_ACT), "data link lost", health)
+
+
+# enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
+_DISARMED, _TAKEOFF, _OFFBOARD = State.DISARMED, State.TAKEOFF, State.OFFBOARD

@@ -22,6 +22,9 @@ _INF = math.inf
 # aerodynamic drag per unit mass (quadratic, linear) of the vehicle model: the velocity feed-forward
 _DRAG_XY = (vehicle.DRAG_QUAD_XY / vehicle.MASS_KG, vehicle.DRAG_LIN_XY / vehicle.MASS_KG)
 _DRAG_Z = (vehicle.DRAG_QUAD_Z / vehicle.MASS_KG, vehicle.DRAG_LIN_Z / vehicle.MASS_KG)
+(_CQ_XY, _CL_XY), (_CQ_Z, _CL_Z) = _DRAG_XY, _DRAG_Z
+_sqrt, _hypot, _sin, _cos, _acos, _asin = math.sqrt, math.hypot, math.sin, math.cos, math.acos, math.asin
+_MAX_THRUST_N = vehicle.MAX_THRUST_N
 
 
 def _fin(v: float) -> bool:
@@ -86,21 +89,27 @@ class PositionControl:
 
     def update(self, dt: float) -> tuple:
         p = self.p
-        pos, sp, ff = self.pos, self.pos_sp, self.vel_ff
         kxy, kz = p.MPC_XY_P, p.MPC_Z_P
-        out = [ff[0], ff[1], ff[2]]
-        for i, k in ((0, kxy), (1, kxy), (2, kz)):
-            if sp[i] == sp[i]:
-                v = (sp[i] - pos[i]) * k
-                out[i] = v if out[i] != out[i] else out[i] + v
-        vx, vy, vz = out
+        px, py, pz = self.pos
+        sx, sy, sz = self.pos_sp
+        vx, vy, vz = self.vel_ff
+        if sx == sx:
+            v = (sx - px) * kxy
+            vx = v if vx != vx else vx + v
+        if sy == sy:
+            v = (sy - py) * kxy
+            vy = v if vy != vy else vy + v
+        if sz == sz:
+            v = (sz - pz) * kz
+            vz = v if vz != vz else vz + v
         if vx == vx and vy == vy:
-            n = math.hypot(vx, vy)
+            n = _hypot(vx, vy)
             if n > self.vel_max_xy:
                 s = self.vel_max_xy / n
                 vx, vy = vx * s, vy * s
         if vz == vz:
-            vz = clamp(vz, -self.vel_max_up, self.vel_max_dn)
+            lo, hi = -self.vel_max_up, self.vel_max_dn
+            vz = lo if vz < lo else hi if vz > hi else vz
         self.vel_sp = (vx, vy, vz)
         return self.vel_sp
 
@@ -139,28 +148,42 @@ by the wound-up drag compensation.
         kp_z, ki_z, kd_z = p.MPC_Z_VEL_P_ACC, p.MPC_Z_VEL_I_ACC, p.MPC_Z_VEL_D_ACC
         hover = p.MPC_THR_HOVER
         drag_ff = p.MPC_DRAG_FF
-        vel, vsp, vd, ff, it = self.vel, self.vel_sp, self.vel_dot, self.acc_ff, self.int
-        err = [0.0, 0.0, 0.0]
-        acc = [ff[0], ff[1], ff[2]]
-        for i, kp, kd in ((0, kp_xy, kd_xy), (1, kp_xy, kd_xy), (2, kp_z, kd_z)):
-            if vsp[i] == vsp[i]:
-                e = vsp[i] - vel[i]
-                err[i] = e
-                v = vsp[i]
-                cq, cl = (_DRAG_XY if i < 2 else _DRAG_Z)
-                a = e * kp + it[i] - vd[i] * kd + drag_ff * (cq * abs(v) + cl) * v
-                acc[i] = a if acc[i] != acc[i] else acc[i] + a
-            elif acc[i] != acc[i]:
-                acc[i] = 0.0
+        it = self.int
+        v0, v1, v2 = self.vel
+        s0, s1, s2 = self.vel_sp
+        d0, d1, d2 = self.vel_dot
+        a0, a1, a2 = self.acc_ff
+        e0 = e1 = e2 = 0.0
+        if s0 == s0:
+            e0 = s0 - v0
+            a = e0 * kp_xy + it[0] - d0 * kd_xy + drag_ff * (_CQ_XY * abs(s0) + _CL_XY) * s0
+            a0 = a if a0 != a0 else a0 + a
+        elif a0 != a0:
+            a0 = 0.0
+        if s1 == s1:
+            e1 = s1 - v1
+            a = e1 * kp_xy + it[1] - d1 * kd_xy + drag_ff * (_CQ_XY * abs(s1) + _CL_XY) * s1
+            a1 = a if a1 != a1 else a1 + a
+        elif a1 != a1:
+            a1 = 0.0
+        if s2 == s2:
+            e2 = s2 - v2
+            a = e2 * kp_z + it[2] - d2 * kd_z + drag_ff * (_CQ_Z * abs(s2) + _CL_Z) * s2
+            a2 = a if a2 != a2 else a2 + a
+        elif a2 != a2:
+            a2 = 0.0
+        err = [e0, e1, e2]
+        acc = [a0, a1, a2]
         # acceleration saturation (the anti-windup below sees the unsaturated request)
         req_x, req_y = acc[0], acc[1]
-        axy = math.hypot(acc[0], acc[1])
+        axy = _hypot(acc[0], acc[1])
         if axy > p.MPC_ACC_HOR_MAX:
             s = p.MPC_ACC_HOR_MAX / axy
             acc[0] *= s
             acc[1] *= s
         req_z = acc[2]
-        acc[2] = clamp(req_z, -p.MPC_ACC_UP_MAX, p.MPC_ACC_DOWN_MAX)
+        lo, hi = -p.MPC_ACC_UP_MAX, p.MPC_ACC_DOWN_MAX
+        acc[2] = lo if req_z < lo else hi if req_z > hi else req_z
         if (req_z < acc[2] and err[2] < 0.0) or (req_z > acc[2] and err[2] > 0.0):
             err[2] = 0.0  # acceleration-limited: do not wind the vertical integrator
         self.acc_sp = (acc[0], acc[1], acc[2])
@@ -204,7 +227,8 @@ by the wound-up drag compensation.
         if n > lim:
             ix, iy = ix * lim / n, iy * lim / n
         it[0], it[1] = ix, iy
-        it[2] = clamp(it[2] + err[2] * ki_z * dt, -G, G)
+        iz = it[2] + err[2] * ki_z * dt
+        it[2] = -G if iz < -G else G if iz > G else iz
         return self.thr_sp
 
 
@@ -245,26 +269,66 @@ class AttitudeControl:
         self.rate_sp = (0.0, 0.0, 0.0)
 
     def update(self, dt: float) -> tuple:
-        q, qd = self.q, self.q_sp
-        e_z, e_z_d = qdcm_z(q), qdcm_z(qd)
-        qd_red = qfrom_two_vectors(e_z, e_z_d)
-        if abs(qd_red[1]) > 1 - 1e-5 or abs(qd_red[2]) > 1 - 1e-5:
-            qd_red = qd
+        # mathx's qdcm_z, qfrom_two_vectors, qmul, qconj, qcanonical and clamp written out (per-step hot
+        # path), with the same operations in the same order
+        qw, qx, qy, qz = self.q
+        dw, dx, dy, dz = qd = self.q_sp
+        # e_z, e_z_d: body z axes in NED of the attitude and of its setpoint
+        u0, u1, u2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        v0, v1, v2 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
+        # qd_red = qfrom_two_vectors(e_z, e_z_d)
+        cx = u1 * v2 - u2 * v1
+        cy = u2 * v0 - u0 * v2
+        cz = u0 * v1 - u1 * v0
+        d = u0 * v0 + u1 * v1 + u2 * v2
+        if d < -1.0 + 1e-6:  # opposite: rotate about any perpendicular axis
+            rw, rx, ry, rz = (0.0, -u1, u0, 0.0) if abs(u0) > abs(u2) else (0.0, 0.0, -u2, u1)
         else:
-            qd_red = qmul(qd_red, q)
-        q_mix = qcanonical(qmul(qconj(qd_red), qd))
-        w0, w3 = clamp(q_mix[0], -1.0, 1.0), clamp(q_mix[3], -1.0, 1.0)
+            rw, rx, ry, rz = 1.0 + d, cx, cy, cz
+        n = _sqrt(rw * rw + rx * rx + ry * ry + rz * rz)
+        if n < 1e-12:
+            rw, rx, ry, rz = 1.0, 0.0, 0.0, 0.0
+        else:
+            rw, rx, ry, rz = rw / n, rx / n, ry / n, rz / n
+        if abs(rx) > 1 - 1e-5 or abs(ry) > 1 - 1e-5:
+            rw, rx, ry, rz = qd
+        else:  # qd_red * q
+            rw, rx, ry, rz = (rw * qw - rx * qx - ry * qy - rz * qz,
+                              rw * qx + rx * qw + ry * qz - rz * qy,
+                              rw * qy - rx * qz + ry * qw + rz * qx,
+                              rw * qz + rx * qy - ry * qx + rz * qw)
+        # q_mix = qcanonical(conj(qd_red) * qd)
+        aw, ax, ay, az = rw, -rx, -ry, -rz
+        m0 = aw * dw - ax * dx - ay * dy - az * dz
+        m3 = aw * dz + ax * dy - ay * dx + az * dw
+        if not m0 >= 0.0:
+            m0, m3 = -m0, -m3
+        w0 = -1.0 if m0 < -1.0 else 1.0 if m0 > 1.0 else m0
+        w3 = -1.0 if m3 < -1.0 else 1.0 if m3 > 1.0 else m3
         yw = self.yaw_w
-        qd = qmul(qd_red, (math.cos(yw * math.acos(w0)), 0.0, 0.0, math.sin(yw * math.asin(w3))))
-        qe = qcanonical(qmul(qconj(q), qd))
+        bw, bx, by, bz = _cos(yw * _acos(w0)), 0.0, 0.0, _sin(yw * _asin(w3))
+        # qd = qd_red * (yaw part), qe = qcanonical(conj(q) * qd)
+        dw, dx, dy, dz = (rw * bw - rx * bx - ry * by - rz * bz,
+                          rw * bx + rx * bw + ry * bz - rz * by,
+                          rw * by - rx * bz + ry * bw + rz * bx,
+                          rw * bz + rx * by - ry * bx + rz * bw)
+        aw, ax, ay, az = qw, -qx, -qy, -qz
+        e0 = aw * dw - ax * dx - ay * dy - az * dz
+        e1 = aw * dx + ax * dw + ay * dz - az * dy
+        e2 = aw * dy - ax * dz + ay * dw + az * dx
+        e3 = aw * dz + ax * dy - ay * dx + az * dw
+        if not e0 >= 0.0:
+            e1, e2, e3 = -e1, -e2, -e3
         kx, ky, kz = self.gain
-        rx, ry, rz = 2.0 * qe[1] * kx, 2.0 * qe[2] * ky, 2.0 * qe[3] * kz
+        rx, ry, rz = 2.0 * e1 * kx, 2.0 * e2 * ky, 2.0 * e3 * kz
         ys = self.yawspeed_sp
-        if ys == ys:
-            zx, zy, zz = qdcm_z(qconj(q))
+        if ys == ys:  # + yaw rate feed-forward along NED z in body: qdcm_z(conj(q))
+            zx, zy, zz = 2 * (ax * az + aw * ay), 2 * (ay * az - aw * ax), 1 - 2 * (ax * ax + ay * ay)
             rx, ry, rz = rx + zx * ys, ry + zy * ys, rz + zz * ys
         lx, ly, lz = self.rate_lim
-        self.rate_sp = (clamp(rx, -lx, lx), clamp(ry, -ly, ly), clamp(rz, -lz, lz))
+        self.rate_sp = (-lx if rx < -lx else lx if rx > lx else rx,
+                        -ly if ry < -ly else ly if ry > ly else ry,
+                        -lz if rz < -lz else lz if rz > lz else rz)
         return self.rate_sp
 
 
@@ -297,25 +361,38 @@ class RateControl:
         self._d = [0.0, 0.0, 0.0]
 
     def update(self, dt: float, integrate: bool = True) -> tuple:
-        r, sp, it, d = self.rates, self.rate_sp, self.int, self._d
-        last = self._last or r
-        lim = self.p.MC_RATE_INT_LIM
-        out = [0.0, 0.0, 0.0]
-        a = self.D_LPF
-        for i in range(3):
-            e = sp[i] - r[i]
-            if dt > 0.0:
-                d[i] += a * ((r[i] - last[i]) / dt - d[i])
-            if integrate and not self.saturated[i] and dt > 0.0:
-                it[i] = clamp(it[i] + e * self.ki[i] * dt, -lim, lim)
-            out[i] = (self.kp[i] * e + it[i] - self.kd[i] * d[i]) * self.J[i]
-        self._last = r
-        # gyroscopic compensation: omega x J omega
+        it, d = self.int, self._d
+        r = self.rates
         wx, wy, wz = r
+        sx, sy, sz = self.rate_sp
+        last = self._last
+        lx, ly, lz = r if last is None else last
+        lim = self.p.MC_RATE_INT_LIM
+        a = self.D_LPF
+        ex, ey, ez = sx - wx, sy - wy, sz - wz
+        if dt > 0.0:
+            d[0] += a * ((wx - lx) / dt - d[0])
+            d[1] += a * ((wy - ly) / dt - d[1])
+            d[2] += a * ((wz - lz) / dt - d[2])
+            if integrate:
+                sat = self.saturated
+                ki = self.ki
+                if not sat[0]:
+                    v = it[0] + ex * ki[0] * dt
+                    it[0] = -lim if v < -lim else lim if v > lim else v
+                if not sat[1]:
+                    v = it[1] + ey * ki[1] * dt
+                    it[1] = -lim if v < -lim else lim if v > lim else v
+                if not sat[2]:
+                    v = it[2] + ez * ki[2] * dt
+                    it[2] = -lim if v < -lim else lim if v > lim else v
+        kp, kd = self.kp, self.kd
         jx, jy, jz = self.J
-        self.torque = (out[0] + wy * wz * (jz - jy),
-                       out[1] + wz * wx * (jx - jz),
-                       out[2] + wx * wy * (jy - jx))
+        self._last = r
+        # PID x inertia, plus the gyroscopic compensation omega x J omega
+        self.torque = ((kp[0] * ex + it[0] - kd[0] * d[0]) * jx + wy * wz * (jz - jy),
+                       (kp[1] * ey + it[1] - kd[1] * d[1]) * jy + wz * wx * (jx - jz),
+                       (kp[2] * ez + it[2] - kd[2] * d[2]) * jz + wx * wy * (jy - jx))
         return self.torque
 
 
@@ -341,6 +418,7 @@ class Cascade:
         self._dt_outer = 0.0
         self._thr = (0.0, 0.0, 0.0)
         self._q_sp = (1.0, 0.0, 0.0, 0.0)
+        self._collective = self._thrust_n = 0.0
 
     def reset(self) -> None:
         self.vel_ctl.reset()
@@ -370,16 +448,17 @@ class Cascade:
             vc.vel_dot = acc
             vc.vel_sp = vel_sp
             vc.acc_ff = sp.acc
-            self._thr = vc.update(dto)
-            self._q_sp = thrust_to_attitude(self._thr, self.yaw_sp)
+            self._thr = thr = vc.update(dto)
+            self._q_sp = thrust_to_attitude(thr, self.yaw_sp)
+            self._collective = c = _sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2])
+            self._thrust_n = c * 4.0 * _MAX_THRUST_N
         self._calls += 1
-        thr = self._thr
         ac.q = q
         ac.q_sp = self._q_sp
         ac.yawspeed_sp = sp.yawspeed
         rc.rate_sp = ac.update(dt)
         rc.rates = rates
         torque = rc.update(dt)
-        self.collective = math.sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2])
-        self.thrust_n = self.collective * 4.0 * vehicle.MAX_THRUST_N
-        return self.thrust_n, torque
+        self.collective = self._collective  # of the thrust vector, which changes with the outer loops only
+        self.thrust_n = thrust_n = self._thrust_n
+        return thrust_n, torque

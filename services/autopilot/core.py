@@ -23,6 +23,9 @@ TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
 SIM_RESTART_US = 1_000_000  # sim time going back more than this: a new simulation, reset
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
+# enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
+_DISARMED, _IDLE, _TAKEOFF, _HOLD = State.DISARMED, State.IDLE, State.TAKEOFF, State.HOLD
+_OFFBOARD, _LAND, _RTL = State.OFFBOARD, State.LAND, State.RTL
 
 
 class LandDetector:
@@ -114,42 +117,43 @@ class Autopilot:
             elif t_us <= self.now_us:  # re-sent (lockstep retry) or late: same answer, no step
                 return self.motors
         dt = (t_us - self.now_us) * 1e-6 if self.steps else 0.004
-        dt = clamp(dt, 0.0, MAX_STEP_DT_S)
+        dt = 0.0 if dt < 0.0 else MAX_STEP_DT_S if dt > MAX_STEP_DT_S else dt
         self.now_us = t_us
         self.steps += 1
         est = self.est
         est.on_sensor(t_us, acc, gyro, mag, abs_pressure_hpa, fields)
         cmd = self.cmd
         h = self.health
-        h.converged = est.converged
-        h.gps_ok = est.gps_ok()
+        h.converged, h.gps_ok = est.health()
         h.battery = self.battery.remaining
-        if self.steps % GEOFENCE_EVERY == 1 or not cmd.armed:
+        armed = cmd.state is not _DISARMED
+        if self.steps % GEOFENCE_EVERY == 1 or not armed:
             self._check_geofence(h)
-        h.landed = self.land.update(t_us, cmd.armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
+        h.landed = self.land.update(t_us, armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
         cmd.update(t_us, h)
         if cmd.transitions != self._transitions_seen:
             self._enter(cmd.state)
         state = cmd.state
-        if state is State.DISARMED or state is State.IDLE or dt <= 0.0:
+        if state is _DISARMED or state is _IDLE or dt <= 0.0:
             self.ctl.reset()
             self.ctl.collective = 0.0
             self.ctl.yaw_sp = est.yaw
-            m = MOTOR_IDLE if state is State.IDLE else 0.0
+            m = MOTOR_IDLE if state is _IDLE else 0.0
             self.motors = (m, m, m, m)
         else:
             sp = self._navigate(state)
             self.sp = sp
-            landed_idle = h.landed and (state is State.LAND or (state is State.RTL and self._rtl_phase == "land"))
-            if landed_idle:
+            if h.landed and (state is _LAND or (state is _RTL and self._rtl_phase == "land")):  # landed, idle
                 self.ctl.reset()
                 self.ctl.collective = 0.0
                 m = MOTOR_IDLE
                 self.motors = (m, m, m, m)
             else:
-                thrust, torque = self.ctl.update(dt, sp, est.pos, est.vel, est.acc, est.q, est.rates, est.yaw)
-                self.motors = self.mixer.mix(thrust, torque)
-                self.ctl.rate_ctl.saturated = self.mixer.saturated
+                ctl = self.ctl
+                thrust, torque = ctl.update(dt, sp, est.pos, est.vel, est.acc, est.q, est.rates, est.yaw)
+                mixer = self.mixer
+                self.motors = mixer.mix(thrust, torque)
+                ctl.rate_ctl.saturated = mixer.saturated
         self.battery.update(dt, self.motors)
         return self.motors
 
@@ -213,23 +217,27 @@ class Autopilot:
 
     def _navigate(self, state: State) -> Setpoint:
         est = self.est
-        if state is State.OFFBOARD:
+        if state is _OFFBOARD:
             return self.offboard_sp
-        if state is State.HOLD:
+        if state is _HOLD:
             sp = self._hold_sp
             if sp is None or sp.pos is not self._hold_pos:
                 sp = self._hold_sp = Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
             return sp
-        if state is State.TAKEOFF:
+        if state is _TAKEOFF:
             if est.pos[2] <= self._hold_pos[2] + TAKEOFF_DONE_M:
                 target = self._hold_pos
                 self.cmd.takeoff_done()
                 self._enter(self.cmd.state)
                 self._hold_pos = target  # hold at the takeoff altitude, not the braking point
-            return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
-        if state is State.LAND:
+                return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+            sp = self._hold_sp  # the same setpoint every step until done (_enter clears it)
+            if sp is None or sp.pos is not self._hold_pos or sp.yaw is not self._hold_yaw:
+                sp = self._hold_sp = Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
+            return sp
+        if state is _LAND:
             return self._land_sp()
-        if state is State.RTL:
+        if state is _RTL:
             return self._rtl_sp()
         return Setpoint(pos=tuple(est.pos), yaw=est.yaw)
 

@@ -30,8 +30,16 @@ GPS_MAX_EPH_M = 5.0
 ORIGIN_FIXES = 10  # good fixes averaged into the local origin
 ACC_TRUST_BAND = 0.25  # accelerometer tilt correction fades out beyond |f|/g - 1 of this
 MAX_SENSOR_DT_S = 0.05  # a larger gap between HIL_SENSORs is not integrated
+_sqrt, _atan2, _asin = math.sqrt, math.atan2, math.asin
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_MAG_HEADING = math.atan2(mavdefs.WORLD_MAG_NED_GAUSS[1], mavdefs.WORLD_MAG_NED_GAUSS[0])  # reference heading
 # HIL_SENSOR fields_updated bits
 FU_ACC, FU_GYRO, FU_MAG, FU_BARO, FU_PALT = 0x007, 0x038, 0x1C0, 0x200, 0x800
+
+
+def _flat(m) -> tuple:
+    return (*m[0], *m[1], *m[2])
 
 
 def baro_alt_m(abs_pressure_hpa: float) -> float:
@@ -48,7 +56,7 @@ class Estimator:
 
     def reset(self) -> None:
         self.q = (1.0, 0.0, 0.0, 0.0)
-        self.R = qdcm(self.q)
+        self._r = _flat(qdcm(self.q))  # qdcm(q) by rows, flat (one 9-tuple per step)
         self.roll = self.pitch = self.yaw = 0.0
         self.rates = (0.0, 0.0, 0.0)  # body FRD, bias-corrected, rad/s
         self.gyro_bias = [0.0, 0.0, 0.0]
@@ -78,6 +86,8 @@ class Estimator:
     # -- inputs ----------------------------------------------------------------------------
     def on_sensor(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> None:
         """One HIL_SENSOR: acc m/s^2 and gyro rad/s in FRD, mag gauss FRD, pressure hPa."""
+        # the per-step hot path: the rotations (mathx.rotate, rotate_t, qdcm, qnormalize, qto_euler) are
+        # written out on the matrix elements, with the same operations in the same order
         dt = (t_us - self.t_us) * 1e-6 if self.sensor_count else 0.0
         self.t_us = t_us
         self.sensor_count += 1
@@ -90,17 +100,20 @@ class Estimator:
         if dt <= 0.0 or dt > MAX_SENSOR_DT_S:
             return
         p = self.p
-        q = self.q
-        R = self.R
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._r
         bx, by, bz = self.gyro_bias
         gx, gy, gz = gyro[0] - bx, gyro[1] - by, gyro[2] - bz
         # --- accelerometer: measured vs expected specific-force direction (body frame) ---
         ex = ey = ez = 0.0
-        an = math.sqrt(ax * ax + ay * ay + az * az)
+        an = _sqrt(ax * ax + ay * ay + az * az)
         if an > 1e-3:
             ga = self._gps_acc
-            rx, ry, rz = rotate_t(R, (ga[0], ga[1], ga[2] - G))  # expected f in body
-            rn = math.sqrt(rx * rx + ry * ry + rz * rz)
+            v0, v1, v2 = ga[0], ga[1], ga[2] - G
+            # expected f in body: rotate_t(R, (ga_n, ga_e, ga_d - g))
+            rx = r00 * v0 + r10 * v1 + r20 * v2
+            ry = r01 * v0 + r11 * v1 + r21 * v2
+            rz = r02 * v0 + r12 * v1 + r22 * v2
+            rn = _sqrt(rx * rx + ry * ry + rz * rz)
             trust = 1.0 - abs(an / G - 1.0) / ACC_TRUST_BAND
             if rn > 1e-3 and trust > 0.0:
                 k = p.EKF_ATT_KP * trust / (an * rn)
@@ -109,30 +122,40 @@ class Estimator:
                 ez = (ax * ry - ay * rx) * k
         # --- magnetometer: heading only ---
         if fields & FU_MAG:
-            mn, me, _md = rotate(R, mag)
+            m0, m1, m2 = mag
+            mn = r00 * m0 + r01 * m1 + r02 * m2  # rotate(R, mag)[0:2]
+            me = r10 * m0 + r11 * m1 + r12 * m2
             if mn * mn + me * me > 1e-6:
-                ref = mavdefs.WORLD_MAG_NED_GAUSS
-                err = math.atan2(me, mn) - math.atan2(ref[1], ref[0])
-                err = (err + math.pi) % (2.0 * math.pi) - math.pi
-                cx, cy, cz = R[2][0], R[2][1], R[2][2]  # NED z in body = third row of R
-                k = -p.EKF_MAG_KP * err
-                ex += cx * k
-                ey += cy * k
-                ez += cz * k
+                err = _atan2(me, mn) - _MAG_HEADING
+                err = (err + _PI) % _TWO_PI - _PI
+                k = -p.EKF_MAG_KP * err  # along NED z in body = third row of R
+                ex += r20 * k
+                ey += r21 * k
+                ez += r22 * k
         ki = p.EKF_ATT_KI * dt
         self.gyro_bias[0] = bx - ex * ki
         self.gyro_bias[1] = by - ey * ki
         self.gyro_bias[2] = bz - ez * ki
         self.rates = (gx, gy, gz)
         wx, wy, wz = (gx + ex) * 0.5 * dt, (gy + ey) * 0.5 * dt, (gz + ez) * 0.5 * dt
-        w, x, y, z = q
-        q = (w - x * wx - y * wy - z * wz, x + w * wx + y * wz - z * wy,
-             y + w * wy - x * wz + z * wx, z + w * wz + x * wy - y * wx)
-        self.q = q = qnormalize(q)
-        self.R = R = qdcm(q)
-        # --- position / velocity prediction ---
-        fn, fe, fd = rotate(R, acc)
-        an_, ae_, ad_ = fn, fe, fd + G
+        w, x, y, z = self.q
+        w, x, y, z = (w - x * wx - y * wy - z * wz, x + w * wx + y * wz - z * wy,
+                      y + w * wy - x * wz + z * wx, z + w * wz + x * wy - y * wx)
+        n = _sqrt(w * w + x * x + y * y + z * z)  # qnormalize
+        if n < 1e-12:
+            w, x, y, z = 1.0, 0.0, 0.0, 0.0
+        else:
+            w, x, y, z = w / n, x / n, y / n, z / n
+        self.q = (w, x, y, z)
+        # qdcm(q)
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        self._r = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        # --- position / velocity prediction: rotate(R, acc) + gravity ---
+        an_ = r00 * ax + r01 * ay + r02 * az
+        ae_ = r10 * ax + r11 * ay + r12 * az
+        ad_ = (r20 * ax + r21 * ay + r22 * az) + G
         self.acc = (an_, ae_, ad_)
         pos, vel = self.pos, self.vel
         h = 0.5 * dt * dt
@@ -150,7 +173,19 @@ class Estimator:
                 kb = p.EKF_BARO_K
                 pos[2] += kb * err
                 vel[2] += kb * 0.5 * err
-        self.roll, self.pitch, self.yaw = qto_euler(q)
+        # qto_euler(q) on the same matrix elements (2 (wx + yz) = r21, 1 - 2 (x^2 + y^2) = r22, ...)
+        self.roll = _atan2(r21, r22)
+        s = -r20
+        self.pitch = _asin(-1.0 if s < -1.0 else 1.0 if s > 1.0 else s)
+        self.yaw = _atan2(r10, r00)
+
+    def health(self) -> tuple[bool, bool]:
+        """(``converged``, ``gps_ok()``) with one GPS check (the core's per-step health)."""
+        t = self.t_us
+        gps_ok = self.gps_good_since_us >= 0 and t - self.gps_t_us <= GPS_TIMEOUT_US
+        return (self.att_ok and self.origin_set and gps_ok
+                and t - self.gps_good_since_us >= self.p.EKF_CONV_S * 1e6
+                and self.gps_innov_m < 3.0), gps_ok
 
     def _init_attitude(self, acc, mag) -> None:
         ax, ay, az = acc
@@ -175,7 +210,7 @@ class Estimator:
         if decl:
             q = qmul((math.cos(decl / 2), 0.0, 0.0, math.sin(decl / 2)), q)
         self.q = q
-        self.R = qdcm(q)
+        self._r = _flat(qdcm(q))
         self.roll, self.pitch, self.yaw = qto_euler(q)
         self.att_ok = True
 
@@ -247,6 +282,12 @@ class Estimator:
         self.origin_set = True
 
     # -- outputs ---------------------------------------------------------------------------
+    @property
+    def R(self) -> tuple:
+        """Rotation matrix (rows) body -> NED of the attitude ``q`` (mathx.qdcm)."""
+        r = self._r
+        return (r[0:3], r[3:6], r[6:9])
+
     def gps_ok(self, t_us: int | None = None) -> bool:
         t = self.t_us if t_us is None else t_us
         return self.gps_good_since_us >= 0 and t - self.gps_t_us <= GPS_TIMEOUT_US
