@@ -37,11 +37,14 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
 ZENOH_MODES = {
     "client": {"mode": "client"},  # every service a client of the hub: two hops per message
     "peer": PEER_MODE,  # the launcher's default: discovery through the hub, then direct
+    "peer-lowlatency": {**PEER_MODE, "low_latency": True},  # Zenoh's low-latency transport everywhere
 }
 
 
-def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float, zenoh_mode: str = "client") -> dict:
-    with local_stack(drones=drones, clock=clock, zenoh=ZENOH_MODES[zenoh_mode]) as stack:
+def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float, zenoh_mode: str = "client",
+            physics_args: str = "") -> dict:
+    with local_stack(drones=drones, clock=clock, zenoh=ZENOH_MODES[zenoh_mode],
+                     extra={"physics": physics_args.split()}) as stack:
         session = stack.session
         watch = ClockWatch(session, stack.cfg.run)
         alive = {}
@@ -68,7 +71,7 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             c1, w1 = watch.last, watch.t_recv
             rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
             return {
-                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
+                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "physics_args": physics_args, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
                 "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
@@ -90,21 +93,27 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
     p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["peer"],
                    help="client: through the hub; peer: gossip discovery, then direct (measured side by side)")
+    p.add_argument("--physics-args", nargs="+", default=[""], metavar="ARGS",
+                   help="extra `skylane physics` arguments, one quoted string per variant (measured side by side), "
+                        "e.g. '' '--step-in-main'")
+    p.add_argument("--repeat", type=int, default=1, help="measure every configuration this many times, interleaved")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rows, results = [], []
-    for n, mode in [(n, m) for n in args.drones for m in args.zenoh_mode]:
-        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode)
+    configs = [(n, m, pa) for _ in range(args.repeat) for n in args.drones for m in args.zenoh_mode
+               for pa in args.physics_args]
+    head = ["drones", "clock", "zenoh", "physics args", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
+    for n, mode, physics_args in configs:
+        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, physics_args)
         results.append(r)
         holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
-        rows.append([n, r["clock"], mode, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
+        rows.append([n, r["clock"], mode, physics_args or "-", f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
                      f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
                      f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
-        print(table(rows[-1:], ["drones", "clock", "zenoh", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB",
-                                "RTF>=1"]), flush=True)
+        print(table(rows[-1:], head), flush=True)
     print()
-    print(table(rows, ["drones", "clock", "zenoh", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]))
+    print(table(rows, head))
     print("CPU is percent of one core summed over every process of the stack (hub, physics, autopilots).")
     write_json(args.json, {"bench": "rtf", "results": results})
     return 0

@@ -17,8 +17,12 @@ so an autopilot should answer a repeated ``time_usec`` again with the same reply
 integrating it twice). Only the first reply carrying the pending ``time_usec`` counts.
 Real time: steps on absolute wall deadlines, holding each vehicle's latest command.
 
-Threads: Zenoh callbacks only record replies, tokens and requests under one Condition; the
-main thread owns PyBullet and does all stepping and publishing.
+Threads: Zenoh callbacks record replies, tokens and requests under one Condition. In lockstep
+the callback that delivers the last reply of a step "claims" it (under the Condition) and steps
+PyBullet itself, under ``_sim_lock``, then puts the next step's sensor frames before it publishes
+telemetry: no thread hand-off on the critical path. The main thread runs the timeouts, re-sends,
+commands and pauses, and steps when a claim was declined (paused, a command queued) or after a
+vehicle was declared lost. Real time: the main thread does all stepping and publishing.
 """
 
 from __future__ import annotations
@@ -74,8 +78,13 @@ class PhysicsSettings:
     gusts: bool = False
     service: str = "physics"
     express: bool = False  # sim_sensor puts: no batching, blocking congestion control, real-time priority
+    step_in_callback: bool = True  # lockstep: the last reply's callback steps (False: the main thread steps)
+    actuator_sub: str = "per-vehicle"  # "per-vehicle": one subscriber per vehicle; "wildcard": one for all
+    direct_callbacks: bool = False  # actuator callbacks on Zenoh's network thread (indirect=False, unstable API)
 
     def validate(self) -> None:
+        if self.actuator_sub not in ("per-vehicle", "wildcard"):
+            raise ValueError(f"actuator_sub: {self.actuator_sub!r} is not 'per-vehicle' or 'wildcard'")
         if self.clock not in runspec.CLOCKS:
             raise ValueError(f"clock: {self.clock!r} is not one of {runspec.CLOCKS}")
         CoreConfig(rate_hz=self.rate_hz, gps_hz=self.gps_hz).validate()
@@ -129,6 +138,8 @@ class Run:
     rt_base_step: int = 0
     nudge_wall: float = 0.0  # last offer of the pending step while no vehicle is live
     collisions: int = 0
+    claimed_usec: int = -1  # the pending step someone has claimed to step (under the Condition)
+    closed: bool = False  # the core is closed (under _sim_lock): nobody steps it again
 
 
 def vehicle_wire(run: Run, i: int) -> dict:
@@ -151,6 +162,7 @@ class PhysicsAdapter:
         self.default_world = world
         self.rejects = codec.Rejects(log)
         self._cv = threading.Condition()
+        self._sim_lock = threading.Lock()  # PyBullet and the stepping of a run: one stepper at a time
         self._commands: collections.deque = collections.deque()
         self._tokens: set[int] = set()
         self._run: Run | None = None
@@ -212,9 +224,24 @@ class PhysicsAdapter:
                 if i in self._tokens:
                     run.links[i].alive = True
                     run.links[i].since_wall = now
-        for i in range(n):
-            run.decl.append(s.declare_subscriber(keys.uav_key(rid, i, "sim_actuator"),
-                                                 lambda smp, i=i, r=run: self._on_actuator(r, i, smp)))
+        indirect = not self.s.direct_callbacks
+        if self.s.actuator_sub == "wildcard":
+            ids = {keys.uav_key(rid, i, "sim_actuator"): i for i in range(n)}
+
+            def on_any(smp, r=run, ids=ids):
+                i = ids.get(str(smp.key_expr))
+                if i is None:
+                    self.rejects.reject(str(smp.key_expr), "not a vehicle of this run")
+                    return
+                self._on_actuator(r, i, smp)
+
+            run.decl.append(s.declare_subscriber(keys.uav_wildcard(rid, "sim_actuator"),
+                                                 zenoh.handlers.Callback(on_any, indirect=indirect)))
+        else:
+            for i in range(n):
+                run.decl.append(s.declare_subscriber(
+                    keys.uav_key(rid, i, "sim_actuator"),
+                    zenoh.handlers.Callback(lambda smp, i=i, r=run: self._on_actuator(r, i, smp), indirect=indirect)))
         run.decl.append(s.declare_subscriber(keys.run_key(rid, "safety_estop"),
                                              lambda smp, r=run: self._on_estop(r, smp)))
         run.rt_base_wall, run.rt_base_step = now, 0
@@ -223,6 +250,8 @@ class PhysicsAdapter:
         return run
 
     def _end_run(self, run: Run) -> None:
+        with self._sim_lock:  # waits for a step in progress in a callback; then nobody steps this run again
+            run.closed = True
         runtime.undeclare_all(run.decl)
         run.core.close()
         log.info("run %s ended at t=%.3f s (step %d)", run.spec.run_id, run.core.t_sim_s, run.core.step_count)
@@ -277,13 +306,18 @@ class PhysicsAdapter:
                 if link.token_gone:
                     return  # its token went away: a stray reply does not bring it back
                 self._set_alive(run, uav, True, "it answered")
+            claimed = False
             if cmd.time_usec == run.awaiting_usec and not link.answered:
                 link.answered = True
                 link.step_cmd = cmd
                 if all(lk.answered or not lk.alive for lk in run.links):
-                    self._cv.notify_all()
+                    claimed = self.s.step_in_callback and self._claim(run)
+                    if not claimed:
+                        self._cv.notify_all()
             elif link.resend:
                 self._cv.notify_all()
+        if claimed:
+            self._advance(run)
 
     def _on_estop(self, run: Run, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(messages.EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
@@ -437,7 +471,44 @@ class PhysicsAdapter:
                 "starts_enu_m": [list(s) for s in spec.starts]}
 
     # -- lockstep ----------------------------------------------------------------------------------
+    def _claim(self, run: Run) -> bool:
+        """Under the lock: take the pending step for stepping, if every live vehicle answered it and
+        nothing (a pause, a queued command, the run ending) should run first. One claimer per step."""
+        if (run is not self._run or self.paused or self._commands or not run.started or run.awaiting_usec < 0
+                or run.claimed_usec == run.awaiting_usec or run.spec.clock != "lockstep"):
+            return False
+        links = run.links
+        if not any(lk.alive for lk in links) or not all(lk.answered or not lk.alive for lk in links):
+            return False
+        run.claimed_usec = run.awaiting_usec
+        return True
+
+    def _advance(self, run: Run) -> None:
+        """Step a claimed lockstep step, then make the next one pending and put its sensor frames;
+        telemetry and collision events go out after them, off the critical path."""
+        with self._sim_lock:
+            if run.closed:
+                return
+            core = run.core
+            with self._cv:
+                cmds = [lk.step_cmd.motors if (lk.alive and lk.answered and lk.step_cmd is not None)
+                        else (0.0, 0.0, 0.0, 0.0) for lk in run.links]
+            for i, m in enumerate(cmds):
+                core.set_motor_commands(i, m)
+            events = core.step()
+            self._steps += 1
+            payloads = self._prepare_step(run, core.time_usec)
+            try:
+                for pub, pl in zip(run.sensor_pubs, payloads):
+                    pub.put(pl)
+            except Exception as exc:  # the run is being undeclared
+                log.debug("sim_sensor put failed: %s", exc)
+                return
+            self._after_step(run, events)
+
     def _lockstep_once(self, run: Run, stop: threading.Event) -> None:
+        """The main thread's share of lockstep: start (or re-enter) the pending step, then watch it:
+        time out silent vehicles, re-send, and step when a claim is left to it."""
         core, links = run.core, run.links
         with self._cv:
             live = sum(lk.alive for lk in links)
@@ -446,7 +517,6 @@ class PhysicsAdapter:
                 self._cv.wait(IDLE_CLOCK_S)
             else:
                 run.started = True
-        t_usec = core.time_usec
         if waiting:
             # no step without live vehicles; but offer the pending step's frames at the idle rate, so an
             # autopilot that was lost by a timeout (its token still there) or that has just rebound to
@@ -454,16 +524,26 @@ class PhysicsAdapter:
             now = time.monotonic()
             if now - run.nudge_wall >= IDLE_CLOCK_S:
                 run.nudge_wall = now
-                if run.awaiting_usec != t_usec:
-                    self._prepare_step(run, t_usec)
-                for i, lk in enumerate(links):
-                    if not lk.token_gone and not lk.answered:
-                        run.sensor_pubs[i].put(run.pending[i])
+                with self._sim_lock:
+                    if run.closed:
+                        return
+                    if run.awaiting_usec != core.time_usec:
+                        self._prepare_step(run, core.time_usec)
+                with self._cv:
+                    offers = [(run.sensor_pubs[i], run.pending[i]) for i, lk in enumerate(links)
+                              if not lk.token_gone and not lk.answered]
+                for pub, pl in offers:
+                    pub.put(pl)
             self._idle_clock(run)
             return
-        if run.awaiting_usec != t_usec:
-            for i, pl in enumerate(self._prepare_step(run, t_usec)):
-                run.sensor_pubs[i].put(pl)
+        with self._sim_lock:
+            if run.closed:
+                return
+            fresh = run.awaiting_usec != core.time_usec
+            payloads = self._prepare_step(run, core.time_usec) if fresh else None
+        if fresh:
+            for pub, pl in zip(run.sensor_pubs, payloads):
+                pub.put(pl)
         else:  # re-entering a pending step (after a pause or a wait): restart the timeouts, re-send
             now = time.monotonic()
             with self._cv:
@@ -476,46 +556,48 @@ class PhysicsAdapter:
         while True:
             resend = []
             lost = []
+            claimed = False
             with self._cv:
                 if self._commands or stop.is_set() or self.paused or run is not self._run:
                     return  # the pending step stays pending; its frames are re-sent if needed
                 now = time.monotonic()
+                t_usec = run.awaiting_usec
                 waiting_for = [i for i, lk in enumerate(links) if lk.alive and not lk.answered]
                 if not waiting_for:
                     if not any(lk.alive for lk in links):
                         return  # every vehicle was lost: the step stays pending until one is live again
-                    break
-                next_wake = now + timeout
-                for i in waiting_for:
-                    lk = links[i]
-                    if now - lk.since_wall >= timeout:
-                        lost.append(i)
+                    claimed = self._claim(run)
+                    if not claimed:  # a callback is stepping it: wait for the next pending step
+                        self._cv.wait(timeout * RESEND_FRACTION)
                         continue
-                    if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
-                        lk.resent = lk.resent or not lk.resend
-                        lk.resend = False
-                        lk.sent_wall = now
-                        resend.append(i)
-                    next_wake = min(next_wake, lk.since_wall + timeout,
-                                    lk.sent_wall + resend_after if not lk.resent else next_wake)
-                for i in lost:
-                    self._set_alive(run, i, False, f"no answer to t={t_usec} us within {timeout} s")
-                if not resend and not lost:
-                    self._cv.wait(max(0.0, next_wake - now))
-                    continue
-            for i in resend:
-                run.sensor_pubs[i].put(run.pending[i])
-        # every live vehicle answered: apply and step
-        with self._cv:
-            for i, lk in enumerate(links):
-                if lk.alive and lk.answered and lk.step_cmd is not None:
-                    core.set_motor_commands(i, lk.step_cmd.motors)
                 else:
-                    core.set_motor_commands(i, (0.0, 0.0, 0.0, 0.0))
-        self._step(run)
+                    next_wake = now + timeout
+                    for i in waiting_for:
+                        lk = links[i]
+                        if now - lk.since_wall >= timeout:
+                            lost.append(i)
+                            continue
+                        if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
+                            lk.resent = lk.resent or not lk.resend
+                            lk.resend = False
+                            lk.sent_wall = now
+                            resend.append((run.sensor_pubs[i], run.pending[i]))
+                        next_wake = min(next_wake, lk.since_wall + timeout,
+                                        lk.sent_wall + resend_after if not lk.resent else next_wake)
+                    for i in lost:
+                        self._set_alive(run, i, False, f"no answer to t={t_usec} us within {timeout} s")
+                    if not resend and not lost:
+                        self._cv.wait(max(0.0, next_wake - now))
+                        continue
+            if claimed:
+                self._advance(run)
+                continue
+            for pub, pl in resend:
+                pub.put(pl)
 
     def _prepare_step(self, run: Run, t_usec: int) -> list[bytes]:
-        """Build (and cache) the sensor payloads of the step at ``t_usec``; it becomes the pending step."""
+        """Build (and cache) the sensor payloads of the step at ``t_usec``; it becomes the pending step.
+        Under ``_sim_lock`` (it reads the core)."""
         payloads = [self._sensor_payload(run, i, t_usec) for i in range(len(run.links))]
         now = time.monotonic()
         with self._cv:
@@ -550,10 +632,15 @@ class PhysicsAdapter:
                     self._set_alive(run, i, False, f"no actuator message within {timeout} s")
                 cmd = lk.latest.motors if (lk.alive and lk.latest is not None) else (0.0, 0.0, 0.0, 0.0)
                 core.set_motor_commands(i, cmd)
-        t_usec = core.time_usec
-        for i in range(len(run.links)):
-            run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
-        self._step(run)
+        with self._sim_lock:
+            if run.closed:
+                return
+            t_usec = core.time_usec
+            for i in range(len(run.links)):
+                run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
+            events = core.step()
+            self._steps += 1
+            self._after_step(run, events)
 
     # -- shared ------------------------------------------------------------------------------------
     def _sensor_payload(self, run: Run, i: int, t_usec: int) -> bytes:
@@ -571,10 +658,9 @@ class PhysicsAdapter:
             parts.append(pk.obstacles(t_usec, d.ranges, core.config.ray_range_m))
         return b"".join(parts)
 
-    def _step(self, run: Run) -> None:
+    def _after_step(self, run: Run, events) -> None:
+        """Collision events and (at the telemetry rate) telemetry of the step just taken."""
         core = run.core
-        events = core.step()
-        self._steps += 1
         for e in events:
             run.collisions += 1
             log.warning("run %s: t=%.3f s vehicle %d collided with %s at %s", run.spec.run_id, core.t_sim_s,

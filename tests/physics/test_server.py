@@ -66,9 +66,15 @@ class Stack:
         return codes
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path, "--drones", "2", "--seed", "3", "--wait-for", "2")
+# lockstep threading variants: the last reply's callback steps (default), or the main thread steps with
+# one wildcard actuator subscriber; both must behave the same
+VARIANTS = {"callback": (), "main-wildcard": ("--step-in-main", "--actuator-sub", "wildcard")}
+
+
+@pytest.fixture(params=sorted(VARIANTS))
+def stack(tmp_path, request):
+    s = Stack(tmp_path, "--drones", "2", "--seed", "3", "--wait-for", "2", *VARIANTS[request.param])
+    s.variant = VARIANTS[request.param]
     yield s
     codes = s.close()
     assert codes == [0, 0], s.log()
@@ -203,7 +209,9 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     b = _record(stack, "again", 400)
     assert a == b
     assert stack.stop_physics() == 0
-    stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", name="physics2")
+    # a fresh process that steps in the other thread: the same steps, bit for bit
+    other = VARIANTS["main-wildcard"] if not stack.variant else VARIANTS["callback"]
+    stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *other, name="physics2")
     c = _record(stack, "default", 400)
     assert a == c
     # a different seed: different noise
