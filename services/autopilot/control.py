@@ -172,44 +172,44 @@ by the wound-up drag compensation.
             a2 = a if a2 != a2 else a2 + a
         elif a2 != a2:
             a2 = 0.0
-        err = [e0, e1, e2]
-        acc = [a0, a1, a2]
         # acceleration saturation (the anti-windup below sees the unsaturated request)
-        req_x, req_y = acc[0], acc[1]
-        axy = _hypot(acc[0], acc[1])
+        req_x, req_y = a0, a1
+        axy = _hypot(a0, a1)
         if axy > p.MPC_ACC_HOR_MAX:
             s = p.MPC_ACC_HOR_MAX / axy
-            acc[0] *= s
-            acc[1] *= s
-        req_z = acc[2]
+            a0 *= s
+            a1 *= s
+        req_z = a2
         lo, hi = -p.MPC_ACC_UP_MAX, p.MPC_ACC_DOWN_MAX
-        acc[2] = lo if req_z < lo else hi if req_z > hi else req_z
-        if (req_z < acc[2] and err[2] < 0.0) or (req_z > acc[2] and err[2] > 0.0):
-            err[2] = 0.0  # acceleration-limited: do not wind the vertical integrator
-        self.acc_sp = (acc[0], acc[1], acc[2])
+        a2 = lo if req_z < lo else hi if req_z > hi else req_z
+        if (req_z < a2 and e2 < 0.0) or (req_z > a2 and e2 > 0.0):
+            e2 = 0.0  # acceleration-limited: do not wind the vertical integrator
+        self.acc_sp = (a0, a1, a2)
         # acceleration -> thrust direction with tilt limit (PositionControl::_accelerationControl)
-        bx, by, bz = -acc[0], -acc[1], G
-        n = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = -a0, -a1, G
+        n = _sqrt(bx * bx + by * by + bz * bz)
         bx, by, bz = bx / n, by / n, bz / n
         if bz < self.cos_tilt_max:
-            rn = math.hypot(bx, by)
+            rn = _hypot(bx, by)
             if rn < 1e-9:
                 bx, by, rn = 1.0, 0.0, 1.0
-            st, ct = math.sin(self.tilt_max), math.cos(self.tilt_max)
+            st, ct = _sin(self.tilt_max), _cos(self.tilt_max)
             bx, by, bz = st * bx / rn, st * by / rn, ct
-        thrust_ned_z = acc[2] * (hover / G) - hover
+        thrust_ned_z = a2 * (hover / G) - hover
         coll = thrust_ned_z / bz
-        coll = min(coll, -p.MPC_THR_MIN)
+        thr_min, thr_max = p.MPC_THR_MIN, p.MPC_THR_MAX
+        c_max = -thr_min
+        coll = c_max if c_max < coll else coll  # min(coll, -MPC_THR_MIN)
         tx, ty, tz = bx * coll, by * coll, bz * coll
         # vertical anti-windup
-        if (tz >= -p.MPC_THR_MIN and err[2] >= 0.0) or (tz <= -p.MPC_THR_MAX and err[2] <= 0.0):
-            err[2] = 0.0
+        if (tz >= -thr_min and e2 >= 0.0) or (tz <= -thr_max and e2 <= 0.0):
+            e2 = 0.0
         # horizontal thrust limit after prioritising vertical
-        if tz < -p.MPC_THR_MAX:
-            tz = -p.MPC_THR_MAX
-        mxy2 = p.MPC_THR_MAX * p.MPC_THR_MAX - tz * tz
-        mxy = math.sqrt(mxy2) if mxy2 > 0.0 else 0.0
-        txy = math.hypot(tx, ty)
+        if tz < -thr_max:
+            tz = -thr_max
+        mxy2 = thr_max * thr_max - tz * tz
+        mxy = _sqrt(mxy2) if mxy2 > 0.0 else 0.0
+        txy = _hypot(tx, ty)
         if txy > mxy:
             s = mxy / txy
             tx, ty = tx * s, ty * s
@@ -220,14 +220,14 @@ by the wound-up drag compensation.
         k = G / hover
         px, py = tx * k, ty * k
         if req_x * req_x + req_y * req_y > (px * px + py * py) * 1.0001 + 1e-6:
-            err[0] = err[1] = 0.0
-        ix, iy = it[0] + err[0] * ki_xy * dt, it[1] + err[1] * ki_xy * dt
-        n = math.hypot(ix, iy)
+            e0 = e1 = 0.0
+        ix, iy = it[0] + e0 * ki_xy * dt, it[1] + e1 * ki_xy * dt
+        n = _hypot(ix, iy)
         lim = p.MPC_XY_INT_LIM
         if n > lim:
             ix, iy = ix * lim / n, iy * lim / n
         it[0], it[1] = ix, iy
-        iz = it[2] + err[2] * ki_z * dt
+        iz = it[2] + e2 * ki_z * dt
         it[2] = -G if iz < -G else G if iz > G else iz
         return self.thr_sp
 
@@ -235,16 +235,16 @@ by the wound-up drag compensation.
 def thrust_to_attitude(thr_sp: tuple, yaw_sp: float) -> tuple:
     """Attitude quaternion whose body z axis opposes ``thr_sp`` with heading ``yaw_sp`` (ControlMath::bodyzToAttitude)."""
     tx, ty, tz = thr_sp
-    n = math.sqrt(tx * tx + ty * ty + tz * tz)
+    n = _sqrt(tx * tx + ty * ty + tz * tz)
     if n < 1e-6:
         zx, zy, zz = 0.0, 0.0, 1.0
     else:
         zx, zy, zz = -tx / n, -ty / n, -tz / n
-    yc = (-math.sin(yaw_sp), math.cos(yaw_sp), 0.0)
-    xx, xy, xz = yc[1] * zz - yc[2] * zy, yc[2] * zx - yc[0] * zz, yc[0] * zy - yc[1] * zx
+    y0, y1, y2 = -_sin(yaw_sp), _cos(yaw_sp), 0.0
+    xx, xy, xz = y1 * zz - y2 * zy, y2 * zx - y0 * zz, y0 * zy - y1 * zx
     if zz < 0.0:
         xx, xy, xz = -xx, -xy, -xz
-    xn = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xn = _sqrt(xx * xx + xy * xy + xz * xz)
     if xn < 1e-6:
         xx, xy, xz, xn = 0.0, 0.0, 1.0, 1.0
     xx, xy, xz = xx / xn, xy / xn, xz / xn

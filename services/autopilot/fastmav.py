@@ -87,6 +87,25 @@ def split_frames(data: bytes) -> list[tuple[int, int, int, bytes, bytes]]:
     return out
 
 
+_CRC_EXTRA_REV = {mid: _REV8_1[extra] for mid, extra in _CRC_EXTRA.items()}
+
+
+def split_payloads(data: bytes) -> list[tuple[int, bytes]]:
+    """``split_frames`` for the sim payload hot path: [(msgid, payload)] only, the same checks (the same
+    ``FrameError`` on garbage, truncation, unknown message id or bad CRC)."""
+    n = len(data)
+    if n >= 12 and data[0] == STX2:  # the common case: one frame
+        plen = data[1]
+        end = 12 + plen + (13 if data[2] & 1 else 0)
+        if end == n:
+            msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+            extra = _CRC_EXTRA_REV.get(msgid)
+            if extra is not None and _REV16[crc_hqx(data[1:10 + plen].translate(_REV8) + extra, 0xFFFF)] == (
+                    data[10 + plen] | (data[11 + plen] << 8)):
+                return [(msgid, data[10:10 + plen])]
+    return [(f[0], f[3]) for f in split_frames(data)]  # several frames, or an error to report
+
+
 def _pad(payload: bytes, size: int) -> bytes:
     if len(payload) < size:
         return payload + bytes(size - len(payload))

@@ -96,22 +96,21 @@ class MavlinkInterface:
         HIL_ACTUATOR_CONTROLS reply frames (or a rejection reason). Only what the motor outputs need
         happens here; call ``sim_after`` (under the same lock) once the replies are on the wire."""
         try:
-            frames = fastmav.split_frames(payload)
+            frames = _split_payloads(payload)
         except fastmav.FrameError as exc:
             self.counts["bad_frames"] += 1
             return [], str(exc)
         ap = self.ap
         sensors = None
         n_gps = 0
-        for frame in frames:
-            msgid = frame[0]
+        for msgid, body in frames:
             if msgid == _HIL_SENSOR_ID:
                 if sensors is None:
-                    sensors = [frame[3]]
+                    sensors = [body]
                 else:
-                    sensors.append(frame[3])
+                    sensors.append(body)
             elif msgid == _HIL_GPS_ID:
-                g = _decode_gps(frame[3])
+                g = _decode_gps(body)
                 # wire order: time_usec lat lon alt eph epv vel vn ve vd cog fix sats id yaw
                 ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
                 n_gps += 1
@@ -119,7 +118,7 @@ class MavlinkInterface:
                 est = ap.est
                 if est.origin_set and est.att_ok:  # compared after the reply, with the estimate of now
                     p, v = est.pos, est.vel
-                    self._truth_pending.append((frame[3], est.q, (p[0], p[1], p[2]), (v[0], v[1], v[2]),
+                    self._truth_pending.append((body, est.q, (p[0], p[1], p[2]), (v[0], v[1], v[2]),
                                                 est.origin_lat_deg, est.origin_lon_deg, est.origin_alt_m))
         self._after_gps += n_gps
         if sensors is None:
@@ -573,6 +572,7 @@ def _i16(v: float) -> int:
 _HIL_SENSOR_ID = fastmav.HIL_SENSOR_ID
 _HIL_GPS_ID = fastmav.HIL_GPS_ID
 _HIL_STATE_QUATERNION_ID = fastmav.HIL_STATE_QUATERNION_ID
+_split_payloads = fastmav.split_payloads
 _decode_sensor = fastmav.decode_hil_sensor
 _decode_gps = fastmav.decode_hil_gps
 _DISARMED = State.DISARMED

@@ -255,3 +255,27 @@ def test_given_adapter_lock_when_held_by_a_client_then_sensor_waits_for_it():
         assert th.is_alive() and log == []
     th.join(5.0)
     assert not th.is_alive() and log[0][0] == "actuator"
+
+
+def test_given_sim_payloads_when_split_fast_then_same_as_split_frames_including_errors():
+    ep = MavEndpoint(0, 0)
+    m = mavdefs.WORLD_MAG_NED_GAUSS
+    sensor = ep.pack(mavlink.MAVLink_hil_sensor_message(5, 0.1, 0.0, -9.8, 0.0, 0.0, 0.0, *m, 955.0, 0.0, 500.0, 15.0,
+                                                        0x1FFF, 0))
+    gps = ep.pack(mavlink.MAVLink_hil_gps_message(5, 3, 473_977_418, 85_455_939, 488_000, 80, 65535, 0, 1, 2, 3,
+                                                  65535, 12))
+    bad_crc = sensor[:-1] + bytes(((sensor[-1] + 1) & 0xFF,))
+    unknown = bytearray(sensor)
+    unknown[7:10] = (0xFE, 0xFE, 0x00)
+    cases = [sensor, gps, sensor + gps, gps + sensor, sensor[:-3], bad_crc, bytes(unknown), b"\x00" + sensor,
+             sensor + b"\xfd", b"", b"\xfd\x01"]
+    for data in cases:
+        try:
+            want = [(f[0], f[3]) for f in fastmav.split_frames(data)]
+        except fastmav.FrameError as exc:
+            with pytest.raises(fastmav.FrameError) as got:
+                fastmav.split_payloads(data)
+            assert str(got.value) == str(exc)
+        else:
+            assert fastmav.split_payloads(data) == want
+    assert fastmav.split_payloads(sensor)[0][0] == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
