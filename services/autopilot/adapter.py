@@ -192,7 +192,8 @@ class AutopilotAdapter:
         data = sample.payload.to_bytes()
         self._sim_payloads += 1
         with self.lock:
-            replies, err = self.iface.sim_reply(data)
+            iface = self.iface
+            replies, err = iface.sim_reply(data)
         if err is not None:
             self.rejects.reject(str(sample.key_expr), err)
             return
@@ -204,9 +205,11 @@ class AutopilotAdapter:
             except Exception as exc:  # rebinding or closing
                 log.debug("sim_actuator put failed: %s", exc)
                 return
+            self.steps += len(replies)
         with self.lock:
-            tele = self.iface.sim_after()
-        self.steps += len(replies)
+            if iface is not self.iface:  # reset in between (a run announcement): its telemetry is stale
+                return
+            tele = iface.sim_after()
         if tele:
             self._broadcast(tele)
 

@@ -279,3 +279,24 @@ def test_given_sim_payloads_when_split_fast_then_same_as_split_frames_including_
         else:
             assert fastmav.split_payloads(data) == want
     assert fastmav.split_payloads(sensor)[0][0] == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+
+
+def test_given_vehicle_reset_between_reply_and_telemetry_when_sensor_handled_then_stale_telemetry_dropped():
+    adapter = AutopilotAdapter(None, AutopilotSettings(vehicle_id=0, udp=False))
+    log: list = []
+    adapter._act_pub = _Pub("actuator", log)
+    adapter._out_pub = _Pub("mavlink_out", log)
+    old = adapter.iface
+    sim_reply = old.sim_reply
+
+    def reply_then_reset(data):
+        out = sim_reply(data)
+        adapter.iface = MavlinkInterface(adapter.ap, 0)  # as apply_announce does, once the lock is free
+        return out
+
+    old.sim_reply = reply_then_reset
+    m = mavdefs.WORLD_MAG_NED_GAUSS
+    adapter._on_sensor(_Sample(MavEndpoint(0, 0).pack(mavlink.MAVLink_hil_sensor_message(
+        1_000_000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, *m, 955.0, 0.0, 500.0, 15.0, 0x1FFF, 0))))
+    assert [x[0] for x in log] == ["actuator"] and adapter.steps == 1
+    assert adapter.iface.counts["hil_sensor"] == 0
