@@ -130,7 +130,7 @@ class MavlinkInterface:
         for body in sensors:
             s = _decode_sensor(body)
             t_us = s[0]
-            m = step(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]), s[10], s[14])
+            m = step(t_us, s[1:4], s[4:7], s[7:10], s[10], s[14])  # acc, gyro, mag, hPa, fields
             replies.append(pack(t_us, m[0], m[1], m[2], m[3], _MODE_ARMED if ap.cmd.state is not _DISARMED else _MODE))
         if self.boot_us is None:
             self.boot_us = _decode_sensor(sensors[0])[0]
