@@ -3,7 +3,9 @@
 Lockstep: how much faster than real time the whole loop (physics step -> every autopilot ->
 actuators -> next step) runs. Real time: whether the stack keeps up with the wall clock for N
 vehicles (RTF >= 0.99 and every autopilot still live). The vehicles are armed and take off so
-that the estimator, controllers and mixer all run, as in a mission.
+that the estimator, controllers and mixer all run, as in a mission. Once the take-off is
+commanded this process closes its MAVLink clients (``--keep-clients`` keeps them), so the window
+measures the stack and not this process parsing every vehicle's telemetry.
 """
 
 from __future__ import annotations
@@ -41,10 +43,19 @@ ZENOH_MODES = {
 }
 
 
+# lockstep threading variants of the physics server (services/physics/adapter.py), measured side by side
+PHYSICS_VARIANTS = {
+    "default": [],  # the last actuator reply's callback steps; one subscriber per vehicle
+    "main": ["--step-in-main"],  # the main thread steps (the design before)
+    "wildcard": ["--actuator-sub", "wildcard"],  # one actuator subscriber for every vehicle
+    "direct": ["--direct-callbacks"],  # actuator callbacks on Zenoh's network thread
+}
+
+
 def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float, zenoh_mode: str = "client",
-            physics_args: str = "") -> dict:
+            physics: str = "default", keep_clients: bool = False) -> dict:
     with local_stack(drones=drones, clock=clock, zenoh=ZENOH_MODES[zenoh_mode],
-                     extra={"physics": physics_args.split()}) as stack:
+                     extra={"physics": PHYSICS_VARIANTS[physics]}) as stack:
         session = stack.session
         watch = ClockWatch(session, stack.cfg.run)
         alive = {}
@@ -62,6 +73,12 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             if watch.wait_sim_time(0.0, 60.0) is None:
                 raise RuntimeError("no clock from physics")
             armed = _take_off(clients, 10.0, 60.0) if fly else 0
+            if not keep_clients:
+                # the take-off is commanded: stop parsing every vehicle's telemetry here, so the window
+                # measures the stack, not this process's pymavlink (30 vehicles: ~3k messages/s)
+                for c in clients:
+                    c.close()
+                clients = []
             c0 = watch.wait_sim_time(watch.last.t_sim_s + warmup_s, 120.0)
             w0 = watch.t_recv
             meter = ResourceMeter({n: ch.pid for n, ch in stack.children.items()})
@@ -71,7 +88,7 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             c1, w1 = watch.last, watch.t_recv
             rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
             return {
-                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "physics_args": physics_args, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
+                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "physics": physics, "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
                 "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
@@ -93,22 +110,24 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
     p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["peer"],
                    help="client: through the hub; peer: gossip discovery, then direct (measured side by side)")
-    p.add_argument("--physics-args", nargs="+", default=[""], metavar="ARGS",
-                   help="extra `skylane physics` arguments, one quoted string per variant (measured side by side), "
-                        "e.g. '' '--step-in-main'")
+    p.add_argument("--physics", nargs="+", choices=sorted(PHYSICS_VARIANTS), default=["default"],
+                   help="physics server lockstep variants (measured side by side)")
+    p.add_argument("--keep-clients", action="store_true",
+                   help="keep this process's MAVLink client of every vehicle (parsing all telemetry) during the "
+                        "window; by default they close once the take-off is commanded")
     p.add_argument("--repeat", type=int, default=1, help="measure every configuration this many times, interleaved")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     rows, results = [], []
     configs = [(n, m, pa) for _ in range(args.repeat) for n in args.drones for m in args.zenoh_mode
-               for pa in args.physics_args]
-    head = ["drones", "clock", "zenoh", "physics args", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
-    for n, mode, physics_args in configs:
-        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, physics_args)
+               for pa in args.physics]
+    head = ["drones", "clock", "zenoh", "physics", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
+    for n, mode, physics in configs:
+        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, physics, args.keep_clients)
         results.append(r)
         holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
-        rows.append([n, r["clock"], mode, physics_args or "-", f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
+        rows.append([n, r["clock"], mode, physics, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
                      f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
                      f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
         print(table(rows[-1:], head), flush=True)
