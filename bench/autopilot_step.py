@@ -160,13 +160,15 @@ def main() -> int:
         return r
 
     split_ok = hasattr(iface, "sim_reply")  # older trees: handle_sim only
+    # the splitter the interface uses: split_payloads -> (msgid, payload), older split_frames -> (..., payload, raw)
+    split = getattr(fastmav, "split_payloads", None) or (lambda d: [f[:4] for f in fastmav.split_frames(d)])
     tele_bytes = 0
 
     def timed(d: bytes) -> list:
         nonlocal tele_bytes
         t0 = clk()
-        frames = fastmav.split_frames(d)
-        fastmav.decode_hil_sensor(next(f[3] for f in frames if f[0] == fastmav.HIL_SENSOR_ID))
+        frames = split(d)
+        fastmav.decode_hil_sensor(next(f[-1] for f in frames if f[0] == fastmav.HIL_SENSOR_ID))
         stages["split+decode"].append(clk() - t0)
         if split_ok:
             t0 = clk()

@@ -37,7 +37,12 @@ class Battery:
         return self.p.BAT_AVIONICS_W + self._k * total
 
     def update(self, dt: float, motor_cmds) -> float:
-        self.power_w = w = self.power(motor_cmds)
+        total = 0.0  # power(motor_cmds) written out: once per step
+        for u in motor_cmds:
+            if u > 0.0:
+                t = u * _MAX_THRUST_N
+                total += t * _sqrt(t)
+        self.power_w = w = self.p.BAT_AVIONICS_W + self._k * total
         e = self.energy_j - w * dt
         self.energy_j = e if e > 0.0 else 0.0  # max(0.0, e)
         return self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0  # remaining

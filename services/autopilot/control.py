@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from services.autopilot.mathx import NAN, clamp, qcanonical, qconj, qdcm_z, qfrom_dcm, qfrom_two_vectors, qmul
+from services.autopilot.mathx import NAN, clamp
 from services.autopilot.params import Params
 from services.common import vehicle
 
@@ -249,7 +249,24 @@ def thrust_to_attitude(thr_sp: tuple, yaw_sp: float) -> tuple:
         xx, xy, xz, xn = 0.0, 0.0, 1.0, 1.0
     xx, xy, xz = xx / xn, xy / xn, xz / xn
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return qfrom_dcm(((xx, yx, zx), (xy, yy, zy), (xz, yz, zz)))
+    # qfrom_dcm(((xx, yx, zx), (xy, yy, zy), (xz, yz, zz))) written out (same branches and operations)
+    tr = xx + yy + zz
+    if tr > 0.0:
+        s = _sqrt(tr + 1.0) * 2.0
+        w, x, y, z = 0.25 * s, (yz - zy) / s, (zx - xz) / s, (xy - yx) / s
+    elif xx > yy and xx > zz:
+        s = _sqrt(1.0 + xx - yy - zz) * 2.0
+        w, x, y, z = (yz - zy) / s, 0.25 * s, (yx + xy) / s, (zx + xz) / s
+    elif yy > zz:
+        s = _sqrt(1.0 + yy - xx - zz) * 2.0
+        w, x, y, z = (zx - xz) / s, (yx + xy) / s, 0.25 * s, (zy + yz) / s
+    else:
+        s = _sqrt(1.0 + zz - xx - yy) * 2.0
+        w, x, y, z = (xy - yx) / s, (zx + xz) / s, (zy + yz) / s, 0.25 * s
+    n = _sqrt(w * w + x * x + y * y + z * z)  # qnormalize
+    if n < 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    return (w / n, x / n, y / n, z / n)
 
 
 class AttitudeControl:

@@ -13,7 +13,7 @@ from services.autopilot.battery import Battery
 from services.autopilot.commander import Commander, Health, Result, State
 from services.autopilot.control import Cascade, Setpoint, check_setpoint
 from services.autopilot.estimator import Estimator
-from services.autopilot.mathx import NAN, clamp
+from services.autopilot.mathx import NAN
 from services.autopilot.mixer import Mixer
 from services.autopilot.params import Params
 
@@ -125,7 +125,8 @@ class Autopilot:
         cmd = self.cmd
         h = self.health
         h.converged, h.gps_ok = est.health()
-        h.battery = self.battery.remaining
+        b = self.battery
+        h.battery = b.energy_j / b.capacity_j if b.capacity_j > 0 else 0.0  # b.remaining
         armed = cmd.state is not _DISARMED
         if self.steps % GEOFENCE_EVERY == 1 or not armed:
             self._check_geofence(h)

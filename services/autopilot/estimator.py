@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import math
 
-from services.autopilot.mathx import (NAN, qdcm, qfrom_dcm, qmul, qnormalize, qto_euler, rotate,
-                                      rotate_t)
+from services.autopilot.mathx import NAN, qdcm, qfrom_dcm, qmul, qto_euler
 from services.autopilot.params import Params
 from services.common import mavlink as mavdefs
 from services.common.vehicle import GRAVITY_MPS2
