@@ -39,23 +39,24 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
 ZENOH_MODES = {
     "client": {"mode": "client"},  # every service a client of the hub: two hops per message
     "peer": PEER_MODE,  # the launcher's default: discovery through the hub, then direct
-    "peer-lowlatency": {**PEER_MODE, "low_latency": True},  # Zenoh's low-latency transport everywhere
+    # Zenoh's low-latency transport everywhere: ~10% faster lockstep, but the stack's start-up failed in
+    # 2 of ~5 tries (an autopilot's liveliness token never seen), so it is not the launcher's default
+    "peer-lowlatency": {**PEER_MODE, "low_latency": True},
 }
 
 
-# lockstep threading variants of the physics server (services/physics/adapter.py), measured side by side
-PHYSICS_VARIANTS = {
-    "default": [],  # the last actuator reply's callback steps; one subscriber per vehicle
-    "main": ["--step-in-main"],  # the main thread steps (the design before)
-    "wildcard": ["--actuator-sub", "wildcard"],  # one actuator subscriber for every vehicle
-    "direct": ["--direct-callbacks"],  # actuator callbacks on Zenoh's network thread
+# threading variants of the services (extra arguments per service), measured side by side
+VARIANTS = {
+    "default": {},
+    "main": {"physics": ["--step-in-main"]},  # the physics main thread steps lockstep (the design before)
+    "per-vehicle": {"physics": ["--actuator-sub", "per-vehicle"]},  # one physics actuator subscriber per vehicle
 }
 
 
 def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float, zenoh_mode: str = "client",
-            physics: str = "default", keep_clients: bool = False) -> dict:
+            variant: str = "default", keep_clients: bool = False) -> dict:
     with local_stack(drones=drones, clock=clock, zenoh=ZENOH_MODES[zenoh_mode],
-                     extra={"physics": PHYSICS_VARIANTS[physics]}) as stack:
+                     extra=VARIANTS[variant]) as stack:
         session = stack.session
         watch = ClockWatch(session, stack.cfg.run)
         alive = {}
@@ -88,7 +89,7 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             c1, w1 = watch.last, watch.t_recv
             rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
             return {
-                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "physics": physics, "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
+                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant, "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
                 "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
@@ -110,8 +111,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-fly", action="store_true", help="leave the vehicles on the ground")
     p.add_argument("--zenoh-mode", nargs="+", choices=sorted(ZENOH_MODES), default=["peer"],
                    help="client: through the hub; peer: gossip discovery, then direct (measured side by side)")
-    p.add_argument("--physics", nargs="+", choices=sorted(PHYSICS_VARIANTS), default=["default"],
-                   help="physics server lockstep variants (measured side by side)")
+    p.add_argument("--variant", nargs="+", choices=list(VARIANTS), default=["default"],
+                   help="threading variants of physics and autopilots (measured side by side)")
     p.add_argument("--keep-clients", action="store_true",
                    help="keep this process's MAVLink client of every vehicle (parsing all telemetry) during the "
                         "window; by default they close once the take-off is commanded")
@@ -121,13 +122,13 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING)
     rows, results = [], []
     configs = [(n, m, pa) for _ in range(args.repeat) for n in args.drones for m in args.zenoh_mode
-               for pa in args.physics]
-    head = ["drones", "clock", "zenoh", "physics", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
-    for n, mode, physics in configs:
-        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, physics, args.keep_clients)
+               for pa in args.variant]
+    head = ["drones", "clock", "zenoh", "variant", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
+    for n, mode, variant in configs:
+        r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, variant, args.keep_clients)
         results.append(r)
         holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
-        rows.append([n, r["clock"], mode, physics, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
+        rows.append([n, r["clock"], mode, variant, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
                      f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
                      f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
         print(table(rows[-1:], head), flush=True)

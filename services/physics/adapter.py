@@ -79,8 +79,8 @@ class PhysicsSettings:
     service: str = "physics"
     express: bool = False  # sim_sensor puts: no batching, blocking congestion control, real-time priority
     step_in_callback: bool = True  # lockstep: the last reply's callback steps (False: the main thread steps)
-    actuator_sub: str = "per-vehicle"  # "per-vehicle": one subscriber per vehicle; "wildcard": one for all
-    direct_callbacks: bool = False  # actuator callbacks on Zenoh's network thread (indirect=False, unstable API)
+    actuator_sub: str = "wildcard"  # "wildcard": one subscriber for every vehicle (one callback thread, ~10%
+    # less physics CPU at 30 vehicles); "per-vehicle": one subscriber (and Zenoh callback thread) each
 
     def validate(self) -> None:
         if self.actuator_sub not in ("per-vehicle", "wildcard"):
@@ -224,7 +224,6 @@ class PhysicsAdapter:
                 if i in self._tokens:
                     run.links[i].alive = True
                     run.links[i].since_wall = now
-        indirect = not self.s.direct_callbacks
         if self.s.actuator_sub == "wildcard":
             ids = {keys.uav_key(rid, i, "sim_actuator"): i for i in range(n)}
 
@@ -235,13 +234,11 @@ class PhysicsAdapter:
                     return
                 self._on_actuator(r, i, smp)
 
-            run.decl.append(s.declare_subscriber(keys.uav_wildcard(rid, "sim_actuator"),
-                                                 zenoh.handlers.Callback(on_any, indirect=indirect)))
+            run.decl.append(s.declare_subscriber(keys.uav_wildcard(rid, "sim_actuator"), on_any))
         else:
             for i in range(n):
-                run.decl.append(s.declare_subscriber(
-                    keys.uav_key(rid, i, "sim_actuator"),
-                    zenoh.handlers.Callback(lambda smp, i=i, r=run: self._on_actuator(r, i, smp), indirect=indirect)))
+                run.decl.append(s.declare_subscriber(keys.uav_key(rid, i, "sim_actuator"),
+                                                     lambda smp, i=i, r=run: self._on_actuator(r, i, smp)))
         run.decl.append(s.declare_subscriber(keys.run_key(rid, "safety_estop"),
                                              lambda smp, r=run: self._on_estop(r, smp)))
         run.rt_base_wall, run.rt_base_step = now, 0

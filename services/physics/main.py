@@ -40,8 +40,6 @@ def parser() -> argparse.ArgumentParser:
                         "steps, which saves a thread hand-off per step)")
     p.add_argument("--actuator-sub", choices=["per-vehicle", "wildcard"], default=d.actuator_sub,
                    help="one sim_actuator subscriber per vehicle, or one wildcard subscriber for all")
-    p.add_argument("--direct-callbacks", action="store_true",
-                   help="run the actuator callbacks on Zenoh's network thread (zenoh's unstable indirect=False)")
     p.add_argument("--log-level", default="INFO")
     ZenohSettings.add_arguments(p)
     return p
@@ -57,7 +55,7 @@ def main(argv: list[str]) -> int:
             telemetry_hz=args.telemetry_hz, gps_hz=args.gps_hz, state_hz=args.state_hz,
             lockstep_timeout_s=args.lockstep_timeout_s, seed=args.seed, wait_for=args.wait_for, gusts=args.gusts,
             express=args.express, step_in_callback=not args.step_in_main,
-            actuator_sub=args.actuator_sub, direct_callbacks=args.direct_callbacks)
+            actuator_sub=args.actuator_sub)
         settings.validate()
         world = world_mod.load(args.world) if args.world else world_mod.generate(world_mod.WorldParams(seed=args.seed))
         initial = None if args.idle else runspec.default_spec(settings.run_id, world, settings.drones, settings.clock,

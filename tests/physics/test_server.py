@@ -66,9 +66,9 @@ class Stack:
         return codes
 
 
-# lockstep threading variants: the last reply's callback steps (default), or the main thread steps with
-# one wildcard actuator subscriber; both must behave the same
-VARIANTS = {"callback": (), "main-wildcard": ("--step-in-main", "--actuator-sub", "wildcard")}
+# lockstep threading variants: the last reply's callback steps, one wildcard actuator subscriber (default);
+# or the main thread steps, one subscriber per vehicle; both must behave the same
+VARIANTS = {"callback": (), "main-per-vehicle": ("--step-in-main", "--actuator-sub", "per-vehicle")}
 
 
 @pytest.fixture(params=sorted(VARIANTS))
@@ -134,6 +134,11 @@ def test_telemetry_malformed_payloads_and_lost_vehicle(stack):
             ap.put_raw(0, bad)
         st = stack.wait_status(lambda s: s["rejects"] >= 4)
         assert st["rejects"] >= 4 and stack.physics.alive()
+        if not stack.variant:  # one wildcard subscriber: a vehicle that is not in this run is rejected, counted
+            stray = keys.uav_key("default", 7, "sim_actuator")
+            stack.session.put(stray, b"\xfd")
+            st = stack.wait_status(lambda s: s["rejects_by_key"].get(stray, 0) >= 1)
+            assert st["rejects_by_key"][stray] == 1
         step = st["step"]
         assert stack.wait_status(lambda s: s["step"] > step + 100)["step"] > step + 100
         # vehicle 1's token goes: it is lost, vehicle 0 goes on
@@ -210,7 +215,7 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert a == b
     assert stack.stop_physics() == 0
     # a fresh process that steps in the other thread: the same steps, bit for bit
-    other = VARIANTS["main-wildcard"] if not stack.variant else VARIANTS["callback"]
+    other = VARIANTS["main-per-vehicle"] if not stack.variant else VARIANTS["callback"]
     stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *other, name="physics2")
     c = _record(stack, "default", 400)
     assert a == c
