@@ -163,6 +163,7 @@ class PhysicsAdapter:
         self.rejects = codec.Rejects(log)
         self._cv = threading.Condition()
         self._sim_lock = threading.Lock()  # PyBullet and the stepping of a run: one stepper at a time
+        self._fault: BaseException | None = None  # a step that failed in a callback: the main thread re-raises it
         self._commands: collections.deque = collections.deque()
         self._tokens: set[int] = set()
         self._run: Run | None = None
@@ -174,7 +175,7 @@ class PhysicsAdapter:
         self._every_gps = settings.rate_hz // settings.gps_hz
         self._last_idle_clock = 0.0
         self._last_summary = time.monotonic()
-        self._summary_mark = (0, time.process_time(), time.thread_time())  # steps, process CPU, main-thread CPU
+        self._summary_mark = (0, time.process_time())  # steps, process CPU
 
     # -- declarations ----------------------------------------------------------------------------
     def declare(self) -> None:
@@ -422,7 +423,9 @@ class PhysicsAdapter:
         now = time.monotonic()
         if now - self._last_idle_clock >= IDLE_CLOCK_S:
             self._last_idle_clock = now
-            self._publish_clock(run)
+            with self._sim_lock:  # never interleaved with a callback's step: the clock does not go back
+                if not run.closed:
+                    self._publish_clock(run)
 
     def _handle_commands(self) -> None:
         while True:
@@ -440,14 +443,13 @@ class PhysicsAdapter:
     def _command(self, verb: str, payload) -> dict:
         if verb == "stop":
             with self._cv:
-                run, self._run = self._run, None
-            if run is None:
-                return {"ok": True, "run_id": "", "detail": "no run"}
-            if isinstance(payload, dict) and payload.get("run_id") not in (None, run.spec.run_id):
-                with self._cv:
-                    self._run = run
-                return {"ok": False, "error": f"run_id {payload.get('run_id')!r} is not the current run "
-                                              f"{run.spec.run_id!r}"}
+                run = self._run
+                if run is None:
+                    return {"ok": True, "run_id": "", "detail": "no run"}
+                if isinstance(payload, dict) and payload.get("run_id") not in (None, run.spec.run_id):
+                    return {"ok": False, "error": f"run_id {payload.get('run_id')!r} is not the current run "
+                                                  f"{run.spec.run_id!r}"}
+                self._run = None
             self._end_run(run)
             return {"ok": True, "run_id": run.spec.run_id, "t_sim_s": run.core.t_sim_s}
         # start
@@ -486,22 +488,37 @@ class PhysicsAdapter:
         with self._sim_lock:
             if run.closed:
                 return
-            core = run.core
-            with self._cv:
-                cmds = [lk.step_cmd.motors if (lk.alive and lk.answered and lk.step_cmd is not None)
-                        else (0.0, 0.0, 0.0, 0.0) for lk in run.links]
-            for i, m in enumerate(cmds):
-                core.set_motor_commands(i, m)
-            events = core.step()
-            self._steps += 1
-            payloads = self._prepare_step(run, core.time_usec)
             try:
-                for pub, pl in zip(run.sensor_pubs, payloads):
-                    pub.put(pl)
-            except Exception as exc:  # the run is being undeclared
-                log.debug("sim_sensor put failed: %s", exc)
+                core = run.core
+                with self._cv:
+                    cmds = [lk.step_cmd.motors if (lk.alive and lk.answered and lk.step_cmd is not None)
+                            else (0.0, 0.0, 0.0, 0.0) for lk in run.links]
+                for i, m in enumerate(cmds):
+                    core.set_motor_commands(i, m)
+                events = core.step()
+                self._steps += 1
+                payloads = self._prepare_step(run, core.time_usec)
+                try:
+                    for pub, pl in zip(run.sensor_pubs, payloads):
+                        pub.put(pl)
+                except Exception as exc:  # the run is being undeclared
+                    log.debug("sim_sensor put failed: %s", exc)
+                    return
+                self._after_step(run, events)
+            except Exception as exc:  # on a Zenoh thread nobody would see it: hand it to the main thread
+                log.exception("run %s: stepping failed at t=%.3f s", run.spec.run_id, run.core.t_sim_s)
+                with self._cv:
+                    self._fault = exc
+                    self._cv.notify_all()
+
+    def _put_pending(self, run: Run, t_usec: int, items: list) -> None:
+        """Put cached frames of the step at ``t_usec`` unless it is no longer the pending one (a callback
+        may have stepped meanwhile: an autopilot must never get an older step after a newer one)."""
+        with self._sim_lock:
+            if run.closed or run.awaiting_usec != t_usec:
                 return
-            self._after_step(run, events)
+            for pub, pl in items:
+                pub.put(pl)
 
     def _lockstep_once(self, run: Run, stop: threading.Event) -> None:
         """The main thread's share of lockstep: start (or re-enter) the pending step, then watch it:
@@ -527,27 +544,28 @@ class PhysicsAdapter:
                     if run.awaiting_usec != core.time_usec:
                         self._prepare_step(run, core.time_usec)
                 with self._cv:
+                    t_offer = run.awaiting_usec
                     offers = [(run.sensor_pubs[i], run.pending[i]) for i, lk in enumerate(links)
                               if not lk.token_gone and not lk.answered]
-                for pub, pl in offers:
-                    pub.put(pl)
+                self._put_pending(run, t_offer, offers)
             self._idle_clock(run)
             return
         with self._sim_lock:
             if run.closed:
                 return
             fresh = run.awaiting_usec != core.time_usec
-            payloads = self._prepare_step(run, core.time_usec) if fresh else None
-        if fresh:
-            for pub, pl in zip(run.sensor_pubs, payloads):
-                pub.put(pl)
-        else:  # re-entering a pending step (after a pause or a wait): restart the timeouts, re-send
+            pending_usec = core.time_usec
+            if fresh:
+                for pub, pl in zip(run.sensor_pubs, self._prepare_step(run, pending_usec)):
+                    pub.put(pl)
+        if not fresh:  # re-entering a pending step (after a pause or a wait): restart the timeouts, re-send
             now = time.monotonic()
             with self._cv:
-                for lk in links:
-                    if not lk.answered:
-                        lk.since_wall = now
-                        lk.resend = True
+                if run.awaiting_usec == pending_usec:  # not stepped by a callback meanwhile
+                    for lk in links:
+                        if not lk.answered:
+                            lk.since_wall = now
+                            lk.resend = True
         timeout = self.s.lockstep_timeout_s
         resend_after = timeout * RESEND_FRACTION
         while True:
@@ -555,6 +573,8 @@ class PhysicsAdapter:
             lost = []
             claimed = False
             with self._cv:
+                if self._fault is not None:
+                    raise RuntimeError("a lockstep step failed in a Zenoh callback") from self._fault
                 if self._commands or stop.is_set() or self.paused or run is not self._run:
                     return  # the pending step stays pending; its frames are re-sent if needed
                 now = time.monotonic()
@@ -589,8 +609,7 @@ class PhysicsAdapter:
             if claimed:
                 self._advance(run)
                 continue
-            for pub, pl in resend:
-                pub.put(pl)
+            self._put_pending(run, t_usec, resend)
 
     def _prepare_step(self, run: Run, t_usec: int) -> list[bytes]:
         """Build (and cache) the sensor payloads of the step at ``t_usec``; it becomes the pending step.
@@ -682,14 +701,14 @@ class PhysicsAdapter:
         self._publish_clock(run)
         if now - self._last_summary >= SUMMARY_EVERY_S:
             self._last_summary = now
-            steps0, proc0, main0 = self._summary_mark
-            proc, main = time.process_time(), time.thread_time()
+            steps0, proc0 = self._summary_mark
+            proc = time.process_time()
             n = max(1, self._steps - steps0)
-            self._summary_mark = (self._steps, proc, main)
+            self._summary_mark = (self._steps, proc)
             log.info("run %s: step %d, t=%.1f s, RTF %.2f, live %s, collisions %d, rejects %d; CPU per step: "
-                     "%.0f us process, %.0f us main thread", run.spec.run_id, core.step_count, core.t_sim_s,
+                     "%.0f us process", run.spec.run_id, core.step_count, core.t_sim_s,
                      self._rtf(run), [i for i, lk in enumerate(run.links) if lk.alive], run.collisions,
-                     self.rejects.total, 1e6 * (proc - proc0) / n, 1e6 * (main - main0) / n)
+                     self.rejects.total, 1e6 * (proc - proc0) / n)
 
     @staticmethod
     def _rtf(run: Run) -> float:

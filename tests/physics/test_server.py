@@ -66,15 +66,19 @@ class Stack:
         return codes
 
 
-# lockstep threading variants: the last reply's callback steps, one wildcard actuator subscriber (default);
-# or the main thread steps, one subscriber per vehicle; both must behave the same
-VARIANTS = {"callback": (), "main-per-vehicle": ("--step-in-main", "--actuator-sub", "per-vehicle")}
+# lockstep threading variants, which must all behave the same: the last reply's callback steps with one
+# wildcard actuator subscriber (default), or with one subscriber (callback thread) per vehicle, so that
+# several threads compete for the claim; or the main thread steps
+VARIANTS = {"callback": (), "callback-per-vehicle": ("--actuator-sub", "per-vehicle"),
+            "main-per-vehicle": ("--step-in-main", "--actuator-sub", "per-vehicle")}
+OTHER = {"callback": "main-per-vehicle", "callback-per-vehicle": "callback", "main-per-vehicle": "callback"}
 
 
 @pytest.fixture(params=sorted(VARIANTS))
 def stack(tmp_path, request):
     s = Stack(tmp_path, "--drones", "2", "--seed", "3", "--wait-for", "2", *VARIANTS[request.param])
     s.variant = VARIANTS[request.param]
+    s.variant_name = request.param
     yield s
     codes = s.close()
     assert codes == [0, 0], s.log()
@@ -134,7 +138,7 @@ def test_telemetry_malformed_payloads_and_lost_vehicle(stack):
             ap.put_raw(0, bad)
         st = stack.wait_status(lambda s: s["rejects"] >= 4)
         assert st["rejects"] >= 4 and stack.physics.alive()
-        if not stack.variant:  # one wildcard subscriber: a vehicle that is not in this run is rejected, counted
+        if "per-vehicle" not in stack.variant:  # one wildcard subscriber: a vehicle that is not in this run is rejected, counted
             stray = keys.uav_key("default", 7, "sim_actuator")
             stack.session.put(stray, b"\xfd")
             st = stack.wait_status(lambda s: s["rejects_by_key"].get(stray, 0) >= 1)
@@ -215,7 +219,7 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert a == b
     assert stack.stop_physics() == 0
     # a fresh process that steps in the other thread: the same steps, bit for bit
-    other = VARIANTS["main-per-vehicle"] if not stack.variant else VARIANTS["callback"]
+    other = VARIANTS[OTHER[stack.variant_name]]
     stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *other, name="physics2")
     c = _record(stack, "default", 400)
     assert a == c
