@@ -23,6 +23,7 @@ from services.common.vehicle import GRAVITY_MPS2
 
 G = GRAVITY_MPS2
 GPS_TIMEOUT_US = 1_000_000  # a GPS older than this is lost
+GPS_REPLAY_WINDOW_US = 1_000_000  # as the core's SIM_RESTART_US
 GPS_MIN_FIX = 3  # 3D fix
 GPS_MIN_SATS = 6
 GPS_MAX_EPH_M = 5.0
@@ -215,7 +216,11 @@ class Estimator:
 
     def on_gps(self, t_us: int, fix_type: int, lat_e7: int, lon_e7: int, alt_mm: int,
                eph_cm: int, vn_cms: int, ve_cms: int, vd_cms: int, sats: int) -> None:
-        """One HIL_GPS (lat/lon degE7, alt mm AMSL, NED velocity cm/s)."""
+        """One HIL_GPS (lat/lon degE7, alt mm AMSL, NED velocity cm/s). A fix no newer than the last one
+        fused (a lockstep re-send of the same step) is ignored: fusing it twice would change the estimate;
+        one more than GPS_REPLAY_WINDOW_US older is a restarted simulation and is taken."""
+        if 0 <= self.gps_t_us - t_us < GPS_REPLAY_WINDOW_US and self.gps_raw is not None:
+            return
         self.gps_raw = (t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn_cms, ve_cms, vd_cms, sats)
         eph_m = eph_cm * 0.01 if eph_cm != 0xFFFF else 99.0
         good = fix_type >= GPS_MIN_FIX and sats >= GPS_MIN_SATS and eph_m <= GPS_MAX_EPH_M

@@ -110,3 +110,24 @@ def test_given_gps_reference_when_projecting_then_ned_and_gps_round_trip():
         lat, lon = mavdefs.gps_from_ned(n, e)
         n2, e2 = mavdefs.ned_from_gps(lat, lon)
         assert n2 == pytest.approx(n, abs=1e-6) and e2 == pytest.approx(e, abs=1e-6)
+
+
+def test_given_a_gps_fix_resent_for_the_same_step_when_fed_twice_then_fused_once():
+    """Physics re-sends a pending lockstep step's frames (HIL_GPS included) to a slow autopilot."""
+    import copy
+
+    lp = Loop(noise=1.0, seed=4)
+    lp.converge()
+    lp.run(0.5)
+    e = lp.ap.est
+    fix = (lp.t_us, 3, *lp.quad.gps((5.0, 5.0))[:3], 80, 30, -20, 10, 12)  # a fix that moves the estimate
+    once, twice = copy.deepcopy(e), copy.deepcopy(e)
+    once.on_gps(*fix)
+    twice.on_gps(*fix)
+    twice.on_gps(*fix)
+    assert (twice.pos, twice.vel, twice.gps_t_us) == (once.pos, once.vel, once.gps_t_us)
+    assert once.pos != e.pos  # the fix was fused
+    older = (fix[0] - 200_000, *fix[1:])  # an older fix within the replay window: ignored too
+    before = (once.pos, once.vel)
+    once.on_gps(*older)
+    assert (once.pos, once.vel) == before
