@@ -4,8 +4,9 @@ Lockstep: how much faster than real time the whole loop (physics step -> every a
 actuators -> next step) runs. Real time: whether the stack keeps up with the wall clock for N
 vehicles (RTF >= 0.99 and every autopilot still live). The vehicles are armed and take off so
 that the estimator, controllers and mixer all run, as in a mission. Once the take-off is
-commanded this process closes its MAVLink clients (``--keep-clients`` keeps them), so the window
-measures the stack and not this process parsing every vehicle's telemetry.
+commanded this process closes its MAVLink clients (``--keep-clients`` keeps them) and, for the
+window itself, subscribes to nothing: RTF comes from two physics status queries, so the window
+measures the stack and not this process decoding its telemetry.
 """
 
 from __future__ import annotations
@@ -14,11 +15,12 @@ import argparse
 import logging
 import time
 
+import msgpack
+
 from services.bench.common import ClockWatch, write_json
-from services.common import codec, keys
+from services.common import keys
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
-from services.common.messages import WorldState
 from services.deploy.config import PEER_MODE
 from services.deploy.harness import local_stack
 from services.deploy.resources import ResourceMeter, table
@@ -59,16 +61,6 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
                      extra=VARIANTS[variant]) as stack:
         session = stack.session
         watch = ClockWatch(session, stack.cfg.run)
-        alive = {}
-
-        def on_world(sample):
-            try:
-                ws = codec.decode(WorldState, sample.payload.to_bytes())
-            except codec.DecodeError:
-                return
-            alive.update({v.uav_id: v.alive for v in ws.vehicles})
-
-        sub = session.declare_subscriber(keys.run_key(stack.cfg.run, "world_state"), on_world)
         clients = [ZenohMavClient(session, stack.cfg.run, i) for i in range(drones)]
         try:
             if watch.wait_sim_time(0.0, 60.0) is None:
@@ -80,17 +72,24 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
                 for c in clients:
                     c.close()
                 clients = []
-            c0 = watch.wait_sim_time(watch.last.t_sim_s + warmup_s, 120.0)
-            w0 = watch.t_recv
+            if watch.wait_sim_time(watch.last.t_sim_s + warmup_s, 120.0) is None:
+                raise RuntimeError("sim time stopped during the warm-up")
+            # the window itself: two status queries to physics, nothing subscribed in between (decoding
+            # the clock and world state at 50 Hz of sim time costs this process ~15% of a core at 10x)
+            watch.close()
+            watch = None
+            s0, w0 = _physics_status(session)
             meter = ResourceMeter({n: ch.pid for n, ch in stack.children.items()})
             meter.start()
             time.sleep(seconds)  # the measurement window itself (wall time is what we measure)
             usage = meter.stop()
-            c1, w1 = watch.last, watch.t_recv
-            rtf = (c1.t_sim_s - c0.t_sim_s) / max(w1 - w0, 1e-9)
+            s1, w1 = _physics_status(session)
+            rtf = (s1["t_sim_s"] - s0["t_sim_s"]) / max(w1 - w0, 1e-9)
             return {
-                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant, "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": c1.t_sim_s - c0.t_sim_s, "wall_s": w1 - w0,
-                "armed": armed, "live_autopilots": sum(1 for v in alive.values() if v),
+                "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant,
+                "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": s1["t_sim_s"] - s0["t_sim_s"],
+                "wall_s": w1 - w0, "armed": armed,
+                "live_autopilots": sum(1 for v in s1["vehicles"] if v["alive"]),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
                 "per_process": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb} for u in usage},
@@ -98,8 +97,18 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
         finally:
             for c in clients:
                 c.close()
-            sub.undeclare()
-            watch.close()
+            if watch is not None:
+                watch.close()
+
+
+def _physics_status(session) -> tuple[dict, float]:
+    """Physics' status (sim time, live vehicles) and the wall time its reply arrived."""
+    for reply in session.get(keys.ctl_key("physics", "status"), timeout=5.0):
+        if reply.ok is not None:
+            st = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            if st.get("state") in ("running", "paused"):
+                return st, time.monotonic()
+    raise RuntimeError("no status from physics")
 
 
 def main(argv: list[str]) -> int:
