@@ -128,6 +128,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--repeat", type=int, default=1, help="measure every configuration this many times, interleaved")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error(f"--repeat: {args.repeat} must be >= 1")
+    if args.seconds <= 0 or args.warmup_s < 0:
+        p.error("--seconds must be > 0 and --warmup-s >= 0")
+    if any(not 1 <= n <= 100 for n in args.drones):
+        p.error(f"--drones: {args.drones}: each must be in [1, 100]")
     logging.basicConfig(level=logging.WARNING)
     rows, results = [], []
     configs = [(n, m, pa) for _ in range(args.repeat) for n in args.drones for m in args.zenoh_mode
