@@ -15,12 +15,11 @@ import argparse
 import logging
 import time
 
-import msgpack
-
 from services.bench.common import ClockWatch, write_json
-from services.common import keys
+from services.common import codec, keys
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
+from services.common.messages import PhysicsStatus
 from services.deploy.config import PEER_MODE
 from services.deploy.harness import local_stack
 from services.deploy.resources import ResourceMeter, table
@@ -84,12 +83,12 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             time.sleep(seconds)  # the measurement window itself (wall time is what we measure)
             usage = meter.stop()
             s1, w1 = _physics_status(session)
-            rtf = (s1["t_sim_s"] - s0["t_sim_s"]) / max(w1 - w0, 1e-9)
+            rtf = (s1.t_sim_s - s0.t_sim_s) / max(w1 - w0, 1e-9)
             return {
                 "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant,
-                "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": s1["t_sim_s"] - s0["t_sim_s"],
+                "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": s1.t_sim_s - s0.t_sim_s,
                 "wall_s": w1 - w0, "armed": armed,
-                "live_autopilots": sum(1 for v in s1["vehicles"] if v["alive"]),
+                "live_autopilots": sum(1 for v in s1.vehicles if v.alive),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
                 "per_process": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb} for u in usage},
@@ -101,12 +100,12 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
                 watch.close()
 
 
-def _physics_status(session) -> tuple[dict, float]:
+def _physics_status(session) -> tuple[PhysicsStatus, float]:
     """Physics' status (sim time, live vehicles) and the wall time its reply arrived."""
     for reply in session.get(keys.ctl_key("physics", "status"), timeout=5.0):
         if reply.ok is not None:
-            st = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-            if st.get("state") in ("running", "paused"):
+            st = codec.decode(PhysicsStatus, reply.ok.payload.to_bytes())
+            if st.state in ("running", "paused"):
                 return st, time.monotonic()
     raise RuntimeError("no status from physics")
 

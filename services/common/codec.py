@@ -32,6 +32,8 @@ def _to_wire(value: Any) -> Any:
         return {f.name: _to_wire(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, (list, tuple)):
         return [_to_wire(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _to_wire(v) for k, v in value.items()}
     return value
 
 
@@ -81,6 +83,18 @@ def _check(value: Any, tp: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise DecodeError(f"{where}: expected an array, got {type(value).__name__}")
         return [_check(v, arg, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        karg, varg = typing.get_args(tp)
+        if karg is not str:
+            raise TypeError(f"unsupported map key type {karg!r} at {where}")  # a bug in messages.py
+        if not isinstance(value, dict):
+            raise DecodeError(f"{where}: expected a map, got {type(value).__name__}")
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise DecodeError(f"{where}: map key {k!r} is not a string")
+            out[k] = _check(v, varg, f"{where}[{k!r}]")
+        return out
     if isinstance(tp, type) and issubclass(tp, Message):
         return _from_wire(tp, value, where)
     raise TypeError(f"unsupported field type {tp!r} at {where}")  # a bug in messages.py
@@ -134,6 +148,8 @@ def json_schema(cls: type[Message]) -> dict:
                     "minItems": len(args), "maxItems": len(args)}
         if origin is list:
             return {"type": "array", "items": schema_of(typing.get_args(tp)[0])}
+        if origin is dict:
+            return {"type": "object", "additionalProperties": schema_of(typing.get_args(tp)[1])}
         if isinstance(tp, type) and issubclass(tp, Message):
             return json_schema(tp)
         raise TypeError(tp)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from services.common import keys
 
 RUN_STATES = ("starting", "running", "stopped")  # RunAnnounce.state
+PHYSICS_STATES = ("idle", "running", "paused")  # PhysicsStatus.state
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -168,8 +169,61 @@ class SafetyMetrics(Message):
 
 
 #: Every msgpack wire message, by name (recorder schemas, replay, docs).
+
+
+# -- control RPC replies (Zenoh queries on @ctl/<service>/<verb>) ------------------------------------
+
+@dataclass
+class PhysicsReply(Message):
+    """Physics' answer to ``@ctl/physics/start|stop|pause|resume``; a verb leaves the fields it does not
+    use at their defaults. ``ok`` false: ``error`` says why (a scenario error names the field)."""
+
+    ok: bool
+    error: str = ""
+    run_id: str = ""  # start: the run now simulated; stop: the run that ended ("" if none)
+    detail: str = ""
+    paused: bool = False  # pause/resume: the state after the request
+    drones: int = 0  # start
+    clock: str = ""  # start: "lockstep" | "realtime"
+    starts_enu_m: list[Vec3] = field(default_factory=list)  # start: where the vehicles stand
+    t_sim_s: float = 0.0  # stop: sim time the run ended at
+
+
+@dataclass
+class VehicleLinkStatus(Message):
+    """One vehicle's autopilot link, as physics sees it."""
+
+    uav_id: int
+    alive: bool  # its autopilot is connected (lockstep: answering)
+    replies: int  # HIL_ACTUATOR_CONTROLS received in this run
+
+
+@dataclass
+class PhysicsStatus(Message):
+    """Physics' answer to ``@ctl/physics/status``; the run fields are defaults while ``state`` is idle."""
+
+    ok: bool
+    state: str  # one of PHYSICS_STATES
+    run_id: str = ""
+    paused: bool = False
+    rejects: int = 0  # malformed payloads rejected since start
+    clock: str = ""
+    t_sim_s: float = 0.0
+    step: int = 0
+    rtf: float = 0.0
+    vehicles: list[VehicleLinkStatus] = field(default_factory=list)
+    collisions: int = 0
+    rejects_by_key: dict[str, int] = field(default_factory=dict)
+    error: str = ""
+
+    def check(self) -> str | None:
+        if self.state not in PHYSICS_STATES:
+            return f"state: {self.state!r} is not one of {PHYSICS_STATES}"
+        return None
+
+
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
-                MissionProgress, SafetyMetrics)
+                MissionProgress, SafetyMetrics, PhysicsReply, VehicleLinkStatus, PhysicsStatus)
 }

@@ -25,9 +25,9 @@ import msgpack
 import zenoh
 
 from services.common import keys, runtime
-from services.common.codec import Rejects, encode
-from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
-                                      SafetyEvent, WorldState)
+from services.common.codec import DecodeError, Rejects, decode, encode
+from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, PhysicsReply,
+                                      PhysicsStatus, RunAnnounce, SafetyEvent, WorldState)
 from services.common.scenario import Scenario
 from services.control import core
 from services.control.prom import ControlMetrics
@@ -201,16 +201,20 @@ class ControlBus:
         log.info("announced run %s %s", ann.run_id, ann.state)
 
     # -- physics RPC ------------------------------------------------------------------------------
-    def _query_physics(self, verb: str, payload: dict, timeout_s: float) -> tuple[dict | None, str]:
-        """(reply, "") on an ok reply; else (the reply, or None if nobody answered, and the reason)."""
-        key = keys.ctl_key(self._settings.physics_service, verb)
+    def _query_physics(self, verb: str, payload: dict,
+                       timeout_s: float) -> tuple[PhysicsReply | PhysicsStatus | None, str]:
+        """(reply, "") on an ok reply; else (the reply, or None if nobody answered, and the reason).
+        ``status`` answers a PhysicsStatus, every other verb a PhysicsReply (validated: a malformed
+        reply is an error that names the field)."""
+        name = self._settings.physics_service
+        key = keys.ctl_key(name, verb)
         try:
             replies = list(self._session.get(key, payload=msgpack.packb(payload, use_bin_type=True),
                                              timeout=timeout_s))
         except Exception as exc:
             return None, f"query {key} failed: {exc}"
         if not replies:
-            return None, (f"{self._settings.physics_service} did not answer {verb!r} within {timeout_s:g} s "
+            return None, (f"{name} did not answer {verb!r} within {timeout_s:g} s "
                           f"(is `skylane physics` running and connected to the same hub?)")
         reply = replies[0]
         if reply.ok is None:
@@ -220,15 +224,14 @@ class ControlBus:
                 err = err.get("error", err) if isinstance(err, dict) else err
             except Exception:
                 err = raw.decode(errors="replace")
-            return {"ok": False, "error": str(err)}, f"{self._settings.physics_service} refused {verb!r}: {err}"
+            return PhysicsReply(ok=False, error=str(err)), f"{name} refused {verb!r}: {err}"
+        cls = PhysicsStatus if verb == "status" else PhysicsReply
         try:
-            data = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-        except Exception as exc:
-            return {}, f"{self._settings.physics_service} answered {verb!r} with a non-msgpack reply: {exc}"
-        if not isinstance(data, dict) or not isinstance(data.get("ok"), bool):
-            return {}, f"{self._settings.physics_service} answered {verb!r} without a boolean 'ok': {data!r:.200}"
-        if not data["ok"]:
-            return data, f"{self._settings.physics_service} refused {verb!r}: {data.get('error', '')}"
+            data = decode(cls, reply.ok.payload.to_bytes())
+        except DecodeError as exc:
+            return PhysicsReply(ok=False, error=str(exc)), f"{name} answered {verb!r} with a bad reply: {exc}"
+        if not data.ok:
+            return data, f"{name} refused {verb!r}: {data.error}"
         return data, ""
 
     # -- runs -------------------------------------------------------------------------------------
@@ -431,7 +434,7 @@ class ControlBus:
     def _physics_run_id(self) -> str:
         """The run physics is simulating (asked when the control plane knows none, e.g. after a restart)."""
         data, err = self._query_physics("status", {}, PHYSICS_STATUS_TIMEOUT_S)
-        run_id = data.get("run_id") if data and not err else None
+        run_id = data.run_id if data is not None and not err else None
         try:
             return keys.check_chunk(run_id, "run")
         except keys.KeyError_:

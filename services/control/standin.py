@@ -2,7 +2,7 @@
 when the real services are not there: the Zenoh side of them that the control plane talks to,
 and nothing more (no simulation).
 
-- physics: queryables ``ctl_key("physics", "start" | "stop" | "status")`` replying ``{"ok": true, ...}``;
+- physics: queryables ``ctl_key("physics", "start" | "stop" | "status")`` replying PhysicsReply / PhysicsStatus;
   on start it binds to the run and acknowledges e-stops as ``physics``;
 - autopilot i: follows RunAnnounce and acknowledges e-stops as ``autopilot-<i>``;
 - each holds its liveliness token (physics/standin, autopilot/<i>), like the real ones.
@@ -22,7 +22,7 @@ import zenoh
 
 from services.common import keys, runtime
 from services.common.codec import Rejects, decode, encode
-from services.common.messages import EstopAck, EstopCommand, RunAnnounce
+from services.common.messages import EstopAck, EstopCommand, PhysicsReply, PhysicsStatus, RunAnnounce
 from services.common.zenoh_settings import ZenohSettings
 
 log = logging.getLogger("skylane.standin")
@@ -125,17 +125,17 @@ class StandIn:
         self.starts.append(req)
         if self.start_reply.get("ok") and isinstance(req, dict) and "run_id" in req:
             self.physics.bind(req["run_id"])
-        query.reply(keys.ctl_key("physics", "start"), msgpack.packb(self.start_reply))
+        query.reply(keys.ctl_key("physics", "start"), encode(PhysicsReply(**self.start_reply)))
 
     def _on_stop(self, query: zenoh.Query) -> None:
         req = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else {}
         self.stops.append(req)
-        query.reply(keys.ctl_key("physics", "stop"), msgpack.packb({"ok": True, "error": ""}))
+        query.reply(keys.ctl_key("physics", "stop"), encode(PhysicsReply(ok=True)))
 
     def _on_status(self, query: zenoh.Query) -> None:
         run_id = self.physics.run_id if self.physics else None
         query.reply(keys.ctl_key("physics", "status"),
-                    msgpack.packb({"ok": True, "state": "running" if run_id else "idle", "run_id": run_id or ""}))
+                    encode(PhysicsStatus(ok=True, state="running" if run_id else "idle", run_id=run_id or "")))
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = decode(RunAnnounce, sample.payload.to_bytes())

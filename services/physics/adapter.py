@@ -195,7 +195,7 @@ class PhysicsAdapter:
             run, self._run = self._run, None
             while self._commands:  # answer requests still queued, so their callbacks return at once
                 _verb, _payload, done, box = self._commands.popleft()
-                box.update({"ok": False, "error": "physics is shutting down"})
+                box.append(messages.PhysicsReply(ok=False, error="physics is shutting down"))
                 done.set()
         if run:
             self._end_run(run)
@@ -340,7 +340,7 @@ class PhysicsAdapter:
                     try:
                         payload = msgpack.unpackb(raw, raw=False)
                     except Exception as exc:
-                        self._reply(query, {"ok": False, "error": f"payload is not msgpack: {exc}"})
+                        self._reply(query, messages.PhysicsReply(ok=False, error=f"payload is not msgpack: {exc}"))
                         return
             if verb in ("pause", "resume"):
                 with self._cv:
@@ -350,42 +350,40 @@ class PhysicsAdapter:
                         self._run.rt_base_step = self._run.core.step_count
                     self._cv.notify_all()
                 log.info("%s requested", verb)
-                self._reply(query, {"ok": True, "paused": self.paused})
+                self._reply(query, messages.PhysicsReply(ok=True, paused=self.paused))
             elif verb == "status":
                 self._reply(query, self.status())
             else:
                 done = threading.Event()
-                box: dict = {}
+                box: list = []  # the main thread appends its PhysicsReply
                 with self._cv:
                     self._commands.append((verb, payload, done, box))
                     self._cv.notify_all()
-                if not done.wait(CTL_REPLY_TIMEOUT_S):
-                    box = {"ok": False, "error": f"{verb} not handled within {CTL_REPLY_TIMEOUT_S} s"}
-                self._reply(query, box)
+                if not done.wait(CTL_REPLY_TIMEOUT_S) or not box:
+                    box = [messages.PhysicsReply(ok=False, error=f"{verb} not handled within {CTL_REPLY_TIMEOUT_S} s")]
+                self._reply(query, box[0])
         except Exception as exc:  # a control request must never take the server down
             log.exception("control %s failed", verb)
-            self._reply(query, {"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+            self._reply(query, messages.PhysicsReply(ok=False, error=f"{type(exc).__name__}: {exc}"))
 
     @staticmethod
-    def _reply(query: zenoh.Query, data: dict) -> None:
+    def _reply(query: zenoh.Query, msg: messages.Message) -> None:
         try:
-            query.reply(query.key_expr, msgpack.packb(data, use_bin_type=True))
+            query.reply(query.key_expr, codec.encode(msg))
         except Exception as exc:
             log.warning("could not reply to %s: %s", query.key_expr, exc)
 
-    def status(self) -> dict:
+    def status(self) -> messages.PhysicsStatus:
         with self._cv:
             run = self._run
             if run is None:
-                return {"ok": True, "state": "idle", "run_id": "", "paused": self.paused,
-                        "rejects": self.rejects.total}
-            return {"ok": True, "state": "paused" if self.paused else "running", "run_id": run.spec.run_id,
-                    "clock": run.spec.clock, "paused": self.paused, "t_sim_s": run.core.t_sim_s,
-                    "step": run.core.step_count, "rtf": self._rtf(run),
-                    "vehicles": [{"uav_id": i, "alive": lk.alive, "replies": lk.replies}
-                                 for i, lk in enumerate(run.links)],
-                    "collisions": run.collisions, "rejects": self.rejects.total,
-                    "rejects_by_key": dict(self.rejects.by_key)}
+                return messages.PhysicsStatus(ok=True, state="idle", paused=self.paused, rejects=self.rejects.total)
+            return messages.PhysicsStatus(
+                ok=True, state="paused" if self.paused else "running", run_id=run.spec.run_id,
+                clock=run.spec.clock, paused=self.paused, t_sim_s=run.core.t_sim_s, step=run.core.step_count,
+                rtf=self._rtf(run), vehicles=[messages.VehicleLinkStatus(i, lk.alive, lk.replies)
+                                              for i, lk in enumerate(run.links)],
+                collisions=run.collisions, rejects=self.rejects.total, rejects_by_key=dict(self.rejects.by_key))
 
     # -- main loop (main thread) -----------------------------------------------------------------
     def run_forever(self, stop: threading.Event, initial: runspec.RunSpec | None) -> None:
@@ -434,30 +432,30 @@ class PhysicsAdapter:
                     return
                 verb, payload, done, box = self._commands.popleft()
             try:
-                box.update(self._command(verb, payload))
+                box.append(self._command(verb, payload))
             except Exception as exc:
                 log.exception("%s failed", verb)
-                box.update({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+                box.append(messages.PhysicsReply(ok=False, error=f"{type(exc).__name__}: {exc}"))
             done.set()
 
-    def _command(self, verb: str, payload) -> dict:
+    def _command(self, verb: str, payload) -> messages.PhysicsReply:
         if verb == "stop":
             with self._cv:
                 run = self._run
                 if run is None:
-                    return {"ok": True, "run_id": "", "detail": "no run"}
+                    return messages.PhysicsReply(ok=True, detail="no run")
                 if isinstance(payload, dict) and payload.get("run_id") not in (None, run.spec.run_id):
-                    return {"ok": False, "error": f"run_id {payload.get('run_id')!r} is not the current run "
-                                                  f"{run.spec.run_id!r}"}
+                    return messages.PhysicsReply(ok=False, error=f"run_id {payload.get('run_id')!r} is not the "
+                                                                 f"current run {run.spec.run_id!r}")
                 self._run = None
             self._end_run(run)
-            return {"ok": True, "run_id": run.spec.run_id, "t_sim_s": run.core.t_sim_s}
+            return messages.PhysicsReply(ok=True, run_id=run.spec.run_id, t_sim_s=run.core.t_sim_s)
         # start
         try:
             spec = runspec.spec_from_start(payload, self.s.drones)
         except runspec.SpecError as exc:
             log.warning("start refused: %s", exc)
-            return {"ok": False, "error": str(exc)}
+            return messages.PhysicsReply(ok=False, error=str(exc))
         with self._cv:
             old, self._run = self._run, None
         if old is not None:
@@ -466,8 +464,8 @@ class PhysicsAdapter:
         with self._cv:
             self._run = run
             self.paused = False
-        return {"ok": True, "run_id": spec.run_id, "drones": len(spec.starts), "clock": spec.clock,
-                "starts_enu_m": [list(s) for s in spec.starts]}
+        return messages.PhysicsReply(ok=True, run_id=spec.run_id, drones=len(spec.starts), clock=spec.clock,
+                                     starts_enu_m=[tuple(float(c) for c in st) for st in spec.starts])
 
     # -- lockstep ----------------------------------------------------------------------------------
     def _claim(self, run: Run) -> bool:

@@ -97,3 +97,22 @@ def test_run_announce_with_bad_run_id_or_state_is_rejected(over, reason):
     assert codec.decode(RunAnnounce, msgpack.packb(good)).run_id == "r-1"
     with pytest.raises(codec.DecodeError, match=reason):
         codec.decode(RunAnnounce, msgpack.packb({**good, **over}))
+
+
+def test_string_keyed_maps_round_trip_and_bad_ones_name_the_field():
+    from services.common.messages import PhysicsStatus, VehicleLinkStatus
+
+    st = PhysicsStatus(ok=True, state="running", run_id="r1", vehicles=[VehicleLinkStatus(0, True, 7)],
+                       rejects_by_key={"skylane/@v1/r1/uav/7/sim/actuator": 2})
+    assert codec.decode(PhysicsStatus, codec.encode(st)) == st
+    wire = msgpack.unpackb(codec.encode(st), raw=False)
+    with pytest.raises(codec.DecodeError, match=r"PhysicsStatus.rejects_by_key\['k'\]: expected an integer"):
+        codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": {"k": "two"}}))
+    with pytest.raises(codec.DecodeError, match="not msgpack: int is not allowed for map key"):
+        codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": {3: 1}}))  # strict_map_key
+    with pytest.raises(codec.DecodeError, match="PhysicsStatus.rejects_by_key: expected a map"):
+        codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": [1]}))
+    with pytest.raises(codec.DecodeError, match="PhysicsStatus: state: 'warp' is not one of"):
+        codec.decode(PhysicsStatus, msgpack.packb({**wire, "state": "warp"}))
+    assert codec.json_schema(PhysicsStatus)["properties"]["rejects_by_key"] == {
+        "type": "object", "additionalProperties": {"type": "integer"}}

@@ -198,6 +198,10 @@ def test_no_physics_is_504_and_refusal_is_502(client, standin):
     assert r.status_code == 502 and "world failed to load" in r.json()["detail"]
     runs = client.get("/runs").json()
     assert runs["active"] is None and [x["state"] for x in runs["runs"]] == ["failed", "failed"]
+    # a reply that is not a valid PhysicsReply is a 502 naming the field, not a started run
+    s.start_reply = {"ok": True, "drones": "three"}
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 502 and "PhysicsReply.drones: expected an integer" in r.json()["detail"]
     s.start_reply = {"ok": True, "error": ""}
     _start(client)
 

@@ -46,7 +46,10 @@ class Stack:
         kw = {"payload": msgpack.packb(payload)} if payload is not None else {}
         replies = list(self.session.get(keys.ctl_key("physics", verb), timeout=timeout, **kw))
         assert replies, f"no reply to {verb}"
-        return msgpack.unpackb(replies[0].ok.payload.to_bytes(), raw=False)
+        raw = replies[0].ok.payload.to_bytes()
+        # every reply is a valid typed message (codec.decode raises with the field otherwise)
+        codec.decode(messages.PhysicsStatus if verb == "status" else messages.PhysicsReply, raw)
+        return msgpack.unpackb(raw, raw=False)
 
     def wait_status(self, pred, timeout=30.0) -> dict:
         deadline = time.monotonic() + timeout
