@@ -147,7 +147,7 @@ def run_bench(args: argparse.Namespace, log_dir: Path) -> dict:
                     procs.append(_StandInProcess(args.drones, hub, log_dir))
                     wanted.add(keys.liveliness_key("physics", "standin"))
                 control = ServiceProcess("control", ["control", "--port", str(http_port), "--connect", hub,
-                                                     "--token", token, "--estop-timeout", str(args.ack_timeout_s),
+                                                     f"--token={token}", "--estop-timeout", str(args.ack_timeout_s),
                                                      "--log-level", "WARNING"], log_dir)
                 procs.append(control)
                 wanted.add(keys.liveliness_key("control", str(control.pid)))
