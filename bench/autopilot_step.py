@@ -63,18 +63,7 @@ class FlightSource:
         self.k = 0
 
     def payload(self) -> bytes:
-        q, ep, t, k = self.quad, self.ep, self.t, self.k
-        acc, gyro, mag, pres = q.sensors()
-        d = ep.pack(mavlink.MAVLink_hil_sensor_message(t, *acc, *gyro, *mag, pres, 0.0, 0.0, 15.0,
-                                                       0x1FFF if k % 5 == 0 else 0x3F, 0))
-        if k % 25 == 0:
-            lat, lon, alt, vn, ve, vd = q.gps()
-            d += ep.pack(mavlink.MAVLink_hil_gps_message(t, 3, lat, lon, alt, 80, 65535, 0, vn, ve, vd, 65535, 12))
-        if k % 10 == 3:
-            lat, lon, alt, vn, ve, vd = q.gps()
-            d = ep.pack(mavlink.MAVLink_hil_state_quaternion_message(
-                t, list(q.q), *q.w, lat, lon, alt, vn, ve, vd, 0, 0, 0, 0, 0)) + d
-        return d
+        return self.quad.hil_payload(self.ep, self.t, self.k, mag_baro_every=5)
 
     def actuate(self, reply: bytes) -> None:
         m = self.ep.parse(reply)[0]

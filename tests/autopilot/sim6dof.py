@@ -106,6 +106,22 @@ class Quad:
                 (self.w[0] + self._n(0.005), self.w[1] + self._n(0.005), self.w[2] + self._n(0.005)),
                 (mag[0] + self._n(0.005), mag[1] + self._n(0.005), mag[2] + self._n(0.005)), p)
 
+    def hil_payload(self, ep, t_us: int, k: int, mag_baro_every: int = 1) -> bytes:
+        """Step ``k``'s simulator frames as physics sends them: HIL_SENSOR (mag/baro flagged every
+        ``mag_baro_every`` steps), HIL_GPS every 25th step, HIL_STATE_QUATERNION first on every 10th (k % 10 == 3)."""
+        mavlink = mavdefs.mavlink
+        acc, gyro, mag, pres = self.sensors()
+        fields = 0x1FFF if k % mag_baro_every == 0 else 0x3F
+        d = ep.pack(mavlink.MAVLink_hil_sensor_message(t_us, *acc, *gyro, *mag, pres, 0.0, 0.0, 15.0, fields, 0))
+        if k % 25 == 0:
+            lat, lon, alt, vn, ve, vd = self.gps()
+            d += ep.pack(mavlink.MAVLink_hil_gps_message(t_us, 3, lat, lon, alt, 80, 65535, 0, vn, ve, vd, 65535, 12))
+        if k % 10 == 3:
+            lat, lon, alt, vn, ve, vd = self.gps()
+            d = ep.pack(mavlink.MAVLink_hil_state_quaternion_message(
+                t_us, list(self.q), *self.w, lat, lon, alt, vn, ve, vd, 0, 0, 0, 0, 0)) + d
+        return d
+
     def gps(self, world_ne=(0.0, 0.0)):
         """(lat degE7, lon degE7, alt mm, vn, ve, vd cm/s) with the world origin at ``world_ne``."""
         n = self.pos[0] + world_ne[0] + self._n(0.3)

@@ -109,19 +109,6 @@ def test_given_motor_packer_when_compared_with_generic_packer_then_same_frames_a
         assert list(msg.controls) == [_f32(v) for v in m] + [0.0] * 12
 
 
-def _flight_payloads(quad: Quad, ep: MavEndpoint, t: int, k: int) -> bytes:
-    acc, gyro, mag, pres = quad.sensors()
-    d = ep.pack(mavlink.MAVLink_hil_sensor_message(t, *acc, *gyro, *mag, pres, 0.0, 0.0, 15.0, 0x1FFF, 0))
-    if k % 25 == 0:
-        lat, lon, alt, vn, ve, vd = quad.gps()
-        d += ep.pack(mavlink.MAVLink_hil_gps_message(t, 3, lat, lon, alt, 80, 65535, 0, vn, ve, vd, 65535, 12))
-    if k % 10 == 3:
-        lat, lon, alt, vn, ve, vd = quad.gps()
-        d = ep.pack(mavlink.MAVLink_hil_state_quaternion_message(
-            t, list(quad.q), *quad.w, lat, lon, alt, vn, ve, vd, 0, 0, 0, 0, 0)) + d
-    return d
-
-
 def test_given_split_sim_step_when_flown_then_identical_to_handle_sim():
     """sim_reply + sim_after (the adapter's order) produce the same replies, telemetry and diagnostics
     as handle_sim in one go, through take-off and hold on the closed-loop model."""
@@ -138,7 +125,7 @@ def test_given_split_sim_step_when_flown_then_identical_to_handle_sim():
                 mi.handle_mavlink(gcs.pack(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
                 mi.handle_mavlink(gcs.pack(mavlink.MAVLink_command_long_message(1, 1, 22, 0, 0, 0, 0, 0, 0, 0, NAN)))
         for i, (ap, mi, quad, ep) in enumerate(rigs):
-            d = _flight_payloads(quad, ep, t, k)
+            d = quad.hil_payload(ep, t, k)
             if i == 0:
                 rep, tele, err = mi.handle_sim(d)
             else:
@@ -193,11 +180,19 @@ class _Pub:
         self.log.append((self.name, bytes(data), self.probe() if self.probe else None))
 
 
-def test_given_adapter_when_sensor_arrives_then_reply_is_put_before_telemetry_and_counters():
+def _offline_adapter(probe: bool = False) -> tuple[AutopilotAdapter, list]:
+    """An adapter with no Zenoh session whose two publishers append (name, ...) to the returned log;
+    ``probe``: the actuator put also records (HIL_SENSORs counted, steps) at that moment."""
     adapter = AutopilotAdapter(None, AutopilotSettings(vehicle_id=0, udp=False))
     log: list = []
-    adapter._act_pub = _Pub("actuator", log, probe=lambda: (adapter.iface.counts["hil_sensor"], adapter.steps))
+    adapter._act_pub = _Pub("actuator", log, probe=(lambda: (adapter.iface.counts["hil_sensor"], adapter.steps))
+                            if probe else None)
     adapter._out_pub = _Pub("mavlink_out", log)
+    return adapter, log
+
+
+def test_given_adapter_when_sensor_arrives_then_reply_is_put_before_telemetry_and_counters():
+    adapter, log = _offline_adapter(probe=True)
     ep = MavEndpoint(0, 0)
     m = mavdefs.WORLD_MAG_NED_GAUSS
     for k in range(3):
@@ -216,10 +211,7 @@ def test_given_adapter_when_sensor_arrives_then_reply_is_put_before_telemetry_an
 
 
 def test_given_adapter_when_no_sim_payload_since_last_housekeeping_then_wall_clock_heartbeat():
-    adapter = AutopilotAdapter(None, AutopilotSettings(vehicle_id=0, udp=False))
-    log: list = []
-    adapter._act_pub = _Pub("actuator", log)
-    adapter._out_pub = _Pub("mavlink_out", log)
+    adapter, log = _offline_adapter()
     rx = MavEndpoint(255, 190)
 
     def heartbeats() -> int:
@@ -241,10 +233,7 @@ def test_given_adapter_when_no_sim_payload_since_last_housekeeping_then_wall_clo
 
 def test_given_adapter_lock_when_held_by_a_client_then_sensor_waits_for_it():
     """Every link feeds the core under one lock: a sensor callback cannot step while a command is applied."""
-    adapter = AutopilotAdapter(None, AutopilotSettings(vehicle_id=0, udp=False))
-    log: list = []
-    adapter._act_pub = _Pub("actuator", log)
-    adapter._out_pub = _Pub("mavlink_out", log)
+    adapter, log = _offline_adapter()
     m = mavdefs.WORLD_MAG_NED_GAUSS
     sample = _Sample(MavEndpoint(0, 0).pack(mavlink.MAVLink_hil_sensor_message(
         1_000_000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, *m, 955.0, 0.0, 500.0, 15.0, 0x1FFF, 0)))
@@ -282,10 +271,7 @@ def test_given_sim_payloads_when_split_fast_then_same_as_split_frames_including_
 
 
 def test_given_vehicle_reset_between_reply_and_telemetry_when_sensor_handled_then_stale_telemetry_dropped():
-    adapter = AutopilotAdapter(None, AutopilotSettings(vehicle_id=0, udp=False))
-    log: list = []
-    adapter._act_pub = _Pub("actuator", log)
-    adapter._out_pub = _Pub("mavlink_out", log)
+    adapter, log = _offline_adapter()
     old = adapter.iface
     sim_reply = old.sim_reply
 
