@@ -153,25 +153,9 @@ by the wound-up drag compensation.
         s0, s1, s2 = self.vel_sp
         d0, d1, d2 = self.vel_dot
         a0, a1, a2 = self.acc_ff
-        e0 = e1 = e2 = 0.0
-        if s0 == s0:
-            e0 = s0 - v0
-            a = e0 * kp_xy + it[0] - d0 * kd_xy + drag_ff * (_CQ_XY * abs(s0) + _CL_XY) * s0
-            a0 = a if a0 != a0 else a0 + a
-        elif a0 != a0:
-            a0 = 0.0
-        if s1 == s1:
-            e1 = s1 - v1
-            a = e1 * kp_xy + it[1] - d1 * kd_xy + drag_ff * (_CQ_XY * abs(s1) + _CL_XY) * s1
-            a1 = a if a1 != a1 else a1 + a
-        elif a1 != a1:
-            a1 = 0.0
-        if s2 == s2:
-            e2 = s2 - v2
-            a = e2 * kp_z + it[2] - d2 * kd_z + drag_ff * (_CQ_Z * abs(s2) + _CL_Z) * s2
-            a2 = a if a2 != a2 else a2 + a
-        elif a2 != a2:
-            a2 = 0.0
+        e0, a0 = _vel_axis(s0, v0, it[0], d0, kp_xy, kd_xy, drag_ff, _CQ_XY, _CL_XY, a0)
+        e1, a1 = _vel_axis(s1, v1, it[1], d1, kp_xy, kd_xy, drag_ff, _CQ_XY, _CL_XY, a1)
+        e2, a2 = _vel_axis(s2, v2, it[2], d2, kp_z, kd_z, drag_ff, _CQ_Z, _CL_Z, a2)
         # acceleration saturation (the anti-windup below sees the unsaturated request)
         req_x, req_y = a0, a1
         axy = _hypot(a0, a1)
@@ -230,6 +214,16 @@ by the wound-up drag compensation.
         iz = it[2] + e2 * ki_z * dt
         it[2] = -G if iz < -G else G if iz > G else iz
         return self.thr_sp
+
+
+def _vel_axis(sp, v, integ, vdot, kp, kd, drag_ff, cq, cl, ff):
+    """One axis of the velocity PID: (error, acceleration setpoint incl. drag feed-forward). A NaN
+    setpoint (not controlled) gives error 0 and leaves the acceleration feed-forward ``ff`` (0 if unset)."""
+    if sp == sp:
+        e = sp - v
+        a = e * kp + integ - vdot * kd + drag_ff * (cq * abs(sp) + cl) * sp
+        return e, (a if ff != ff else ff + a)
+    return 0.0, (0.0 if ff != ff else ff)
 
 
 def thrust_to_attitude(thr_sp: tuple, yaw_sp: float) -> tuple:

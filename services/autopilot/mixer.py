@@ -52,37 +52,13 @@ class Mixer:
         r2 = cr[2] * tx + cp[2] * ty
         r3 = cr[3] * tx + cp[3] * ty
         sat_rp = False
-        lo = hi = r0
-        if r1 < lo:
-            lo = r1
-        if r2 < lo:
-            lo = r2
-        if r3 < lo:
-            lo = r3
-        if r1 > hi:
-            hi = r1
-        if r2 > hi:
-            hi = r2
-        if r3 > hi:
-            hi = r3
+        lo, hi = min(r0, r1, r2, r3), max(r0, r1, r2, r3)
         if hi - lo > 1.0:  # roll/pitch alone exceed the motor range: scale them
             k = 1.0 / (hi - lo)
             r0, r1, r2, r3 = r0 * k, r1 * k, r2 * k, r3 * k
             sat_rp = True
         u0, u1, u2, u3 = ct[0] * thrust_n + r0, ct[1] * thrust_n + r1, ct[2] * thrust_n + r2, ct[3] * thrust_n + r3
-        hi = lo = u0
-        if u1 > hi:
-            hi = u1
-        if u2 > hi:
-            hi = u2
-        if u3 > hi:
-            hi = u3
-        if u1 < lo:
-            lo = u1
-        if u2 < lo:
-            lo = u2
-        if u3 < lo:
-            lo = u3
+        lo, hi = min(u0, u1, u2, u3), max(u0, u1, u2, u3)
         shift = 0.0
         if hi > 1.0:
             shift = 1.0 - hi
@@ -93,27 +69,7 @@ class Mixer:
         self.thrust_reduced = shift < 0.0
         # yaw last: largest k in [0, 1] keeping every motor in [0, 1]
         y0, y1, y2, y3 = cy[0] * tz, cy[1] * tz, cy[2] * tz, cy[3] * tz
-        k = 1.0
-        if y0 > 0.0:
-            if u0 + y0 > 1.0:
-                k = _yaw_room(k, (1.0 - u0) / y0 if u0 < 1.0 else 0.0)
-        elif y0 < 0.0 and u0 + y0 < 0.0:
-            k = _yaw_room(k, u0 / -y0 if u0 > 0.0 else 0.0)
-        if y1 > 0.0:
-            if u1 + y1 > 1.0:
-                k = _yaw_room(k, (1.0 - u1) / y1 if u1 < 1.0 else 0.0)
-        elif y1 < 0.0 and u1 + y1 < 0.0:
-            k = _yaw_room(k, u1 / -y1 if u1 > 0.0 else 0.0)
-        if y2 > 0.0:
-            if u2 + y2 > 1.0:
-                k = _yaw_room(k, (1.0 - u2) / y2 if u2 < 1.0 else 0.0)
-        elif y2 < 0.0 and u2 + y2 < 0.0:
-            k = _yaw_room(k, u2 / -y2 if u2 > 0.0 else 0.0)
-        if y3 > 0.0:
-            if u3 + y3 > 1.0:
-                k = _yaw_room(k, (1.0 - u3) / y3 if u3 < 1.0 else 0.0)
-        elif y3 < 0.0 and u3 + y3 < 0.0:
-            k = _yaw_room(k, u3 / -y3 if u3 > 0.0 else 0.0)
+        k = _yaw_limit(_yaw_limit(_yaw_limit(_yaw_limit(1.0, u0, y0), u1, y1), u2, y2), u3, y3)
         v0, v1, v2, v3 = u0 + k * y0, u1 + k * y1, u2 + k * y2, u3 + k * y3
         self.saturated = (sat_rp, sat_rp, k < 1.0)
         return (0.0 if v0 < 0.0 else 1.0 if v0 > 1.0 else v0, 0.0 if v1 < 0.0 else 1.0 if v1 > 1.0 else v1,
@@ -126,6 +82,11 @@ class Mixer:
         return tuple(sum(a[r][i] * t[i] for i in range(4)) for r in range(4))
 
 
-def _yaw_room(k: float, room: float) -> float:
-    """``min(k, room)`` (builtin semantics: the first argument unless the second is smaller)."""
-    return room if room < k else k
+def _yaw_limit(k: float, u: float, y: float) -> float:
+    """The yaw scale ``k``, reduced so that this motor's ``u + k * y`` stays in [0, 1]."""
+    if y > 0.0:
+        if u + y > 1.0:
+            return min(k, (1.0 - u) / y if u < 1.0 else 0.0)
+    elif y < 0.0 and u + y < 0.0:
+        return min(k, u / -y if u > 0.0 else 0.0)
+    return k
