@@ -51,6 +51,7 @@ RTF_WINDOW_S = 1.0
 REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
 CTL_REPLY_TIMEOUT_S = 20.0
 SUMMARY_EVERY_S = 10.0  # an INFO line with step, sim time, RTF and live vehicles
+ACT_FIFO_PER_VEHICLE = 256  # real-time actuator FIFO capacity per vehicle (~1 s of replies at 250 Hz)
 VERBS = ("pause", "resume", "status", "start", "stop")
 _packer = msgpack.Packer(use_bin_type=True)
 
@@ -79,6 +80,7 @@ class PhysicsSettings:
     service: str = "physics"
     express: bool = False  # sim_sensor puts: no batching, blocking congestion control, real-time priority
     step_in_callback: bool = True  # lockstep: the last reply's callback steps (False: the main thread steps)
+    realtime_drain: bool = True  # real time: the main thread drains actuator replies from a FIFO (False: callbacks)
     actuator_sub: str = "wildcard"  # "wildcard": one subscriber for every vehicle (one callback thread, ~10%
     # less physics CPU at 30 vehicles); "per-vehicle": one subscriber (and Zenoh callback thread) each
 
@@ -140,6 +142,8 @@ class Run:
     collisions: int = 0
     claimed_usec: int = -1  # the pending step someone has claimed to step (under the Condition)
     closed: bool = False  # the core is closed (under _sim_lock): nobody steps it again
+    act_ids: dict = field(default_factory=dict)  # sim_actuator key -> uav id (wildcard subscriber)
+    act_fifo: object = None  # real time: the wildcard sim_actuator subscriber's FIFO (drained per step)
 
 
 def vehicle_wire(run: Run, i: int) -> dict:
@@ -226,16 +230,15 @@ class PhysicsAdapter:
                     run.links[i].alive = True
                     run.links[i].since_wall = now
         if self.s.actuator_sub == "wildcard":
-            ids = {keys.uav_key(rid, i, "sim_actuator"): i for i in range(n)}
-
-            def on_any(smp, r=run, ids=ids):
-                i = ids.get(str(smp.key_expr))
-                if i is None:
-                    self.rejects.reject(str(smp.key_expr), "not a vehicle of this run")
-                    return
-                self._on_actuator(r, i, smp)
-
-            run.decl.append(s.declare_subscriber(keys.uav_wildcard(rid, "sim_actuator"), on_any))
+            run.act_ids = {keys.uav_key(rid, i, "sim_actuator"): i for i in range(n)}
+            wild = keys.uav_wildcard(rid, "sim_actuator")
+            if spec.clock == "realtime" and self.s.realtime_drain:
+                # real time reads the commands only when it steps: the main thread drains them from a
+                # FIFO right before each step, instead of a Python callback thread waking per reply
+                run.act_fifo = s.declare_subscriber(wild, zenoh.handlers.FifoChannel(ACT_FIFO_PER_VEHICLE * n))
+                run.decl.append(run.act_fifo)
+            else:
+                run.decl.append(s.declare_subscriber(wild, lambda smp, r=run: self._on_any_actuator(r, smp)))
         else:
             for i in range(n):
                 run.decl.append(s.declare_subscriber(keys.uav_key(rid, i, "sim_actuator"),
@@ -287,6 +290,24 @@ class PhysicsAdapter:
             link.answered = False
             link.latest = None
             log.warning("run %s: vehicle %d lost (%s); its motors stop, the others go on", run.spec.run_id, uav, why)
+
+    def _on_any_actuator(self, run: Run, sample: zenoh.Sample) -> None:
+        i = run.act_ids.get(str(sample.key_expr))
+        if i is None:
+            self.rejects.reject(str(sample.key_expr), "not a vehicle of this run")
+            return
+        self._on_actuator(run, i, sample)
+
+    def _drain_actuators(self, run: Run) -> int:
+        """Real time with a FIFO: handle every actuator sample that arrived since the last step."""
+        fifo = run.act_fifo
+        n = 0
+        if fifo is None:
+            return n
+        while (smp := fifo.try_recv()) is not None:
+            self._on_any_actuator(run, smp)
+            n += 1
+        return n
 
     def _on_actuator(self, run: Run, uav: int, sample: zenoh.Sample) -> None:
         cmd, err = run.parsers[uav].parse(sample.payload.to_bytes())
@@ -629,6 +650,7 @@ class PhysicsAdapter:
     def _realtime_once(self, run: Run, stop: threading.Event) -> None:
         core = run.core
         dt = core.dt
+        self._drain_actuators(run)
         with self._cv:
             now = time.monotonic()
             deadline = run.rt_base_wall + (core.step_count - run.rt_base_step) * dt

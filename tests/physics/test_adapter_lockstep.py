@@ -84,3 +84,43 @@ def test_a_step_that_fails_in_a_callback_stops_the_main_loop_loudly(phys, monkey
     assert isinstance(a._fault, ValueError)
     with pytest.raises(RuntimeError, match="failed in a Zenoh callback"):
         a._lockstep_once(run, threading.Event())
+
+
+@pytest.fixture
+def realtime(request):
+    session = ZenohSettings(mode="peer", connect=[], listen=[]).open()
+    a = adapter.PhysicsAdapter(session, adapter.PhysicsSettings(drones=2, realtime_drain=request.param), w.generate())
+    run = a._begin_run(runspec.default_spec("t", w.generate(), 2, "realtime", 0))
+    with a._cv:
+        a._run = run
+    yield a, run, session
+    a.close()
+    session.close()
+
+
+@pytest.mark.parametrize("realtime", [True], indirect=True)
+def test_realtime_drains_actuator_replies_right_before_a_step(realtime):
+    """Real time with the FIFO: replies wait in Zenoh's channel until the main thread steps, then every
+    one is handled (the latest command held, a bad payload or a stranger's key rejected and counted)."""
+    from services.common import keys
+
+    a, run, session = realtime
+    assert run.act_fifo is not None
+    put = session.put  # the same session: Zenoh delivers these to its own subscriber
+    put(keys.uav_key("t", 1, "sim_actuator"), hil.pack_actuator(hil.HilPacker(2), 0, (0.25,) * 4))
+    put(keys.uav_key("t", 1, "sim_actuator"), hil.pack_actuator(hil.HilPacker(2), 0, (0.75,) * 4))
+    put(keys.uav_key("t", 0, "sim_actuator"), b"\xfd garbage")
+    put(keys.uav_key("t", 7, "sim_actuator"), hil.pack_actuator(hil.HilPacker(8), 0, (0.5,) * 4))
+    assert run.links[1].latest is None and a.rejects.total == 0  # nothing is handled before the step
+    a._realtime_once(run, threading.Event())
+    assert run.links[1].alive and run.links[1].latest.motors == (0.75,) * 4 and run.links[1].replies == 2
+    assert not run.links[0].alive and a.rejects.total == 2
+    assert set(a.rejects.by_key) == {keys.uav_key("t", 0, "sim_actuator"), keys.uav_key("t", 7, "sim_actuator")}
+    assert run.core.step_count == 1 and run.core.drones[1].cmd == pytest.approx((0.75,) * 4)
+    assert a._drain_actuators(run) == 0  # all taken
+
+
+@pytest.mark.parametrize("realtime", [False], indirect=True)
+def test_realtime_callbacks_variant_has_no_fifo(realtime):
+    a, run, _session = realtime
+    assert run.act_fifo is None and a._drain_actuators(run) == 0

@@ -233,8 +233,9 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert d[0][1:] != a[0][1:50]
 
 
-def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path):
-    s = Stack(tmp_path, "--drones", "1", "--clock", "realtime", "--world", "deploy/worlds/default.sdf")
+@pytest.mark.parametrize("variant", [(), ("--realtime-callbacks",)], ids=["fifo", "callbacks"])
+def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path, variant):
+    s = Stack(tmp_path, "--drones", "1", "--clock", "realtime", "--world", "deploy/worlds/default.sdf", *variant)
     try:
         clock = Collect(s.session, keys.run_key("default", "clock"), messages.Clock)
         ap = FakeAutopilots(s.session, "default", [0], answer_limit=25)  # answers 0.1 s worth, then holds
