@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 
 from services.bench.common import ClockWatch, write_json
@@ -25,6 +26,7 @@ from services.deploy.harness import local_stack
 from services.deploy.resources import ResourceMeter, table
 
 log = logging.getLogger("skylane.bench.rtf")
+RATE_HZ = 250  # the physics rate the stack runs at (PhysicsSettings' default; the launcher does not change it)
 
 
 def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> int:
@@ -84,6 +86,10 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             usage = meter.stop()
             s1, w1 = _physics_status(session)
             rtf = (s1.t_sim_s - s0.t_sim_s) / max(w1 - w0, 1e-9)
+            steps_per_s = rtf * RATE_HZ
+            cpu_us = {u.name: 1e4 * u.cpu_percent / max(steps_per_s, 1e-9) for u in usage}
+            total_us = sum(cpu_us.values())
+            cores = os.cpu_count() or 1
             return {
                 "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant,
                 "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": s1.t_sim_s - s0.t_sim_s,
@@ -91,7 +97,12 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
                 "live_autopilots": sum(1 for v in s1.vehicles if v.alive),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
-                "per_process": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb} for u in usage},
+                "per_process": {u.name: {"cpu_percent": u.cpu_percent, "rss_mb": u.rss_mb,
+                                         "cpu_us_per_step": cpu_us[u.name]} for u in usage},
+                # CPU time of the whole stack per physics step, and the RTF it would reach if it kept every
+                # core of this machine busy all the time: lockstep can never run faster than that
+                "cpu_us_per_step": total_us, "cores": cores,
+                "cpu_bound_rtf": cores * 1e6 / (total_us * RATE_HZ) if total_us > 0 else float("inf"),
             }
         finally:
             for c in clients:
@@ -137,17 +148,21 @@ def main(argv: list[str]) -> int:
     rows, results = [], []
     configs = [(n, m, pa) for _ in range(args.repeat) for n in args.drones for m in args.zenoh_mode
                for pa in args.variant]
-    head = ["drones", "clock", "zenoh", "variant", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB", "RTF>=1"]
+    head = ["drones", "clock", "zenoh", "variant", "RTF", "sim s", "wall s", "armed", "live", "CPU", "RSS MB",
+            "CPU us/step", "CPU-bound RTF", "RTF>=1"]
     for n, mode, variant in configs:
         r = measure(n, args.clock, args.seconds, not args.no_fly, args.warmup_s, mode, variant, args.keep_clients)
         results.append(r)
         holds = r["rtf"] >= 0.99 and r["live_autopilots"] == n
         rows.append([n, r["clock"], mode, variant, f"{r['rtf']:.2f}", f"{r['sim_s']:.1f}", f"{r['wall_s']:.1f}",
                      f"{r['armed']}/{n}", f"{r['live_autopilots']}/{n}", f"{r['cpu_percent_total']:.0f}%",
-                     f"{r['rss_mb_total']:.0f}", "yes" if holds else "no"])
+                     f"{r['rss_mb_total']:.0f}", f"{r['cpu_us_per_step']:.0f}", f"{r['cpu_bound_rtf']:.1f}",
+                     "yes" if holds else "no"])
         print(table(rows[-1:], head), flush=True)
     print()
     print(table(rows, head))
     print("CPU is percent of one core summed over every process of the stack (hub, physics, autopilots).")
+    print(f"CPU us/step: that CPU time per physics step ({RATE_HZ} Hz). CPU-bound RTF: the RTF at which that CPU "
+          f"time would fill all {os.cpu_count()} cores, the ceiling of lockstep on this machine.")
     write_json(args.json, {"bench": "rtf", "results": results})
     return 0

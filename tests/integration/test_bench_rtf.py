@@ -22,6 +22,11 @@ def test_bench_rtf_lockstep_flies_and_reports(tmp_path, capsys):
     assert r["armed"] == 1 and r["live_autopilots"] == 1
     assert r["sim_s"] > 0 and r["wall_s"] >= 1.5 and r["rtf"] == pytest.approx(r["sim_s"] / r["wall_s"])
     assert {"hub", "physics", "autopilot-0"} <= set(r["per_process"]) and r["cpu_percent_total"] > 0
+    # CPU per step adds up over the processes and bounds the RTF: RTF * CPU-per-step = CPU used <= all cores
+    per = [p["cpu_us_per_step"] for p in r["per_process"].values()]
+    assert r["cpu_us_per_step"] == pytest.approx(sum(per)) and r["cpu_us_per_step"] > 0
+    assert r["cpu_us_per_step"] * r["rtf"] * 250 / 1e4 == pytest.approx(r["cpu_percent_total"], rel=1e-6)
+    assert r["rtf"] <= r["cpu_bound_rtf"] * 1.05  # the meter's window and the status window differ slightly
     assert "lockstep" in capsys.readouterr().out
 
 
