@@ -53,6 +53,7 @@ VARIANTS = {
     "default": {},
     "main": {"physics": ["--step-in-main"]},  # the physics main thread steps lockstep (the design before)
     "per-vehicle": {"physics": ["--actuator-sub", "per-vehicle"]},  # one physics actuator subscriber per vehicle
+    "rt-callbacks": {"physics": ["--realtime-callbacks"]},  # real time: a callback per reply instead of the FIFO
 }
 
 

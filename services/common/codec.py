@@ -163,20 +163,31 @@ def json_schema(cls: type[Message]) -> dict:
 
 
 class Rejects:
-    """Counts and logs rejected payloads per reason; thread-safe (Zenoh callbacks run on its threads)."""
+    """Counts and logs rejected payloads per key; thread-safe (Zenoh callbacks run on its threads).
 
-    def __init__(self, logger: logging.Logger, log_every: int = 100):
+    At most ``max_keys`` keys are counted by name (a wildcard subscriber can see any number of them);
+    rejects on further keys are counted together under ``OTHER_KEYS`` (and logged at the same rate, with
+    their own key)."""
+
+    OTHER_KEYS = "(other keys)"
+
+    def __init__(self, logger: logging.Logger, log_every: int = 100, max_keys: int = 256):
         self._log = logger
         self._lock = threading.Lock()
         self.total = 0
         self.by_key: dict[str, int] = {}
         self._log_every = log_every
+        self._max_keys = max_keys
 
     def reject(self, key: str, reason: str) -> None:
         with self._lock:
             self.total += 1
-            n = self.by_key.get(key, 0) + 1
-            self.by_key[key] = n
+            if key not in self.by_key and len(self.by_key) >= self._max_keys:
+                n = self.by_key.get(self.OTHER_KEYS, 0) + 1
+                self.by_key[self.OTHER_KEYS] = n
+            else:
+                n = self.by_key.get(key, 0) + 1
+                self.by_key[key] = n
         if n == 1 or n % self._log_every == 0:
             self._log.warning("rejected payload on %s (%d so far): %s", key, n, reason)
 

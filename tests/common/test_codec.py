@@ -79,6 +79,18 @@ def test_rejects_counts_and_logs(caplog):
     assert "rejected payload on k1" in caplog.text
 
 
+def test_rejects_count_a_bounded_number_of_keys_by_name(caplog):
+    """A wildcard subscriber can see any number of keys: past max_keys they share one counter."""
+    rejects = codec.Rejects(logging.getLogger("t"), max_keys=3)
+    with caplog.at_level(logging.WARNING):
+        for i in range(10):
+            rejects.reject(f"uav/{i}", "not a vehicle of this run")
+        rejects.reject("uav/0", "bad CRC")
+    assert rejects.total == 11
+    assert rejects.by_key == {"uav/0": 2, "uav/1": 1, "uav/2": 1, codec.Rejects.OTHER_KEYS: 7}
+    assert "rejected payload on uav/3 (1 so far)" in caplog.text  # the first overflow is logged, with its key
+
+
 @pytest.mark.parametrize("name", sorted(ALL_MESSAGES))
 def test_every_message_has_a_json_schema(name):
     schema = codec.json_schema(ALL_MESSAGES[name])
