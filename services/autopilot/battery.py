@@ -17,10 +17,18 @@ class Battery:
 
     def __init__(self, params: Params | None = None):
         self.p = params or Params()
-        area = math.pi * self.p.BAT_ROTOR_RADIUS_M ** 2
+        self.update_params()
+        self.reset()
+
+    def update_params(self) -> None:
+        """The power model from the parameters; a new capacity keeps the remaining fraction."""
+        area = math.pi * self.p.BAT_ROTOR_RAD_M ** 2
         # P_i = T_i^1.5 / sqrt(2 rho A) / eta  (momentum theory)
         self._k = 1.0 / (math.sqrt(2.0 * AIR_DENSITY_KGM3 * area) * self.p.BAT_PROP_EFF)
-        self.reset()
+        if hasattr(self, "capacity_j"):
+            frac = self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0
+            self.capacity_j = self.p.BAT_CAPACITY_WH * 3600.0
+            self.energy_j = self.capacity_j * frac
 
     def reset(self, remaining: float = 1.0) -> None:
         self.capacity_j = self.p.BAT_CAPACITY_WH * 3600.0

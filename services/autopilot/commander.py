@@ -100,7 +100,7 @@ class Commander:
     def offboard_ready(self, now_us: int) -> bool:
         """A setpoint stream is running: >= 2 setpoints in the last window, the last one fresh."""
         p = self.p
-        if self.last_sp_us < 0 or now_us - self.last_sp_us > 1e6 / p.COM_OF_MIN_RATE_HZ:
+        if self.last_sp_us < 0 or now_us - self.last_sp_us > 1e6 / p.COM_OF_MIN_RATE:
             return False
         recent = [t for t in self._sp_times if now_us - t <= OFFBOARD_STREAM_WINDOW_US]
         return len(recent) >= 2

@@ -133,7 +133,11 @@ by the wound-up drag compensation.
         self.int = [0.0, 0.0, 0.0]
         self.acc_sp = (0.0, 0.0, 0.0)
         self.thr_sp = (0.0, 0.0, -params.MPC_THR_HOVER)
-        self.tilt_max = math.radians(params.MPC_TILTMAX_AIR)
+        self.update_params()
+
+    def update_params(self) -> None:
+        """Recompute what is derived from the parameters (after a PARAM_SET)."""
+        self.tilt_max = math.radians(self.p.MPC_TILTMAX_AIR)
         self.cos_tilt_max = math.cos(self.tilt_max)
 
     def reset(self) -> None:
@@ -267,17 +271,21 @@ class AttitudeControl:
     """Quaternion attitude P with yaw de-prioritised (PX4 AttitudeControl::update) -> body rate setpoint."""
 
     def __init__(self, params: Params):
-        p = params
-        self.p = p
+        self.p = params
+        self.update_params()
+        self.q = (1.0, 0.0, 0.0, 0.0)
+        self.q_sp = (1.0, 0.0, 0.0, 0.0)
+        self.yawspeed_sp = NAN
+        self.rate_sp = (0.0, 0.0, 0.0)
+
+    def update_params(self) -> None:
+        """Recompute the gains and limits from the parameters (at start and after a PARAM_SET)."""
+        p = self.p
         rp = 0.5 * (p.MC_ROLL_P + p.MC_PITCH_P)
         self.gain = (p.MC_ROLL_P, p.MC_PITCH_P, rp)
         self.yaw_w = clamp(p.MC_YAW_P / rp, 0.0, 1.0) if rp > 0 else 0.0
         self.rate_lim = (math.radians(p.MC_ROLLRATE_MAX), math.radians(p.MC_PITCHRATE_MAX),
                          math.radians(p.MC_YAWRATE_MAX))
-        self.q = (1.0, 0.0, 0.0, 0.0)
-        self.q_sp = (1.0, 0.0, 0.0, 0.0)
-        self.yawspeed_sp = NAN
-        self.rate_sp = (0.0, 0.0, 0.0)
 
     def update(self, dt: float) -> tuple:
         # mathx's qdcm_z, qfrom_two_vectors, qmul, qconj, qcanonical and clamp written out (per-step hot
@@ -352,11 +360,8 @@ class RateControl:
     D_LPF = 0.5  # derivative low-pass coefficient per step
 
     def __init__(self, params: Params):
-        p = params
-        self.p = p
-        self.kp = (p.MC_RR_P, p.MC_RR_P, p.MC_YR_P)
-        self.ki = (p.MC_RR_I, p.MC_RR_I, p.MC_YR_I)
-        self.kd = (p.MC_RR_D, p.MC_RR_D, 0.0)
+        self.p = params
+        self.update_params()
         self.J = vehicle.INERTIA_KGM2
         self.rates = (0.0, 0.0, 0.0)
         self.rate_sp = (0.0, 0.0, 0.0)
@@ -365,6 +370,13 @@ class RateControl:
         self._last = None
         self._d = [0.0, 0.0, 0.0]
         self.torque = (0.0, 0.0, 0.0)
+
+    def update_params(self) -> None:
+        """Recompute the gains from the parameters (at start and after a PARAM_SET)."""
+        p = self.p
+        self.kp = (p.MC_RR_P, p.MC_RR_P, p.MC_YR_P)
+        self.ki = (p.MC_RR_I, p.MC_RR_I, p.MC_YR_I)
+        self.kd = (p.MC_RR_D, p.MC_RR_D, 0.0)
 
     def reset(self) -> None:
         self.int = [0.0, 0.0, 0.0]
@@ -430,6 +442,10 @@ class Cascade:
         self._thr = (0.0, 0.0, 0.0)
         self._q_sp = (1.0, 0.0, 0.0, 0.0)
         self._collective = self._thrust_n = 0.0
+
+    def update_params(self) -> None:
+        for stage in (self.vel_ctl, self.att_ctl, self.rate_ctl):
+            stage.update_params()
 
     def reset(self) -> None:
         self.vel_ctl.reset()

@@ -81,6 +81,13 @@ class Autopilot:
         self.restarts = 0
         self.reset()
 
+    def set_param(self, name: str, value: float) -> None:
+        """Set one parameter (``ValueError`` names it if unknown or out of range) and refresh what the
+        stages derive from it, as PX4 modules do on parameter_update."""
+        self.p.set(name, value)
+        self.ctl.update_params()
+        self.battery.update_params()
+
     def reset(self) -> None:
         """Back to power-on: disarmed, estimator and battery reset."""
         self.est.reset()

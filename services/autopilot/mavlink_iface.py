@@ -19,6 +19,7 @@ from services.autopilot import fastmav
 from services.autopilot.commander import Result, State
 from services.autopilot.control import Setpoint
 from services.autopilot.core import Autopilot
+from services.autopilot.params import PARAMS
 from services.common import mavlink as mavdefs
 from services.common.mavlink import MavEndpoint, mavlink
 
@@ -70,7 +71,8 @@ class MavlinkInterface:
         self._period_us = {name: int(1e6 / hz) for name, hz in STREAM_RATES_HZ.items()}
         self._next_due_us = 0
         self.counts = {"sim_payloads": 0, "hil_sensor": 0, "hil_gps": 0, "commands": 0,
-                       "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0}
+                       "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0,
+                       "param_set": 0, "param_refused": 0, "param_unknown": 0}
         self.boot_us = None
         self.truth = TruthCheck()
         self._state_logged = State.DISARMED
@@ -461,6 +463,62 @@ class MavlinkInterface:
                 return ap.rtl()
         return Result.UNSUPPORTED, f"mode {main}/{sub} not supported (no RC: offboard and auto modes only)"
 
+    # -- parameter protocol (https://mavlink.io/en/services/parameter.html), every value REAL32 ----------
+    _PARAM_NAMES = tuple(PARAMS)
+
+    def _param_value(self, index: int) -> bytes:
+        name = self._PARAM_NAMES[index]
+        return self.ep.pack(mavlink.MAVLink_param_value_message(
+            name.encode(), getattr(self.ap.p, name), mavlink.MAV_PARAM_TYPE_REAL32, len(self._PARAM_NAMES), index))
+
+    def _param_index(self, param_id, index: int) -> int | None:
+        if index >= 0:
+            return index if index < len(self._PARAM_NAMES) else None
+        name = param_id.decode(errors="replace") if isinstance(param_id, bytes) else str(param_id)
+        name = name.rstrip("\x00")
+        return self._PARAM_NAMES.index(name) if name in PARAMS else None
+
+    def _param_unknown(self, what, out) -> None:
+        self.counts["param_unknown"] += 1
+        out.append(self.ep.pack(mavlink.MAVLink_statustext_message(
+            mavlink.MAV_SEVERITY_WARNING, f"unknown parameter {what}"[:50].encode())))
+
+    def _on_param_request_list(self, m, out) -> None:
+        if self._for_us(m):
+            out.extend(self._param_value(i) for i in range(len(self._PARAM_NAMES)))
+
+    def _on_param_request_read(self, m, out) -> None:
+        if not self._for_us(m):
+            return
+        i = self._param_index(m.param_id, m.param_index)
+        if i is None:
+            self._param_unknown(m.param_id if m.param_index < 0 else f"#{m.param_index}", out)
+        else:
+            out.append(self._param_value(i))
+
+    def _on_param_set(self, m, out) -> None:
+        """Set, range-checked; the answer is PARAM_VALUE with the value now in force (the old one if refused,
+        plus a STATUSTEXT saying why), as PX4 does. The float32 on the wire is read as its shortest decimal
+        (0.8f is 0.800000011920929, which must still pass a 0.8 upper limit)."""
+        if not self._for_us(m):
+            return
+        i = self._param_index(m.param_id, -1)
+        if i is None:
+            self._param_unknown(m.param_id, out)
+            return
+        name = self._PARAM_NAMES[i]
+        value = float(f"{m.param_value:.7g}")
+        try:
+            self.ap.set_param(name, value)
+            self.counts["param_set"] += 1
+            log.info("parameter %s set to %g", name, value)
+        except ValueError as exc:
+            self.counts["param_refused"] += 1
+            log.info("PARAM_SET refused: %s", exc)
+            out.append(self.ep.pack(mavlink.MAVLink_statustext_message(
+                mavlink.MAV_SEVERITY_WARNING, str(exc)[:50].encode())))
+        out.append(self._param_value(i))
+
     def _on_set_mode(self, m, out) -> None:
         if m.target_system not in (0, self.system_id):
             self.counts["wrong_target"] += 1
@@ -583,4 +641,7 @@ _HANDLERS = {
     "COMMAND_LONG": MavlinkInterface._on_command_long,
     "SET_MODE": MavlinkInterface._on_set_mode,
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkInterface._on_set_position_target_local_ned,
+    "PARAM_REQUEST_LIST": MavlinkInterface._on_param_request_list,
+    "PARAM_REQUEST_READ": MavlinkInterface._on_param_request_read,
+    "PARAM_SET": MavlinkInterface._on_param_set,
 }

@@ -76,7 +76,7 @@ _TABLE = (
     # --- commander / failsafes ---
     Param("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
     Param("COM_OBL_ACT", 1.0, 1.0, 3.0, "enum", "offboard loss action: 1 hold, 2 land, 3 return"),
-    Param("COM_OF_MIN_RATE_HZ", 2.0, 0.5, 50.0, "Hz", "setpoint rate required before OFFBOARD is accepted"),
+    Param("COM_OF_MIN_RATE", 2.0, 0.5, 50.0, "Hz", "setpoint rate required before OFFBOARD is accepted"),
     Param("COM_DL_LOSS_T", 10.0, 1.0, 300.0, "s", "data link (GCS heartbeat) loss timeout"),
     Param("NAV_DLL_ACT", 3.0, 0.0, 3.0, "enum", "data link loss action: 0 none, 1 hold, 2 land, 3 return"),
     Param("COM_DISARM_LAND", 2.0, 0.0, 20.0, "s", "auto-disarm this long after landing"),
@@ -97,7 +97,7 @@ _TABLE = (
     Param("BAT_V_EMPTY", 14.0, 1.0, 60.0, "V", "pack voltage at empty"),
     Param("BAT_AVIONICS_W", 5.0, 0.0, 100.0, "W", "constant avionics power draw"),
     Param("BAT_PROP_EFF", 0.55, 0.1, 1.0, "norm", "propulsion efficiency over ideal induced power"),
-    Param("BAT_ROTOR_RADIUS_M", 0.127, 0.02, 1.0, "m", "rotor radius for the induced-power model"),
+    Param("BAT_ROTOR_RAD_M", 0.127, 0.02, 1.0, "m", "rotor radius for the induced-power model"),
 )
 
 PARAMS: dict[str, Param] = {p.name: p for p in _TABLE}

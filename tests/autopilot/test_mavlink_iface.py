@@ -328,3 +328,64 @@ def test_given_body_ned_velocity_when_received_then_rotated_by_heading_into_loca
     assert echo.vx == pytest.approx(0.0, abs=1e-6) and echo.vy == pytest.approx(2.0) and echo.vz == pytest.approx(-0.5)
     out = rig.send(sp_msg(POS_ONLY, frame=mavlink.MAV_FRAME_BODY_NED))
     assert [m.get_type() for m in out] == ["STATUSTEXT"]
+
+
+# -- parameter protocol ---------------------------------------------------------------------------
+def _values(out) -> list:
+    return [m for m in out if m.get_type() == "PARAM_VALUE"]
+
+
+def test_given_param_request_list_then_every_parameter_once_with_count_and_index():
+    from services.autopilot.params import PARAMS
+
+    r = Rig()
+    vals = _values(r.send(mavlink.MAVLink_param_request_list_message(1, 1)))
+    assert [v.param_id for v in vals] == list(PARAMS)  # every name fits MAVLink's 16 characters
+    assert [v.param_index for v in vals] == list(range(len(PARAMS)))
+    assert {v.param_count for v in vals} == {len(PARAMS)}
+    assert {v.param_type for v in vals} == {mavlink.MAV_PARAM_TYPE_REAL32}
+    by_name = {v.param_id: v.param_value for v in vals}
+    assert by_name["MPC_XY_VEL_MAX"] == pytest.approx(r.ap.p.MPC_XY_VEL_MAX)
+    assert _values(r.send(mavlink.MAVLink_param_request_list_message(7, 1))) == []  # another vehicle's
+
+
+def test_given_param_request_read_then_by_name_or_index_and_unknown_names_get_a_statustext():
+    r = Rig()
+    (v,) = _values(r.send(mavlink.MAVLink_param_request_read_message(1, 1, b"MC_ROLL_P", -1)))
+    assert v.param_id == "MC_ROLL_P" and v.param_value == pytest.approx(6.5)
+    (w,) = _values(r.send(mavlink.MAVLink_param_request_read_message(1, 1, b"", v.param_index)))
+    assert w.param_id == "MC_ROLL_P"
+    out = r.send(mavlink.MAVLink_param_request_read_message(1, 1, b"NO_SUCH_PARAM", -1))
+    assert _values(out) == [] and "unknown parameter NO_SUCH_PARAM" in out[0].text
+    assert r.mi.counts["param_unknown"] == 1
+
+
+def test_given_param_set_then_the_value_is_in_force_and_the_controllers_use_it(rig):
+    att, rate = rig.ap.ctl.att_ctl, rig.ap.ctl.rate_ctl
+    (v,) = _values(rig.send(mavlink.MAVLink_param_set_message(1, 1, b"MC_ROLL_P", 8.0, mavlink.MAV_PARAM_TYPE_REAL32)))
+    assert v.param_id == "MC_ROLL_P" and v.param_value == 8.0 and rig.ap.p.MC_ROLL_P == 8.0
+    assert att.gain[0] == 8.0  # derived gains refreshed, as on PX4's parameter_update
+    rig.send(mavlink.MAVLink_param_set_message(1, 1, b"MC_RR_P", 30.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert rate.kp[:2] == (30.0, 30.0)
+    # float32 on the wire: 0.8f must still pass the 0.8 upper limit of MPC_THR_HOVER
+    (h,) = _values(rig.send(mavlink.MAVLink_param_set_message(1, 1, b"MPC_THR_HOVER", 0.8, 9)))
+    assert rig.ap.p.MPC_THR_HOVER == 0.8 and h.param_value == pytest.approx(0.8)
+    assert rig.mi.counts["param_set"] == 3
+
+
+def test_given_out_of_range_param_set_then_refused_with_the_old_value_and_a_reason(rig):
+    out = rig.send(mavlink.MAVLink_param_set_message(1, 1, b"MPC_XY_VEL_MAX", 99.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    (v,) = _values(out)
+    assert v.param_value == 12.0 and rig.ap.p.MPC_XY_VEL_MAX == 12.0
+    assert any(m.get_type() == "STATUSTEXT" and "MPC_XY_VEL_MAX" in m.text for m in out)
+    out = rig.send(mavlink.MAVLink_param_set_message(1, 1, b"MC_ROLL_P", float("nan"), mavlink.MAV_PARAM_TYPE_REAL32))
+    assert _values(out)[0].param_value == 6.5 and rig.mi.counts["param_refused"] == 2
+    out = rig.send(mavlink.MAVLink_param_set_message(1, 1, b"NOPE", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert _values(out) == [] and rig.mi.counts["param_unknown"] == 1
+
+
+def test_given_new_battery_capacity_then_the_remaining_fraction_is_kept(rig):
+    bat = rig.ap.battery
+    bat.energy_j = 0.5 * bat.capacity_j
+    rig.send(mavlink.MAVLink_param_set_message(1, 1, b"BAT_CAPACITY_WH", 200.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert bat.capacity_j == 200.0 * 3600.0 and bat.remaining == pytest.approx(0.5)

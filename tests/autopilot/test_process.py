@@ -111,6 +111,19 @@ def test_given_running_autopilot_when_fed_hil_and_mavlink_then_it_answers_and_ex
             ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
             assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
             assert ack.target_system == 255 and ack.target_component == 190
+            # when: a GCS downloads the parameters and sets one (what QGroundControl does on connect)
+            conn.mav.param_request_list_send(1, 1)
+            first = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=10)
+            assert first is not None and first.param_index == 0
+            got = {first.param_id}
+            while len(got) < first.param_count:
+                v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=10)
+                assert v is not None, f"only {len(got)} of {first.param_count} parameters arrived"
+                got.add(v.param_id)
+            assert "MPC_XY_CRUISE" in got
+            conn.param_set_send("MPC_XY_CRUISE", 7.0)
+            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=10)
+            assert v is not None and v.param_id == "MPC_XY_CRUISE" and v.param_value == 7.0
         finally:
             conn.close()
         pub.put(_sensor_frame(tx, t_us + 4000 * 200))
