@@ -54,6 +54,7 @@ VARIANTS = {
     "main": {"physics": ["--step-in-main"]},  # the physics main thread steps lockstep (the design before)
     "per-vehicle": {"physics": ["--actuator-sub", "per-vehicle"]},  # one physics actuator subscriber per vehicle
     "rt-callbacks": {"physics": ["--realtime-callbacks"]},  # real time: a callback per reply instead of the FIFO
+    "rt-batch2": {"physics": ["--realtime-batch", "2"]},  # real time: sensor frames of 2 steps per put
 }
 
 

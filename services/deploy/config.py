@@ -41,6 +41,7 @@ class LaunchConfig:
     drones: int = 3
     autopilot_ids: list[int] | None = None
     clock: str = "realtime"
+    realtime_batch: int = 1  # real time: physics puts each vehicle's sensor frames every this many steps
     world: str | None = None  # SDF file; None = generate the default world into work_dir
     seed: int = 0
     services: list[str] = field(default_factory=lambda: list(SERVICES))
@@ -69,6 +70,9 @@ class LaunchConfig:
             raise ConfigError(f"autopilot_ids: every id must be in [0, {self.drones - 1}]")
         if self.clock not in ("realtime", "lockstep"):
             raise ConfigError("clock: must be 'realtime' or 'lockstep'")
+        if isinstance(self.realtime_batch, bool) or not isinstance(self.realtime_batch, int) \
+                or not 1 <= self.realtime_batch <= 10:
+            raise ConfigError("realtime_batch: must be an integer in [1, 10]")
         bad = [s for s in self.services if s not in SERVICES]
         if bad:
             raise ConfigError(f"services: unknown service {bad[0]!r} (known: {list(SERVICES)})")

@@ -61,7 +61,8 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
     if "physics" in cfg.services:
         specs.append(ProcessSpec("physics", [
             "physics", "--drones", str(cfg.drones), "--world", world_file, "--clock", cfg.clock,
-            "--seed", str(cfg.seed), *run, *z, *common, *extra.get("physics", [])],
+            "--seed", str(cfg.seed), "--realtime-batch", str(cfg.realtime_batch), *run, *z, *common,
+            *extra.get("physics", [])],
             keys.liveliness_key("physics", "main")))
     if "autopilots" in cfg.services:
         for i in cfg.ids_here():

@@ -42,7 +42,8 @@ def ensure_api_token(work_dir: Path) -> None:
 
 def build_config(args: argparse.Namespace) -> LaunchConfig:
     data = LaunchConfig.from_file(args.config).to_dict() if args.config else {}
-    for name in ("drones", "clock", "world", "run", "seed", "work_dir", "log_level", "control_port"):
+    for name in ("drones", "clock", "world", "run", "seed", "work_dir", "log_level", "control_port",
+                 "realtime_batch"):
         v = getattr(args, name, None)
         if v is not None:
             data[name] = v
@@ -62,6 +63,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--drones", type=int)
     p.add_argument("--clock", choices=["realtime", "lockstep"])
     p.add_argument("--world", metavar="SDF")
+    p.add_argument("--realtime-batch", dest="realtime_batch", type=int, metavar="K",
+                   help="real time: physics sends each vehicle's sensor frames every K steps (default 1)")
     p.add_argument("--run")
     p.add_argument("--seed", type=int)
     p.add_argument("--work-dir", dest="work_dir", help="logs, generated world, recordings (default runs/)")

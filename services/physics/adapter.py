@@ -80,6 +80,8 @@ class PhysicsSettings:
     service: str = "physics"
     express: bool = False  # sim_sensor puts: no batching, blocking congestion control, real-time priority
     step_in_callback: bool = True  # lockstep: the last reply's callback steps (False: the main thread steps)
+    realtime_batch: int = 1  # real time: one sim_sensor put per vehicle every this many steps, carrying each step's
+    # frames (fewer messages and wake-ups; the commands then change every k steps). Lockstep: always per step
     realtime_drain: bool = True  # real time: the main thread drains actuator replies from a FIFO (False: callbacks)
     actuator_sub: str = "wildcard"  # "wildcard": one subscriber for every vehicle (one callback thread, ~10%
     # less physics CPU at 30 vehicles); "per-vehicle": one subscriber (and Zenoh callback thread) each
@@ -96,6 +98,8 @@ class PhysicsSettings:
                 raise ValueError(f"{name}: {hz} must divide rate_hz={self.rate_hz}")
         if not 1 <= self.drones <= 100:
             raise ValueError(f"drones: {self.drones} must be in [1, 100]")
+        if not 1 <= self.realtime_batch <= 10:
+            raise ValueError(f"realtime_batch: {self.realtime_batch} must be in [1, 10]")
         if self.lockstep_timeout_s <= 0:
             raise ValueError("lockstep_timeout_s: must be > 0")
         keys.check_chunk(self.run_id, "run_id")
@@ -144,6 +148,7 @@ class Run:
     closed: bool = False  # the core is closed (under _sim_lock): nobody steps it again
     act_ids: dict = field(default_factory=dict)  # sim_actuator key -> uav id (wildcard subscriber)
     act_fifo: object = None  # real time: the wildcard sim_actuator subscriber's FIFO (drained per step)
+    rt_batch: list = field(default_factory=list)  # real time with realtime_batch > 1: frames not yet put, per vehicle
 
 
 def vehicle_wire(run: Run, i: int) -> dict:
@@ -672,8 +677,19 @@ class PhysicsAdapter:
             if run.closed:
                 return
             t_usec = core.time_usec
-            for i in range(len(run.links)):
-                run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
+            k = self.s.realtime_batch
+            if k == 1:
+                for i in range(len(run.links)):
+                    run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
+            else:
+                if not run.rt_batch:
+                    run.rt_batch = [[] for _ in run.links]
+                for i, frames in enumerate(run.rt_batch):
+                    frames.append(self._sensor_payload(run, i, t_usec))
+                if core.step_count % k == k - 1:
+                    for pub, frames in zip(run.sensor_pubs, run.rt_batch):
+                        pub.put(b"".join(frames))
+                        frames.clear()
             events = core.step()
             self._steps += 1
             self._after_step(run, events)

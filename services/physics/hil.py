@@ -139,7 +139,8 @@ _ACT_MODE_AT = 10 + 8 + 8 + 16 * 4  # offset of ``mode`` in a full-length frame
 class ActuatorParser:
     """Parses one Zenoh payload of HIL_ACTUATOR_CONTROLS; ``parse`` returns (command, None) or (None, reason).
 
-    Fast path: a single unsigned MAVLink 2 frame, CRC-checked. Anything else goes through pymavlink.
+    Fast path: unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames only, CRC-checked (the last one counts).
+    Anything else goes through pymavlink.
     """
 
     def __init__(self):
@@ -150,15 +151,23 @@ class ActuatorParser:
         if not isinstance(data, bytes):
             data = bytes(data)
         n = len(data)
-        if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1] and data[7] == _ACT_ID0 \
-                and data[8] == _ACT_ID1 and data[9] == 0:
-            plen = data[1]
-            if _crc(data[1:10 + plen], _ACT.crc_extra) != data[10 + plen] | (data[11 + plen] << 8):
+        off, last, plen = 0, -1, 0
+        # fast path: one or more unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames back to back (an autopilot
+        # answering a batch of sensor frames at once), each CRC-checked; the last one is the command
+        while off + 12 <= n and data[off] == 0xFD and data[off + 2] == 0 and data[off + 7] == _ACT_ID0 \
+                and data[off + 8] == _ACT_ID1 and data[off + 9] == 0:
+            p = data[off + 1]
+            end = off + 12 + p
+            if end > n:
+                break
+            if _crc(data[off + 1:off + 10 + p], _ACT.crc_extra) != data[end - 2] | (data[end - 1] << 8):
                 return None, "bad CRC"
+            last, plen, off = off, p, end
+        if last >= 0 and off == n:
             if plen == _ACT_LEN:
-                t, flags, c0, c1, c2, c3 = _ACT_HEAD.unpack_from(data, 10)
-                return _command(t, flags, c0, c1, c2, c3, data[_ACT_MODE_AT])
-            v = _ACT.unpacker.unpack(data[10:10 + plen] + bytes(_ACT_LEN - plen))  # zero-truncated
+                t, flags, c0, c1, c2, c3 = _ACT_HEAD.unpack_from(data, last + 10)
+                return _command(t, flags, c0, c1, c2, c3, data[last + _ACT_MODE_AT])
+            v = _ACT.unpacker.unpack(data[last + 10:last + 10 + plen] + bytes(_ACT_LEN - plen))  # zero-truncated
             return _command(v[0], v[1], v[2], v[3], v[4], v[5], v[18])
         try:
             msgs = self._slow.parse_buffer(bytes(data)) or []

@@ -40,6 +40,10 @@ def parser() -> argparse.ArgumentParser:
                         "steps, which saves a thread hand-off per step)")
     p.add_argument("--actuator-sub", choices=["per-vehicle", "wildcard"], default=d.actuator_sub,
                    help="one sim_actuator subscriber per vehicle, or one wildcard subscriber for all")
+    p.add_argument("--realtime-batch", type=int, default=d.realtime_batch, metavar="K",
+                   help="real time: put each vehicle's sensor frames every K steps, all K steps' frames in one "
+                        "payload (fewer messages and wake-ups for many vehicles; commands then change every K "
+                        "steps). Lockstep always exchanges per step")
     p.add_argument("--realtime-callbacks", action="store_true",
                    help="real time: handle actuator replies in Zenoh callbacks as they arrive (default: with the "
                         "wildcard subscriber, the main thread drains them from a FIFO right before each step)")
@@ -58,7 +62,8 @@ def main(argv: list[str]) -> int:
             telemetry_hz=args.telemetry_hz, gps_hz=args.gps_hz, state_hz=args.state_hz,
             lockstep_timeout_s=args.lockstep_timeout_s, seed=args.seed, wait_for=args.wait_for, gusts=args.gusts,
             express=args.express, step_in_callback=not args.step_in_main,
-            actuator_sub=args.actuator_sub, realtime_drain=not args.realtime_callbacks)
+            actuator_sub=args.actuator_sub, realtime_drain=not args.realtime_callbacks,
+            realtime_batch=args.realtime_batch)
         settings.validate()
         world = world_mod.load(args.world) if args.world else world_mod.generate(world_mod.WorldParams(seed=args.seed))
         initial = None if args.idle else runspec.default_spec(settings.run_id, world, settings.drones, settings.clock,

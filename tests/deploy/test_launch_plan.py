@@ -25,6 +25,10 @@ def test_default_plan_starts_hub_first_then_physics_and_one_autopilot_per_drone(
     ap1 = specs[3].argv
     assert ap1[ap1.index("--udp-offboard-port") + 1] == "14541"  # PX4 SITL instance 1
     assert ap1[ap1.index("--connect") + 1] == "tcp/127.0.0.1:7447"
+    phys = specs[1].argv
+    assert phys[phys.index("--realtime-batch") + 1] == "1"
+    phys = plan(LaunchConfig(drones=3, realtime_batch=2), "w.sdf")[1].argv
+    assert phys[phys.index("--realtime-batch") + 1] == "2"
 
 
 def test_multihost_vehicle_host_runs_only_its_autopilots_against_the_remote_router():
@@ -42,6 +46,8 @@ def test_multihost_vehicle_host_runs_only_its_autopilots_against_the_remote_rout
     ({"zenoh": {"mode": "bogus"}}, "zenoh.mode"),
     ({"run": "a/b"}, "run"),
     ({"udp_gcs_port": 70000}, "udp_gcs_port"),
+    ({"realtime_batch": 0}, "realtime_batch"),
+    ({"realtime_batch": 2.5}, "realtime_batch"),
     ({"dornes": 3}, "dornes"),
 ])
 def test_bad_launch_config_names_the_field(data, field):

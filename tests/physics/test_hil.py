@@ -111,6 +111,22 @@ def test_malformed_actuator_payloads_are_reasons_not_exceptions(payload, reason)
     assert cmd is None and reason in err
 
 
+def test_several_replies_in_one_payload_the_last_counts():
+    """An autopilot answering a batch of sensor frames puts its replies in one payload."""
+    pk = hil.HilPacker(2, 1)
+    parser = hil.ActuatorParser()
+    two = hil.pack_actuator(pk, 4000, [0.25] * 4) + hil.pack_actuator(pk, 8000, [0.5] * 4)
+    cmd, err = parser.parse(two)
+    assert err is None and cmd.time_usec == 8000 and cmd.motors == (0.5,) * 4
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)  # zero-truncated pymavlink frames too
+    trunc = b"".join(ml.MAVLink_hil_actuator_controls_message(t, [0.0] * 16, 0, 1).pack(mav) for t in (4000, 8000))
+    cmd, err = parser.parse(trunc)
+    assert err is None and cmd.time_usec == 8000 and not cmd.armed
+    bad = bytearray(two)
+    bad[10] ^= 0xFF  # the first frame's payload
+    assert parser.parse(bytes(bad)) == (None, "bad CRC")
+
+
 def test_bad_crc_and_wrong_message_rejected():
     pk = hil.HilPacker(2, 1)
     good = bytearray(hil.pack_actuator(pk, 1, [0.5] * 4))

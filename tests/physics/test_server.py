@@ -9,6 +9,7 @@ import msgpack
 import pytest
 
 from services.common import codec, keys, messages, procs
+from services.common.mavlink import mavlink
 from services.common.zenoh_settings import ZenohSettings
 from services.physics.adapter import IDLE_CLOCK_S
 from services.physics import world as world_mod
@@ -233,7 +234,8 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert d[0][1:] != a[0][1:50]
 
 
-@pytest.mark.parametrize("variant", [(), ("--realtime-callbacks",)], ids=["fifo", "callbacks"])
+@pytest.mark.parametrize("variant", [(), ("--realtime-callbacks",), ("--realtime-batch", "2")],
+                         ids=["fifo", "callbacks", "batch2"])
 def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path, variant):
     s = Stack(tmp_path, "--drones", "1", "--clock", "realtime", "--world", "deploy/worlds/default.sdf", *variant)
     try:
@@ -250,6 +252,11 @@ def test_realtime_follows_the_wall_clock_and_holds_commands(tmp_path, variant):
         # the last command (climb) is held after the autopilot stops answering, until it is declared lost
         assert states.wait(lambda xs: any(v.pos_enu_m[2] > 0.36 for v in xs))
         assert states.wait(lambda xs: not xs[-1].alive)
+        if "--realtime-batch" in variant:  # each payload: the frames of two consecutive steps, in order
+            mav = mavlink.MAVLink(None)
+            for payload in list(ap.sensors[0].values())[:10]:
+                ts = [m.time_usec for m in mav.parse_buffer(payload) if m.get_type() == "HIL_SENSOR"]
+                assert len(ts) == 2 and ts[1] - ts[0] == 4000, ts
         ap.close()
         states.close()
         clock.close()
