@@ -29,9 +29,12 @@ def test_stack_comes_up_with_every_vehicle_on_the_ground_and_live(world_watch):
             assert math.hypot(*v.vel_enu_mps) < 0.2
 
 
-def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch):
+@pytest.mark.parametrize("clock, physics_args", [("lockstep", []), ("realtime", ["--realtime-batch", "2"])],
+                         ids=["lockstep", "realtime-batch2"])
+def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch, clock, physics_args):
+    """Also in real time with sensor frames batched by two (commands held for two steps): still within 0.5 m."""
     target = 10.0
-    with local_stack(drones=1, clock="lockstep") as stack:
+    with local_stack(drones=1, clock=clock, extra={"physics": physics_args}) as stack:
         ww = world_watch(stack.session, stack.cfg.run)
         client = ZenohMavClient(stack.session, stack.cfg.run, 0)
         try:
