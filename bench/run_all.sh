@@ -7,8 +7,8 @@ out=results/bench
 mkdir -p $out
 uptime
 $S bench rtf --drones 1 3 --clock lockstep --zenoh-mode client peer --seconds 15 --json $out/rtf_lockstep.json
-$S bench rtf --drones 1 3 --clock lockstep --variant default main per-vehicle --repeat 2 --seconds 10 --json $out/rtf_lockstep_variants.json
-$S bench rtf --drones 20 25 30 35 --clock realtime --seconds 15 --repeat 2 --json $out/rtf_realtime.json
+$S bench rtf --drones 1 3 --clock lockstep --variant default main per-vehicle --seconds 10 --json $out/rtf_lockstep_variants.json
+$S bench rtf --drones 25 30 35 --clock realtime --variant default rt-batch2 --seconds 15 --json $out/rtf_realtime.json
 $S bench latency --samples 1000 --json $out/latency.json
 $S bench estop --trials 200 --json $out/estop.json
 .venv/bin/python bench/zenoh_lockstep_ceiling.py --seconds 5 --json $out/zenoh_ceiling.json
