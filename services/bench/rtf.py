@@ -42,8 +42,9 @@ def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> 
 ZENOH_MODES = {
     "client": {"mode": "client"},  # every service a client of the hub: two hops per message
     "peer": PEER_MODE,  # the launcher's default: discovery through the hub, then direct
-    # Zenoh's low-latency transport everywhere: ~10% faster lockstep, but the stack's start-up failed in
-    # 2 of ~5 tries (an autopilot's liveliness token never seen), so it is not the launcher's default
+    # Zenoh's low-latency transport everywhere: 1-10% faster lockstep at 3 vehicles (5.27/5.50/5.74x vs
+    # 5.21/5.36/5.19x alternating, 2026-12-14), but with 30 vehicles the stack never came up in 3 tries (an
+    # autopilot's liveliness token never seen by the launcher), so it is not the launcher's default
     "peer-lowlatency": {**PEER_MODE, "low_latency": True},
 }
 

@@ -36,8 +36,9 @@ class ZenohSettings:
     connect_timeout_ms: -1 waits and retries for the router forever; >=0 fails after that long.
     low_latency: Zenoh's low-latency unicast transport (no batching pipeline, no QoS priorities);
         every session of a deployment must agree, the hub included. Experimental: faster in
-        bench/zenoh_lockstep_ceiling.py, but in our test of the whole stack as peers with it
-        the launcher never saw physics' liveliness token, so nothing uses it by default.
+        bench/zenoh_lockstep_ceiling.py and slightly faster for 3 vehicles, but a stack of 30
+        peers with it never came up (one autopilot's liveliness token was never seen), so
+        nothing uses it by default.
     """
 
     mode: str = "client"
