@@ -40,17 +40,21 @@ def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch, clo
         try:
             assert ww.wait(lambda ws: ws.vehicles and ws.vehicles[0].alive, 30)
             assert ww.last.wind_enu_mps[0] == pytest.approx(2.5, abs=0.01), "default world wind is 2.5 m/s along X"
+            # the take-off altitude is above home, as on PX4: home is where the vehicle rests, its centre of
+            # mass 0.35 m above the ground, so heights are measured from there
+            z0 = ww.last.vehicles[0].pos_enu_m[2]
+            assert 0.0 < z0 < 0.5
             assert client.arm()
             client.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, target)
-            assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] > target - 0.5, 120), "never reached altitude"
+            assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] - z0 > target - 0.5, 120), "never reached altitude"
             t_reached = ww.last.t_sim_s
             assert ww.wait(lambda ws: ws.t_sim_s > t_reached + 5.0, 120)  # settle
             t_hold = ww.last.t_sim_s
             assert ww.wait(lambda ws: ws.t_sim_s > t_hold + 15.0, 180)
             with ww.cond:
-                zs = [ws.vehicles[0].pos_enu_m[2] for ws in ww.history if ws.t_sim_s >= t_hold]
+                zs = [ws.vehicles[0].pos_enu_m[2] - z0 for ws in ww.history if ws.t_sim_s >= t_hold]
             assert len(zs) > 100
-            assert max(abs(z - target) for z in zs) <= 0.5, f"altitude left 10 +- 0.5 m: {min(zs):.2f}..{max(zs):.2f}"
+            assert max(abs(z - target) for z in zs) <= 0.5, f"altitude above home left 10 +- 0.5 m: {min(zs):.2f}..{max(zs):.2f}"
             assert not ww.last.vehicles[0].collided
         finally:
             client.close()
