@@ -15,7 +15,10 @@ vehicle that becomes live while a step is pending gets that step's sensor frames
 the same bytes are re-sent once to a live vehicle that has not answered after half the timeout,
 so an autopilot should answer a repeated ``time_usec`` again with the same reply (without
 integrating it twice). Only the first reply carrying the pending ``time_usec`` counts.
-Real time: steps on absolute wall deadlines, holding each vehicle's latest command.
+Real time: steps on absolute wall deadlines, holding each vehicle's latest command; the replies
+wait in a FIFO that the main thread drains before each step. With ``realtime_batch`` K > 1 the
+sensor put of a vehicle comes every K steps and carries the frames of all K (the autopilot answers
+them in one put; the last reply counts).
 
 Threads: Zenoh callbacks record replies, tokens and requests under one Condition. In lockstep
 the callback that delivers the last reply of a step "claims" it (under the Condition) and steps
