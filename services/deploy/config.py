@@ -32,6 +32,8 @@ class LaunchConfig:
     hub_listen: endpoints of the embedded hub to start here ([] = none; connect to a remote one).
     zenoh: the services' Zenoh settings (by default clients of the local hub).
     drones: number of vehicles; autopilot_ids: which of them run here (None = all).
+    realtime_batch: real time only: physics sends each vehicle its sensor frames every this many
+        steps, all of them in one message (2 holds 35 vehicles on 2 cores; commands change every 2 steps).
     services: which services run on this host.
     """
 
