@@ -7,7 +7,7 @@ import math
 from services.autopilot.params import Params
 from services.common import vehicle
 
-AIR_DENSITY_KGM3 = 1.225
+AIR_DENSITY_KGM3 = vehicle.AIR_DENSITY_KGM3
 _MAX_THRUST_N = vehicle.MAX_THRUST_N
 _sqrt = math.sqrt
 

@@ -97,7 +97,7 @@ _TABLE = (
     Param("BAT_V_EMPTY", 14.0, 1.0, 60.0, "V", "pack voltage at empty"),
     Param("BAT_AVIONICS_W", 5.0, 0.0, 100.0, "W", "constant avionics power draw"),
     Param("BAT_PROP_EFF", 0.55, 0.1, 1.0, "norm", "propulsion efficiency over ideal induced power"),
-    Param("BAT_ROTOR_RAD_M", 0.127, 0.02, 1.0, "m", "rotor radius for the induced-power model"),
+    Param("BAT_ROTOR_RAD_M", vehicle.ROTOR_RADIUS_M, 0.02, 1.0, "m", "rotor radius for the induced-power model"),
 )
 
 PARAMS: dict[str, Param] = {p.name: p for p in _TABLE}

@@ -25,6 +25,8 @@ GRAVITY_MPS2 = 9.80665
 MAX_THRUST_N = 12.0  # per rotor at u = 1 (thrust-to-weight 2.45)
 YAW_MOMENT_M = 0.016  # rotor torque / thrust
 MOTOR_TAU_S = 0.02  # motor first-order lag
+ROTOR_RADIUS_M = 0.127  # 10-inch propellers (X500)
+AIR_DENSITY_KGM3 = 1.225
 # Aerodynamic drag on airspeed (body-agnostic, quadratic + linear), N per (m/s)^2 and N per m/s.
 DRAG_QUAD_XY = 0.10
 DRAG_QUAD_Z = 0.15

@@ -78,3 +78,64 @@ class GustModel:
 def wind_at(steady, gust) -> tuple[float, float, float]:
     """Total wind (m/s, ENU): steady plus gust."""
     return (steady[0] + gust[0], steady[1] + gust[1], steady[2] + gust[2])
+
+
+# -- rotor wakes near the ground and between vehicles ---------------------------------------------
+# Ground effect: Cheeseman & Bennett's 1 / (1 - (R / 4h)^2) on the thrust, h the rotor height above the
+# ground plane, clamped at h = R / 2 (x1.33) below which the formula is not meant to hold.
+GROUND_EFFECT_MIN_H_M = 0.5 * vehicle.ROTOR_RADIUS_M
+
+
+def ground_effect(height_m: float, r_m: float = vehicle.ROTOR_RADIUS_M) -> float:
+    """Thrust multiplier in ground effect (1.0 far from the ground)."""
+    h = height_m if height_m > GROUND_EFFECT_MIN_H_M else GROUND_EFFECT_MIN_H_M
+    k = r_m / (4.0 * h)
+    return 1.0 / (1.0 - k * k) if k < 0.9 else 1.0 / (1.0 - 0.81)
+
+
+# Downwash: the four rotors as one actuator disc of the same area (momentum theory: induced velocity
+# v_h = sqrt(T / (2 rho A)), far wake 2 v_h contracted to a radius R_c = R_eq / sqrt(2)); below it the
+# wake spreads as a round jet, radius R_c + WAKE_SPREAD * dz, centre speed falling as R_c / radius
+# (momentum flux kept), Gaussian across. The vehicle below feels it as a downward wind in its drag.
+_DISC_AREA_M2 = 4.0 * math.pi * vehicle.ROTOR_RADIUS_M ** 2
+_WAKE_RC_M = math.sqrt(_DISC_AREA_M2 / math.pi) / math.sqrt(2.0)
+WAKE_SPREAD = 0.1  # jet radius growth per metre below the rotors
+WAKE_MAX_DZ_M = 20.0  # no wake effect further below than this
+WAKE_MIN_MPS = 0.05  # below this the wake is ignored
+
+
+def wake_speed(thrust_n: float, dz_m: float, r_h_m: float) -> float:
+    """Downward air speed (m/s) at ``dz_m`` below and ``r_h_m`` beside a vehicle producing ``thrust_n``."""
+    if thrust_n <= 0.0 or not 0.0 < dz_m <= WAKE_MAX_DZ_M:
+        return 0.0
+    radius = _WAKE_RC_M + WAKE_SPREAD * dz_m
+    x = r_h_m / radius
+    if x > 3.0:
+        return 0.0
+    v_far = 2.0 * math.sqrt(thrust_n / (2.0 * vehicle.AIR_DENSITY_KGM3 * _DISC_AREA_M2))
+    w = v_far * (_WAKE_RC_M / radius) * math.exp(-x * x)
+    return w if w >= WAKE_MIN_MPS else 0.0
+
+
+def wakes(positions, thrusts) -> list[float]:
+    """Per vehicle, the summed downward wake speed (m/s) of every vehicle above it (pure)."""
+    n = len(positions)
+    out = [0.0] * n
+    for i in range(n):
+        t = thrusts[i]
+        if t <= 0.0:
+            continue
+        xi, yi, zi = positions[i]
+        for j in range(n):
+            if j == i:
+                continue
+            xj, yj, zj = positions[j]
+            dz = zi - zj
+            if dz <= 0.0 or dz > WAKE_MAX_DZ_M:
+                continue
+            dx, dy = xi - xj, yi - yj
+            reach = 3.0 * (_WAKE_RC_M + WAKE_SPREAD * dz)
+            if dx * dx + dy * dy > reach * reach:
+                continue
+            out[j] += wake_speed(t, dz, math.sqrt(dx * dx + dy * dy))
+    return out

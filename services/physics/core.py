@@ -33,6 +33,7 @@ from .sensors import NoiseParams, SensorSuite, specific_force_enu
 
 GROUND_NAME = "ground"
 GROUND_CRASH_SPEED_MPS = 2.0  # touching the ground faster than this is a collision (a landing is not)
+WAKE_HZ = 50  # how often the downwash between vehicles is recomputed (pairs: O(N^2) in Python)
 CONTACT_DEBOUNCE_S = 0.2  # a pair must be apart this long before a new contact start is reported
 CONTACT_DISTANCE_M = 1e-3
 
@@ -91,6 +92,7 @@ class Drone:
     grounded: bool = True
     collided: bool = False
     airspeed_mps: float = 0.0
+    thrust_n: float = 0.0  # total rotor thrust of the last step (ground effect included)
     # latest sensor readings
     imu: tuple = (0.0,) * 6  # ax ay az (m/s^2) gx gy gz (rad/s), FRD
     mag: tuple = (0.0, 0.0, 0.0)  # gauss, FRD
@@ -182,6 +184,8 @@ class PhysicsCore:
         self._every_gps = config.rate_hz // config.gps_hz
         self._every_ray = config.rate_hz // config.ray_hz
         self._weight = vehicle.MASS_KG * vehicle.GRAVITY_MPS2
+        self._every_wake = max(1, config.rate_hz // WAKE_HZ)
+        self._wake: list[float] | None = None  # downward wake speed at each vehicle (m/s), WAKE_HZ
         self._debounce_steps = max(1, round(CONTACT_DEBOUNCE_S * config.rate_hz))
 
         cid = pb.connect(pb.DIRECT)
@@ -244,12 +248,22 @@ class PhysicsCore:
         wx, wy, wz = self.wind
         alpha = self._alpha
         apply_f, apply_t, wf = pb.applyExternalForce, pb.applyExternalTorque, pb.WORLD_FRAME
-        for d in self.drones:
+        drones = self.drones
+        if len(drones) > 1 and self.step_count % self._every_wake == 0:
+            w = aero.wakes([d.pos for d in drones], [d.thrust_n for d in drones])
+            self._wake = w if any(w) else None
+        wake = self._wake
+        ground_effect = aero.ground_effect
+        for k, d in enumerate(drones):
             aero.motor_lag(d.motor, d.cmd, alpha)
             t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
+            ge = ground_effect(d.pos[2])  # the rotors' height above the ground plane (roofs not modelled)
+            t_tot, tx, ty = t_tot * ge, tx * ge, ty * ge
+            d.thrust_n = t_tot
             r = d.rot
             vx, vy, vz = d.vel
-            fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz))
+            # airspeed: ground velocity - wind, the wind including the downwash of vehicles above
+            fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz + (wake[k] if wake else 0.0)))
             if d.grounded and t_tot < self._weight:
                 fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
             # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world

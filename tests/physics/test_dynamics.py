@@ -210,3 +210,53 @@ def test_primitive_static_world_matches_the_sdf(city):
     finally:
         fast.close()
         sdf.close()
+
+
+# -- ground effect and downwash ----------------------------------------------------------------------
+def test_ground_effect_is_cheeseman_bennett_and_fades_with_height():
+    r = vehicle.ROTOR_RADIUS_M
+    assert aero.ground_effect(r) == pytest.approx(1.0 / (1.0 - 1.0 / 16.0))
+    assert aero.ground_effect(0.0) == aero.ground_effect(r / 2) == pytest.approx(1.0 / (1.0 - 0.25))  # clamped
+    assert aero.ground_effect(10.0) == pytest.approx(1.0, abs=1e-4)
+    hs = [0.1, 0.2, 0.35, 0.5, 1.0, 2.0]
+    assert all(aero.ground_effect(a) > aero.ground_effect(b) for a, b in zip(hs, hs[1:]))
+
+
+def test_wake_is_strongest_right_below_and_fades_with_depth_and_offset():
+    hover = vehicle.MASS_KG * vehicle.GRAVITY_MPS2
+    w = aero.wake_speed
+    assert w(hover, 0.5, 0.0) > w(hover, 3.0, 0.0) > w(hover, 10.0, 0.0) > 0.0
+    assert w(hover, 3.0, 0.0) > w(hover, 3.0, 0.5) > w(hover, 3.0, 1.0)
+    assert w(hover, -1.0, 0.0) == 0.0 and w(hover, 25.0, 0.0) == 0.0 and w(0.0, 3.0, 0.0) == 0.0
+    assert w(hover, 3.0, 5.0) == 0.0  # far beside: nothing
+    # momentum theory: the far wake of a hovering 2 kg quad with 4 x 10" rotors is ~12.5 m/s
+    assert w(hover, 1e-6, 0.0) == pytest.approx(12.5, abs=0.3)
+    # only the vehicle below feels it
+    assert aero.wakes([(0.0, 0.0, 10.0), (0.2, 0.0, 7.0), (8.0, 0.0, 7.0)], [hover, hover, hover]) == \
+        [0.0, pytest.approx(w(hover, 3.0, 0.2)), 0.0]
+
+
+def test_a_vehicle_hovering_under_another_is_pushed_down(city):
+    """The same hover command, one vehicle 3 m under another vs. the same pair 20 m apart."""
+    u = [vehicle.HOVER_THROTTLE] * 4
+
+    def lower_after(starts):
+        with _core(city, starts) as c:
+            for d in c.drones:
+                d.motor[:] = u
+            _fly(c, [u, u], 250)  # 1 s
+            return c.drones[1].pos[2] - (starts[1][2] + vehicle.COLLISION_RADIUS_M)
+
+    under = lower_after([(-1.0, 5.0, 13.0), (-1.0, 5.0, 10.0)])
+    apart = lower_after([(-1.0, 25.0, 13.0), (-1.0, 5.0, 10.0)])
+    assert apart == pytest.approx(0.0, abs=0.01)
+    assert under < -0.1  # sinking in the wake
+
+
+def test_ground_effect_lifts_a_hovering_vehicle_near_the_ground(city):
+    with _core(city, [(-1.0, 5.0, 0.05)]) as c:  # rotors ~0.4 m up: ~0.6% more thrust than far from the ground
+        d = c.drones[0]
+        d.motor[:] = [vehicle.HOVER_THROTTLE] * 4
+        z0 = d.pos[2]
+        _fly(c, [[vehicle.HOVER_THROTTLE] * 4], 250)
+        assert d.pos[2] > z0 + 0.005 and d.thrust_n > vehicle.MASS_KG * vehicle.GRAVITY_MPS2
