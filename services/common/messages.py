@@ -222,8 +222,41 @@ class PhysicsStatus(Message):
         return None
 
 
+@dataclass
+class RecordedFile(Message):
+    """One MCAP file the recorder has closed."""
+
+    run_id: str
+    path: str
+
+
+@dataclass
+class RecorderStatus(Message):
+    """The recorder's answer to ``@ctl/recorder/status``. ``channels``: per key, the counts ``received``,
+    ``written``, ``rejected``, ``dropped`` (received = written + rejected + dropped) and, for MAVLink
+    keys, ``seq_gaps`` (frames missing before the recorder); ``totals``: the same summed over keys."""
+
+    state: str  # "recording" | "idle"
+    queue_depth: int
+    queue_max: int
+    run_id: str = ""  # the run being recorded ("" when idle)
+    file: str = ""  # the file being written ("" when idle)
+    totals: dict[str, int] = field(default_factory=dict)
+    channels: dict[str, dict[str, int]] = field(default_factory=dict)
+    dropped_total: int = 0
+    late_total: int = 0
+    errors: list[str] = field(default_factory=list)  # the last 5 writer errors
+    closed_files: list[RecordedFile] = field(default_factory=list)  # the last 20
+    subscribed_run: str = ""  # the run whose keys the recorder subscribes to
+    rejected_announces: int = 0
+
+    def check(self) -> str:
+        return "" if self.state in ("recording", "idle") else f"state {self.state!r} is not recording or idle"
+
+
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
-                MissionProgress, SafetyMetrics, PhysicsReply, VehicleLinkStatus, PhysicsStatus)
+                MissionProgress, SafetyMetrics, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
+                RecorderStatus)
 }

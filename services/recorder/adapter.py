@@ -11,11 +11,10 @@ import queue
 import threading
 import time
 
-import msgpack
 import zenoh
 
 from services.common import codec, keys
-from services.common.messages import RunAnnounce
+from services.common.messages import RecordedFile, RecorderStatus, RunAnnounce
 from services.recorder.pipeline import Pipeline, Sink
 
 log = logging.getLogger("skylane.recorder")
@@ -45,7 +44,7 @@ class RecorderAdapter:
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------------
     def _on_status(self, query: zenoh.Query) -> None:
         try:
-            query.reply(self._status_key, msgpack.packb(self.status(), use_bin_type=True))
+            query.reply(self._status_key, codec.encode(self.status()))
         except Exception:
             log.exception("status reply failed")
 
@@ -112,11 +111,14 @@ class RecorderAdapter:
                     self._announces.put(ann)
                     return
 
-    def status(self) -> dict:
+    def status(self) -> RecorderStatus:
         st = self.pipeline.status()
-        st["subscribed_run"] = self._run_id
-        st["rejected_announces"] = self.rejects.total
-        return st
+        return RecorderStatus(
+            state=st["state"], queue_depth=st["queue_depth"], queue_max=st["queue_max"], run_id=st["run_id"] or "",
+            file=st["file"] or "", totals=st["totals"], channels=st["channels"], dropped_total=st["dropped_total"],
+            late_total=st["late_total"], errors=st["errors"],
+            closed_files=[RecordedFile(c["run_id"], c["path"]) for c in st["closed_files"]],
+            subscribed_run=self._run_id or "", rejected_announces=self.rejects.total)
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():

@@ -128,3 +128,17 @@ def test_string_keyed_maps_round_trip_and_bad_ones_name_the_field():
         codec.decode(PhysicsStatus, msgpack.packb({**wire, "state": "warp"}))
     assert codec.json_schema(PhysicsStatus)["properties"]["rejects_by_key"] == {
         "type": "object", "additionalProperties": {"type": "integer"}}
+
+
+def test_recorder_status_roundtrips_and_rejects_a_bad_state_or_count():
+    from services.common.messages import RecordedFile, RecorderStatus
+
+    st = RecorderStatus(state="recording", queue_depth=3, queue_max=100, run_id="r1", file="out/r1.mcap.part",
+                        totals={"written": 5}, channels={"skylane/@v1/r1/clock": {"received": 5, "written": 5}},
+                        closed_files=[RecordedFile("r0", "out/r0.mcap")], subscribed_run="r1")
+    assert codec.decode(RecorderStatus, codec.encode(st)) == st
+    wire = msgpack.unpackb(codec.encode(st))
+    with pytest.raises(codec.DecodeError, match="state 'paused'"):
+        codec.decode(RecorderStatus, msgpack.packb({**wire, "state": "paused"}))
+    with pytest.raises(codec.DecodeError, match=r"channels\['skylane/@v1/r1/clock'\]\['written'\]: expected an integer"):
+        codec.decode(RecorderStatus, msgpack.packb({**wire, "channels": {"skylane/@v1/r1/clock": {"written": "5"}}}))

@@ -12,7 +12,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from services.common import codec, keys
-from services.common.messages import Clock, RunAnnounce, SafetyEvent, WorldState
+from services.common.messages import Clock, RecorderStatus, RunAnnounce, SafetyEvent, WorldState
 from services.common.procs import LivelinessWatch, ServiceProcess, free_port
 from services.common.zenoh_settings import ZenohSettings
 from services.recorder import synthetic
@@ -44,11 +44,12 @@ def session(hub):
     s.close()
 
 
-def _status(session) -> dict:
+def _status(session) -> RecorderStatus:
+    """The recorder's status, decoded (and so validated) as the typed reply; an empty one if none came."""
     for reply in session.get(keys.ctl_key("recorder", "status"), timeout=2.0):
         if reply.ok is not None:
-            return msgpack.unpackb(reply.ok.payload.to_bytes())
-    return {}
+            return codec.decode(RecorderStatus, reply.ok.payload.to_bytes())
+    return RecorderStatus(state="idle", queue_depth=-1, queue_max=-1)
 
 
 def _wait(pred, timeout_s=30.0, what="condition"):
@@ -113,10 +114,11 @@ def test_recorder_writes_exactly_what_was_published(hub, session, tmp_path):
         for i in range(N):
             for key, payloads in sent.items():
                 pubs[key].put(payloads[i])
-        _wait(lambda: _status(s).get("totals", {}).get("written") == 6 * N, what="recorder to write all")
+        _wait(lambda: _status(s).totals.get("written") == 6 * N, what="recorder to write all")
         st = _status(s)
-        assert st["state"] == "recording" and st["run_id"] == run and st["totals"]["dropped"] == 0
-        assert st["channels"][gappy]["seq_gaps"] == 5 and st["totals"]["seq_gaps"] == 5
+        assert st.state == "recording" and st.run_id == run and st.totals["dropped"] == 0
+        assert st.channels[gappy]["seq_gaps"] == 5 and st.totals["seq_gaps"] == 5
+        assert st.subscribed_run == run and st.file != "" and st.queue_max > 0
     finally:
         rc = proc.stop()
     assert rc == 0
@@ -154,15 +156,15 @@ def test_recorder_follows_run_announcements(hub, session, tmp_path):
         _wait(lambda: ann.matching_status.matching, what="recorder announce subscriber")
         scenario = '{"name": "crossing"}'
         ann.put(codec.encode(RunAnnounce(run_id="second", state="running", scenario_json=scenario, t_wall_s=1.0)))
-        _wait(lambda: _status(s).get("run_id") == "second", what="rebind to run 'second'")
+        _wait(lambda: _status(s).run_id == "second", what="rebind to run 'second'")
         pub = _matched_publisher(s, keys.run_key("second", "clock"))
         for i in range(20):
             pub.put(codec.encode(synthetic.clock("second", i)))
-        _wait(lambda: _status(s).get("totals", {}).get("written") == 20, what="20 clock messages")
+        _wait(lambda: _status(s).totals.get("written") == 20, what="20 clock messages")
         ann.put(codec.encode(RunAnnounce(run_id="second", state="stopped", scenario_json="", t_wall_s=2.0)))
-        _wait(lambda: _status(s).get("state") == "idle", what="recorder idle after stop")
+        _wait(lambda: _status(s).state == "idle", what="recorder idle after stop")
         ann.put(b"\x00junk")  # rejected and counted, not a crash
-        _wait(lambda: _status(s).get("rejected_announces") == 1, what="junk announce counted")
+        _wait(lambda: _status(s).rejected_announces == 1, what="junk announce counted")
     finally:
         assert proc.stop() == 0
     out = tmp_path / "out"
@@ -244,7 +246,7 @@ def test_recorder_adopts_the_control_planes_current_run_at_start(hub, session, t
     proc = _start_recorder(hub, tmp_path, "stale")
     try:
         assert watch.wait_for({RECORDER_TOKEN}, 30)
-        _wait(lambda: _status(s).get("run_id") == "current", what="recorder to adopt the current run")
+        _wait(lambda: _status(s).run_id == "current", what="recorder to adopt the current run")
     finally:
         queryable.undeclare()
         assert proc.stop() == 0
@@ -264,7 +266,7 @@ def test_recorder_with_a_tiny_queue_drops_counts_and_still_closes_a_valid_file(h
         frame = synthetic.hil_actuator(0, 1)
         for _ in range(n):
             pub.put(frame)
-        _wait(lambda: _status(s).get("totals", {}).get("received") == n, what="all counted as received")
+        _wait(lambda: _status(s).totals.get("received") == n, what="all counted as received")
     finally:
         assert proc.stop() == 0
     msgs, meta = _messages(tmp_path / "out" / f"{run}.mcap")
