@@ -151,7 +151,7 @@ class Run:
     closed: bool = False  # the core is closed (under _sim_lock): nobody steps it again
     act_ids: dict = field(default_factory=dict)  # sim_actuator key -> uav id (wildcard subscriber)
     act_fifo: object = None  # real time: the wildcard sim_actuator subscriber's FIFO (drained per step)
-    rt_batch: list = field(default_factory=list)  # real time with realtime_batch > 1: frames not yet put, per vehicle
+    rt_batch: list = field(default_factory=list)  # real time: per vehicle, the sensor frames not yet put
 
 
 def vehicle_wire(run: Run, i: int) -> dict:
@@ -219,7 +219,7 @@ class PhysicsAdapter:
         n = len(spec.starts)
         run = Run(spec, core, [Link() for _ in range(n)], [hil.HilPacker(system_id=i + 1, component_id=1)
                                                            for i in range(n)],
-                  [hil.ActuatorParser() for _ in range(n)])
+                  [hil.ActuatorParser() for _ in range(n)], rt_batch=[[] for _ in range(n)])
         s, rid = self.session, spec.run_id
         qos = dict(express=True, congestion_control=zenoh.CongestionControl.BLOCK,
                    priority=zenoh.Priority.REAL_TIME) if self.s.express else {}
@@ -681,18 +681,12 @@ class PhysicsAdapter:
                 return
             t_usec = core.time_usec
             k = self.s.realtime_batch
-            if k == 1:
-                for i in range(len(run.links)):
-                    run.sensor_pubs[i].put(self._sensor_payload(run, i, t_usec))
-            else:
-                if not run.rt_batch:
-                    run.rt_batch = [[] for _ in run.links]
-                for i, frames in enumerate(run.rt_batch):
-                    frames.append(self._sensor_payload(run, i, t_usec))
-                if core.step_count % k == k - 1:
-                    for pub, frames in zip(run.sensor_pubs, run.rt_batch):
-                        pub.put(b"".join(frames))
-                        frames.clear()
+            for i, frames in enumerate(run.rt_batch):
+                frames.append(self._sensor_payload(run, i, t_usec))
+            if core.step_count % k == k - 1:  # every step when k = 1 (a join of one payload is that payload)
+                for pub, frames in zip(run.sensor_pubs, run.rt_batch):
+                    pub.put(b"".join(frames))
+                    frames.clear()
             events = core.step()
             self._steps += 1
             self._after_step(run, events)

@@ -86,11 +86,11 @@ def wind_at(steady, gust) -> tuple[float, float, float]:
 GROUND_EFFECT_MIN_H_M = 0.5 * vehicle.ROTOR_RADIUS_M
 
 
-def ground_effect(height_m: float, r_m: float = vehicle.ROTOR_RADIUS_M) -> float:
-    """Thrust multiplier in ground effect (1.0 far from the ground)."""
+def ground_effect(height_m: float) -> float:
+    """Thrust multiplier in ground effect (1.0 far from the ground; at most 4/3, at h = R/2)."""
     h = height_m if height_m > GROUND_EFFECT_MIN_H_M else GROUND_EFFECT_MIN_H_M
-    k = r_m / (4.0 * h)
-    return 1.0 / (1.0 - k * k) if k < 0.9 else 1.0 / (1.0 - 0.81)
+    k = vehicle.ROTOR_RADIUS_M / (4.0 * h)
+    return 1.0 / (1.0 - k * k)
 
 
 # Downwash: the four rotors as one actuator disc of the same area (momentum theory: induced velocity
@@ -126,16 +126,8 @@ def wakes(positions, thrusts) -> list[float]:
         if t <= 0.0:
             continue
         xi, yi, zi = positions[i]
-        for j in range(n):
-            if j == i:
-                continue
-            xj, yj, zj = positions[j]
+        for j, (xj, yj, zj) in enumerate(positions):
             dz = zi - zj
-            if dz <= 0.0 or dz > WAKE_MAX_DZ_M:
-                continue
-            dx, dy = xi - xj, yi - yj
-            reach = 3.0 * (_WAKE_RC_M + WAKE_SPREAD * dz)
-            if dx * dx + dy * dy > reach * reach:
-                continue
-            out[j] += wake_speed(t, dz, math.sqrt(dx * dx + dy * dy))
+            if 0.0 < dz <= WAKE_MAX_DZ_M:  # cheap pre-test (most pairs); wake_speed does the rest
+                out[j] += wake_speed(t, dz, math.hypot(xi - xj, yi - yj))
     return out
