@@ -26,7 +26,6 @@ from services.deploy.harness import local_stack
 from services.deploy.resources import ResourceMeter, table
 
 log = logging.getLogger("skylane.bench.rtf")
-RATE_HZ = 250  # the physics rate the stack runs at (PhysicsSettings' default; the launcher does not change it)
 
 
 def _take_off(clients: list[ZenohMavClient], alt_m: float, timeout_s: float) -> int:
@@ -88,15 +87,16 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
             time.sleep(seconds)  # the measurement window itself (wall time is what we measure)
             usage = meter.stop()
             s1, w1 = _physics_status(session)
-            rtf = (s1.t_sim_s - s0.t_sim_s) / max(w1 - w0, 1e-9)
-            steps_per_s = rtf * RATE_HZ
-            cpu_us = {u.name: 1e4 * u.cpu_percent / max(steps_per_s, 1e-9) for u in usage}
+            sim_s, wall_s, steps = s1.t_sim_s - s0.t_sim_s, max(w1 - w0, 1e-9), s1.step - s0.step
+            rtf = sim_s / wall_s
+            rate_hz = steps / sim_s if sim_s > 0 else 0.0  # physics' own step rate, from its status
+            cpu_us = {u.name: 1e4 * u.cpu_percent * wall_s / max(steps, 1) for u in usage}
             total_us = sum(cpu_us.values())
             cores = os.cpu_count() or 1
             return {
                 "drones": drones, "clock": clock, "zenoh_mode": zenoh_mode, "variant": variant,
-                "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": s1.t_sim_s - s0.t_sim_s,
-                "wall_s": w1 - w0, "armed": armed,
+                "mavlink_clients_kept": keep_clients, "rtf": rtf, "sim_s": sim_s, "wall_s": wall_s,
+                "steps": steps, "rate_hz": rate_hz, "armed": armed,
                 "live_autopilots": sum(1 for v in s1.vehicles if v.alive),
                 "cpu_percent_total": sum(u.cpu_percent for u in usage),
                 "rss_mb_total": sum(u.rss_mb for u in usage),
@@ -105,7 +105,7 @@ def measure(drones: int, clock: str, seconds: float, fly: bool, warmup_s: float,
                 # CPU time of the whole stack per physics step, and the RTF it would reach if it kept every
                 # core of this machine busy all the time: lockstep can never run faster than that
                 "cpu_us_per_step": total_us, "cores": cores,
-                "cpu_bound_rtf": cores * 1e6 / (total_us * RATE_HZ) if total_us > 0 else float("inf"),
+                "cpu_bound_rtf": cores * 1e6 / (total_us * rate_hz) if total_us > 0 and rate_hz > 0 else float("inf"),
             }
         finally:
             for c in clients:
@@ -165,7 +165,7 @@ def main(argv: list[str]) -> int:
     print()
     print(table(rows, head))
     print("CPU is percent of one core summed over every process of the stack (hub, physics, autopilots).")
-    print(f"CPU us/step: that CPU time per physics step ({RATE_HZ} Hz). CPU-bound RTF: the RTF at which that CPU "
-          f"time would fill all {os.cpu_count()} cores, the ceiling of lockstep on this machine.")
+    print(f"CPU us/step: that CPU time per physics step. CPU-bound RTF: the RTF at which that CPU time would fill "
+          f"all {os.cpu_count()} cores, the ceiling of lockstep on this machine.")
     write_json(args.json, {"bench": "rtf", "results": results})
     return 0

@@ -25,7 +25,8 @@ def test_bench_rtf_lockstep_flies_and_reports(tmp_path, capsys):
     # CPU per step adds up over the processes and bounds the RTF: RTF * CPU-per-step = CPU used <= all cores
     per = [p["cpu_us_per_step"] for p in r["per_process"].values()]
     assert r["cpu_us_per_step"] == pytest.approx(sum(per)) and r["cpu_us_per_step"] > 0
-    assert r["cpu_us_per_step"] * r["rtf"] * 250 / 1e4 == pytest.approx(r["cpu_percent_total"], rel=1e-6)
+    assert r["rate_hz"] == pytest.approx(250, rel=1e-3)  # physics' step rate, from its own status
+    assert r["cpu_us_per_step"] * r["steps"] / r["wall_s"] / 1e4 == pytest.approx(r["cpu_percent_total"], rel=1e-6)
     assert r["rtf"] <= r["cpu_bound_rtf"] * 1.05  # the meter's window and the status window differ slightly
     assert "lockstep" in capsys.readouterr().out
 
