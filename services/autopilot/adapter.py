@@ -198,8 +198,8 @@ class AutopilotAdapter:
             self.rejects.reject(str(sample.key_expr), err)
             return
         if replies:
-            try:  # one put: several replies when physics batches sensor frames (real time), else one
-                self._act_pub.put(replies[0] if len(replies) == 1 else b"".join(replies))
+            try:  # one put, also when physics batches sensor frames (the join of one reply is that reply)
+                self._act_pub.put(b"".join(replies))
             except Exception as exc:  # rebinding or closing
                 log.debug("sim_actuator put failed: %s", exc)
                 return

@@ -17,23 +17,23 @@ class Battery:
 
     def __init__(self, params: Params | None = None):
         self.p = params or Params()
+        self.reset()  # full, then the power model
         self.update_params()
-        self.reset()
 
     def update_params(self) -> None:
         """The power model from the parameters; a new capacity keeps the remaining fraction."""
         area = math.pi * self.p.BAT_ROTOR_RAD_M ** 2
         # P_i = T_i^1.5 / sqrt(2 rho A) / eta  (momentum theory)
         self._k = 1.0 / (math.sqrt(2.0 * AIR_DENSITY_KGM3 * area) * self.p.BAT_PROP_EFF)
-        if hasattr(self, "capacity_j"):
-            frac = self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0
-            self.capacity_j = self.p.BAT_CAPACITY_WH * 3600.0
-            self.energy_j = self.capacity_j * frac
+        self._fill(self.remaining)
 
     def reset(self, remaining: float = 1.0) -> None:
+        self._fill(remaining)
+        self.power_w = 0.0
+
+    def _fill(self, remaining: float) -> None:
         self.capacity_j = self.p.BAT_CAPACITY_WH * 3600.0
         self.energy_j = self.capacity_j * remaining
-        self.power_w = 0.0
 
     def power(self, motor_cmds) -> float:
         t_max = _MAX_THRUST_N
@@ -45,15 +45,10 @@ class Battery:
         return self.p.BAT_AVIONICS_W + self._k * total
 
     def update(self, dt: float, motor_cmds) -> float:
-        total = 0.0  # power(motor_cmds) written out: once per step
-        for u in motor_cmds:
-            if u > 0.0:
-                t = u * _MAX_THRUST_N
-                total += t * _sqrt(t)
-        self.power_w = w = self.p.BAT_AVIONICS_W + self._k * total
+        self.power_w = w = self.power(motor_cmds)
         e = self.energy_j - w * dt
         self.energy_j = e if e > 0.0 else 0.0  # max(0.0, e)
-        return self.energy_j / self.capacity_j if self.capacity_j > 0 else 0.0  # remaining
+        return self.remaining
 
     @property
     def remaining(self) -> float:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from services.autopilot.mathx import NAN, clamp
+from services.autopilot.mathx import NAN, clamp, qmul
 from services.autopilot.params import Params
 from services.common import vehicle
 
@@ -288,9 +288,10 @@ class AttitudeControl:
                          math.radians(p.MC_YAWRATE_MAX))
 
     def update(self, dt: float) -> tuple:
-        # mathx's qdcm_z, qfrom_two_vectors, qmul, qconj, qcanonical and clamp written out (per-step hot
-        # path), with the same operations in the same order
-        qw, qx, qy, qz = self.q
+        # mathx's qdcm_z, qfrom_two_vectors, qconj, qcanonical and clamp written out (per-step hot path),
+        # with the same operations in the same order; the Hamilton products are qmul's
+        q = self.q
+        qw, qx, qy, qz = q
         dw, dx, dy, dz = qd = self.q_sp
         # e_z, e_z_d: body z axes in NED of the attitude and of its setpoint
         u0, u1, u2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
@@ -310,32 +311,21 @@ class AttitudeControl:
         else:
             rw, rx, ry, rz = rw / n, rx / n, ry / n, rz / n
         if abs(rx) > 1 - 1e-5 or abs(ry) > 1 - 1e-5:
-            rw, rx, ry, rz = qd
-        else:  # qd_red * q
-            rw, rx, ry, rz = (rw * qw - rx * qx - ry * qy - rz * qz,
-                              rw * qx + rx * qw + ry * qz - rz * qy,
-                              rw * qy - rx * qz + ry * qw + rz * qx,
-                              rw * qz + rx * qy - ry * qx + rz * qw)
+            qd_red = qd
+        else:
+            qd_red = qmul((rw, rx, ry, rz), q)
+        rw, rx, ry, rz = qd_red
         # q_mix = qcanonical(conj(qd_red) * qd)
-        aw, ax, ay, az = rw, -rx, -ry, -rz
-        m0 = aw * dw - ax * dx - ay * dy - az * dz
-        m3 = aw * dz + ax * dy - ay * dx + az * dw
+        m0, _m1, _m2, m3 = qmul((rw, -rx, -ry, -rz), qd)
         if not m0 >= 0.0:
             m0, m3 = -m0, -m3
         w0 = -1.0 if m0 < -1.0 else 1.0 if m0 > 1.0 else m0
         w3 = -1.0 if m3 < -1.0 else 1.0 if m3 > 1.0 else m3
         yw = self.yaw_w
-        bw, bx, by, bz = _cos(yw * _acos(w0)), 0.0, 0.0, _sin(yw * _asin(w3))
         # qd = qd_red * (yaw part), qe = qcanonical(conj(q) * qd)
-        dw, dx, dy, dz = (rw * bw - rx * bx - ry * by - rz * bz,
-                          rw * bx + rx * bw + ry * bz - rz * by,
-                          rw * by - rx * bz + ry * bw + rz * bx,
-                          rw * bz + rx * by - ry * bx + rz * bw)
-        aw, ax, ay, az = qw, -qx, -qy, -qz
-        e0 = aw * dw - ax * dx - ay * dy - az * dz
-        e1 = aw * dx + ax * dw + ay * dz - az * dy
-        e2 = aw * dy - ax * dz + ay * dw + az * dx
-        e3 = aw * dz + ax * dy - ay * dx + az * dw
+        qd = qmul(qd_red, (_cos(yw * _acos(w0)), 0.0, 0.0, _sin(yw * _asin(w3))))
+        aw, ax, ay, az = qc = (qw, -qx, -qy, -qz)
+        e0, e1, e2, e3 = qmul(qc, qd)
         if not e0 >= 0.0:
             e1, e2, e3 = -e1, -e2, -e3
         kx, ky, kz = self.gain

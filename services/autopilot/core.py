@@ -132,8 +132,7 @@ class Autopilot:
         cmd = self.cmd
         h = self.health
         h.converged, h.gps_ok = est.health()
-        b = self.battery
-        h.battery = b.energy_j / b.capacity_j if b.capacity_j > 0 else 0.0  # b.remaining
+        h.battery = self.battery.remaining
         armed = cmd.state is not _DISARMED
         if self.steps % GEOFENCE_EVERY == 1 or not armed:
             self._check_geofence(h)

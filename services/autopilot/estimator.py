@@ -181,11 +181,8 @@ class Estimator:
 
     def health(self) -> tuple[bool, bool]:
         """(``converged``, ``gps_ok()``) with one GPS check (the core's per-step health)."""
-        t = self.t_us
-        gps_ok = self.gps_good_since_us >= 0 and t - self.gps_t_us <= GPS_TIMEOUT_US
-        return (self.att_ok and self.origin_set and gps_ok
-                and t - self.gps_good_since_us >= self.p.EKF_CONV_S * 1e6
-                and self.gps_innov_m < 3.0), gps_ok
+        gps_ok = self.gps_ok()
+        return self._converged(gps_ok), gps_ok
 
     def _init_attitude(self, acc, mag) -> None:
         ax, ay, az = acc
@@ -299,7 +296,10 @@ class Estimator:
     @property
     def converged(self) -> bool:
         """Attitude initialised, origin set, GPS good for EKF_CONV_S and the last innovation small."""
-        return (self.att_ok and self.origin_set and self.gps_ok()
+        return self._converged(self.gps_ok())
+
+    def _converged(self, gps_ok: bool) -> bool:
+        return (self.att_ok and self.origin_set and gps_ok
                 and self.t_us - self.gps_good_since_us >= self.p.EKF_CONV_S * 1e6
                 and self.gps_innov_m < 3.0)
 

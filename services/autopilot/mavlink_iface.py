@@ -464,19 +464,17 @@ class MavlinkInterface:
         return Result.UNSUPPORTED, f"mode {main}/{sub} not supported (no RC: offboard and auto modes only)"
 
     # -- parameter protocol (https://mavlink.io/en/services/parameter.html), every value REAL32 ----------
-    _PARAM_NAMES = tuple(PARAMS)
-
     def _param_value(self, index: int) -> bytes:
-        name = self._PARAM_NAMES[index]
+        name = _PARAM_NAMES[index]
         return self.ep.pack(mavlink.MAVLink_param_value_message(
-            name.encode(), getattr(self.ap.p, name), mavlink.MAV_PARAM_TYPE_REAL32, len(self._PARAM_NAMES), index))
+            name.encode(), getattr(self.ap.p, name), mavlink.MAV_PARAM_TYPE_REAL32, len(_PARAM_NAMES), index))
 
-    def _param_index(self, param_id, index: int) -> int | None:
+    @staticmethod
+    def _param_index(param_id: str, index: int) -> int | None:
+        """By index if ``index`` >= 0, else by name (pymavlink gives char[16] as str, cut at the NUL)."""
         if index >= 0:
-            return index if index < len(self._PARAM_NAMES) else None
-        name = param_id.decode(errors="replace") if isinstance(param_id, bytes) else str(param_id)
-        name = name.rstrip("\x00")
-        return self._PARAM_NAMES.index(name) if name in PARAMS else None
+            return index if index < len(_PARAM_NAMES) else None
+        return _PARAM_INDEX.get(param_id)
 
     def _param_unknown(self, what, out) -> None:
         self.counts["param_unknown"] += 1
@@ -485,7 +483,7 @@ class MavlinkInterface:
 
     def _on_param_request_list(self, m, out) -> None:
         if self._for_us(m):
-            out.extend(self._param_value(i) for i in range(len(self._PARAM_NAMES)))
+            out.extend(self._param_value(i) for i in range(len(_PARAM_NAMES)))
 
     def _on_param_request_read(self, m, out) -> None:
         if not self._for_us(m):
@@ -506,7 +504,7 @@ class MavlinkInterface:
         if i is None:
             self._param_unknown(m.param_id, out)
             return
-        name = self._PARAM_NAMES[i]
+        name = _PARAM_NAMES[i]
         value = float(f"{m.param_value:.7g}")
         try:
             self.ap.set_param(name, value)
@@ -631,6 +629,8 @@ _HIL_SENSOR_ID = fastmav.HIL_SENSOR_ID
 _HIL_GPS_ID = fastmav.HIL_GPS_ID
 _HIL_STATE_QUATERNION_ID = fastmav.HIL_STATE_QUATERNION_ID
 _split_payloads = fastmav.split_payloads
+_PARAM_NAMES = tuple(PARAMS)  # the parameter protocol's index order
+_PARAM_INDEX = {name: i for i, name in enumerate(_PARAM_NAMES)}
 _decode_sensor = fastmav.decode_hil_sensor
 _decode_gps = fastmav.decode_hil_gps
 _DISARMED = State.DISARMED
