@@ -6,6 +6,7 @@ which re-declares the run subscriber (no declarations inside Zenoh callbacks).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -14,7 +15,7 @@ import time
 import zenoh
 
 from services.common import codec, keys
-from services.common.messages import RecordedFile, RecorderStatus, RunAnnounce
+from services.common.messages import RecorderStatus, RunAnnounce
 from services.recorder.pipeline import Pipeline, Sink
 
 log = logging.getLogger("skylane.recorder")
@@ -112,13 +113,8 @@ class RecorderAdapter:
                     return
 
     def status(self) -> RecorderStatus:
-        st = self.pipeline.status()
-        return RecorderStatus(
-            state=st["state"], queue_depth=st["queue_depth"], queue_max=st["queue_max"], run_id=st["run_id"] or "",
-            file=st["file"] or "", totals=st["totals"], channels=st["channels"], dropped_total=st["dropped_total"],
-            late_total=st["late_total"], errors=st["errors"],
-            closed_files=[RecordedFile(c["run_id"], c["path"]) for c in st["closed_files"]],
-            subscribed_run=self._run_id or "", rejected_announces=self.rejects.total)
+        return dataclasses.replace(self.pipeline.status(), subscribed_run=self._run_id or "",
+                                   rejected_announces=self.rejects.total)
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():

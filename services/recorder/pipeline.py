@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from services.common.messages import RecordedFile, RecorderStatus
 from services.recorder.channels import SeqTracker, spec_for_key
 from services.recorder.writer import TOTAL_FIELDS, McapRecording, count_table
 
@@ -129,7 +130,8 @@ class Pipeline:
             return True
 
     # -- status (any thread) -----------------------------------------------------------------------
-    def status(self) -> dict:
+    def status(self) -> RecorderStatus:
+        """What ``@ctl/recorder/status`` answers, but the adapter's part (``subscribed_run``, rejects)."""
         with self._cond:
             rec, sink = self._current, self._current_sink
             depth = len(self._queue)
@@ -138,19 +140,12 @@ class Pipeline:
             gaps = sink.seq_gaps() if sink else {}
         table = count_table(dict(rec.counts) if rec else {}, received, dropped, gaps) if (rec or sink) else {}
         totals = {name: sum(row.get(name, 0) for row in table.values()) for name in TOTAL_FIELDS}
-        return {
-            "state": "recording" if rec is not None else "idle",
-            "run_id": rec.run_id if rec else None,
-            "file": str(rec.part_path) if rec else None,
-            "queue_depth": depth,
-            "queue_max": self.max_messages,
-            "totals": totals,
-            "channels": table,
-            "dropped_total": self.dropped_total,
-            "late_total": self.late_total,
-            "errors": list(self.errors[-5:]),
-            "closed_files": [{"run_id": c.run_id, "path": c.path} for c in self.closed_files[-20:]],
-        }
+        return RecorderStatus(
+            state="recording" if rec is not None else "idle", queue_depth=depth, queue_max=self.max_messages,
+            run_id=rec.run_id if rec else "", file=str(rec.part_path) if rec else "", totals=totals,
+            channels=table, dropped_total=self.dropped_total, late_total=self.late_total,
+            errors=list(self.errors[-5:]),
+            closed_files=[RecordedFile(c.run_id, c.path) for c in self.closed_files[-20:]])
 
     # -- writer thread -----------------------------------------------------------------------------
     def _run(self) -> None:

@@ -208,7 +208,7 @@ def test_pipeline_rebind_puts_each_run_in_its_own_file(tmp_path):
     assert s1.offer(keys.run_key("a", "clock"), codec.encode(synthetic.clock("a", 9)), T0 + 9)  # late
     assert pipeline.wait_idle()
     st = pipeline.status()
-    assert st["state"] == "recording" and st["run_id"] == "b" and st["totals"]["written"] == 7
+    assert st.state == "recording" and st.run_id == "b" and st.totals["written"] == 7
     pipeline.stop()
     assert [c.run_id for c in pipeline.closed_files] == ["a", "b"]
     assert pipeline.late_total == 1
