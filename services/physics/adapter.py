@@ -333,7 +333,7 @@ class PhysicsAdapter:
                 if link.token_gone:
                     return  # its token went away: a stray reply does not bring it back
                 self._set_alive(run, uav, True, "it answered")
-            claimed = False
+            claimed = early = False
             if cmd.time_usec == run.awaiting_usec and not link.answered:
                 link.answered = True
                 link.step_cmd = cmd
@@ -341,10 +341,28 @@ class PhysicsAdapter:
                     claimed = self.s.step_in_callback and self._claim(run)
                     if not claimed:
                         self._cv.notify_all()
+                else:
+                    early = run.spec.clock == "lockstep"
             elif link.resend:
                 self._cv.notify_all()
         if claimed:
             self._advance(run)
+        elif early:
+            self._prepare_early(run, uav, cmd)
+
+    def _prepare_early(self, run: Run, uav: int, cmd: hil.ActuatorCommand) -> None:
+        """Lockstep: apply vehicle ``uav``'s forces of the pending step now, while the other vehicles are
+        still computing theirs, so that the step itself waits only on the last reply's vehicle."""
+        with self._sim_lock:
+            core = run.core
+            if run.closed or core.time_usec != cmd.time_usec or core.prepared(uav):
+                return
+            with self._cv:
+                link = run.links[uav]
+                if not (link.alive and link.answered and link.step_cmd is cmd):
+                    return
+            core.set_motor_commands(uav, cmd.motors)
+            core.prepare_drone(uav)
 
     def _on_estop(self, run: Run, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(messages.EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
@@ -510,8 +528,9 @@ class PhysicsAdapter:
         return True
 
     def _advance(self, run: Run) -> None:
-        """Step a claimed lockstep step, then make the next one pending and put its sensor frames;
-        telemetry and collision events go out after them, off the critical path."""
+        """Step a claimed lockstep step, then make the next one pending and put its sensor frames, each
+        vehicle's as soon as it is computed (its autopilot starts while the next one's is built);
+        contacts, telemetry and collision events go out after them, off the critical path."""
         with self._sim_lock:
             if run.closed:
                 return
@@ -521,17 +540,26 @@ class PhysicsAdapter:
                     cmds = [lk.step_cmd.motors if (lk.alive and lk.answered and lk.step_cmd is not None)
                             else (0.0, 0.0, 0.0, 0.0) for lk in run.links]
                 for i, m in enumerate(cmds):
-                    core.set_motor_commands(i, m)
-                events = core.step()
+                    if not core.prepared(i):  # else its reply's forces are applied already (_prepare_early)
+                        core.set_motor_commands(i, m)
+                core.advance()
                 self._steps += 1
-                payloads = self._prepare_step(run, core.time_usec)
-                try:
-                    for pub, pl in zip(run.sensor_pubs, payloads):
-                        pub.put(pl)
-                except Exception as exc:  # the run is being undeclared
-                    log.debug("sim_sensor put failed: %s", exc)
-                    return
-                self._after_step(run, events)
+                t_usec = core.time_usec
+                pending: dict[int, bytes] = {}
+                self._open_step(run, t_usec, pending)
+                ok = True
+                for i, pub in enumerate(run.sensor_pubs):
+                    core.finish_drone(i)
+                    pending[i] = pl = self._sensor_payload(run, i, t_usec)
+                    if ok:
+                        try:
+                            pub.put(pl)
+                        except Exception as exc:  # the run is being undeclared
+                            log.debug("sim_sensor put failed: %s", exc)
+                            ok = False
+                events = core.end_step()
+                if ok:
+                    self._after_step(run, events)
             except Exception as exc:  # on a Zenoh thread nobody would see it: hand it to the main thread
                 log.exception("run %s: stepping failed at t=%.3f s", run.spec.run_id, run.core.t_sim_s)
                 with self._cv:
@@ -573,7 +601,7 @@ class PhysicsAdapter:
                 with self._cv:
                     t_offer = run.awaiting_usec
                     offers = [(run.sensor_pubs[i], run.pending[i]) for i, lk in enumerate(links)
-                              if not lk.token_gone and not lk.answered]
+                              if not lk.token_gone and not lk.answered and i in run.pending]
                 self._put_pending(run, t_offer, offers)
             self._idle_clock(run)
             return
@@ -621,6 +649,8 @@ class PhysicsAdapter:
                         if now - lk.since_wall >= timeout:
                             lost.append(i)
                             continue
+                        if i not in run.pending:  # _advance is putting this step's frames right now
+                            continue
                         if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
                             lk.resent = lk.resent or not lk.resend
                             lk.resend = False
@@ -642,9 +672,15 @@ class PhysicsAdapter:
         """Build (and cache) the sensor payloads of the step at ``t_usec``; it becomes the pending step.
         Under ``_sim_lock`` (it reads the core)."""
         payloads = [self._sensor_payload(run, i, t_usec) for i in range(len(run.links))]
+        self._open_step(run, t_usec, dict(enumerate(payloads)))
+        return payloads
+
+    def _open_step(self, run: Run, t_usec: int, pending: dict) -> None:
+        """The step at ``t_usec`` becomes the pending one, with ``pending`` its cached payloads by vehicle
+        (``_advance`` fills it as it puts them: a re-send skips a vehicle whose payload is not there yet)."""
         now = time.monotonic()
         with self._cv:
-            run.pending = dict(enumerate(payloads))
+            run.pending = pending
             run.awaiting_usec = t_usec
             for lk in run.links:
                 lk.answered = False
@@ -652,7 +688,6 @@ class PhysicsAdapter:
                 lk.resent = False
                 lk.sent_wall = now
                 lk.since_wall = now
-        return payloads
 
     # -- real time ---------------------------------------------------------------------------------
     def _realtime_once(self, run: Run, stop: threading.Event) -> None:

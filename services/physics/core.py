@@ -100,6 +100,7 @@ class Drone:
     gps: tuple = (0.0,) * 6  # lat deg, lon deg, alt m AMSL, vn ve vd m/s
     ranges: list = field(default_factory=list)  # m; inf: nothing within range. index 0 ahead, clockwise
     updated: int = 0  # bit 0 imu, 1 baro+mag, 2 gps, 3 ranges (this step)
+    prepared_step: int = -1  # the step whose forces are applied (PhysicsCore.prepare_drone)
 
     def ang_vel_frd(self) -> tuple:
         x, y, z = rotate_t(self.rot, self.ang_vel_world)
@@ -217,10 +218,11 @@ class PhysicsCore:
         n = config.ray_count
         self._ray_dirs = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n)]
         self._ray_r0 = r + 0.15
-        self._ray_groups = [[d for d in self.drones if d.uav_id % self._every_ray == ph]
-                            for ph in range(self._every_ray)]
+        self._begun = -1  # the step whose gust and wakes are drawn
         pb.performCollisionDetection(physicsClientId=cid)  # build the broadphase: the first rays hit
-        self._sense(first=True)
+        for d in self.drones:
+            self._sense_drone(d, 0, first=True)
+        self._cast_rays(self.drones)
 
     # -- inputs ------------------------------------------------------------------------------
     def set_motor_commands(self, uav_id: int, cmd) -> None:
@@ -241,47 +243,82 @@ class PhysicsCore:
 
     # -- stepping ------------------------------------------------------------------------------
     def step(self) -> list[Contact]:
-        """Advance one physics step; returns the contact starts of this step."""
-        cid = self.cid
+        """Advance one physics step; returns the contact starts of this step.
+
+        The same as the phases in order: ``prepare_drone`` for each vehicle (any order), ``advance``,
+        ``finish_drone`` for each vehicle (any order), ``end_step``. Lockstep runs the phases itself, so
+        that a vehicle's forces are applied as soon as its actuator reply arrives and its sensor frame
+        goes out before the next vehicle's is computed; the results are the same to the bit."""
+        self.advance()
+        for i in range(len(self.drones)):
+            self.finish_drone(i)
+        return self.end_step()
+
+    def _begin_step(self) -> None:
+        """Once per step, before the first vehicle's forces: the wind gust and the wakes between vehicles
+        (from the positions and thrusts of the step before)."""
+        self._begun = self.step_count
         if self._gust is not None:
             self.wind = aero.wind_at(self.wind_steady, self._gust.sample(self.dt))
-        wx, wy, wz = self.wind
-        alpha = self._alpha
-        apply_f, apply_t, wf = pb.applyExternalForce, pb.applyExternalTorque, pb.WORLD_FRAME
         drones = self.drones
         if len(drones) > 1 and self.step_count % self._every_wake == 0:
             w = aero.wakes([d.pos for d in drones], [d.thrust_n for d in drones])
             self._wake = w if any(w) else None
+
+    def prepared(self, uav_id: int) -> bool:
+        """Whether vehicle ``uav_id``'s forces of the coming step are applied (its command is then fixed)."""
+        return self.drones[uav_id].prepared_step == self.step_count
+
+    def prepare_drone(self, uav_id: int) -> None:
+        """Apply vehicle ``uav_id``'s rotor, drag and wind forces of the coming step, from its motor command
+        as it is now; once per step (a second call does nothing)."""
+        k = self.step_count
+        d = self.drones[uav_id]
+        if d.prepared_step == k:
+            return
+        if self._begun != k:
+            self._begin_step()
+        d.prepared_step = k
+        wx, wy, wz = self.wind
+        aero.motor_lag(d.motor, d.cmd, self._alpha)
+        t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
+        ge = aero.ground_effect(d.pos[2])  # the rotors' height above the ground plane (roofs not modelled)
+        t_tot, tx, ty = t_tot * ge, tx * ge, ty * ge
+        d.thrust_n = t_tot
+        r = d.rot
+        vx, vy, vz = d.vel
         wake = self._wake
-        ground_effect = aero.ground_effect
-        for k, d in enumerate(drones):
-            aero.motor_lag(d.motor, d.cmd, alpha)
-            t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
-            ge = ground_effect(d.pos[2])  # the rotors' height above the ground plane (roofs not modelled)
-            t_tot, tx, ty = t_tot * ge, tx * ge, ty * ge
-            d.thrust_n = t_tot
-            r = d.rot
-            vx, vy, vz = d.vel
-            # airspeed: ground velocity - wind, the wind including the downwash of vehicles above
-            fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz + (wake[k] if wake else 0.0)))
-            if d.grounded and t_tot < self._weight:
-                fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
-            # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world
-            force = (r[2] * t_tot + fx, r[5] * t_tot + fy, r[8] * t_tot + fz)
-            apply_f(d.body, -1, force, d.pos, wf, physicsClientId=cid)
-            if tx or ty or tz:
-                apply_t(d.body, -1, rotate(r, (tx, -ty, -tz)), wf, physicsClientId=cid)
-        pb.stepSimulation(physicsClientId=cid)
+        # airspeed: ground velocity - wind, the wind including the downwash of vehicles above
+        fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz + (wake[uav_id] if wake else 0.0)))
+        if d.grounded and t_tot < self._weight:
+            fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
+        # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world
+        cid = self.cid
+        pb.applyExternalForce(d.body, -1, (r[2] * t_tot + fx, r[5] * t_tot + fy, r[8] * t_tot + fz), d.pos,
+                              pb.WORLD_FRAME, physicsClientId=cid)
+        if tx or ty or tz:
+            pb.applyExternalTorque(d.body, -1, rotate(r, (tx, -ty, -tz)), pb.WORLD_FRAME, physicsClientId=cid)
+
+    def advance(self) -> None:
+        """Apply the forces of every vehicle not prepared yet, and step the world."""
+        for i in range(len(self.drones)):
+            self.prepare_drone(i)
+        pb.stepSimulation(physicsClientId=self.cid)
         self.step_count += 1
-        get_pq, get_v = pb.getBasePositionAndOrientation, pb.getBaseVelocity
-        for d in self.drones:
-            d.prev_vel = d.vel
-            d.pos, d.quat = get_pq(d.body, physicsClientId=cid)
-            d.vel, d.ang_vel_world = get_v(d.body, physicsClientId=cid)
-            d.rot = rot_from_xyzw(d.quat)
-        events = self._contacts()
-        self._sense()
-        return events
+
+    def finish_drone(self, uav_id: int) -> None:
+        """After ``advance``: vehicle ``uav_id``'s new state and its sensor readings of this step."""
+        d = self.drones[uav_id]
+        cid = self.cid
+        d.prev_vel = d.vel
+        d.pos, d.quat = pb.getBasePositionAndOrientation(d.body, physicsClientId=cid)
+        d.vel, d.ang_vel_world = pb.getBaseVelocity(d.body, physicsClientId=cid)
+        d.rot = rot_from_xyzw(d.quat)
+        self._sense_drone(d, self.step_count)
+
+    def end_step(self) -> list[Contact]:
+        """After every ``finish_drone`` of the step: contacts (ground, collisions); the contact starts."""
+        return self._contacts()
 
     def _contacts(self) -> list[Contact]:
         k = self.step_count
@@ -319,30 +356,28 @@ class PhysicsCore:
         events.sort(key=lambda e: (e.uav_id, e.other))
         return events
 
-    def _sense(self, first: bool = False) -> None:
-        k = self.step_count
-        dt = self.dt
+    def _sense_drone(self, d: Drone, k: int, first: bool = False) -> None:
+        """Vehicle ``d``'s sensor readings at step ``k`` (IMU every step, the others at their rates)."""
         bm = first or k % self._every_bm == 0
         gps = first or k % self._every_gps == 0
-        flags = UPD_IMU | (UPD_BARO_MAG if bm else 0) | (UPD_GPS if gps else 0)
+        s = d.suite
+        d.imu = s.imu(specific_force_enu(d.vel, d.prev_vel, self.dt), d.rot, d.ang_vel_frd())
         wx, wy, wz = self.wind
-        for d in self.drones:
-            s = d.suite
-            f = specific_force_enu(d.vel, d.prev_vel, dt)
-            d.imu = s.imu(f, d.rot, d.ang_vel_frd())
-            vx, vy, vz = d.vel
-            d.airspeed_mps = math.sqrt((vx - wx) ** 2 + (vy - wy) ** 2 + (vz - wz) ** 2)
-            if bm:
-                d.mag = s.mag(d.rot)
-                d.baro = s.baro(d.pos[2])
-            if gps:
-                d.gps = s.gps(d.pos, d.vel)
-            d.updated = flags
+        vx, vy, vz = d.vel
+        d.airspeed_mps = math.sqrt((vx - wx) ** 2 + (vy - wy) ** 2 + (vz - wz) ** 2)
+        flags = UPD_IMU
+        if bm:
+            d.mag = s.mag(d.rot)
+            d.baro = s.baro(d.pos[2])
+            flags |= UPD_BARO_MAG
+        if gps:
+            d.gps = s.gps(d.pos, d.vel)
+            flags |= UPD_GPS
+        d.updated = flags
         # rays are staggered: vehicle i casts on the steps k with k % every == i % every, so the cost is
         # spread over the steps (each vehicle still at ray_hz)
-        due = self.drones if first else self._ray_groups[k % self._every_ray]
-        if due:
-            self._cast_rays(due)
+        if not first and d.uav_id % self._every_ray == k % self._every_ray:
+            self._cast_rays([d])
 
     def _cast_rays(self, drones: list[Drone]) -> None:
         n = self.config.ray_count

@@ -1,6 +1,7 @@
 """The lockstep claim/step logic of the physics adapter, driven directly (an in-process Zenoh session
 with no endpoints: puts go nowhere, which is all these tests need)."""
 
+import struct
 import threading
 
 import pytest
@@ -77,13 +78,55 @@ def test_a_step_that_fails_in_a_callback_stops_the_main_loop_loudly(phys, monkey
     def boom():
         raise ValueError("pybullet went away")
 
-    monkeypatch.setattr(run.core, "step", boom)
+    monkeypatch.setattr(run.core, "advance", boom)
     with a._cv:
         assert a._claim(run)
     a._advance(run)  # as a Zenoh callback thread would: it must not raise there, nor stall silently
     assert isinstance(a._fault, ValueError)
     with pytest.raises(RuntimeError, match="failed in a Zenoh callback"):
         a._lockstep_once(run, threading.Event())
+
+
+def _wait_for(cond, timeout_s=10.0):
+    import time
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.001)
+
+
+def test_a_reply_applies_its_vehicle_forces_at_once_and_the_last_one_steps(phys):
+    """Lockstep pipelining: the first vehicle's reply applies its forces while the step still waits for
+    the other; the last reply steps. The states are the same to the bit as one core.step() with both."""
+    from services.common import keys
+    from services.physics.core import PhysicsCore
+
+    a, run = phys
+    cmds = [(0.7, 0.69, 0.71, 0.7), (0.55, 0.56, 0.55, 0.54)]
+    put = a.session.put  # the adapter's own session: Zenoh delivers these to its wildcard subscriber
+    put(keys.uav_key("t", 0, "sim_actuator"), hil.pack_actuator(hil.HilPacker(1), 0, cmds[0]))
+    _wait_for(lambda: run.core.prepared(0))
+    assert run.core.step_count == 0 and not run.core.prepared(1) and run.awaiting_usec == 0
+    put(keys.uav_key("t", 1, "sim_actuator"), hil.pack_actuator(hil.HilPacker(2), 0, cmds[1]))
+    _wait_for(lambda: run.core.step_count == 1)
+    _wait_for(lambda: run.awaiting_usec == 4000 and set(run.pending) == {0, 1})
+    spec = run.spec
+    with PhysicsCore(run.core.world, spec.starts, run.core.config, wind_enu_mps=spec.wind_enu_mps) as ref:
+        for i, m in enumerate(cmds):
+            ref.set_motor_commands(i, struct.unpack("<4f", struct.pack("<4f", *m)))  # as HIL floats carry them
+        ref.step()
+        for d, r in zip(run.core.drones, ref.drones):
+            for name in ("pos", "vel", "quat", "imu", "motor", "mag", "baro", "gps", "ranges"):
+                assert getattr(d, name) == getattr(r, name), name
+
+
+def test_a_reply_to_another_step_applies_nothing_early(phys):
+    from services.common import keys
+
+    a, run = phys
+    a.session.put(keys.uav_key("t", 0, "sim_actuator"), hil.pack_actuator(hil.HilPacker(1), 8000, (0.7,) * 4))
+    _wait_for(lambda: run.links[0].replies == 1)
+    assert not run.core.prepared(0) and not run.links[0].answered
 
 
 @pytest.fixture

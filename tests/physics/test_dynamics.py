@@ -173,21 +173,40 @@ def test_rates_validated():
         CoreConfig(rate_hz=300).validate()
 
 
-def _trajectory(city, seed):
+def _trajectory(city, seed, n=2, phases=None):
+    """``phases``: (prepare order, finish order) to step through the phases instead of ``step()``."""
     cfg = CoreConfig(seed=seed, gusts=True)
-    with PhysicsCore(city, w.start_positions(city, 2), cfg) as c:
+    with PhysicsCore(city, w.start_positions(city, n), cfg) as c:
         out = []
         for k in range(600):
-            for i in range(2):
-                c.set_motor_commands(i, [0.5 + 0.1 * math.sin(k / 50 + i)] * 4)
-            c.step()
-            out.append((c.drones[0].pos, c.drones[1].imu, c.drones[0].gps, tuple(c.drones[1].ranges), c.wind))
+            for i in range(n):
+                c.set_motor_commands(i, [0.5 + 0.1 * math.sin(k / 50 + i) + 0.01 * j for j in range(4)])
+            if phases is None:
+                events = c.step()
+            else:
+                for i in phases[0]:
+                    c.prepare_drone(i)
+                c.prepare_drone(phases[0][0])  # a second call in the same step changes nothing
+                c.advance()
+                for i in phases[1]:
+                    c.finish_drone(i)
+                events = c.end_step()
+            out.append((c.drones[0].pos, c.drones[1].imu, c.drones[0].gps, tuple(c.drones[1].ranges), c.wind,
+                        [(d.vel, d.quat, d.motor, d.mag, d.baro, d.updated, d.grounded) for d in c.drones], events))
         return out
 
 
 def test_core_is_deterministic_per_seed(city):
     a, b, c = _trajectory(city, 4), _trajectory(city, 4), _trajectory(city, 5)
     assert a == b and a != c
+
+
+def test_the_step_phases_in_any_vehicle_order_give_step_to_the_bit(city):
+    """Lockstep applies each vehicle's forces when its reply arrives and puts each vehicle's sensor frame
+    as soon as it is computed: whatever the order, the run is the one ``step()`` gives."""
+    ref = _trajectory(city, 4, n=3)
+    assert _trajectory(city, 4, n=3, phases=((2, 0, 1), (1, 2, 0))) == ref
+    assert _trajectory(city, 4, n=3, phases=((1, 2, 0), (0, 1, 2))) == ref
 
 
 def test_primitive_static_world_matches_the_sdf(city):
