@@ -333,7 +333,7 @@ class PhysicsAdapter:
                 if link.token_gone:
                     return  # its token went away: a stray reply does not bring it back
                 self._set_alive(run, uav, True, "it answered")
-            claimed = early = False
+            claimed = False
             if cmd.time_usec == run.awaiting_usec and not link.answered:
                 link.answered = True
                 link.step_cmd = cmd
@@ -341,28 +341,10 @@ class PhysicsAdapter:
                     claimed = self.s.step_in_callback and self._claim(run)
                     if not claimed:
                         self._cv.notify_all()
-                else:
-                    early = run.spec.clock == "lockstep"
             elif link.resend:
                 self._cv.notify_all()
         if claimed:
             self._advance(run)
-        elif early:
-            self._prepare_early(run, uav, cmd)
-
-    def _prepare_early(self, run: Run, uav: int, cmd: hil.ActuatorCommand) -> None:
-        """Lockstep: apply vehicle ``uav``'s forces of the pending step now, while the other vehicles are
-        still computing theirs, so that the step itself waits only on the last reply's vehicle."""
-        with self._sim_lock:
-            core = run.core
-            if run.closed or core.time_usec != cmd.time_usec or core.prepared(uav):
-                return
-            with self._cv:
-                link = run.links[uav]
-                if not (link.alive and link.answered and link.step_cmd is cmd):
-                    return
-            core.set_motor_commands(uav, cmd.motors)
-            core.prepare_drone(uav)
 
     def _on_estop(self, run: Run, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(messages.EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
@@ -530,7 +512,9 @@ class PhysicsAdapter:
     def _advance(self, run: Run) -> None:
         """Step a claimed lockstep step, then make the next one pending and put its sensor frames, each
         vehicle's as soon as it is computed (its autopilot starts while the next one's is built);
-        contacts, telemetry and collision events go out after them, off the critical path."""
+        contacts, telemetry and collision events go out after them, off the critical path.
+        (Applying each reply's forces as it arrives, PhysicsCore.prepare_drone from the callback, was
+        measured too: it costs the callback thread more than it takes off the step; not adopted.)"""
         with self._sim_lock:
             if run.closed:
                 return
@@ -540,8 +524,7 @@ class PhysicsAdapter:
                     cmds = [lk.step_cmd.motors if (lk.alive and lk.answered and lk.step_cmd is not None)
                             else (0.0, 0.0, 0.0, 0.0) for lk in run.links]
                 for i, m in enumerate(cmds):
-                    if not core.prepared(i):  # else its reply's forces are applied already (_prepare_early)
-                        core.set_motor_commands(i, m)
+                    core.set_motor_commands(i, m)
                 core.advance()
                 self._steps += 1
                 t_usec = core.time_usec

@@ -95,21 +95,22 @@ def _wait_for(cond, timeout_s=10.0):
         time.sleep(0.001)
 
 
-def test_a_reply_applies_its_vehicle_forces_at_once_and_the_last_one_steps(phys):
-    """Lockstep pipelining: the first vehicle's reply applies its forces while the step still waits for
-    the other; the last reply steps. The states are the same to the bit as one core.step() with both."""
+def test_the_last_reply_steps_and_the_pipelined_step_is_core_step_to_the_bit(phys):
+    """Lockstep over the adapter's own Zenoh session: the first reply only waits, the last one steps; the
+    step puts each vehicle's frame as soon as it is computed, and its states are one core.step()'s."""
     from services.common import keys
+    from services.common.mavlink import MavEndpoint
     from services.physics.core import PhysicsCore
 
     a, run = phys
     cmds = [(0.7, 0.69, 0.71, 0.7), (0.55, 0.56, 0.55, 0.54)]
     put = a.session.put  # the adapter's own session: Zenoh delivers these to its wildcard subscriber
     put(keys.uav_key("t", 0, "sim_actuator"), hil.pack_actuator(hil.HilPacker(1), 0, cmds[0]))
-    _wait_for(lambda: run.core.prepared(0))
-    assert run.core.step_count == 0 and not run.core.prepared(1) and run.awaiting_usec == 0
+    _wait_for(lambda: run.links[0].answered)
+    assert run.core.step_count == 0 and run.awaiting_usec == 0
     put(keys.uav_key("t", 1, "sim_actuator"), hil.pack_actuator(hil.HilPacker(2), 0, cmds[1]))
-    _wait_for(lambda: run.core.step_count == 1)
     _wait_for(lambda: run.awaiting_usec == 4000 and set(run.pending) == {0, 1})
+    assert run.core.step_count == 1 and not any(lk.answered for lk in run.links)
     spec = run.spec
     with PhysicsCore(run.core.world, spec.starts, run.core.config, wind_enu_mps=spec.wind_enu_mps) as ref:
         for i, m in enumerate(cmds):
@@ -118,15 +119,19 @@ def test_a_reply_applies_its_vehicle_forces_at_once_and_the_last_one_steps(phys)
         for d, r in zip(run.core.drones, ref.drones):
             for name in ("pos", "vel", "quat", "imu", "motor", "mag", "baro", "gps", "ranges"):
                 assert getattr(d, name) == getattr(r, name), name
+        # the frame put for vehicle 1 carries the new step's IMU reading
+        sensor = next(m for m in MavEndpoint(0, 0).parse(run.pending[1]) if m.get_type() == "HIL_SENSOR")
+        imu = struct.unpack("<3f", struct.pack("<3f", *ref.drones[1].imu[:3]))
+        assert sensor.time_usec == 4000 and (sensor.xacc, sensor.yacc, sensor.zacc) == imu
 
 
-def test_a_reply_to_another_step_applies_nothing_early(phys):
+def test_a_reply_to_another_step_answers_nothing(phys):
     from services.common import keys
 
     a, run = phys
     a.session.put(keys.uav_key("t", 0, "sim_actuator"), hil.pack_actuator(hil.HilPacker(1), 8000, (0.7,) * 4))
     _wait_for(lambda: run.links[0].replies == 1)
-    assert not run.core.prepared(0) and not run.links[0].answered
+    assert not run.links[0].answered and run.core.step_count == 0
 
 
 @pytest.fixture
