@@ -117,7 +117,8 @@ def main() -> int:
         ap.ctl.outer_divider = args.outer_divider
     iface = MavlinkInterface(ap, 0)
     clk = time.perf_counter_ns
-    stages = {k: [] for k in ("split+decode", "estimator", "commander+control+mixer", "pack reply",
+    control_stage = "control+mixer" if hasattr(ap, "control_step") else "commander+control+mixer"
+    stages = {k: [] for k in ("split+decode", "estimator", control_stage, "pack reply",
                               "reply (critical path)", "after reply", "handle_sim total")}
     # instrument the core (estimator and step inline: a copy of the state would diverge from the loop)
     est_on_sensor = ap.est.on_sensor
@@ -128,7 +129,10 @@ def main() -> int:
         est_on_sensor(*a)
         est_t.append(clk() - t)
 
-    step = ap.step
+    # the control step the interface calls: control_step (the supervision runs after the reply), or step
+    # in older trees (commander, land detector and battery before the cascade, on the critical path)
+    step_name = "control_step" if hasattr(ap, "control_step") else "step"
+    step = getattr(ap, step_name)
     step_t = []
 
     def timed_step(*a):
@@ -178,7 +182,7 @@ def main() -> int:
 
     def instrument() -> None:
         ap.est.on_sensor = timed_on_sensor
-        ap.step = timed_step
+        setattr(ap, step_name, timed_step)
         setattr(packer, pack_name, timed_pack)
 
     if args.scenario == "ground":
@@ -205,10 +209,10 @@ def main() -> int:
         print("steps per state:", states)
     n = len(stages["handle_sim total"])
     stages["estimator"] = est_t
-    stages["commander+control+mixer"] = [a - b for a, b in zip(step_t, est_t)]
+    stages[control_stage] = [a - b for a, b in zip(step_t, est_t)]
     stages["pack reply"] = pack_t
     ap.est.on_sensor = est_on_sensor
-    ap.step = step
+    setattr(ap, step_name, step)
     rows = {}
     print(f"autopilot step cost, {n} steps ({args.scenario}), state {ap.cmd.state.value}, "
           f"Python {sys.version.split()[0]}")

@@ -107,6 +107,7 @@ class Autopilot:
         self.offboard_type_mask = 0
         self._state_seen = State.DISARMED
         self._transitions_seen = 0
+        self._supervise_dt = 0.0  # dt of the control step not supervised yet (0: none)
         self._hold_pos = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
         self._hold_sp = None
@@ -126,7 +127,16 @@ class Autopilot:
         self.est.on_gps(t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats)
 
     def step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
-        """One HIL_SENSOR: estimate, decide, control, mix. Returns motor commands (PX4 order, 0..1)."""
+        """One HIL_SENSOR: estimate, control, mix, then supervise. Returns motor commands (PX4 order, 0..1)."""
+        m = self.control_step(t_us, acc, gyro, mag, abs_pressure_hpa, fields)
+        self.supervise()
+        return m
+
+    def control_step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
+        """What the motor outputs of one HIL_SENSOR need: the estimator, the navigator's setpoint in the
+        commander's current state, the cascade and the mixer. The lockstep reply goes out after this;
+        ``supervise`` follows (as on PX4, where commander, land detector and battery run beside the
+        controllers, not before them: their decisions act from the next control step on)."""
         if self.steps:
             if t_us < self.now_us - SIM_RESTART_US:  # the simulation started over: so do we
                 self.reset()
@@ -137,18 +147,11 @@ class Autopilot:
         dt = 0.0 if dt < 0.0 else MAX_STEP_DT_S if dt > MAX_STEP_DT_S else dt
         self.now_us = t_us
         self.steps += 1
+        self._supervise_dt += dt
         est = self.est
         est.on_sensor(t_us, acc, gyro, mag, abs_pressure_hpa, fields)
         cmd = self.cmd
-        h = self.health
-        h.converged, h.gps_ok = est.health()
-        h.battery = self.battery.remaining
-        armed = cmd.state is not _DISARMED
-        if self.steps % GEOFENCE_EVERY == 1 or not armed:
-            self._check_geofence(h)
-        h.landed = self.land.update(t_us, armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
-        cmd.update(t_us, h)
-        if cmd.transitions != self._transitions_seen:
+        if cmd.transitions != self._transitions_seen:  # a command (MAVLink, e-stop) changed the state
             self._enter(cmd.state)
         state = cmd.state
         if state is _DISARMED or state is _IDLE or dt <= 0.0:
@@ -160,10 +163,10 @@ class Autopilot:
         else:
             sp = self._navigate(state)
             self.sp = sp
-            if h.landed and (state is _LAND or (state is _RTL and self._rtl_phase == "land")
-                             or (state is _MISSION and (self._mis_phase == "descend"
-                                                        or (self._mis_phase == "wait" and self.land.landed)))):  # landed, idle
-                self.ctl.reset()
+            if self.health.landed and (state is _LAND or (state is _RTL and self._rtl_phase == "land")
+                                       or (state is _MISSION and (self._mis_phase == "descend"
+                                                                  or (self._mis_phase == "wait" and self.land.landed)))):
+                self.ctl.reset()  # landed, idle
                 self.ctl.collective = 0.0
                 m = MOTOR_IDLE
                 self.motors = (m, m, m, m)
@@ -173,8 +176,29 @@ class Autopilot:
                 mixer = self.mixer
                 self.motors = mixer.mix(thrust, torque)
                 ctl.rate_ctl.saturated = mixer.saturated
-        self.battery.update(dt, self.motors)
         return self.motors
+
+    def supervise(self) -> None:
+        """After the control steps of a sim payload (nothing if none stepped): estimator health, geofence,
+        land detector, battery (over every step since the last call) and the commander's failsafes and
+        transitions, for the next control step."""
+        dt = self._supervise_dt
+        if not dt:
+            return
+        self._supervise_dt = 0.0
+        est = self.est
+        cmd = self.cmd
+        h = self.health
+        h.converged, h.gps_ok = est.health()
+        self.battery.update(dt, self.motors)
+        h.battery = self.battery.remaining
+        armed = cmd.state is not _DISARMED
+        if self.steps % GEOFENCE_EVERY == 1 or not armed:
+            self._check_geofence(h)
+        h.landed = self.land.update(self.now_us, armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
+        cmd.update(self.now_us, h)
+        if cmd.transitions != self._transitions_seen:
+            self._enter(cmd.state)
 
     # -- navigation ------------------------------------------------------------------------
     def _check_geofence(self, h: Health) -> None:

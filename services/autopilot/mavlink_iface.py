@@ -131,7 +131,7 @@ class MavlinkInterface:
             self._after_payloads += 1
             return [], None
         replies = []
-        step = ap.step
+        step = ap.control_step
         pack = self.act.motors
         for body in sensors:
             s = _decode_sensor(body)
@@ -145,8 +145,10 @@ class MavlinkInterface:
         return replies, None
 
     def sim_after(self) -> list[bytes]:
-        """Everything of the sim payloads since the last call that the reply did not need: counters,
-        the estimator-vs-truth check, restart handling and the telemetry due (returned)."""
+        """Everything of the sim payloads since the last call that the reply did not need: the autopilot's
+        supervision (commander, failsafes, land detector, battery), counters, the estimator-vs-truth check,
+        restart handling and the telemetry due (returned)."""
+        self.ap.supervise()
         c = self.counts
         n_sensors = self._after_sensors
         c["sim_payloads"] += self._after_payloads

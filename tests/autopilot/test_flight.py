@@ -7,6 +7,7 @@ import math
 import pytest
 
 from services.autopilot.commander import Result, State
+from services.autopilot.core import MAX_STEP_DT_S
 from services.autopilot.control import Setpoint
 from services.autopilot.params import Params
 from tests.autopilot.harness import Loop
@@ -43,6 +44,7 @@ def test_given_armed_when_takeoff_then_holds_altitude_and_when_land_then_auto_di
     assert lp.ap.do_land()[0] is Result.ACCEPTED
     assert lp.ap.landed_state() == 4
     assert lp.run(30, lambda l: l.ap.cmd.state is State.DISARMED)
+    lp.step()  # the commander's decision acts from the next control step on (Autopilot.supervise)
     assert lp.quad.pos[2] == 0.0 and max(lp.ap.motors) == 0.0
     assert any("after landing" in e[1] for e in lp.ap.cmd.events)
 
@@ -228,3 +230,29 @@ def test_given_flying_when_gps_stops_then_lands_on_the_imu_and_baro():
     assert lp.run(3.0, lambda l: l.ap.cmd.state is State.LAND)
     assert lp.run(30, lambda l: l.ap.cmd.state is State.DISARMED)
     assert lp.quad.pos[2] == 0.0 and math.hypot(*lp.quad.vel) < 0.5
+
+
+def test_supervision_runs_after_the_control_steps_and_covers_every_one_of_them():
+    """The commander, its failsafes and the battery run in ``supervise``, after the lockstep reply: a
+    failsafe decided there acts from the next control step on, and one ``supervise`` after two control
+    steps (a batched sim payload) draws the battery for both."""
+    lp = airborne()
+    sp = Setpoint(pos=(0.0, 0.0, -10.0))
+    stream(lp, sp, 0.2)
+    assert lp.ap.offboard()[0] is Result.ACCEPTED
+    stream(lp, sp, 1.0)
+    acc, gyro, mag, pres = lp.quad.sensors()
+    t = lp.t_us + int(1.5e6)  # the setpoint stream stopped 1.5 s (COM_OF_LOSS_T 1.0 s) before this step
+    ap = lp.ap
+    e0 = ap.battery.energy_j
+    ap.control_step(t, acc, gyro, mag, pres, 0x1FFF)
+    ap.control_step(t + 4000, acc, gyro, mag, pres, 0x1FFF)
+    assert ap.cmd.state is State.OFFBOARD  # nothing supervised yet: the replies did not wait for it
+    drawn_two = e0 - ap.battery.energy_j
+    assert drawn_two == 0.0
+    ap.supervise()
+    assert ap.cmd.state is not State.OFFBOARD  # the offboard-loss failsafe, now
+    p = ap.battery.power_w
+    assert e0 - ap.battery.energy_j == pytest.approx(p * (MAX_STEP_DT_S + 0.004), rel=1e-9)  # both steps (the gap clamped)
+    ap.supervise()  # a second call without a control step does nothing
+    assert e0 - ap.battery.energy_j == pytest.approx(p * (MAX_STEP_DT_S + 0.004), rel=1e-9)
