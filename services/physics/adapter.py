@@ -722,7 +722,7 @@ class PhysicsAdapter:
             lat, lon = mav.gps_from_ned(d.pos[1], d.pos[0], core.world.origin_lat_deg, core.world.origin_lon_deg)
             parts.append(pk.state(t_usec, d, lat, lon, core.world.origin_alt_m + d.pos[2]))
         if d.updated & 8:
-            parts.append(pk.obstacles(t_usec, d.ranges, core.config.ray_range_m))
+            parts.append(pk.obstacles(d.ranges_usec, d.ranges, core.config.ray_range_m))
         return b"".join(parts)
 
     def _after_step(self, run: Run, events) -> None:

@@ -9,7 +9,8 @@ the sensors that are due. Rates (validated to divide the physics rate):
     IMU (accel, gyro)             every step (rate_hz, 250 Hz)
     barometer, magnetometer       baro_mag_hz (50 Hz)
     GPS                           gps_hz (10 Hz)
-    proximity (16 rays, 30 m)     ray_hz (10 Hz), vehicle i on steps k % (rate/ray_hz) == i % (rate/ray_hz)
+    proximity (16 rays, 30 m)     ray_hz (10 Hz), vehicle i cast at the end of the steps k with
+                                  k % (rate/ray_hz) == i % (rate/ray_hz), in step k+1's readings
 
 Positions are the body centre in world ENU; a vehicle resting on the ground has its centre at
 ``z = vehicle.COLLISION_RADIUS_M`` (a start position z is the ground under it).
@@ -101,6 +102,8 @@ class Drone:
     ranges: list = field(default_factory=list)  # m; inf: nothing within range. index 0 ahead, clockwise
     updated: int = 0  # bit 0 imu, 1 baro+mag, 2 gps, 3 ranges (this step)
     prepared_step: int = -1  # the step whose forces are applied (PhysicsCore.prepare_drone)
+    ranges_step: int = -1  # the step whose positions the rays in ``ranges`` saw (PhysicsCore.end_step)
+    ranges_usec: int = 0  # its sim time: OBSTACLE_DISTANCE's time_usec
 
     def ang_vel_frd(self) -> tuple:
         x, y, z = rotate_t(self.rot, self.ang_vel_world)
@@ -220,9 +223,9 @@ class PhysicsCore:
         self._ray_r0 = r + 0.15
         self._begun = -1  # the step whose gust and wakes are drawn
         pb.performCollisionDetection(physicsClientId=cid)  # build the broadphase: the first rays hit
+        self._cast_rays(self.drones)
         for d in self.drones:
             self._sense_drone(d, 0, first=True)
-        self._cast_rays(self.drones)
 
     # -- inputs ------------------------------------------------------------------------------
     def set_motor_commands(self, uav_id: int, cmd) -> None:
@@ -317,8 +320,20 @@ class PhysicsCore:
         self._sense_drone(d, self.step_count)
 
     def end_step(self) -> list[Contact]:
-        """After every ``finish_drone`` of the step: contacts (ground, collisions); the contact starts."""
-        return self._contacts()
+        """After every ``finish_drone`` of the step: contacts (ground, collisions), and the proximity rays
+        of the vehicles due at this step; returns the contact starts. The rays see this step's positions
+        and are reported with the next step's readings (``ranges_usec``: 4 ms older), so that lockstep
+        casts them after the sensor frames are out, not before."""
+        events = self._contacts()
+        k = self.step_count
+        every = self._every_ray
+        due = [d for d in self.drones if d.uav_id % every == k % every]
+        if due:
+            self._cast_rays(due)
+            t = self.time_usec
+            for d in due:
+                d.ranges_step, d.ranges_usec = k, t
+        return events
 
     def _contacts(self) -> list[Contact]:
         k = self.step_count
@@ -373,11 +388,11 @@ class PhysicsCore:
         if gps:
             d.gps = s.gps(d.pos, d.vel)
             flags |= UPD_GPS
+        # rays are staggered: vehicle i casts at the end of the steps k with k % every == i % every, so
+        # the cost is spread over the steps (each vehicle still at ray_hz); reported one step later
+        if first or d.ranges_step == k - 1:
+            flags |= UPD_RANGES
         d.updated = flags
-        # rays are staggered: vehicle i casts on the steps k with k % every == i % every, so the cost is
-        # spread over the steps (each vehicle still at ray_hz)
-        if not first and d.uav_id % self._every_ray == k % self._every_ray:
-            self._cast_rays([d])
 
     def _cast_rays(self, drones: list[Drone]) -> None:
         n = self.config.ray_count
@@ -396,7 +411,6 @@ class PhysicsCore:
         sigma = self.config.noise.range_m
         span = rng - r0
         for i, d in enumerate(drones):
-            d.updated |= UPD_RANGES
             out = d.ranges
             z = d.suite.ranges.take(n)
             for k in range(n):
