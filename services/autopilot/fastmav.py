@@ -216,6 +216,14 @@ class TelemetryPacker:
         return self._frame(_GLOBAL_ID, _GLOBAL.pack(time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg),
                            _GLOBAL_CRC_REV)
 
+    def forward(self, msgid: int, payload: bytes, crc_extra: int) -> bytes:
+        """A message received from elsewhere (its MAVLink 2 payload), sent on as this system."""
+        frame = self._frame(msgid, payload, _REV8_1[crc_extra])
+        if self.mav.signing.sign_outgoing:  # sign it: re-pack the decoded message
+            self.mav.seq = (self.mav.seq - 1) % 256
+            return self._slow(mavlink.MAVLink(None).decode(bytearray(frame)))
+        return frame
+
     def _slow(self, msg) -> bytes:
         data = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256

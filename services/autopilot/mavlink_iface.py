@@ -39,6 +39,7 @@ STREAM_RATES_HZ = {
     "HOME_POSITION": 0.5,
     "GPS_RAW_INT": 5.0,
     "MISSION_CURRENT": 1.0,
+    "OBSTACLE_DISTANCE": 10.0,  # the proximity sensor's readings, each sent on once (PX4: onboard profile)
 }
 _STREAM_BY_ID = {getattr(mavlink, "MAVLINK_MSG_ID_" + name): name for name in STREAM_RATES_HZ}
 _NEVER_US = 1 << 62
@@ -87,6 +88,8 @@ class MavlinkInterface:
         # sim payload work left for sim_after (after the reply is on the wire)
         self._after_payloads = self._after_sensors = self._after_gps = 0
         self._truth_pending: list = []
+        self._obstacle_body: bytes | None = None  # the latest OBSTACLE_DISTANCE payload from the simulator
+        self._obstacle_new = False  # not sent on yet
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
@@ -120,6 +123,9 @@ class MavlinkInterface:
                 # wire order: time_usec lat lon alt eph epv vel vn ve vd cog fix sats id yaw
                 ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
                 n_gps += 1
+            elif msgid == _OBSTACLE_DISTANCE_ID:  # the simulator's proximity sensor: sent on as telemetry
+                self._obstacle_body = body
+                self._obstacle_new = True
             elif msgid == _HIL_STATE_QUATERNION_ID:
                 est = ap.est
                 if est.origin_set and est.att_ok:  # compared after the reply, with the estimate of now
@@ -201,7 +207,8 @@ class MavlinkInterface:
         """(stream name, () -> frame bytes or None) in STREAM_RATES_HZ order; the high-rate streams are
         packed by ``fastmav.TelemetryPacker`` (the same bytes as pymavlink's packer), the rest by pymavlink."""
         fast = {"ATTITUDE": self._frame_attitude, "LOCAL_POSITION_NED": self._frame_local_position_ned,
-                "GLOBAL_POSITION_INT": self._frame_global_position_int}
+                "GLOBAL_POSITION_INT": self._frame_global_position_int,
+                "OBSTACLE_DISTANCE": self._frame_obstacle_distance}
         pack = self.ep.pack
 
         def slow(make):
@@ -223,6 +230,21 @@ class MavlinkInterface:
             return None
         p, v = e.pos, e.vel
         return self.tele.local_position_ned(self._boot_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _frame_obstacle_distance(self) -> bytes | None:
+        """The proximity reading received since the last one sent, if any (each reading goes out once)."""
+        if not self._obstacle_new:
+            return None
+        self._obstacle_new = False
+        return self.tele.forward(_OBSTACLE_DISTANCE_ID, self._obstacle_body, _OBSTACLE_DISTANCE_CRC)
+
+    def _msg_obstacle_distance(self):
+        """The latest proximity reading (MAV_CMD_REQUEST_MESSAGE), or None before the first one."""
+        if self._obstacle_body is None:
+            return None
+        frame = fastmav.TelemetryPacker(mavlink.MAVLink(None)).forward(
+            _OBSTACLE_DISTANCE_ID, self._obstacle_body, _OBSTACLE_DISTANCE_CRC)
+        return mavlink.MAVLink(None).decode(bytearray(frame))
 
     def _frame_global_position_int(self) -> bytes | None:
         args = self._global_position_int_fields()
@@ -663,6 +685,8 @@ def _i16(v: float) -> int:
 _HIL_SENSOR_ID = fastmav.HIL_SENSOR_ID
 _HIL_GPS_ID = fastmav.HIL_GPS_ID
 _HIL_STATE_QUATERNION_ID = fastmav.HIL_STATE_QUATERNION_ID
+_OBSTACLE_DISTANCE_ID = mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE
+_OBSTACLE_DISTANCE_CRC = mavlink.MAVLink_obstacle_distance_message.crc_extra
 _split_payloads = fastmav.split_payloads
 _PARAM_NAMES = tuple(PARAMS)  # the parameter protocol's index order
 _PARAM_INDEX = {name: i for i, name in enumerate(_PARAM_NAMES)}

@@ -96,6 +96,31 @@ def test_given_signing_link_when_fast_packer_used_then_pymavlink_packs_it():
     assert frame[2] & mavlink.MAVLINK_IFLAG_SIGNED and ep.mav.seq == 1
 
 
+def test_given_a_received_payload_when_forwarded_then_pymavlinks_frame_as_this_system_signed_or_not():
+    """TelemetryPacker.forward re-frames a payload from the simulator (OBSTACLE_DISTANCE) as this system:
+    byte for byte what pymavlink packs, the sequence shared with the other streams; signed on a signing link."""
+    from services.physics.hil import HilPacker
+
+    src = HilPacker(1, 0).obstacles(123_456, [5.0, float("inf")] * 8, 30.0)
+    payload = src[10:-2]
+    msg = MavEndpoint(0, 0).parse(src)[0]
+    ep, ref = MavEndpoint(3), MavEndpoint(3)
+    fast = fastmav.TelemetryPacker(ep.mav)
+    for _ in range(3):
+        assert fast.forward(mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, payload, msg.crc_extra) == ref.pack(msg)
+    assert ep.mav.seq == 3
+    sig = MavEndpoint(3)
+    sig.mav.signing.sign_outgoing = True
+    sig.mav.signing.secret_key = bytes(32)
+    sig.mav.signing.link_id = 0
+    sig.mav.signing.timestamp = 1
+    frame = fastmav.TelemetryPacker(sig.mav).forward(mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, payload, msg.crc_extra)
+    assert frame[2] & mavlink.MAVLINK_IFLAG_SIGNED and sig.mav.seq == 1
+    rx = MavEndpoint(255, 190)
+    (m,) = rx.parse(frame)
+    assert m.get_type() == "OBSTACLE_DISTANCE" and list(m.distances) == list(msg.distances)
+
+
 def test_given_motor_packer_when_compared_with_generic_packer_then_same_frames_and_fields():
     a, b = fastmav.FramePacker(9), fastmav.FramePacker(9)
     rx = MavEndpoint(255, 190)

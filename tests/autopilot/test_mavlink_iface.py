@@ -381,3 +381,44 @@ def test_given_new_battery_capacity_then_the_remaining_fraction_is_kept(rig):
     bat.energy_j = 0.5 * bat.capacity_j
     rig.send(mavlink.MAVLink_param_set_message(1, 1, b"BAT_CAPACITY_WH", 200.0, mavlink.MAV_PARAM_TYPE_REAL32))
     assert bat.capacity_j == 200.0 * 3600.0 and bat.remaining == pytest.approx(0.5)
+
+
+def test_given_proximity_readings_from_the_sim_when_running_then_each_is_sent_on_once_as_obstacle_distance(rig):
+    """The simulator's OBSTACLE_DISTANCE (physics' HilPacker) reaches MAVLink clients as this vehicle's
+    telemetry, each reading once, as PX4 streams obstacle distances; the stream obeys SET_MESSAGE_INTERVAL
+    and MAV_CMD_REQUEST_MESSAGE gets the latest."""
+    from services.physics.hil import HilPacker
+
+    sim = HilPacker(1, 0)
+    ranges = [math.inf] * 16
+    ranges[0], ranges[4] = 5.0, 12.34
+
+    def run_with_obstacles(seconds):
+        for _ in range(int(seconds * 250)):
+            data = sensor(rig.t)
+            if (rig.t // 4000) % 25 == 0:  # 10 Hz, as physics' ray_hz
+                data += sim.obstacles(rig.t - 4000, ranges, 30.0)
+            rep, tele, err = rig.mi.handle_sim(data)
+            assert err is None and len(rep) == 1
+            rig.tele += tele
+            rig.t += 4000
+
+    rig.tele.clear()
+    run_with_obstacles(1.0)
+    obs = rig.telemetry("OBSTACLE_DISTANCE")
+    assert len(obs) == 10 and len({m.time_usec for m in obs}) == 10  # each reading once
+    m = obs[-1]
+    assert m.get_srcSystem() == 1 and m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+    assert m.distances[0] == 500 and m.distances[4] == 1234 and m.distances[8] == 3001  # cm; max + 1: nothing
+    assert m.frame == mavlink.MAV_FRAME_BODY_FRD and m.increment_f == 22.5 and m.max_distance == 3000
+    rig.tele.clear()
+    rig.run(0.5)  # no readings: nothing to send on
+    assert rig.telemetry("OBSTACLE_DISTANCE") == []
+    assert rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE,
+                       -1).result == mavlink.MAV_RESULT_ACCEPTED
+    run_with_obstacles(0.5)
+    assert rig.telemetry("OBSTACLE_DISTANCE") == []
+    out = rig.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                        mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 0, 0, 0, 0, 0, 0))
+    assert [x.get_type() for x in out] == ["COMMAND_ACK", "OBSTACLE_DISTANCE"]
+    assert out[1].distances[4] == 1234 and out[1].get_srcSystem() == 1

@@ -40,6 +40,15 @@ def test_stack_comes_up_with_every_vehicle_on_the_ground_and_live(world_watch):
             assert abs(v.pos_enu_m[2]) < 0.5, f"vehicle {v.uav_id} not resting on the ground: {v.pos_enu_m}"
             assert not v.collided
             assert math.hypot(*v.vel_enu_mps) < 0.2
+        # physics' proximity sensor reaches MAVLink clients: vehicle 2's autopilot sends its readings on
+        client = ZenohMavClient(stack.session, stack.cfg.run, 2)
+        try:
+            m = client.wait_message("OBSTACLE_DISTANCE", 10.0)
+            assert m is not None and m.get_srcSystem() == 3
+            assert m.increment_f == 22.5 and m.max_distance == 3000 and m.frame == mavlink.MAV_FRAME_BODY_FRD
+            assert all(0 <= d <= 3001 for d in m.distances[:16]) and set(m.distances[16:]) == {65535}
+        finally:
+            client.close()
 
 
 @pytest.mark.parametrize("clock, physics_args", [("lockstep", []), ("realtime", ["--realtime-batch", "2"])],
