@@ -47,7 +47,8 @@ FORCE_ARM_MAGIC = 21196
 
 @dataclass
 class Health:
-    """What the arming checks and failsafes look at (filled by the core every step)."""
+    """What the arming checks and failsafes look at (filled by ``Autopilot.supervise`` after each sim payload's
+    control steps)."""
 
     converged: bool = False
     gps_ok: bool = False

@@ -107,7 +107,9 @@ class Autopilot:
         self.offboard_type_mask = 0
         self._state_seen = State.DISARMED
         self._transitions_seen = 0
-        self._supervise_dt = 0.0  # dt of the control step not supervised yet (0: none)
+        self._supervise_dt = 0.0  # dt of the control steps not supervised yet (0: none)
+        self._drawn: list = []  # (dt, motors) of those steps, for the battery
+        self._geofence_due = 1  # the step count at which supervise tests the geofence next
         self._hold_pos = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
         self._hold_sp = None
@@ -176,24 +178,28 @@ class Autopilot:
                 mixer = self.mixer
                 self.motors = mixer.mix(thrust, torque)
                 ctl.rate_ctl.saturated = mixer.saturated
+        self._drawn.append((dt, self.motors))  # the battery draws each step's motors (supervise)
         return self.motors
 
     def supervise(self) -> None:
-        """After the control steps of a sim payload (nothing if none stepped): estimator health, geofence,
-        land detector, battery (over every step since the last call) and the commander's failsafes and
-        transitions, for the next control step."""
-        dt = self._supervise_dt
-        if not dt:
+        """After the control steps of a sim payload (nothing if none stepped): estimator health, geofence
+        (every GEOFENCE_EVERY steps), land detector, battery (each step since the last call with its own
+        motor outputs) and the commander's failsafes and transitions, for the next control step."""
+        if not self._supervise_dt:
             return
         self._supervise_dt = 0.0
         est = self.est
         cmd = self.cmd
         h = self.health
         h.converged, h.gps_ok = est.health()
-        self.battery.update(dt, self.motors)
-        h.battery = self.battery.remaining
+        battery = self.battery
+        for dt, motors in self._drawn:
+            battery.update(dt, motors)
+        self._drawn.clear()
+        h.battery = battery.remaining
         armed = cmd.state is not _DISARMED
-        if self.steps % GEOFENCE_EVERY == 1 or not armed:
+        if self.steps >= self._geofence_due or not armed:  # every GEOFENCE_EVERY steps, however batched
+            self._geofence_due = self.steps + GEOFENCE_EVERY
             self._check_geofence(h)
         h.landed = self.land.update(self.now_us, armed, est.pos, est.vel, self.ctl.collective, h.gps_ok)
         cmd.update(self.now_us, h)

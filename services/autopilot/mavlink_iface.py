@@ -18,7 +18,7 @@ import math
 from services.autopilot import fastmav
 from services.autopilot.commander import Result, State
 from services.autopilot.control import Setpoint
-from services.autopilot.core import Autopilot
+from services.autopilot.core import SIM_RESTART_US, Autopilot
 from services.autopilot.mission_link import MissionLink
 from services.autopilot.params import PARAMS
 from services.common import mavlink as mavdefs
@@ -89,6 +89,7 @@ class MavlinkInterface:
         self._after_payloads = self._after_sensors = self._after_gps = 0
         self._truth_pending: list = []
         self._obstacle_body: bytes | None = None  # the latest OBSTACLE_DISTANCE payload from the simulator
+        self._obstacle_t = -1  # its time_usec
         self._obstacle_new = False  # not sent on yet
 
     # -- simulator link (hot path) ---------------------------------------------------------
@@ -124,8 +125,10 @@ class MavlinkInterface:
                 ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
                 n_gps += 1
             elif msgid == _OBSTACLE_DISTANCE_ID:  # the simulator's proximity sensor: sent on as telemetry
-                self._obstacle_body = body
-                self._obstacle_new = True
+                t = int.from_bytes(body[:8], "little")  # time_usec (the payload's first field)
+                last = self._obstacle_t
+                if t > last or t < last - SIM_RESTART_US:  # a new reading (not a lockstep re-send), or a new sim
+                    self._obstacle_body, self._obstacle_t, self._obstacle_new = body, t, True
             elif msgid == _HIL_STATE_QUATERNION_ID:
                 est = ap.est
                 if est.origin_set and est.att_ok:  # compared after the reply, with the estimate of now
@@ -173,6 +176,8 @@ class MavlinkInterface:
                         self.vehicle_id, ap.now_us * 1e-6)
             self._due_us = {name: 0 for name in STREAM_RATES_HZ}
             self._next_due_us = 0
+            if self._obstacle_t > ap.now_us:  # a reading of the simulation before: forget it
+                self._obstacle_body, self._obstacle_t, self._obstacle_new = None, -1, False
             out = self.missions.cancel("mission upload cancelled: simulation restarted")
         else:
             out = []

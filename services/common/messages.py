@@ -254,9 +254,28 @@ class RecorderStatus(Message):
         return "" if self.state in ("recording", "idle") else f"state {self.state!r} is not recording or idle"
 
 
+@dataclass
+class SafetyStatus(Message):
+    """The safety monitor's answer to ``@ctl/safety/status``. Parts whose shapes are defined with their
+    code are JSON text, as in ``SafetyMetrics``: ``monitor_json`` (``SafetyCore.snapshot``: active episodes,
+    event counts, actions, estop_latched), ``config_json`` (the rules in force), ``metrics_json`` (the
+    run metrics so far, ``RunMetrics.summary``)."""
+
+    run_id: str
+    counters: dict[str, int]  # world_states, world_states_dropped, events, estops, heartbeats, commands_...
+    rejects_total: int  # malformed payloads rejected since start
+    rejects_by_key: dict[str, int]
+    estop_acks: dict[str, list[str]]  # e-stop request id -> the sources that acknowledged it
+    pending_commands: int  # vehicle commands sent and not acknowledged yet
+    monitor_json: str
+    config_json: str
+    metrics_json: str
+    service: str = "safety"
+
+
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
                 MissionProgress, SafetyMetrics, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
-                RecorderStatus)
+                RecorderStatus, SafetyStatus)
 }

@@ -632,7 +632,9 @@ class PhysicsAdapter:
                         if now - lk.since_wall >= timeout:
                             lost.append(i)
                             continue
-                        if i not in run.pending:  # _advance is putting this step's frames right now
+                        if i not in run.pending:  # _advance is putting this step's frames right now: look
+                            # again when its re-send would be due (nobody notifies this thread after the puts)
+                            next_wake = min(next_wake, lk.since_wall + timeout, lk.sent_wall + resend_after)
                             continue
                         if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
                             lk.resent = lk.resent or not lk.resend

@@ -102,8 +102,10 @@ class Drone:
     ranges: list = field(default_factory=list)  # m; inf: nothing within range. index 0 ahead, clockwise
     updated: int = 0  # bit 0 imu, 1 baro+mag, 2 gps, 3 ranges (this step)
     prepared_step: int = -1  # the step whose forces are applied (PhysicsCore.prepare_drone)
-    ranges_step: int = -1  # the step whose positions the rays in ``ranges`` saw (PhysicsCore.end_step)
-    ranges_usec: int = 0  # its sim time: OBSTACLE_DISTANCE's time_usec
+    ranges_usec: int = 0  # sim time of the positions the rays in ``ranges`` saw: OBSTACLE_DISTANCE's time_usec
+    ranges_cast: list = field(default_factory=list)  # rays cast by end_step, reported with the next step
+    cast_step: int = -1  # the step after which ``ranges_cast`` was cast
+    cast_usec: int = 0
 
     def ang_vel_frd(self) -> tuple:
         x, y, z = rotate_t(self.rot, self.ang_vel_world)
@@ -214,6 +216,7 @@ class PhysicsCore:
             d.pos, d.quat = pos, qz
             d.rot = rot_from_xyzw(qz)
             d.ranges = [math.inf] * config.ray_count
+            d.ranges_cast = [math.inf] * config.ray_count
             self.names[body] = f"uav_{i}"
             self.drones.append(d)
             self._by_body[body] = d
@@ -332,7 +335,7 @@ class PhysicsCore:
             self._cast_rays(due)
             t = self.time_usec
             for d in due:
-                d.ranges_step, d.ranges_usec = k, t
+                d.cast_step, d.cast_usec = k, t
         return events
 
     def _contacts(self) -> list[Contact]:
@@ -390,7 +393,9 @@ class PhysicsCore:
             flags |= UPD_GPS
         # rays are staggered: vehicle i casts at the end of the steps k with k % every == i % every, so
         # the cost is spread over the steps (each vehicle still at ray_hz); reported one step later
-        if first or d.ranges_step == k - 1:
+        if first or d.cast_step == k - 1:  # the rays cast after the step before become this step's reading
+            d.ranges, d.ranges_cast = d.ranges_cast, d.ranges
+            d.ranges_usec = d.cast_usec
             flags |= UPD_RANGES
         d.updated = flags
 
@@ -411,7 +416,7 @@ class PhysicsCore:
         sigma = self.config.noise.range_m
         span = rng - r0
         for i, d in enumerate(drones):
-            out = d.ranges
+            out = d.ranges_cast
             z = d.suite.ranges.take(n)
             for k in range(n):
                 h = hits[i * n + k]

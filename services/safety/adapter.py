@@ -9,7 +9,7 @@ worker thread owns the core (``SafetyMonitor``) and the metrics (``RunMetrics``)
 Keys, per run (re-declared on a RunAnnounce with a new run id):
   sub  world_state, world_collision, clock, mission_progress, safety_estop_ack, uav/*/mavlink_out
   pub  safety_event, safety_estop, safety_metrics, uav/<id>/mavlink_in (declared when a vehicle appears)
-Not run scoped: sub @ctl/run (RunAnnounce), queryable @ctl/safety/status (msgpack dict); at start
+Not run scoped: sub @ctl/run (RunAnnounce), queryable @ctl/safety/status (SafetyStatus); at start
 one query of @ctl/control/run (the control plane's current RunAnnounce), for a late start.
 """
 
@@ -23,13 +23,12 @@ import time
 from collections import deque
 from contextlib import suppress
 
-import msgpack
 import zenoh
 
 from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
-                                      SafetyMetrics, WorldState)
+                                      SafetyMetrics, SafetyStatus, WorldState)
 from services.common.scenario import ScenarioError, parse_scenario
 from services.safety import commands
 from services.safety.core import Action, Output, SafetyMonitor
@@ -163,7 +162,7 @@ class SafetyAdapter:
         with self._lock:
             status = self.status()
         with suppress(Exception):
-            query.reply(query.key_expr, msgpack.packb(status, use_bin_type=True))
+            query.reply(query.key_expr, codec.encode(status))
 
     # -- worker ---------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -354,12 +353,12 @@ class SafetyAdapter:
         self._pub["safety_metrics"].put(codec.encode(SafetyMetrics(
             run_id=self.run, t_sim_s=self.monitor.t_sim_s, summary_json=json.dumps(summary.to_dict()))))
 
-    def status(self) -> dict:
+    def status(self) -> SafetyStatus:
         """What ``@ctl/safety/status`` answers (caller holds ``_lock``)."""
         with self._slot_lock:
             counters = dict(self.counters)
-        return {"service": "safety", "run_id": self.run, "monitor": self.monitor.snapshot(),
-                "config": self.config.to_dict(), "counters": counters,
-                "rejects": {"total": self.rejects.total, "by_key": dict(self.rejects.by_key)},
-                "estop_acks": {k: list(v) for k, v in self.estop_acks.items()},
-                "pending_commands": len(self._pending), "metrics": self.metrics.summary().to_dict()}
+        return SafetyStatus(
+            run_id=self.run, counters=counters, rejects_total=self.rejects.total,
+            rejects_by_key=dict(self.rejects.by_key), estop_acks={k: list(v) for k, v in self.estop_acks.items()},
+            pending_commands=len(self._pending), monitor_json=json.dumps(self.monitor.snapshot()),
+            config_json=json.dumps(self.config.to_dict()), metrics_json=json.dumps(self.metrics.summary().to_dict()))

@@ -10,7 +10,7 @@ from services.autopilot.commander import Result, State
 from services.autopilot.core import MAX_STEP_DT_S
 from services.autopilot.control import Setpoint
 from services.autopilot.params import Params
-from tests.autopilot.harness import Loop
+from tests.autopilot.harness import GPS_EVERY, STEP_US, Loop
 
 NAN = float("nan")
 
@@ -235,7 +235,7 @@ def test_given_flying_when_gps_stops_then_lands_on_the_imu_and_baro():
 def test_supervision_runs_after_the_control_steps_and_covers_every_one_of_them():
     """The commander, its failsafes and the battery run in ``supervise``, after the lockstep reply: a
     failsafe decided there acts from the next control step on, and one ``supervise`` after two control
-    steps (a batched sim payload) draws the battery for both."""
+    steps (a batched sim payload) draws the battery for each with its own motor outputs."""
     lp = airborne()
     sp = Setpoint(pos=(0.0, 0.0, -10.0))
     stream(lp, sp, 0.2)
@@ -245,14 +245,35 @@ def test_supervision_runs_after_the_control_steps_and_covers_every_one_of_them()
     t = lp.t_us + int(1.5e6)  # the setpoint stream stopped 1.5 s (COM_OF_LOSS_T 1.0 s) before this step
     ap = lp.ap
     e0 = ap.battery.energy_j
-    ap.control_step(t, acc, gyro, mag, pres, 0x1FFF)
-    ap.control_step(t + 4000, acc, gyro, mag, pres, 0x1FFF)
+    m1 = ap.control_step(t, acc, gyro, mag, pres, 0x1FFF)
+    m2 = ap.control_step(t + 4000, acc, gyro, mag, pres, 0x1FFF)
     assert ap.cmd.state is State.OFFBOARD  # nothing supervised yet: the replies did not wait for it
-    drawn_two = e0 - ap.battery.energy_j
-    assert drawn_two == 0.0
+    assert ap.battery.energy_j == e0
     ap.supervise()
     assert ap.cmd.state is not State.OFFBOARD  # the offboard-loss failsafe, now
-    p = ap.battery.power_w
-    assert e0 - ap.battery.energy_j == pytest.approx(p * (MAX_STEP_DT_S + 0.004), rel=1e-9)  # both steps (the gap clamped)
+    drawn = ap.battery.power(m1) * MAX_STEP_DT_S + ap.battery.power(m2) * 0.004  # the 1.5 s gap is clamped
+    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-12)
     ap.supervise()  # a second call without a control step does nothing
-    assert e0 - ap.battery.energy_j == pytest.approx(p * (MAX_STEP_DT_S + 0.004), rel=1e-9)
+    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-12)
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 10])
+def test_a_geofence_breach_is_caught_however_many_steps_a_sim_payload_carries(k):
+    """With --realtime-batch K, supervise runs once per K control steps: the fence is still tested every
+    GEOFENCE_EVERY steps (a step-count modulo would never hit for K = 5 or 10)."""
+    lp = airborne()
+    ap, q = lp.ap, lp.quad
+    ap.p.set("GF_ACTION", 2.0)  # land
+    ap.p.set("GF_MAX_ALT_M", 5.0)  # hovering at 10 m: outside
+    for _ in range(int(1.0 * 250) // k):
+        for _ in range(k):
+            if lp.k % GPS_EVERY == 0:
+                lat, lon, alt, vn, ve, vd = q.gps(lp.world_ne)
+                ap.on_gps(lp.t_us, 3, lat, lon, alt, 80, vn, ve, vd, 12)
+            acc, gyro, mag, pres = q.sensors()
+            q.step(ap.control_step(lp.t_us, acc, gyro, mag, pres, 0x1FFF), STEP_US * 1e-6)
+            lp.t_us += STEP_US
+            lp.k += 1
+        ap.supervise()  # one sim_after per payload of k frames
+    assert ap.cmd.state is State.LAND
+    assert any("geofence" in e[1] for e in ap.cmd.events)

@@ -422,3 +422,22 @@ def test_given_proximity_readings_from_the_sim_when_running_then_each_is_sent_on
                                                         mavlink.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, 0, 0, 0, 0, 0, 0))
     assert [x.get_type() for x in out] == ["COMMAND_ACK", "OBSTACLE_DISTANCE"]
     assert out[1].distances[4] == 1234 and out[1].get_srcSystem() == 1
+
+
+def test_given_a_resent_sim_payload_when_handled_twice_then_its_proximity_reading_goes_out_once(rig):
+    """A lockstep re-send repeats a payload: its OBSTACLE_DISTANCE is not a new reading; an older one
+    (a late payload) does not replace the latest either."""
+    from services.physics.hil import HilPacker
+
+    sim = HilPacker(1, 0)
+    reading = sim.obstacles(rig.t - 4000, [7.0] * 16, 30.0)
+    older = sim.obstacles(rig.t - 8000, [3.0] * 16, 30.0)
+    rig.tele.clear()
+    for data in (sensor(rig.t) + reading, sensor(rig.t) + reading, sensor(rig.t + 4000) + older):
+        _rep, tele, err = rig.mi.handle_sim(data)
+        assert err is None
+        rig.tele += tele
+    rig.t += 8000
+    rig.run(0.2)
+    obs = rig.telemetry("OBSTACLE_DISTANCE")
+    assert len(obs) == 1 and obs[0].distances[0] == 700

@@ -125,6 +125,30 @@ def test_the_last_reply_steps_and_the_pipelined_step_is_core_step_to_the_bit(phy
         assert sensor.time_usec == 4000 and (sensor.xacc, sensor.yacc, sensor.zacc) == imu
 
 
+def test_each_vehicle_frame_is_put_as_soon_as_it_is_computed_and_contacts_after_the_puts(phys, monkeypatch):
+    a, run = phys
+    order = []
+    core = run.core
+    for name in ("finish_drone", "end_step"):
+        real = getattr(core, name)
+        monkeypatch.setattr(core, name, lambda *args, _r=real, _n=name: (order.append((_n, *args)), _r(*args))[1])
+
+    class Recording:  # the real publisher, and a note of each put
+        def __init__(self, i, pub):
+            self.i, self.pub = i, pub
+
+        def put(self, data):
+            order.append(("put", self.i))
+            self.pub.put(data)
+
+    run.sensor_pubs = [Recording(i, p) for i, p in enumerate(run.sensor_pubs)]
+    _answer_all(a, run)
+    with a._cv:
+        assert a._claim(run)
+    a._advance(run)
+    assert order == [("finish_drone", 0), ("put", 0), ("finish_drone", 1), ("put", 1), ("end_step",)]
+
+
 def test_a_reply_to_another_step_answers_nothing(phys):
     from services.common import keys
 

@@ -279,3 +279,35 @@ def test_ground_effect_lifts_a_hovering_vehicle_near_the_ground(city):
         z0 = d.pos[2]
         _fly(c, [[vehicle.HOVER_THROTTLE] * 4], 250)
         assert d.pos[2] > z0 + 0.005 and d.thrust_n > vehicle.MASS_KG * vehicle.GRAVITY_MPS2
+
+
+@pytest.mark.parametrize("ray_hz", [10, 250])
+def test_every_ray_cast_is_reported_once_with_the_next_step_stamped_with_its_own_time(city, ray_hz):
+    """end_step casts the rays of the vehicles due; the next step's readings carry them (UPD_RANGES), with
+    ``ranges_usec`` the time of the positions they saw; the first readings carry the start-up cast."""
+    with PhysicsCore(city, w.start_positions(city, 3), CoreConfig(ray_hz=ray_hz)) as c:
+        assert all(d.updated & core_mod.UPD_RANGES and d.ranges_usec == 0 for d in c.drones)
+        casts = {i: [] for i in range(3)}  # vehicle -> (cast time, ranges) in cast order
+        reports = {i: [] for i in range(3)}
+        late = {i: [] for i in range(3)}
+        for k in range(120):
+            for i in range(3):
+                c.set_motor_commands(i, [0.7 + 0.01 * i] * 4)
+            c.advance()
+            for i in range(3):
+                c.finish_drone(i)
+                d = c.drones[i]
+                if d.updated & core_mod.UPD_RANGES:
+                    reports[i].append((d.ranges_usec, list(d.ranges)))
+            c.end_step()
+            for i, d in enumerate(c.drones):
+                if d.cast_step == c.step_count:
+                    casts[i].append((d.cast_usec, list(d.ranges_cast)))
+                if d.updated & core_mod.UPD_RANGES:  # read after end_step too, as real time packs its frames
+                    late[i].append((d.ranges_usec, list(d.ranges)))
+        every = 250 // ray_hz
+        for i in range(3):
+            cast_steps = [k for k in range(1, 121) if k % every == i % every]
+            assert [t for t, _ in casts[i]] == [k * c.dt_us for k in cast_steps]
+            assert reports[i] == [x for x in casts[i] if x[0] < 120 * c.dt_us]  # each once, the next step
+            assert late[i] == reports[i]

@@ -9,15 +9,15 @@ NAV_LAND to each, acknowledged), and the test checks the autopilots really land.
 import queue
 import time
 
-import msgpack
 import pytest
 
 from services.common import codec, keys
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
-from services.common.messages import SafetyEvent, WorldState
+from services.common.messages import SafetyEvent, SafetyStatus, WorldState
 from services.common.procs import LivelinessWatch, ServiceProcess, free_port
 from services.common.zenoh_settings import ZenohSettings
+from tests.safety.helpers import status_view
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration]
 RUN = "fly"
@@ -85,7 +85,7 @@ def test_real_autopilots_obey_the_monitors_land_command(tmp_path):
                    30, f"uav {c.uav_id} lands")
         _until(lambda: all(v.pos_enu_m[2] < 1.0 for v in latest["ws"].vehicles), 60, "both drones on the ground")
         reply = next(iter(session.get(keys.ctl_key("safety", "status"), timeout=5.0)))
-        st = msgpack.unpackb(reply.ok.payload.to_bytes())
+        st = status_view(codec.decode(SafetyStatus, reply.ok.payload.to_bytes()))
         assert st["counters"]["commands_acked"] == 2 and st["counters"]["commands_failed"] == 0
         assert st["counters"]["heartbeats"] > 0 and st["monitor"]["event_counts"]["stale"] == 0
     finally:

@@ -9,12 +9,12 @@ import pytest
 
 from services.common import codec, keys
 from services.common.mavlink import PX4_MAIN_AUTO, MavEndpoint, mavlink
-from services.common.messages import EstopCommand, RunAnnounce, SafetyEvent, SafetyMetrics
+from services.common.messages import EstopCommand, RunAnnounce, SafetyEvent, SafetyMetrics, SafetyStatus
 from services.common.procs import LivelinessWatch, ServiceProcess, free_port
 from services.common.scenario import DroneSpec, SafetySpec, Scenario
 from services.common.zenoh_settings import ZenohSettings
 
-from .helpers import head_on, world
+from .helpers import head_on, status_view, world
 
 pytestmark = pytest.mark.integration
 WAIT_S = 20.0
@@ -57,11 +57,14 @@ def collect(session, key, cls):
     return q, sub
 
 
-def status(session):
+def status(session) -> dict:
+    """The status reply, decoded (and so validated) as the SafetyStatus wire message; returned as a dict
+    with its JSON parts parsed, for short assertions."""
     for reply in session.get(keys.ctl_key("safety", "status"), timeout=5.0):
         if reply.ok is not None:
-            return msgpack.unpackb(reply.ok.payload.to_bytes())
+            return status_view(codec.decode(SafetyStatus, reply.ok.payload.to_bytes()))
     raise AssertionError("no status reply")
+
 
 
 def wait_status(session, pred, timeout=WAIT_S):
