@@ -11,10 +11,12 @@ Lockstep RTF at 250 Hz can never exceed exchanges_per_s / 250.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import threading
 import time
+from collections.abc import Iterator
 
 import zenoh
 
@@ -30,7 +32,7 @@ def _settings(hub: str, mode: str) -> ZenohSettings:
     return ZenohSettings.from_dict({"connect": [hub], **MODES[mode]})
 
 
-def _echo(hub: str, mode: str, i: int, ready) -> None:
+def _echo(hub: str, i: int, ready, mode: str) -> None:
     with _settings(hub, mode).open() as s:
         pub = s.declare_publisher(f"bench/act/{i}")
         sub = s.declare_subscriber(f"bench/sensor/{i}", lambda smp: pub.put(smp.payload))
@@ -41,11 +43,12 @@ def _echo(hub: str, mode: str, i: int, ready) -> None:
         sub.undeclare()
 
 
-def measure(drones: int, mode: str, seconds: float) -> float:
-    port = procs.free_port()
-    hub_ep = f"tcp/127.0.0.1:{port}"
-    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING",
-                                       *(["--low-latency"] if MODES[mode].get("low_latency") else [])])
+@contextlib.contextmanager
+def echo_fleet(drones: int, target, args, hub_args: tuple = ()) -> Iterator[str]:
+    """A hub on a free port and ``drones`` 'autopilot' processes ``target(hub_ep, i, ready, *args)``, each
+    ready once it set its event; yields the hub endpoint, then kills them all."""
+    hub_ep = f"tcp/127.0.0.1:{procs.free_port()}"
+    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING", *hub_args])
     kids = []
     try:
         procs.wait_tcp(hub_ep)
@@ -53,12 +56,22 @@ def measure(drones: int, mode: str, seconds: float) -> float:
         readies = []
         for i in range(drones):
             ev = ctx.Event()
-            p = ctx.Process(target=_echo, args=(hub_ep, mode, i, ev), daemon=True)
+            p = ctx.Process(target=target, args=(hub_ep, i, ev, *args), daemon=True)
             p.start()
             kids.append(p)
             readies.append(ev)
         for ev in readies:
             ev.wait(30)
+        yield hub_ep
+    finally:
+        for p in kids:
+            p.kill()
+        hub.stop()
+
+
+def measure(drones: int, mode: str, seconds: float) -> float:
+    low = ("--low-latency",) if MODES[mode].get("low_latency") else ()
+    with echo_fleet(drones, _echo, (mode,), low) as hub_ep:
         with _settings(hub_ep, mode).open() as s:
             cond = threading.Condition()
             got = set()
@@ -95,10 +108,6 @@ def measure(drones: int, mode: str, seconds: float) -> float:
             for p in pubs:
                 p.undeclare()
         return rate
-    finally:
-        for p in kids:
-            p.kill()
-        hub.stop()
 
 
 def main() -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import threading
@@ -23,8 +22,8 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from services.common import procs  # noqa: E402
 from services.common.zenoh_settings import ZenohSettings  # noqa: E402
+from zenoh_lockstep_ceiling import echo_fleet  # noqa: E402  (bench/ is on sys.path: the script's folder)
 
 PEER = {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}
 
@@ -53,21 +52,7 @@ def _echo(hub: str, i: int, ready, work_us: float) -> None:
 
 
 def measure(drones: int, work_ph: float, work_ap: float, pipeline: bool, seconds: float) -> float:
-    hub_ep = f"tcp/127.0.0.1:{procs.free_port()}"
-    hub = procs.ServiceProcess("hub", ["hub", "--listen", hub_ep, "--log-level", "WARNING"])
-    kids = []
-    try:
-        procs.wait_tcp(hub_ep)
-        ctx = mp.get_context("spawn")
-        readies = []
-        for i in range(drones):
-            ev = ctx.Event()
-            p = ctx.Process(target=_echo, args=(hub_ep, i, ev, work_ap), daemon=True)
-            p.start()
-            kids.append(p)
-            readies.append(ev)
-        for ev in readies:
-            ev.wait(30)
+    with echo_fleet(drones, _echo, (work_ap,)) as hub_ep:
         with ZenohSettings.from_dict({"connect": [hub_ep], **PEER}).open() as s:
             cond = threading.Condition()
             got: set[str] = set()
@@ -124,10 +109,6 @@ def measure(drones: int, work_ph: float, work_ap: float, pipeline: bool, seconds
             for p in pubs:
                 p.undeclare()
         return rate
-    finally:
-        for p in kids:
-            p.kill()
-        hub.stop()
 
 
 def main() -> None:
