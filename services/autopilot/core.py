@@ -345,8 +345,9 @@ class Autopilot:
                 self._mis_phase = "done"
             self.cmd.event(6, "mission finished")
             return
-        if item.param4 == item.param4:
-            self._hold_yaw = math.radians(item.param4)
+        yaw = mis.yaw_of(item)
+        if yaw == yaw:
+            self._hold_yaw = math.radians(yaw)
         if item.command == mis.CMD_RTL:
             self.mission.finish()
             self.cmd.mission_rtl()
@@ -363,12 +364,13 @@ class Autopilot:
             self._mis_phase, self._mis_after_climb = "climb", "next"
             self._hold_pos = (pos[0], pos[1], t[2])
         else:
-            self._mis_phase = "fly" if item.command == mis.CMD_WAYPOINT else "approach"
+            hold = item.command in mis.HOLD_COMMANDS  # a waypoint or a loiter (else a landing)
+            self._mis_phase = "fly" if hold else "approach"
             far = math.hypot(pos[0] - t[0], pos[1] - t[1]) > p.NAV_ACC_RAD
-            if self.land.landed and (far or item.command == mis.CMD_WAYPOINT):
+            if self.land.landed and (far or hold):
                 # on the ground without a takeoff item: straight up first (at least MIS_TAKEOFF_ALT), as PX4
                 self._mis_phase, self._mis_after_climb = "climb", self._mis_phase
-                z = min(t[2], home_z - p.MIS_TAKEOFF_ALT) if item.command == mis.CMD_WAYPOINT else home_z - p.MIS_TAKEOFF_ALT
+                z = min(t[2], home_z - p.MIS_TAKEOFF_ALT) if hold else home_z - p.MIS_TAKEOFF_ALT
                 self._hold_pos = (pos[0], pos[1], z)
                 if item.command == mis.CMD_LAND:
                     self._mis_target = (t[0], t[1], z)
@@ -379,8 +381,9 @@ class Autopilot:
         self._mis_begin(self.mission.advance())
 
     def _mis_wait(self, seconds: float) -> None:
+        """Hold ``seconds`` (inf: until the mission is moved on from outside: NAV_LOITER_UNLIM)."""
         self._mis_phase = "wait"
-        self._mis_wait_until_us = self.now_us + int(seconds * 1e6)
+        self._mis_wait_until_us = self.now_us + int(seconds * 1e6) if seconds < math.inf else 1 << 62
 
     def _mission_sp(self) -> Setpoint:
         est, p = self.est, self.p
@@ -399,11 +402,13 @@ class Autopilot:
         if phase == "fly" or phase == "wait":
             item = self._mis_item
             if phase == "fly":
-                r = item.param2 if item.param2 > 0.0 else p.NAV_ACC_RAD
+                cmd = item.command
+                r = item.param2 if cmd == mis.CMD_WAYPOINT and item.param2 > 0.0 else p.NAV_ACC_RAD
                 if math.hypot(pos[0] - t[0], pos[1] - t[1]) <= r and abs(pos[2] - t[2]) <= p.NAV_MC_ALT_RAD:
                     self._hold_pos = t
-                    if item.param1 > 0.0:
-                        self._mis_wait(item.param1)
+                    hold_s = math.inf if cmd == mis.CMD_LOITER_UNLIM else item.param1
+                    if hold_s > 0.0:
+                        self._mis_wait(hold_s)
                     else:
                         self._mis_next()
                         return self._mission_sp()

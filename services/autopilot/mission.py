@@ -6,11 +6,16 @@ ground station uploads them. The navigator (``core.Autopilot`` in State.MISSION)
 * MAV_CMD_NAV_TAKEOFF (22): climb straight up to the item's altitude;
 * MAV_CMD_NAV_WAYPOINT (16): fly to the item (acceptance radius param2, or NAV_ACC_RAD; vertical
   acceptance NAV_MC_ALT_RAD), then wait param1 seconds;
+* MAV_CMD_NAV_LOITER_TIME (19): fly to the item (NAV_ACC_RAD), then hold there param1 seconds;
+* MAV_CMD_NAV_LOITER_UNLIM (17): fly to the item, then hold there until told otherwise (a mode change,
+  MISSION_SET_CURRENT); yaw param4, as a waypoint's;
 * MAV_CMD_NAV_LAND (21): fly to the item's position at the current altitude, then land there;
 * MAV_CMD_NAV_RETURN_TO_LAUNCH (20): return (the RTL mode takes over);
 * MAV_CMD_NAV_DELAY (93): hold where the vehicle is for param1 seconds;
 * MAV_CMD_DO_CHANGE_SPEED (178): param2 the horizontal speed in m/s for the items after it (-1: unchanged),
   at most MPC_XY_VEL_MAX;
+* MAV_CMD_DO_JUMP (177): go on at item param1, param2 times; then the item after the jump (PX4's and the
+  MAVLink spec's meaning: a repeat count of 2 flies the items in between three times in all);
 * camera and gimbal items (``PAYLOAD_COMMANDS``): passed over, as PX4 on a vehicle without them.
 
 Frames: GLOBAL (0) and GLOBAL_INT (5) with altitude AMSL, GLOBAL_RELATIVE_ALT (3) and
@@ -28,17 +33,21 @@ import math
 from services.common.mavlink import mavlink, ned_from_gps
 from services.common.plan import MissionItem
 
-__all__ = ["MissionItem", "Mission", "check_item", "local_target"]
+__all__ = ["MissionItem", "Mission", "check_item", "check_mission", "local_target"]
 
 CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF = 16, 20, 21, 22
 CMD_CHANGE_SPEED, CMD_DELAY = 178, 93
+CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_JUMP = 17, 19, 177
+HOLD_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM)  # fly there, then hold (param1 s; forever)
+MAX_JUMP_REPEAT = 10_000
 # camera and gimbal items (as QGroundControl and MAVSDK put in a survey): accepted and passed over, as PX4
 # does on a vehicle with no camera or gimbal (it forwards them to components that are not there)
 PAYLOAD_COMMANDS = {203: "DO_DIGICAM_CONTROL", 205: "DO_MOUNT_CONTROL", 206: "DO_SET_CAM_TRIGG_DIST",
                     214: "DO_SET_CAM_TRIGG_INTERVAL", 1000: "DO_GIMBAL_MANAGER_PITCHYAW", 2000: "IMAGE_START_CAPTURE",
                     2001: "IMAGE_STOP_CAPTURE", 2500: "VIDEO_START_CAPTURE", 2501: "VIDEO_STOP_CAPTURE"}
 INSTANT_COMMANDS = frozenset((CMD_CHANGE_SPEED, *PAYLOAD_COMMANDS))  # done at once, in order
-SUPPORTED_COMMANDS = frozenset((CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DELAY, *INSTANT_COMMANDS))
+SUPPORTED_COMMANDS = frozenset((CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DELAY, CMD_LOITER_UNLIM,
+                                CMD_LOITER_TIME, CMD_JUMP, *INSTANT_COMMANDS))
 MAX_SPEED_MPS = 20.0
 FRAME_GLOBAL, FRAME_MISSION, FRAME_GLOBAL_REL, FRAME_GLOBAL_INT, FRAME_GLOBAL_REL_INT = 0, 2, 3, 5, 6
 AMSL_FRAMES = (FRAME_GLOBAL, FRAME_GLOBAL_INT)
@@ -67,6 +76,13 @@ def check_item(item: MissionItem, seq: int, max_alt_m: float) -> tuple[int, str]
         if not (item.param2 == -1.0 or 0.0 < item.param2 <= MAX_SPEED_MPS):
             return INVALID_PARAM2, f"item {seq}: speed {item.param2} m/s invalid"
         return None
+    if item.command == CMD_JUMP:
+        t = item.param1
+        if not (math.isfinite(t) and t == int(t) and 0 <= t < MAX_ITEMS):
+            return INVALID_PARAM1, f"item {seq}: jump target {item.param1} is not an item number"
+        if not (math.isfinite(item.param2) and item.param2 == int(item.param2) and 0 <= item.param2 <= MAX_JUMP_REPEAT):
+            return INVALID_PARAM2, f"item {seq}: repeat count {item.param2} invalid (0 to {MAX_JUMP_REPEAT})"
+        return None
     if not item.positional:  # RTL and the payload commands: nothing else to check
         return None
     if item.frame not in AMSL_FRAMES + RELATIVE_FRAMES:
@@ -77,14 +93,28 @@ def check_item(item: MissionItem, seq: int, max_alt_m: float) -> tuple[int, str]
         return INVALID_Y, f"item {seq}: longitude {item.y * 1e-7:.7f} invalid"
     if not math.isfinite(item.z) or (item.frame in RELATIVE_FRAMES and not -50.0 <= item.z <= max_alt_m):
         return INVALID_Z, f"item {seq}: altitude {item.z} m invalid"
-    if item.command == CMD_WAYPOINT:
+    if item.command in (CMD_WAYPOINT, CMD_LOITER_TIME):
         if not (math.isfinite(item.param1) and 0.0 <= item.param1 <= 3600.0):
             return INVALID_PARAM1, f"item {seq}: hold time {item.param1} s invalid"
+    if item.command == CMD_WAYPOINT:
         if not (math.isfinite(item.param2) and 0.0 <= item.param2 <= 100.0):
             return INVALID_PARAM2, f"item {seq}: acceptance radius {item.param2} m invalid"
     if item.param4 == item.param4 and not math.isfinite(item.param4):
         return INVALID_PARAM4, f"item {seq}: yaw {item.param4} invalid"
     return None
+
+
+def check_mission(items) -> tuple[int, str] | None:
+    """What the items, each valid, cannot be together: a DO_JUMP to an item that does not exist, or to itself."""
+    for it in items:
+        if it.command == CMD_JUMP and not (int(it.param1) < len(items) and int(it.param1) != it.seq):
+            return INVALID_PARAM1, f"item {it.seq}: jump to item {int(it.param1)} ({len(items)} items)"
+    return None
+
+
+def yaw_of(item: MissionItem) -> float:
+    """The item's yaw in degrees (NaN: keep the heading); NAV_LOITER_TIME's param4 is not a yaw."""
+    return math.nan if item.command == CMD_LOITER_TIME else item.param4
 
 
 class Mission:
@@ -97,6 +127,7 @@ class Mission:
         self.complete = False
         self.reached: list[int] = []  # MISSION_ITEM_REACHED to send (drained by the MAVLink layer)
         self.changed = False  # current item changed since the MAVLink layer last looked
+        self.jumps: dict[int, int] = {}  # DO_JUMP item -> jumps taken since the mission (re)started
 
     def replace(self, items: list[MissionItem] | tuple[MissionItem, ...]) -> None:
         """A new mission (an upload, or a clear with ``[]``): back to its first item."""
@@ -108,6 +139,7 @@ class Mission:
         self.started = False
         self.complete = False
         self.changed = True
+        self.jumps.clear()
 
     def reset(self) -> None:
         """The autopilot restarted: the same items, from the first, nothing left to report."""
@@ -130,7 +162,23 @@ class Mission:
         return None
 
     def item(self) -> MissionItem | None:
+        """The item to fly now; a DO_JUMP there is followed first (the jump, or past it once repeated)."""
+        self._follow_jumps()
         return self.items[self.current] if not self.complete and self.current < len(self.items) else None
+
+    def _follow_jumps(self) -> None:
+        items = self.items
+        while not self.complete and self.current < len(items) and items[self.current].command == CMD_JUMP:
+            it = items[self.current]
+            done = self.jumps.get(it.seq, 0)
+            if done < int(it.param2):
+                self.jumps[it.seq] = done + 1
+                self.current = int(it.param1)  # check_mission: an item, not this one
+            elif self.current + 1 >= len(items):
+                self.complete = True
+            else:
+                self.current += 1
+            self.changed = True
 
     def advance(self) -> MissionItem | None:
         """The current item is reached: report it, go to the next one (None: the mission is complete)."""
@@ -139,7 +187,7 @@ class Mission:
             self.complete = True
             return None
         self.current += 1
-        return self.items[self.current]
+        return self.item()
 
     def finish(self) -> None:
         """The current item ends the mission (a landing, a return): report it; the rest is not flown."""

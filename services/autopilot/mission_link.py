@@ -133,6 +133,10 @@ class MissionLink:
         if len(u.items) < u.count:
             self._request(out)
             return
+        bad = mis.check_mission(u.items)
+        if bad is not None:
+            self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
+            return
         self.upload = None
         self._done = (u.partner, u.count)
         self.ap.set_mission(u.items)

@@ -25,7 +25,7 @@ class PlanError(ValueError):
     """A mission file that cannot be read; the message names the item and the field."""
 
 
-NAV_WITH_POSITION = (16, 21, 22)  # MAV_CMD_NAV_WAYPOINT, NAV_LAND, NAV_TAKEOFF
+NAV_WITH_POSITION = (16, 17, 19, 21, 22)  # MAV_CMD_NAV_WAYPOINT, LOITER_UNLIM, LOITER_TIME, NAV_LAND, NAV_TAKEOFF
 
 
 @dataclass(frozen=True)

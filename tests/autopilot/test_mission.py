@@ -545,3 +545,102 @@ def test_given_mission_mode_with_a_mission_it_cannot_fly_then_sys_status_says_no
     rig.ap.set_mission([item_at(rig, 0, 0.0, 400.0, 5.0)])
     assert not rig.mi._msg_sys_status().onboard_control_sensors_health & bit
     assert rig.ap.arm()[0] is Result.TEMPORARILY_REJECTED
+
+
+# -- loiters and jumps ----------------------------------------------------------------------------------
+def jump(seq: int, target: int, repeat: int) -> mis.MissionItem:
+    return mis.MissionItem(seq=seq, frame=mis.FRAME_MISSION, command=mis.CMD_JUMP, param1=float(target),
+                           param2=float(repeat))
+
+
+def test_given_a_do_jump_then_the_items_between_are_flown_repeat_plus_one_times_and_then_past_it():
+    """MAV_CMD_DO_JUMP (PX4, MAVLink): go on at item param1, param2 times, then past the jump. A square
+    of two waypoints flown three times in all, then the landing."""
+    lp = converged()
+    items = [mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=6.0),
+             item_at(lp, 1, 12.0, 0.0, 6.0),
+             item_at(lp, 2, 12.0, 12.0, 6.0),
+             jump(3, 1, 2),
+             item_at(lp, 4, 0.0, 12.0, 0.0, command=mis.CMD_LAND)]
+    for it in items:
+        assert mis.check_item(it, it.seq, 120.0) is None
+    assert mis.check_mission(items) is None
+    lp.ap.set_mission(items)
+    lp.ap.arm()
+    assert lp.ap.start_mission()[0] is Result.ACCEPTED
+    reached = []
+
+    def watch(l):
+        reached.extend(l.ap.mission.reached)
+        l.ap.mission.reached.clear()
+    lp.hooks.append(watch)
+    assert lp.run(150, lambda l: l.ap.cmd.state is State.DISARMED), "mission never ended"
+    assert reached == [0, 1, 2, 1, 2, 1, 2, 4]
+    assert math.hypot(lp.quad.pos[0], lp.quad.pos[1] - 12.0) < 1.5 and lp.quad.pos[2] == 0.0
+
+
+def test_given_jumps_then_counted_per_jump_and_again_from_the_start_of_a_restarted_mission():
+    m = mis.Mission()
+    wp = lambda seq: mis.MissionItem(seq=seq, frame=REL, command=mis.CMD_WAYPOINT, x=1, y=1, z=5.0)  # noqa: E731
+    m.replace([wp(0), wp(1), jump(2, 0, 1), wp(3), jump(4, 3, 0)])
+    order = [m.resume().seq]
+    while (it := m.advance()) is not None:
+        order.append(it.seq)
+    assert order == [0, 1, 0, 1, 3] and m.complete  # jump 2 once; jump 4 repeats 0 times: past it, the end
+    assert m.resume().seq == 0 and m.jumps == {}  # flown to its end: from item 0, the counts cleared
+    m.advance()
+    assert m.advance().seq == 0  # jump 2 taken again
+
+
+@pytest.mark.parametrize("item, code, words", [
+    (jump(0, 0, -1), mavlink.MAV_MISSION_INVALID_PARAM2, "repeat"),
+    (jump(0, 0, 1.5), mavlink.MAV_MISSION_INVALID_PARAM2, "repeat"),
+    (mis.MissionItem(seq=0, frame=mis.FRAME_MISSION, command=mis.CMD_JUMP, param1=math.nan, param2=1.0),
+     mavlink.MAV_MISSION_INVALID_PARAM1, "jump target"),
+    (mis.MissionItem(seq=0, frame=REL, command=mis.CMD_LOITER_TIME, param1=-2.0, x=473_977_420, y=85_455_940, z=10.0),
+     mavlink.MAV_MISSION_INVALID_PARAM1, "hold time"),
+])
+def test_given_bad_jump_or_loiter_items_then_refused(item, code, words):
+    res = mis.check_item(item, 0, 120.0)
+    assert res is not None and res[0] == code and words in res[1]
+
+
+def test_given_a_jump_to_nowhere_or_to_itself_in_an_upload_then_refused_and_the_old_mission_kept(rig):
+    good = [mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0)]
+    assert _types(upload(rig, good), "MISSION_ACK")[0].type == mavlink.MAV_MISSION_ACCEPTED
+    for bad in ([*good, jump(1, 7, 1)], [*good, jump(1, 1, 1)]):
+        out = upload(rig, bad)
+        ack = _types(out, "MISSION_ACK")[0]
+        assert ack.type == mavlink.MAV_MISSION_INVALID_PARAM1
+        assert any("jump to item" in t.text for t in _types(out, "STATUSTEXT"))
+        assert [it.command for it in rig.ap.mission.items] == [mis.CMD_TAKEOFF]
+
+
+def test_given_loiter_items_then_a_timed_one_holds_its_time_and_an_unlimited_one_until_moved_on():
+    lp = converged()
+    items = [mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=6.0),
+             item_at(lp, 1, 10.0, 0.0, 6.0, command=mis.CMD_LOITER_TIME, hold_s=4.0),
+             item_at(lp, 2, 10.0, 10.0, 8.0, command=mis.CMD_LOITER_UNLIM),
+             item_at(lp, 3, 0.0, 10.0, 6.0)]
+    items[1] = mis.MissionItem(**{**items[1].__dict__, "param2": 50.0, "param4": 90.0})  # heading, xtrack: not radius, yaw
+    for it in items:
+        assert mis.check_item(it, it.seq, 120.0) is None
+    lp.ap.set_mission(items)
+    lp.ap.arm()
+    assert lp.ap.start_mission()[0] is Result.ACCEPTED
+    reached_at, near_1 = {}, []
+
+    def watch(l):
+        for seq in l.ap.mission.reached:
+            reached_at.setdefault(seq, l.t_us)
+        if math.dist(l.ap.est.pos, (10.0, 0.0, -6.0)) < 1.0:
+            near_1.append(l.t_us)
+    lp.hooks.append(watch)
+    assert lp.run(60, lambda l: 1 in reached_at)
+    assert 4_000_000 <= reached_at[1] - near_1[0] <= 4_600_000  # loitered 4 s, within NAV_ACC_RAD (not 50 m)
+    assert lp.run(30, lambda l: math.dist(l.ap.est.pos, (10.0, 10.0, -8.0)) < 0.5)
+    assert not lp.run(20, lambda l: 2 in reached_at)  # LOITER_UNLIM: still there, item 2 current
+    assert lp.ap.mission.current == 2 and math.dist(lp.quad.pos, (10.0, 10.0, -8.0)) < 1.0
+    assert lp.ap.set_mission_current(3)[0] is Result.ACCEPTED  # moved on from outside
+    assert lp.run(30, lambda l: l.ap.mission.complete)
+    assert math.hypot(lp.quad.pos[0], lp.quad.pos[1] - 10.0) < 1.5
