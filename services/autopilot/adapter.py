@@ -26,6 +26,7 @@ import zenoh
 from services.autopilot.core import Autopilot
 from services.autopilot.mavlink_iface import MavlinkInterface
 from services.autopilot.params import Params
+from services.autopilot.params import save_file as save_params_file
 from services.common import codec, keys
 from services.common.messages import EstopAck, EstopCommand, RunAnnounce
 
@@ -35,6 +36,9 @@ UDP_RECV_TIMEOUT_S = 0.2  # socket threads poll the stop flag this often
 HEARTBEAT_FALLBACK_S = 1.0  # wall-clock HEARTBEAT when no sim payload arrived for this long (paused sim)
 CONTROL_RUN_QUERY_TIMEOUT_S = 1.0
 UDP_MAX_BYTES = 65535
+
+
+WORLD_PARAMS = ("GF_MAX_XY_M", "GF_MAX_ALT_M")  # from the world (settings) at every start: not in the parameters file
 
 
 @dataclass
@@ -50,6 +54,7 @@ class AutopilotSettings:
     udp_gcs_port: int | None = 14550  # None: no GCS link
     geofence_xy_m: float = 100.0
     ceiling_m: float = 120.0
+    params_file: str | None = None  # parameters set over MAVLink are saved here (main.py loads it at start)
 
     def __post_init__(self) -> None:
         keys.check_uav_id(self.vehicle_id)
@@ -104,6 +109,7 @@ class AutopilotAdapter:
         self.iface = MavlinkInterface(self.ap, settings.vehicle_id)
         self.rejects = codec.Rejects(log)
         self.lock = threading.Lock()  # the core: every link and the sim step
+        self._params_file_lock = threading.Lock()  # one writer of the parameters file at a time
         self._bind_lock = threading.Lock()  # run (re)binding
         self._stop = threading.Event()
         self._run_decl: list = []
@@ -216,13 +222,29 @@ class AutopilotAdapter:
 
     def _client_frames(self, data: bytes, where: str, origin: "_UdpLink | None") -> None:
         with self.lock:
-            bad0 = self.iface.counts["bad_frames"]
-            out = self.iface.handle_mavlink(data)
-            bad = self.iface.counts["bad_frames"] - bad0
+            iface = self.iface
+            bad0 = iface.counts["bad_frames"]
+            out = iface.handle_mavlink(data)
+            bad = iface.counts["bad_frames"] - bad0
+            save = None
+            if iface.params_changed and self.s.params_file:  # the world's geofence is set at each start instead
+                save = {k: v for k, v in self.ap.p.changed().items() if k not in WORLD_PARAMS}
+            iface.params_changed = False
         if bad:
             self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
+        if save is not None:
+            self._save_params(save)
         if out:
             self._broadcast(out, origin)
+
+    def _save_params(self, values: dict[str, float]) -> None:
+        """The parameters file (settings.params_file) after a PARAM_SET, outside the core lock (links write
+        one after the other); a failure is logged, not fatal."""
+        with self._params_file_lock:
+            try:
+                save_params_file(self.s.params_file, values)
+            except OSError as exc:
+                log.error("could not save the parameters to %s: %s", self.s.params_file, exc)
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from services.autopilot.adapter import HEARTBEAT_FALLBACK_S, AutopilotAdapter, AutopilotSettings
-from services.autopilot.params import Params
+from services.autopilot.params import Params, load_file
 from services.common import keys, runtime
 from services.common.zenoh_settings import SettingsError, ZenohSettings
 
@@ -27,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ceiling-m", type=float, default=120.0, help="geofence altitude ceiling above the ground")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (see services/autopilot/params.py), repeatable")
+    p.add_argument("--params-file", metavar="PATH",
+                   help="keep parameters set over MAVLink here (JSON), loaded at start, as PX4 SITL's "
+                        "parameters.bson; --param values override it")
     ZenohSettings.add_arguments(p)
     p.add_argument("--log-level", default="INFO")
     return p
@@ -40,8 +44,12 @@ def main(argv: list[str]) -> int:
         settings = AutopilotSettings(
             vehicle_id=args.id, run=args.run, udp=args.udp, udp_offboard_port=args.udp_offboard_port,
             udp_local_port=args.udp_local_port, udp_gcs_port=args.udp_gcs_port or None,
-            geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m)
+            geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m, params_file=args.params_file)
         params = Params()
+        if args.params_file and Path(args.params_file).exists():
+            for name, value in load_file(args.params_file).items():
+                params.set(name, value)
+            log.info("parameters from %s: %s", args.params_file, params.changed())
         for item in args.param:
             name, _, value = item.partition("=")
             params.set(name.strip(), float(value))

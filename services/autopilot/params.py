@@ -2,12 +2,16 @@
 
 ``Params`` is a plain attribute bag built from the table; ``Params(MPC_XY_VEL_MAX=5)`` overrides
 with range checking. Cores read ``params.NAME``; nothing else hard-codes a tuning value.
+``load_file`` / ``save_file``: the changed values as a JSON file, kept over restarts as PX4 SITL does.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 from services.common import vehicle
 
@@ -123,3 +127,38 @@ class Params:
 
     def as_dict(self) -> dict[str, float]:
         return {p.name: getattr(self, p.name) for p in _TABLE}
+
+    def changed(self) -> dict[str, float]:
+        """The values that differ from the defaults (what a parameters file keeps)."""
+        return {p.name: getattr(self, p.name) for p in _TABLE if getattr(self, p.name) != float(p.default)}
+
+
+# -- the parameters file: PX4 SITL keeps each instance's parameters (parameters.bson in its folder) over
+#    restarts; here a JSON object {name: value} of the changed ones, loaded at start, saved on each change
+def load_file(path: str | Path) -> dict[str, float]:
+    """The parameters of a file, each checked; ``ValueError`` names the file and what is wrong."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"parameters file {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"parameters file {path}: expected a JSON object of name: value")
+    probe = Params()
+    for name, value in data.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"parameters file {path}: {name}: expected a number, got {value!r}")
+        try:
+            probe.set(name, value)
+        except ValueError as exc:
+            raise ValueError(f"parameters file {path}: {exc}") from exc
+    return {name: float(v) for name, v in data.items()}
+
+
+def save_file(path: str | Path, values: dict[str, float]) -> None:
+    """Write ``values`` (``Params.changed()``), atomically (a crash leaves the old file or the new one)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(values, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)

@@ -35,6 +35,9 @@ class LaunchConfig:
     realtime_batch: real time only: physics sends each vehicle its sensor frames every this many
         steps, all of them in one message (2 holds 35 vehicles on 2 cores; commands change every 2 steps).
     services: which services run on this host.
+    persist_params: each autopilot keeps the parameters set over MAVLink in
+        ``work_dir/params/autopilot-<id>.json`` and loads them when it starts again, as PX4 SITL keeps
+        parameters.bson in each instance's folder (false: every start from the defaults).
     """
 
     hub_listen: list[str] = field(default_factory=lambda: [DEFAULT_HUB])
@@ -55,6 +58,7 @@ class LaunchConfig:
     control_port: int = 8080
     work_dir: str = "runs"
     log_level: str = "INFO"
+    persist_params: bool = True
 
     def __post_init__(self) -> None:
         try:
@@ -75,6 +79,8 @@ class LaunchConfig:
         if isinstance(self.realtime_batch, bool) or not isinstance(self.realtime_batch, int) \
                 or not 1 <= self.realtime_batch <= 10:
             raise ConfigError("realtime_batch: must be an integer in [1, 10]")
+        if not isinstance(self.persist_params, bool):
+            raise ConfigError("persist_params: must be true or false")
         bad = [s for s in self.services if s not in SERVICES]
         if bad:
             raise ConfigError(f"services: unknown service {bad[0]!r} (known: {list(SERVICES)})")

@@ -69,8 +69,10 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
             udp = (["--udp", "--udp-offboard-port", str(cfg.udp_offboard_base + i),
                     "--udp-local-port", str(cfg.udp_local_base + i), "--udp-gcs-port", str(cfg.udp_gcs_port)]
                    if cfg.udp else ["--no-udp"])
+            keep = ["--params-file", str(Path(cfg.work_dir) / "params" / f"autopilot-{i}.json")] \
+                if cfg.persist_params else []
             specs.append(ProcessSpec(f"autopilot-{i}", [
-                "autopilot", "--id", str(i), *run, *udp, *z, *common, *extra.get("autopilot", [])],
+                "autopilot", "--id", str(i), *run, *udp, *keep, *z, *common, *extra.get("autopilot", [])],
                 keys.liveliness_key("autopilot", str(i))))
     work = Path(cfg.work_dir)
     if "safety" in cfg.services:

@@ -215,3 +215,68 @@ def test_given_running_autopilot_when_a_new_run_is_announced_then_it_rebinds_and
     assert proc.wait(timeout=15) == 0
     log = (stack["tmp"] / "autopilot.log").read_text()
     assert log.count("rejected payload") >= 2 and "autopilot 0 stopped" in log
+
+
+def test_given_a_params_file_when_a_parameter_is_set_then_saved_and_in_force_after_a_restart(tmp_path):
+    """As PX4 SITL keeps parameters.bson: --params-file is loaded at start and rewritten on each accepted
+    PARAM_SET (the changed values only; the world's geofence is not kept); a bad file stops the start with
+    the parameter named."""
+    import json
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    hub = ServiceProcess("hub", ["hub", "--listen", ep], log_dir=tmp_path)
+    pfile = tmp_path / "params" / "autopilot-0.json"
+    pfile.parent.mkdir()
+    pfile.write_text(json.dumps({"MPC_XY_CRUISE": 6.5}))
+    session = ZenohSettings(connect=[ep], connect_timeout_ms=-1).open()
+    watch = LivelinessWatch(session, keys.liveliness_wildcard())
+
+    def start(name):
+        offboard = free_udp_port()
+        ap = ServiceProcess(name, ["autopilot", "--id", "0", "--run", RUN, "--connect", ep, "--params-file", str(pfile),
+                                   "--udp-offboard-port", str(offboard), "--udp-local-port", str(free_udp_port()),
+                                   "--udp-gcs-port", "0"], log_dir=tmp_path)
+        assert watch.wait_for({keys.liveliness_key("autopilot", "0")}, 60), "autopilot never became live"
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{offboard}", source_system=255, source_component=190)
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=15) is not None
+        return ap, conn
+
+    def read(conn, name):
+        conn.param_fetch_one(name)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+            if v is not None and v.param_id == name:
+                return v.param_value
+        raise AssertionError(f"no PARAM_VALUE for {name}")
+
+    try:
+        ap, conn = start("autopilot-a")
+        try:
+            assert read(conn, "MPC_XY_CRUISE") == 6.5  # from the file
+            conn.param_set_send("MPC_XY_VEL_MAX", 9.0)
+            deadline = time.monotonic() + 10
+            while json.loads(pfile.read_text()).get("MPC_XY_VEL_MAX") != 9.0:
+                assert time.monotonic() < deadline, f"not saved: {pfile.read_text()}"
+                time.sleep(0.05)
+            assert json.loads(pfile.read_text()) == {"MPC_XY_CRUISE": 6.5, "MPC_XY_VEL_MAX": 9.0}
+        finally:
+            conn.close()
+        assert ap.stop(grace_s=15) == 0
+        assert watch.wait_gone(keys.liveliness_key("autopilot", "0"), 10)
+        ap, conn = start("autopilot-b")  # again, with the same file
+        try:
+            assert read(conn, "MPC_XY_VEL_MAX") == 9.0 and read(conn, "MPC_XY_CRUISE") == 6.5
+        finally:
+            conn.close()
+        assert ap.stop(grace_s=15) == 0
+        pfile.write_text(json.dumps({"MPC_XY_VEL_MAX": 999.0}))
+        bad = ServiceProcess("autopilot-c", ["autopilot", "--id", "0", "--run", RUN, "--connect", ep, "--no-udp",
+                                             "--params-file", str(pfile)], log_dir=tmp_path)
+        assert bad.proc.wait(timeout=30) == 2
+        bad.stop()
+        assert "MPC_XY_VEL_MAX=999.0 outside" in (tmp_path / "autopilot-c.log").read_text()
+    finally:
+        watch.close()
+        session.close()
+        hub.stop()

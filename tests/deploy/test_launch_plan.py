@@ -31,6 +31,14 @@ def test_default_plan_starts_hub_first_then_physics_and_one_autopilot_per_drone(
     assert phys[phys.index("--realtime-batch") + 1] == "2"
 
 
+def test_each_autopilot_keeps_its_parameters_in_the_work_dir_unless_told_not_to():
+    ap1 = plan(LaunchConfig(drones=3, work_dir="/tmp/w"), "w.sdf")[3].argv
+    assert ap1[ap1.index("--params-file") + 1] == "/tmp/w/params/autopilot-1.json"
+    assert "--params-file" not in plan(LaunchConfig(drones=3, persist_params=False), "w.sdf")[3].argv
+    with pytest.raises(ConfigError, match="persist_params"):
+        LaunchConfig(persist_params="yes")
+
+
 def test_multihost_vehicle_host_runs_only_its_autopilots_against_the_remote_router():
     cfg = LaunchConfig.from_file(DEPLOY / "multihost" / "vehicles-0.json")
     specs = plan(cfg, "w.sdf")
