@@ -98,7 +98,9 @@ class _UdpLink:
 
 
 class AutopilotAdapter:
-    def __init__(self, session: zenoh.Session, settings: AutopilotSettings, params: Params | None = None):
+    def __init__(self, session: zenoh.Session, settings: AutopilotSettings, params: Params | None = None,
+                 kept_params: dict[str, float] | None = None):
+        """``kept_params``: the values loaded from settings.params_file (kept in it when others change)."""
         self.session = session
         self.s = settings
         p = params or Params()
@@ -110,6 +112,9 @@ class AutopilotAdapter:
         self.rejects = codec.Rejects(log)
         self.lock = threading.Lock()  # the core: every link and the sim step
         self._params_file_lock = threading.Lock()  # one writer of the parameters file at a time
+        # what the parameters file keeps: its values at start, then every PARAM_SET (not --param overrides)
+        self._kept: dict[str, float] = dict(kept_params or {})
+        self._kept_version = self._kept_written = 0
         self._bind_lock = threading.Lock()  # run (re)binding
         self._stop = threading.Event()
         self._run_decl: list = []
@@ -227,22 +232,28 @@ class AutopilotAdapter:
             out = iface.handle_mavlink(data)
             bad = iface.counts["bad_frames"] - bad0
             save = None
-            if iface.params_changed and self.s.params_file:  # the world's geofence is set at each start instead
-                save = {k: v for k, v in self.ap.p.changed().items() if k not in WORLD_PARAMS}
-            iface.params_changed = False
+            if iface.params_set:
+                if self.s.params_file:  # the world's geofence is set from the world at each start instead
+                    self._kept.update((k, v) for k, v in iface.params_set.items() if k not in WORLD_PARAMS)
+                    self._kept_version += 1
+                    save = (self._kept_version, dict(self._kept))
+                iface.params_set.clear()
         if bad:
             self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
         if save is not None:
-            self._save_params(save)
+            self._save_params(*save)
         if out:
             self._broadcast(out, origin)
 
-    def _save_params(self, values: dict[str, float]) -> None:
-        """The parameters file (settings.params_file) after a PARAM_SET, outside the core lock (links write
-        one after the other); a failure is logged, not fatal."""
+    def _save_params(self, version: int, values: dict[str, float]) -> None:
+        """The parameters file (settings.params_file) after a PARAM_SET, outside the core lock; links write
+        one after the other, and a copy older than the one written is not written. A failure is logged."""
         with self._params_file_lock:
+            if version <= self._kept_written:
+                return
             try:
                 save_params_file(self.s.params_file, values)
+                self._kept_written = version
             except OSError as exc:
                 log.error("could not save the parameters to %s: %s", self.s.params_file, exc)
 

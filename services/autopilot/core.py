@@ -329,7 +329,7 @@ class Autopilot:
         """Start flying ``item`` (None: the mission is complete, hold where it ended). Items that act at once
         (DO_CHANGE_SPEED, camera/gimbal) are taken here in a loop, up to the next one that flies."""
         p = self.p
-        if item is not None and item.seq == 0:
+        if self.mission.take_from_start():
             self._mis_speed = NAN  # the mission from its start: MPC_XY_CRUISE until a DO_CHANGE_SPEED
         while item is not None and item.command in mis.INSTANT_COMMANDS:
             if item.command == mis.CMD_CHANGE_SPEED and item.param2 > 0.0:
@@ -343,11 +343,13 @@ class Autopilot:
         if item is None:  # hold at _hold_pos: where the last item ended
             if self._mis_phase != "descend":
                 self._mis_phase = "done"
-            self.cmd.event(6, "mission finished")
+            if self.mission.failed:
+                self.cmd.event(3, self.mission.failed)  # MAV_SEVERITY_ERROR; it holds where it is
+            else:
+                self.cmd.event(6, "mission finished")
             return
-        yaw = mis.yaw_of(item)
-        if yaw == yaw:
-            self._hold_yaw = math.radians(yaw)
+        if item.param4 == item.param4:
+            self._hold_yaw = math.radians(item.param4)
         if item.command == mis.CMD_RTL:
             self.mission.finish()
             self.cmd.mission_rtl()

@@ -46,10 +46,14 @@ def main(argv: list[str]) -> int:
             udp_local_port=args.udp_local_port, udp_gcs_port=args.udp_gcs_port or None,
             geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m, params_file=args.params_file)
         params = Params()
+        kept: dict[str, float] = {}
         if args.params_file and Path(args.params_file).exists():
-            for name, value in load_file(args.params_file).items():
+            kept, unknown = load_file(args.params_file)
+            for name in unknown:
+                log.warning("parameters file %s: unknown parameter %r skipped", args.params_file, name)
+            for name, value in kept.items():
                 params.set(name, value)
-            log.info("parameters from %s: %s", args.params_file, params.changed())
+            log.info("parameters from %s: %s", args.params_file, kept)
         for item in args.param:
             name, _, value = item.partition("=")
             params.set(name.strip(), float(value))
@@ -58,7 +62,7 @@ def main(argv: list[str]) -> int:
         return 2
     stop = runtime.shutdown_event()
     with runtime.session_scope(zsettings) as session:
-        adapter = AutopilotAdapter(session, settings, params)
+        adapter = AutopilotAdapter(session, settings, params, kept)
         try:
             adapter.start()
             while not stop.wait(HOUSEKEEPING_PERIOD_S):

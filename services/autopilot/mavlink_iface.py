@@ -91,7 +91,7 @@ class MavlinkInterface:
         self._obstacle_body: bytes | None = None  # the latest OBSTACLE_DISTANCE payload from the simulator
         self._obstacle_t = -1  # its time_usec
         self._obstacle_new = False  # not sent on yet
-        self.params_changed = False  # a PARAM_SET was accepted since the adapter last looked
+        self.params_set: dict[str, float] = {}  # PARAM_SETs accepted since the adapter last looked
 
     # -- simulator link (hot path) ---------------------------------------------------------
     def handle_sim(self, payload: bytes) -> tuple[list[bytes], list[bytes], str | None]:
@@ -569,7 +569,7 @@ class MavlinkInterface:
         try:
             self.ap.set_param(name, value)
             self.counts["param_set"] += 1
-            self.params_changed = True  # the adapter saves the parameters file (no I/O in the core)
+            self.params_set[name] = value  # the adapter saves the parameters file (no I/O in the core)
             log.info("parameter %s set to %g", name, value)
         except ValueError as exc:
             self.counts["param_refused"] += 1

@@ -8,14 +8,17 @@ ground station uploads them. The navigator (``core.Autopilot`` in State.MISSION)
   acceptance NAV_MC_ALT_RAD), then wait param1 seconds;
 * MAV_CMD_NAV_LOITER_TIME (19): fly to the item (NAV_ACC_RAD), then hold there param1 seconds;
 * MAV_CMD_NAV_LOITER_UNLIM (17): fly to the item, then hold there until told otherwise (a mode change,
-  MISSION_SET_CURRENT); yaw param4, as a waypoint's;
+  MISSION_SET_CURRENT); yaw param4, as a waypoint's (and NAV_LOITER_TIME's: PX4 takes it as the
+  multicopter's yaw, where the spec has a fixed-wing cross-track setting);
 * MAV_CMD_NAV_LAND (21): fly to the item's position at the current altitude, then land there;
 * MAV_CMD_NAV_RETURN_TO_LAUNCH (20): return (the RTL mode takes over);
 * MAV_CMD_NAV_DELAY (93): hold where the vehicle is for param1 seconds;
 * MAV_CMD_DO_CHANGE_SPEED (178): param2 the horizontal speed in m/s for the items after it (-1: unchanged),
   at most MPC_XY_VEL_MAX;
 * MAV_CMD_DO_JUMP (177): go on at item param1, param2 times; then the item after the jump (PX4's and the
-  MAVLink spec's meaning: a repeat count of 2 flies the items in between three times in all);
+  MAVLink spec's meaning: a repeat count of 2 flies the items in between three times in all). The counts
+  start again when the mission completes; a set-current onto a jump follows it without using a repeat;
+  more than MAX_JUMPS_IN_A_ROW jumps with no item flown between end the mission (as PX4);
 * camera and gimbal items (``PAYLOAD_COMMANDS``): passed over, as PX4 on a vehicle without them.
 
 Frames: GLOBAL (0) and GLOBAL_INT (5) with altitude AMSL, GLOBAL_RELATIVE_ALT (3) and
@@ -40,6 +43,7 @@ CMD_CHANGE_SPEED, CMD_DELAY = 178, 93
 CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_JUMP = 17, 19, 177
 HOLD_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM)  # fly there, then hold (param1 s; forever)
 MAX_JUMP_REPEAT = 10_000
+MAX_JUMPS_IN_A_ROW = 10  # PX4's MAX_JUMP_ITERATION: jumps followed without an item flown between
 # camera and gimbal items (as QGroundControl and MAVSDK put in a survey): accepted and passed over, as PX4
 # does on a vehicle with no camera or gimbal (it forwards them to components that are not there)
 PAYLOAD_COMMANDS = {203: "DO_DIGICAM_CONTROL", 205: "DO_MOUNT_CONTROL", 206: "DO_SET_CAM_TRIGG_DIST",
@@ -112,11 +116,6 @@ def check_mission(items) -> tuple[int, str] | None:
     return None
 
 
-def yaw_of(item: MissionItem) -> float:
-    """The item's yaw in degrees (NaN: keep the heading); NAV_LOITER_TIME's param4 is not a yaw."""
-    return math.nan if item.command == CMD_LOITER_TIME else item.param4
-
-
 class Mission:
     """The stored mission and the navigator's place in it."""
 
@@ -128,6 +127,8 @@ class Mission:
         self.reached: list[int] = []  # MISSION_ITEM_REACHED to send (drained by the MAVLink layer)
         self.changed = False  # current item changed since the MAVLink layer last looked
         self.jumps: dict[int, int] = {}  # DO_JUMP item -> jumps taken since the mission (re)started
+        self.failed = ""  # why the mission ended early (too many jumps in a row), else ""
+        self.from_start = True  # flown from its start since the navigator last looked (take_from_start)
 
     def replace(self, items: list[MissionItem] | tuple[MissionItem, ...]) -> None:
         """A new mission (an upload, or a clear with ``[]``): back to its first item."""
@@ -140,6 +141,18 @@ class Mission:
         self.complete = False
         self.changed = True
         self.jumps.clear()
+        self.failed = ""
+        self.from_start = True
+
+    def take_from_start(self) -> bool:
+        """Whether the mission started again from its beginning since the last call (speed back to cruise)."""
+        f, self.from_start = self.from_start, False
+        return f
+
+    def _complete(self, failed: str = "") -> None:
+        self.complete = True
+        self.failed = failed
+        self.jumps.clear()  # as PX4: the jump counters start again with the next flight of the mission
 
     def reset(self) -> None:
         """The autopilot restarted: the same items, from the first, nothing left to report."""
@@ -154,11 +167,17 @@ class Mission:
         return self.item()
 
     def set_current(self, seq: int) -> str | None:
+        """MISSION_SET_CURRENT / MISSION_START: go on at ``seq``. A DO_JUMP there is followed without using
+        up one of its repeats (as PX4: a set-current is not the mission flying past the jump)."""
         if not 0 <= seq < len(self.items):
             return f"item {seq} does not exist ({len(self.items)} items)"
         self.current = seq
         self.complete = False
+        self.failed = ""
         self.changed = True
+        if seq == 0:
+            self.from_start = True
+        self._follow_jumps(counting=False)
         return None
 
     def item(self) -> MissionItem | None:
@@ -166,16 +185,22 @@ class Mission:
         self._follow_jumps()
         return self.items[self.current] if not self.complete and self.current < len(self.items) else None
 
-    def _follow_jumps(self) -> None:
+    def _follow_jumps(self, counting: bool = True) -> None:
         items = self.items
+        jumped = 0
         while not self.complete and self.current < len(items) and items[self.current].command == CMD_JUMP:
             it = items[self.current]
             done = self.jumps.get(it.seq, 0)
             if done < int(it.param2):
-                self.jumps[it.seq] = done + 1
+                jumped += 1
+                if jumped > MAX_JUMPS_IN_A_ROW:  # jumps to jumps, with no item flown between: PX4 gives up too
+                    self._complete(f"mission stopped: more than {MAX_JUMPS_IN_A_ROW} jumps in a row at item {it.seq}")
+                    return
+                if counting:
+                    self.jumps[it.seq] = done + 1
                 self.current = int(it.param1)  # check_mission: an item, not this one
             elif self.current + 1 >= len(items):
-                self.complete = True
+                self._complete()
             else:
                 self.current += 1
             self.changed = True
@@ -184,7 +209,7 @@ class Mission:
         """The current item is reached: report it, go to the next one (None: the mission is complete)."""
         self._reached()
         if self.current + 1 >= len(self.items):
-            self.complete = True
+            self._complete()
             return None
         self.current += 1
         return self.item()
@@ -192,7 +217,7 @@ class Mission:
     def finish(self) -> None:
         """The current item ends the mission (a landing, a return): report it; the rest is not flown."""
         self._reached()
-        self.complete = True
+        self._complete()
 
     def _reached(self) -> None:
         self.reached.append(self.current)

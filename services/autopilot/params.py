@@ -129,14 +129,16 @@ class Params:
         return {p.name: getattr(self, p.name) for p in _TABLE}
 
     def changed(self) -> dict[str, float]:
-        """The values that differ from the defaults (what a parameters file keeps)."""
+        """The values that differ from the defaults."""
         return {p.name: getattr(self, p.name) for p in _TABLE if getattr(self, p.name) != float(p.default)}
 
 
 # -- the parameters file: PX4 SITL keeps each instance's parameters (parameters.bson in its folder) over
 #    restarts; here a JSON object {name: value} of the changed ones, loaded at start, saved on each change
-def load_file(path: str | Path) -> dict[str, float]:
-    """The parameters of a file, each checked; ``ValueError`` names the file and what is wrong."""
+def load_file(path: str | Path) -> tuple[dict[str, float], list[str]]:
+    """The parameters of a file, each checked, and the names it has that this version does not know
+    (skipped: a parameter renamed or removed by an upgrade must not stop the vehicle from starting);
+    ``ValueError`` names the file and what is wrong."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -145,20 +147,28 @@ def load_file(path: str | Path) -> dict[str, float]:
     if not isinstance(data, dict):
         raise ValueError(f"parameters file {path}: expected a JSON object of name: value")
     probe = Params()
+    values, unknown = {}, []
     for name, value in data.items():
+        if name not in PARAMS:
+            unknown.append(name)
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"parameters file {path}: {name}: expected a number, got {value!r}")
         try:
             probe.set(name, value)
         except ValueError as exc:
             raise ValueError(f"parameters file {path}: {exc}") from exc
-    return {name: float(v) for name, v in data.items()}
+        values[name] = float(value)
+    return values, unknown
 
 
 def save_file(path: str | Path, values: dict[str, float]) -> None:
-    """Write ``values`` (``Params.changed()``), atomically (a crash leaves the old file or the new one)."""
+    """Write ``values``, atomically (a crash leaves the old file or the new one)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(values, indent=1, sort_keys=True) + "\n")
+    with open(tmp, "w") as f:
+        f.write(json.dumps(values, indent=1, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())  # on disk before it replaces the old file
     os.replace(tmp, path)

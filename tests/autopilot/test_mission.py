@@ -644,3 +644,50 @@ def test_given_loiter_items_then_a_timed_one_holds_its_time_and_an_unlimited_one
     assert lp.ap.set_mission_current(3)[0] is Result.ACCEPTED  # moved on from outside
     assert lp.run(30, lambda l: l.ap.mission.complete)
     assert math.hypot(lp.quad.pos[0], lp.quad.pos[1] - 10.0) < 1.5
+
+
+def _fly_order(m: mis.Mission, first) -> list[int]:
+    order = [first.seq] if first is not None else []
+    while (it := m.advance()) is not None:
+        order.append(it.seq)
+    return order
+
+
+def test_given_jumps_to_jumps_with_nothing_flown_between_then_the_mission_stops_after_ten():
+    """PX4's MAX_JUMP_ITERATION: a chain of jumps that flies nothing ends the mission with the reason,
+    at once (not after repeat x items^2 jumps under the core lock)."""
+    m = mis.Mission()
+    m.replace([jump(0, 1, 10_000), jump(1, 0, 10_000), mis.MissionItem(seq=2, frame=REL, command=mis.CMD_WAYPOINT,
+                                                                       x=1, y=1, z=5.0)])
+    assert mis.check_mission(m.items) is None
+    assert m.resume() is None and m.complete
+    assert "jumps in a row" in m.failed and m.jumps == {}
+
+
+def test_given_a_flown_mission_when_started_again_at_item_0_then_its_jumps_repeat_again():
+    wp = lambda seq: mis.MissionItem(seq=seq, frame=REL, command=mis.CMD_WAYPOINT, x=1, y=1, z=5.0)  # noqa: E731
+    m = mis.Mission()
+    m.replace([wp(0), wp(1), jump(2, 0, 2), wp(3)])
+    assert _fly_order(m, m.resume()) == [0, 1, 0, 1, 0, 1, 3] and m.complete
+    assert m.set_current(0) is None  # MISSION_START 0 / MISSION_SET_CURRENT 0 on the flown mission
+    assert _fly_order(m, m.item()) == [0, 1, 0, 1, 0, 1, 3]
+
+
+def test_given_set_current_onto_a_jump_then_followed_without_using_a_repeat():
+    wp = lambda seq: mis.MissionItem(seq=seq, frame=REL, command=mis.CMD_WAYPOINT, x=1, y=1, z=5.0)  # noqa: E731
+    m = mis.Mission()
+    m.replace([wp(0), wp(1), jump(2, 0, 1), wp(3)])
+    m.resume()
+    assert m.set_current(2) is None and m.current == 0 and m.jumps == {}
+    assert _fly_order(m, m.item()) == [0, 1, 0, 1, 3]
+
+
+def test_the_navigator_is_told_once_when_the_mission_starts_from_its_beginning_not_on_a_jump_back():
+    wp = lambda seq: mis.MissionItem(seq=seq, frame=REL, command=mis.CMD_WAYPOINT, x=1, y=1, z=5.0)  # noqa: E731
+    m = mis.Mission()
+    m.replace([wp(0), jump(1, 0, 1), wp(2)])
+    assert m.take_from_start() and not m.take_from_start()
+    m.resume()
+    assert m.advance().seq == 0 and not m.take_from_start()  # jumped back to 0: the same flight goes on
+    m.advance(), m.advance()
+    assert m.complete and m.resume().seq == 0 and m.take_from_start()  # flown again from the start

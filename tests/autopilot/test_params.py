@@ -15,7 +15,13 @@ def test_saved_changes_load_back_and_only_changes_are_kept(tmp_path):
     save_file(path, p.changed())
     assert json.loads(path.read_text()) == {"MPC_XY_CRUISE": 6.5}
     assert not path.with_name("ap.json.tmp").exists()
-    assert load_file(path) == {"MPC_XY_CRUISE": 6.5}
+    assert load_file(path) == ({"MPC_XY_CRUISE": 6.5}, [])
+
+
+def test_a_name_this_version_does_not_know_is_skipped_not_fatal(tmp_path):
+    path = tmp_path / "ap.json"
+    path.write_text(json.dumps({"MPC_XY_CRUISE": 6.5, "OLD_NAME": 1.0}))
+    assert load_file(path) == ({"MPC_XY_CRUISE": 6.5}, ["OLD_NAME"])
 
 
 @pytest.mark.parametrize("text, words", [
@@ -23,7 +29,6 @@ def test_saved_changes_load_back_and_only_changes_are_kept(tmp_path):
     ("[1, 2]", "expected a JSON object"),
     ('{"MPC_XY_CRUISE": "fast"}', "MPC_XY_CRUISE: expected a number"),
     ('{"MPC_XY_CRUISE": true}', "MPC_XY_CRUISE: expected a number"),
-    ('{"NO_SUCH": 1}', "unknown parameter 'NO_SUCH'"),
     ('{"MPC_XY_CRUISE": 1e9}', "MPC_XY_CRUISE=1000000000.0 outside"),
 ])
 def test_a_bad_file_names_the_file_and_what_is_wrong(tmp_path, text, words):
@@ -32,3 +37,18 @@ def test_a_bad_file_names_the_file_and_what_is_wrong(tmp_path, text, words):
     with pytest.raises(ValueError, match="parameters file") as exc:
         load_file(path)
     assert words in str(exc.value) and str(path) in str(exc.value)
+
+
+def test_an_older_copy_is_never_written_over_a_newer_one(tmp_path):
+    """Two links (UDP, Zenoh) set parameters at once: each copies the values under the core lock and
+    writes after it; whichever writes last, the file ends with the newest copy."""
+    from services.autopilot.adapter import AutopilotAdapter, AutopilotSettings
+    from services.common.zenoh_settings import ZenohSettings
+
+    path = tmp_path / "ap.json"
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        a = AutopilotAdapter(session, AutopilotSettings(vehicle_id=0, udp=False, params_file=str(path)),
+                             kept_params={"MPC_XY_CRUISE": 6.5})
+        a._save_params(2, {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0, "MC_PITCH_P": 7.0})
+        a._save_params(1, {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0})  # the older copy, late
+        assert json.loads(path.read_text()) == {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0, "MC_PITCH_P": 7.0}

@@ -219,8 +219,8 @@ def test_given_running_autopilot_when_a_new_run_is_announced_then_it_rebinds_and
 
 def test_given_a_params_file_when_a_parameter_is_set_then_saved_and_in_force_after_a_restart(tmp_path):
     """As PX4 SITL keeps parameters.bson: --params-file is loaded at start and rewritten on each accepted
-    PARAM_SET (the changed values only; the world's geofence is not kept); a bad file stops the start with
-    the parameter named."""
+    PARAM_SET (its values plus those set over MAVLink: not --param overrides, not the world's geofence);
+    a bad file stops the start with the parameter named."""
     import json
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -234,6 +234,7 @@ def test_given_a_params_file_when_a_parameter_is_set_then_saved_and_in_force_aft
     def start(name):
         offboard = free_udp_port()
         ap = ServiceProcess(name, ["autopilot", "--id", "0", "--run", RUN, "--connect", ep, "--params-file", str(pfile),
+                                   "--param", "MPC_TKO_SPEED=2.0",
                                    "--udp-offboard-port", str(offboard), "--udp-local-port", str(free_udp_port()),
                                    "--udp-gcs-port", "0"], log_dir=tmp_path)
         assert watch.wait_for({keys.liveliness_key("autopilot", "0")}, 60), "autopilot never became live"
