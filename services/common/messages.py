@@ -257,7 +257,7 @@ class RecorderStatus(Message):
 @dataclass
 class SafetyStatus(Message):
     """The safety monitor's answer to ``@ctl/safety/status``. Parts whose shapes are defined with their
-    code are JSON text, as in ``SafetyMetrics``: ``monitor_json`` (``SafetyCore.snapshot``: active episodes,
+    code are JSON text, as in ``SafetyMetrics``: ``monitor_json`` (``SafetyMonitor.snapshot``: active episodes,
     event counts, actions, estop_latched), ``config_json`` (the rules in force), ``metrics_json`` (the
     run metrics so far, ``RunMetrics.summary``)."""
 

@@ -513,7 +513,7 @@ class PhysicsAdapter:
         """Step a claimed lockstep step, then make the next one pending and put its sensor frames, each
         vehicle's as soon as it is computed (its autopilot starts while the next one's is built);
         contacts, telemetry and collision events go out after them, off the critical path.
-        (Applying each reply's forces as it arrives, PhysicsCore.prepare_drone from the callback, was
+        (Applying each reply's forces as it arrives, from the reply callback, was
         measured too: it costs the callback thread more than it takes off the step; not adopted.)"""
         with self._sim_lock:
             if run.closed:
@@ -549,14 +549,16 @@ class PhysicsAdapter:
                     self._fault = exc
                     self._cv.notify_all()
 
-    def _put_pending(self, run: Run, t_usec: int, items: list) -> None:
-        """Put cached frames of the step at ``t_usec`` unless it is no longer the pending one (a callback
-        may have stepped meanwhile: an autopilot must never get an older step after a newer one)."""
+    def _put_pending(self, run: Run, t_usec: int, uavs: list[int]) -> None:
+        """Put the cached frames of vehicles ``uavs`` for the step at ``t_usec`` unless it is no longer the
+        pending one (a callback may have stepped meanwhile: an autopilot must never get an older step after
+        a newer one). Under ``_sim_lock`` the pending payloads are complete (``_advance`` holds it while it
+        fills them)."""
         with self._sim_lock:
             if run.closed or run.awaiting_usec != t_usec:
                 return
-            for pub, pl in items:
-                pub.put(pl)
+            for i in uavs:
+                run.sensor_pubs[i].put(run.pending[i])
 
     def _lockstep_once(self, run: Run, stop: threading.Event) -> None:
         """The main thread's share of lockstep: start (or re-enter) the pending step, then watch it:
@@ -583,8 +585,7 @@ class PhysicsAdapter:
                         self._prepare_step(run, core.time_usec)
                 with self._cv:
                     t_offer = run.awaiting_usec
-                    offers = [(run.sensor_pubs[i], run.pending[i]) for i, lk in enumerate(links)
-                              if not lk.token_gone and not lk.answered and i in run.pending]
+                    offers = [i for i, lk in enumerate(links) if not lk.token_gone and not lk.answered]
                 self._put_pending(run, t_offer, offers)
             self._idle_clock(run)
             return
@@ -632,15 +633,11 @@ class PhysicsAdapter:
                         if now - lk.since_wall >= timeout:
                             lost.append(i)
                             continue
-                        if i not in run.pending:  # _advance is putting this step's frames right now: look
-                            # again when its re-send would be due (nobody notifies this thread after the puts)
-                            next_wake = min(next_wake, lk.since_wall + timeout, lk.sent_wall + resend_after)
-                            continue
                         if lk.resend or (not lk.resent and now - lk.sent_wall >= resend_after):
                             lk.resent = lk.resent or not lk.resend
                             lk.resend = False
                             lk.sent_wall = now
-                            resend.append((run.sensor_pubs[i], run.pending[i]))
+                            resend.append(i)
                         next_wake = min(next_wake, lk.since_wall + timeout,
                                         lk.sent_wall + resend_after if not lk.resent else next_wake)
                     for i in lost:
@@ -662,7 +659,7 @@ class PhysicsAdapter:
 
     def _open_step(self, run: Run, t_usec: int, pending: dict) -> None:
         """The step at ``t_usec`` becomes the pending one, with ``pending`` its cached payloads by vehicle
-        (``_advance`` fills it as it puts them: a re-send skips a vehicle whose payload is not there yet)."""
+        (``_advance`` fills it as it puts them, under ``_sim_lock``, which ``_put_pending`` takes)."""
         now = time.monotonic()
         with self._cv:
             run.pending = pending

@@ -101,11 +101,8 @@ class Drone:
     gps: tuple = (0.0,) * 6  # lat deg, lon deg, alt m AMSL, vn ve vd m/s
     ranges: list = field(default_factory=list)  # m; inf: nothing within range. index 0 ahead, clockwise
     updated: int = 0  # bit 0 imu, 1 baro+mag, 2 gps, 3 ranges (this step)
-    prepared_step: int = -1  # the step whose forces are applied (PhysicsCore.prepare_drone)
     ranges_usec: int = 0  # sim time of the positions the rays in ``ranges`` saw: OBSTACLE_DISTANCE's time_usec
     ranges_cast: list = field(default_factory=list)  # rays cast by end_step, reported with the next step
-    cast_step: int = -1  # the step after which ``ranges_cast`` was cast
-    cast_usec: int = 0
 
     def ang_vel_frd(self) -> tuple:
         x, y, z = rotate_t(self.rot, self.ang_vel_world)
@@ -224,7 +221,9 @@ class PhysicsCore:
         n = config.ray_count
         self._ray_dirs = [(math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n)]
         self._ray_r0 = r + 0.15
-        self._begun = -1  # the step whose gust and wakes are drawn
+        # rays are staggered: vehicle i casts after the steps k with k % every == i % every
+        self._ray_groups = [[d for d in self.drones if d.uav_id % self._every_ray == ph]
+                            for ph in range(self._every_ray)]
         pb.performCollisionDetection(physicsClientId=cid)  # build the broadphase: the first rays hit
         self._cast_rays(self.drones)
         for d in self.drones:
@@ -251,65 +250,45 @@ class PhysicsCore:
     def step(self) -> list[Contact]:
         """Advance one physics step; returns the contact starts of this step.
 
-        The same as the phases in order: ``prepare_drone`` for each vehicle (any order), ``advance``,
-        ``finish_drone`` for each vehicle (any order), ``end_step``. Lockstep runs the phases itself, so
-        that a vehicle's forces are applied as soon as its actuator reply arrives and its sensor frame
-        goes out before the next vehicle's is computed; the results are the same to the bit."""
+        The same as the phases in order: ``advance``, ``finish_drone`` for each vehicle (any order),
+        ``end_step``. Lockstep runs the phases itself, so that each vehicle's sensor frame goes out before
+        the next vehicle's is computed; the results are the same to the bit."""
         self.advance()
         for i in range(len(self.drones)):
             self.finish_drone(i)
         return self.end_step()
 
-    def _begin_step(self) -> None:
-        """Once per step, before the first vehicle's forces: the wind gust and the wakes between vehicles
-        (from the positions and thrusts of the step before)."""
-        self._begun = self.step_count
+    def advance(self) -> None:
+        """Apply every vehicle's rotor, drag and wind forces from its motor command, and step the world."""
         if self._gust is not None:
             self.wind = aero.wind_at(self.wind_steady, self._gust.sample(self.dt))
         drones = self.drones
         if len(drones) > 1 and self.step_count % self._every_wake == 0:
+            # the wakes between vehicles, from the positions and thrusts of the step before
             w = aero.wakes([d.pos for d in drones], [d.thrust_n for d in drones])
             self._wake = w if any(w) else None
-
-    def prepared(self, uav_id: int) -> bool:
-        """Whether vehicle ``uav_id``'s forces of the coming step are applied (its command is then fixed)."""
-        return self.drones[uav_id].prepared_step == self.step_count
-
-    def prepare_drone(self, uav_id: int) -> None:
-        """Apply vehicle ``uav_id``'s rotor, drag and wind forces of the coming step, from its motor command
-        as it is now; once per step (a second call does nothing)."""
-        k = self.step_count
-        d = self.drones[uav_id]
-        if d.prepared_step == k:
-            return
-        if self._begun != k:
-            self._begin_step()
-        d.prepared_step = k
-        wx, wy, wz = self.wind
-        aero.motor_lag(d.motor, d.cmd, self._alpha)
-        t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
-        ge = aero.ground_effect(d.pos[2])  # the rotors' height above the ground plane (roofs not modelled)
-        t_tot, tx, ty = t_tot * ge, tx * ge, ty * ge
-        d.thrust_n = t_tot
-        r = d.rot
-        vx, vy, vz = d.vel
         wake = self._wake
-        # airspeed: ground velocity - wind, the wind including the downwash of vehicles above
-        fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz + (wake[uav_id] if wake else 0.0)))
-        if d.grounded and t_tot < self._weight:
-            fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
-        # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world
-        cid = self.cid
-        pb.applyExternalForce(d.body, -1, (r[2] * t_tot + fx, r[5] * t_tot + fy, r[8] * t_tot + fz), d.pos,
-                              pb.WORLD_FRAME, physicsClientId=cid)
-        if tx or ty or tz:
-            pb.applyExternalTorque(d.body, -1, rotate(r, (tx, -ty, -tz)), pb.WORLD_FRAME, physicsClientId=cid)
-
-    def advance(self) -> None:
-        """Apply the forces of every vehicle not prepared yet, and step the world."""
-        for i in range(len(self.drones)):
-            self.prepare_drone(i)
-        pb.stepSimulation(physicsClientId=self.cid)
+        wx, wy, wz = self.wind
+        alpha, weight, cid = self._alpha, self._weight, self.cid
+        apply_f, apply_t, wf = pb.applyExternalForce, pb.applyExternalTorque, pb.WORLD_FRAME
+        for k, d in enumerate(drones):
+            aero.motor_lag(d.motor, d.cmd, alpha)
+            t_tot, tx, ty, tz = aero.body_wrench(aero.rotor_thrusts(d.motor))
+            ge = aero.ground_effect(d.pos[2])  # the rotors' height above the ground plane (roofs not modelled)
+            t_tot, tx, ty = t_tot * ge, tx * ge, ty * ge
+            d.thrust_n = t_tot
+            r = d.rot
+            vx, vy, vz = d.vel
+            # airspeed: ground velocity - wind, the wind including the downwash of vehicles above
+            fx, fy, fz = aero.drag_force((vx - wx, vy - wy, vz - wz + (wake[k] if wake else 0.0)))
+            if d.grounded and t_tot < weight:
+                fx = fy = 0.0  # a landed vehicle's friction holds it against the wind
+            # thrust along body +z (FLU) = third column of r; torque FRD -> FLU (x, -y, -z) -> world
+            apply_f(d.body, -1, (r[2] * t_tot + fx, r[5] * t_tot + fy, r[8] * t_tot + fz), d.pos, wf,
+                    physicsClientId=cid)
+            if tx or ty or tz:
+                apply_t(d.body, -1, rotate(r, (tx, -ty, -tz)), wf, physicsClientId=cid)
+        pb.stepSimulation(physicsClientId=cid)
         self.step_count += 1
 
     def finish_drone(self, uav_id: int) -> None:
@@ -328,14 +307,9 @@ class PhysicsCore:
         and are reported with the next step's readings (``ranges_usec``: 4 ms older), so that lockstep
         casts them after the sensor frames are out, not before."""
         events = self._contacts()
-        k = self.step_count
-        every = self._every_ray
-        due = [d for d in self.drones if d.uav_id % every == k % every]
+        due = self._ray_groups[self.step_count % self._every_ray]
         if due:
             self._cast_rays(due)
-            t = self.time_usec
-            for d in due:
-                d.cast_step, d.cast_usec = k, t
         return events
 
     def _contacts(self) -> list[Contact]:
@@ -393,9 +367,9 @@ class PhysicsCore:
             flags |= UPD_GPS
         # rays are staggered: vehicle i casts at the end of the steps k with k % every == i % every, so
         # the cost is spread over the steps (each vehicle still at ray_hz); reported one step later
-        if first or d.cast_step == k - 1:  # the rays cast after the step before become this step's reading
+        if first or (k > 1 and (k - 1 - d.uav_id) % self._every_ray == 0):  # cast by end_step(k - 1): read now
             d.ranges, d.ranges_cast = d.ranges_cast, d.ranges
-            d.ranges_usec = d.cast_usec
+            d.ranges_usec = 0 if first else (k - 1) * self.dt_us
             flags |= UPD_RANGES
         d.updated = flags
 

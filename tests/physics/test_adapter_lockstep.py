@@ -65,10 +65,11 @@ def test_stale_frames_are_not_sent_after_a_newer_step(phys):
     with a._cv:
         assert a._claim(run)
     a._advance(run)  # a callback stepped: t_old is no longer pending
-    a._put_pending(run, t_old, [(Pub(), b"old")])
+    run.sensor_pubs = [Pub() for _ in run.sensor_pubs]  # a note of what is put from here on
+    a._put_pending(run, t_old, [1])
     assert sent == []
-    a._put_pending(run, run.awaiting_usec, [(Pub(), b"new")])
-    assert sent == [b"new"]
+    a._put_pending(run, run.awaiting_usec, [1])
+    assert sent == [run.pending[1]] and run.pending[1] != run.pending[0]
 
 
 def test_a_step_that_fails_in_a_callback_stops_the_main_loop_loudly(phys, monkeypatch):

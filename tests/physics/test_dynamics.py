@@ -174,7 +174,7 @@ def test_rates_validated():
 
 
 def _trajectory(city, seed, n=2, phases=None):
-    """``phases``: (prepare order, finish order) to step through the phases instead of ``step()``."""
+    """``phases``: the vehicle order of ``finish_drone`` to step through the phases instead of ``step()``."""
     cfg = CoreConfig(seed=seed, gusts=True)
     with PhysicsCore(city, w.start_positions(city, n), cfg) as c:
         out = []
@@ -184,11 +184,8 @@ def _trajectory(city, seed, n=2, phases=None):
             if phases is None:
                 events = c.step()
             else:
-                for i in phases[0]:
-                    c.prepare_drone(i)
-                c.prepare_drone(phases[0][0])  # a second call in the same step changes nothing
                 c.advance()
-                for i in phases[1]:
+                for i in phases:
                     c.finish_drone(i)
                 events = c.end_step()
             out.append((c.drones[0].pos, c.drones[1].imu, c.drones[0].gps, tuple(c.drones[1].ranges), c.wind,
@@ -202,11 +199,11 @@ def test_core_is_deterministic_per_seed(city):
 
 
 def test_the_step_phases_in_any_vehicle_order_give_step_to_the_bit(city):
-    """Lockstep applies each vehicle's forces when its reply arrives and puts each vehicle's sensor frame
-    as soon as it is computed: whatever the order, the run is the one ``step()`` gives."""
+    """Lockstep puts each vehicle's sensor frame as soon as it is computed: whatever the order, the run is
+    the one ``step()`` gives."""
     ref = _trajectory(city, 4, n=3)
-    assert _trajectory(city, 4, n=3, phases=((2, 0, 1), (1, 2, 0))) == ref
-    assert _trajectory(city, 4, n=3, phases=((1, 2, 0), (0, 1, 2))) == ref
+    assert _trajectory(city, 4, n=3, phases=(1, 2, 0)) == ref
+    assert _trajectory(city, 4, n=3, phases=(2, 0, 1)) == ref
 
 
 def test_primitive_static_world_matches_the_sdf(city):
@@ -301,8 +298,8 @@ def test_every_ray_cast_is_reported_once_with_the_next_step_stamped_with_its_own
                     reports[i].append((d.ranges_usec, list(d.ranges)))
             c.end_step()
             for i, d in enumerate(c.drones):
-                if d.cast_step == c.step_count:
-                    casts[i].append((d.cast_usec, list(d.ranges_cast)))
+                if (c.step_count - i) % (250 // ray_hz) == 0:  # vehicle i's rays, cast by this end_step
+                    casts[i].append((c.time_usec, list(d.ranges_cast)))
                 if d.updated & core_mod.UPD_RANGES:  # read after end_step too, as real time packs its frames
                     late[i].append((d.ranges_usec, list(d.ranges)))
         every = 250 // ray_hz
