@@ -317,7 +317,7 @@ class Commander:
         else:
             self._gf_latched = False
         # offboard loss
-        if self.state is _OFFBOARD and (self.last_sp_us < 0 or now_us - self.last_sp_us > p.COM_OF_LOSS_T * 1e6):
+        if self.state is _OFFBOARD and not self.offboard_ready(now_us):
             self._failsafe(int(p.COM_OBL_ACT), "offboard setpoints lost", health)
             if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)

@@ -107,8 +107,7 @@ class Autopilot:
         self.offboard_type_mask = 0
         self._state_seen = State.DISARMED
         self._transitions_seen = 0
-        self._supervise_dt = 0.0  # dt of the control steps not supervised yet (0: none)
-        self._drawn: list = []  # (dt, motors) of those steps, for the battery
+        self._drawn: list = []  # (dt, motors) of the control steps not supervised yet, for the battery
         self._geofence_due = 1  # the step count at which supervise tests the geofence next
         self._hold_pos = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
@@ -149,7 +148,6 @@ class Autopilot:
         dt = 0.0 if dt < 0.0 else MAX_STEP_DT_S if dt > MAX_STEP_DT_S else dt
         self.now_us = t_us
         self.steps += 1
-        self._supervise_dt += dt
         est = self.est
         est.on_sensor(t_us, acc, gyro, mag, abs_pressure_hpa, fields)
         cmd = self.cmd
@@ -185,9 +183,8 @@ class Autopilot:
         """After the control steps of a sim payload (nothing if none stepped): estimator health, geofence
         (every GEOFENCE_EVERY steps), land detector, battery (each step since the last call with its own
         motor outputs) and the commander's failsafes and transitions, for the next control step."""
-        if not self._supervise_dt:
+        if not self._drawn:
             return
-        self._supervise_dt = 0.0
         est = self.est
         cmd = self.cmd
         h = self.health

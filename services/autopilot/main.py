@@ -48,11 +48,9 @@ def main(argv: list[str]) -> int:
         params = Params()
         kept: dict[str, float] = {}
         if args.params_file and Path(args.params_file).exists():
-            kept, unknown = load_file(args.params_file)
+            kept, unknown = load_file(args.params_file, params)
             for name in unknown:
                 log.warning("parameters file %s: unknown parameter %r skipped", args.params_file, name)
-            for name, value in kept.items():
-                params.set(name, value)
             log.info("parameters from %s: %s", args.params_file, kept)
         for item in args.param:
             name, _, value = item.partition("=")

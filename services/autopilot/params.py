@@ -128,17 +128,14 @@ class Params:
     def as_dict(self) -> dict[str, float]:
         return {p.name: getattr(self, p.name) for p in _TABLE}
 
-    def changed(self) -> dict[str, float]:
-        """The values that differ from the defaults."""
-        return {p.name: getattr(self, p.name) for p in _TABLE if getattr(self, p.name) != float(p.default)}
 
 
 # -- the parameters file: PX4 SITL keeps each instance's parameters (parameters.bson in its folder) over
 #    restarts; here a JSON object {name: value} of the changed ones, loaded at start, saved on each change
-def load_file(path: str | Path) -> tuple[dict[str, float], list[str]]:
-    """The parameters of a file, each checked, and the names it has that this version does not know
-    (skipped: a parameter renamed or removed by an upgrade must not stop the vehicle from starting);
-    ``ValueError`` names the file and what is wrong."""
+def load_file(path: str | Path, params: "Params") -> tuple[dict[str, float], list[str]]:
+    """Set the parameters of a file into ``params`` (each range-checked by ``Params.set``); returns them, and
+    the names it has that this version does not know (skipped: a parameter renamed or removed by an upgrade
+    must not stop the vehicle from starting). ``ValueError`` names the file and what is wrong."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -146,7 +143,6 @@ def load_file(path: str | Path) -> tuple[dict[str, float], list[str]]:
         raise ValueError(f"parameters file {path}: {exc}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"parameters file {path}: expected a JSON object of name: value")
-    probe = Params()
     values, unknown = {}, []
     for name, value in data.items():
         if name not in PARAMS:
@@ -155,7 +151,7 @@ def load_file(path: str | Path) -> tuple[dict[str, float], list[str]]:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"parameters file {path}: {name}: expected a number, got {value!r}")
         try:
-            probe.set(name, value)
+            params.set(name, value)
         except ValueError as exc:
             raise ValueError(f"parameters file {path}: {exc}") from exc
         values[name] = float(value)

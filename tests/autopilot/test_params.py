@@ -7,21 +7,20 @@ import pytest
 from services.autopilot.params import Params, load_file, save_file
 
 
-def test_saved_changes_load_back_and_only_changes_are_kept(tmp_path):
-    p = Params()
-    assert p.changed() == {}
-    p.set("MPC_XY_CRUISE", 6.5)
+def test_saved_values_load_back_into_the_parameters(tmp_path):
     path = tmp_path / "sub" / "ap.json"
-    save_file(path, p.changed())
+    save_file(path, {"MPC_XY_CRUISE": 6.5})
     assert json.loads(path.read_text()) == {"MPC_XY_CRUISE": 6.5}
     assert not path.with_name("ap.json.tmp").exists()
-    assert load_file(path) == ({"MPC_XY_CRUISE": 6.5}, [])
+    p = Params()
+    assert load_file(path, p) == ({"MPC_XY_CRUISE": 6.5}, [])
+    assert p.MPC_XY_CRUISE == 6.5
 
 
 def test_a_name_this_version_does_not_know_is_skipped_not_fatal(tmp_path):
     path = tmp_path / "ap.json"
     path.write_text(json.dumps({"MPC_XY_CRUISE": 6.5, "OLD_NAME": 1.0}))
-    assert load_file(path) == ({"MPC_XY_CRUISE": 6.5}, ["OLD_NAME"])
+    assert load_file(path, Params()) == ({"MPC_XY_CRUISE": 6.5}, ["OLD_NAME"])
 
 
 @pytest.mark.parametrize("text, words", [
@@ -35,7 +34,7 @@ def test_a_bad_file_names_the_file_and_what_is_wrong(tmp_path, text, words):
     path = tmp_path / "ap.json"
     path.write_text(text)
     with pytest.raises(ValueError, match="parameters file") as exc:
-        load_file(path)
+        load_file(path, Params())
     assert words in str(exc.value) and str(path) in str(exc.value)
 
 
