@@ -218,16 +218,21 @@ class TelemetryPacker:
 
     def forward(self, msgid: int, payload: bytes, crc_extra: int) -> bytes:
         """A message received from elsewhere (its MAVLink 2 payload), sent on as this system."""
-        frame = self._frame(msgid, payload, _REV8_1[crc_extra])
-        if self.mav.signing.sign_outgoing:  # sign it: re-pack the decoded message
-            self.mav.seq = (self.mav.seq - 1) % 256
-            return self._slow(mavlink.MAVLink(None).decode(bytearray(frame)))
-        return frame
+        if self.mav.signing.sign_outgoing:  # pymavlink signs: it packs the decoded message
+            return self._slow(decode_payload(msgid, payload, crc_extra))
+        return self._frame(msgid, payload, _REV8_1[crc_extra])
 
     def _slow(self, msg) -> bytes:
         data = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         return data
+
+
+def decode_payload(msgid: int, payload: bytes, crc_extra: int):
+    """A MAVLink 2 payload (of a message id < 2**16, as received) as pymavlink's message object."""
+    hdr = _HDR.pack(STX2, len(payload), 0, 0, 0, 0, 0, msgid, 0)
+    crc = crc_mcrf4xx(hdr[1:] + payload, crc_extra)
+    return mavlink.MAVLink(None).decode(bytearray(hdr + payload + _CRC_BYTES.pack(crc)))
 
 
 def _telemetry_spec(cls, fields: list[str]) -> tuple[struct.Struct, int, bytes]:

@@ -248,9 +248,7 @@ class MavlinkInterface:
         """The latest proximity reading (MAV_CMD_REQUEST_MESSAGE), or None before the first one."""
         if self._obstacle_body is None:
             return None
-        frame = fastmav.TelemetryPacker(mavlink.MAVLink(None)).forward(
-            _OBSTACLE_DISTANCE_ID, self._obstacle_body, _OBSTACLE_DISTANCE_CRC)
-        return mavlink.MAVLink(None).decode(bytearray(frame))
+        return fastmav.decode_payload(_OBSTACLE_DISTANCE_ID, self._obstacle_body, _OBSTACLE_DISTANCE_CRC)
 
     def _frame_global_position_int(self) -> bytes | None:
         args = self._global_position_int_fields()
