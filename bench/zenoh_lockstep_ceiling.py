@@ -32,10 +32,24 @@ def _settings(hub: str, mode: str) -> ZenohSettings:
     return ZenohSettings.from_dict({"connect": [hub], **MODES[mode]})
 
 
-def _echo(hub: str, i: int, ready, mode: str) -> None:
+def spin(us: float) -> None:
+    """Spend ``us`` microseconds of this thread's CPU time."""
+    end = time.thread_time() + us * 1e-6
+    while time.thread_time() < end:
+        pass
+
+
+def _echo(hub: str, i: int, ready, mode: str, work_us: float = 0.0) -> None:
+    """An 'autopilot': answers each sensor payload with it, after ``work_us`` of CPU (zenoh_lockstep_work)."""
     with _settings(hub, mode).open() as s:
         pub = s.declare_publisher(f"bench/act/{i}")
-        sub = s.declare_subscriber(f"bench/sensor/{i}", lambda smp: pub.put(smp.payload))
+
+        def on(sample):
+            if work_us:
+                spin(work_us)
+            pub.put(sample.payload)
+
+        sub = s.declare_subscriber(f"bench/sensor/{i}", on)
         tok = s.liveliness().declare_token(f"bench/live/{i}")
         ready.set()
         threading.Event().wait(3600)  # killed by the parent

@@ -22,38 +22,12 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from services.common.zenoh_settings import ZenohSettings  # noqa: E402
-from zenoh_lockstep_ceiling import echo_fleet  # noqa: E402  (bench/ is on sys.path: the script's folder)
-
-PEER = {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}
-
-
-def _spin(us: float) -> None:
-    end = time.thread_time() + us * 1e-6
-    while time.thread_time() < end:
-        pass
-
-
-def _echo(hub: str, i: int, ready, work_us: float) -> None:
-    with ZenohSettings.from_dict({"connect": [hub], **PEER}).open() as s:
-        pub = s.declare_publisher(f"bench/act/{i}")
-
-        def on(sample):
-            data = sample.payload.to_bytes()
-            _spin(work_us)
-            pub.put(data[:100])
-
-        sub = s.declare_subscriber(f"bench/sensor/{i}", on)
-        tok = s.liveliness().declare_token(f"bench/live/{i}")
-        ready.set()
-        threading.Event().wait(3600)  # killed by the parent
-        tok.undeclare()
-        sub.undeclare()
+from zenoh_lockstep_ceiling import _echo, _settings, echo_fleet, spin  # noqa: E402  (bench/ is on sys.path)
 
 
 def measure(drones: int, work_ph: float, work_ap: float, pipeline: bool, seconds: float) -> float:
-    with echo_fleet(drones, _echo, (work_ap,)) as hub_ep:
-        with ZenohSettings.from_dict({"connect": [hub_ep], **PEER}).open() as s:
+    with echo_fleet(drones, _echo, ("peer", work_ap)) as hub_ep:
+        with _settings(hub_ep, "peer").open() as s:
             cond = threading.Condition()
             got: set[str] = set()
             want = {f"bench/act/{i}" for i in range(drones)}
@@ -63,12 +37,12 @@ def measure(drones: int, work_ph: float, work_ap: float, pipeline: bool, seconds
 
             def step():  # the physics step: work, then the sensor payloads
                 if pipeline:
-                    _spin(work_ph * 0.4)
+                    spin(work_ph * 0.4)
                     for p in pubs:
-                        _spin(work_ph * 0.6 / drones)
+                        spin(work_ph * 0.6 / drones)
                         p.put(payload)
                 else:
-                    _spin(work_ph)
+                    spin(work_ph)
                     for p in pubs:
                         p.put(payload)
 
