@@ -38,17 +38,21 @@ from services.common.plan import MissionItem
 
 __all__ = ["MissionItem", "Mission", "check_item", "check_mission", "local_target"]
 
-CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF = 16, 20, 21, 22
-CMD_CHANGE_SPEED, CMD_DELAY = 178, 93
-CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_JUMP = 17, 19, 177
+# the dialect's MAV_CMD values, short
+CMD_WAYPOINT, CMD_RTL = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
+CMD_LAND, CMD_TAKEOFF = mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF
+CMD_CHANGE_SPEED, CMD_DELAY = mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_NAV_DELAY
+CMD_LOITER_UNLIM, CMD_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_UNLIM, mavlink.MAV_CMD_NAV_LOITER_TIME
+CMD_JUMP = mavlink.MAV_CMD_DO_JUMP
 HOLD_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM)  # fly there, then hold (param1 s; forever)
 MAX_JUMP_REPEAT = 10_000
 MAX_JUMPS_IN_A_ROW = 10  # PX4's MAX_JUMP_ITERATION: jumps followed without an item flown between
 # camera and gimbal items (as QGroundControl and MAVSDK put in a survey): accepted and passed over, as PX4
 # does on a vehicle with no camera or gimbal (it forwards them to components that are not there)
-PAYLOAD_COMMANDS = {203: "DO_DIGICAM_CONTROL", 205: "DO_MOUNT_CONTROL", 206: "DO_SET_CAM_TRIGG_DIST",
-                    214: "DO_SET_CAM_TRIGG_INTERVAL", 1000: "DO_GIMBAL_MANAGER_PITCHYAW", 2000: "IMAGE_START_CAPTURE",
-                    2001: "IMAGE_STOP_CAPTURE", 2500: "VIDEO_START_CAPTURE", 2501: "VIDEO_STOP_CAPTURE"}
+PAYLOAD_COMMANDS = frozenset(getattr(mavlink, "MAV_CMD_" + name) for name in (
+    "DO_DIGICAM_CONTROL", "DO_MOUNT_CONTROL", "DO_SET_CAM_TRIGG_DIST", "DO_SET_CAM_TRIGG_INTERVAL",
+    "DO_GIMBAL_MANAGER_PITCHYAW", "IMAGE_START_CAPTURE", "IMAGE_STOP_CAPTURE", "VIDEO_START_CAPTURE",
+    "VIDEO_STOP_CAPTURE"))
 INSTANT_COMMANDS = frozenset((CMD_CHANGE_SPEED, *PAYLOAD_COMMANDS))  # done at once, in order
 SUPPORTED_COMMANDS = frozenset((CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DELAY, CMD_LOITER_UNLIM,
                                 CMD_LOITER_TIME, CMD_JUMP, *INSTANT_COMMANDS))

@@ -25,7 +25,8 @@ class PlanError(ValueError):
     """A mission file that cannot be read; the message names the item and the field."""
 
 
-NAV_WITH_POSITION = (16, 17, 19, 21, 22)  # MAV_CMD_NAV_WAYPOINT, LOITER_UNLIM, LOITER_TIME, NAV_LAND, NAV_TAKEOFF
+NAV_WITH_POSITION = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM, mavlink.MAV_CMD_NAV_LOITER_TIME,
+                     mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF)
 
 
 @dataclass(frozen=True)
