@@ -23,6 +23,10 @@ from services.recorder.writer import TOTAL_FIELDS, McapRecording, count_table
 log = logging.getLogger("skylane.recorder")
 
 DEFAULT_QUEUE_MESSAGES = 200_000
+# The writer is woken when this many messages wait, else it looks every WRITER_PERIOD_S: one wake-up
+# (a context switch) per batch instead of one per message at the nominal 2 kHz of a 3-drone run.
+WAKE_BATCH = 256
+WRITER_PERIOD_S = 0.05
 
 
 class Sink:
@@ -49,8 +53,9 @@ class Sink:
                 self.dropped[key] = self.dropped.get(key, 0) + 1
                 p.dropped_total += 1
                 return False
-            p._queue.append((self, key, payload, log_time_ns))
-            if p._writer_waiting:
+            queue = p._queue
+            queue.append((self, key, payload, log_time_ns))
+            if p._writer_waiting and len(queue) >= WAKE_BATCH:
                 p._cond.notify()
         return True
 
@@ -151,10 +156,11 @@ class Pipeline:
     def _run(self) -> None:
         while True:
             with self._cond:
-                while not self._queue:
+                if not self._queue:
                     self._writer_waiting = True
                     self._cond.notify_all()  # wakes wait_idle
-                    self._cond.wait()
+                    while not self._queue:  # woken by a full batch or a control item, else it looks
+                        self._cond.wait(WRITER_PERIOD_S)
                 self._writer_waiting = False
                 batch, self._queue = self._queue, collections.deque()
             for item in batch:
