@@ -13,6 +13,7 @@ from services.autopilot.battery import Battery
 from services.autopilot.commander import Commander, Health, Result, State
 from services.autopilot.control import Cascade, Setpoint, check_setpoint
 from services.autopilot.estimator import Estimator
+from services.autopilot import fence
 from services.autopilot import mission as mis
 from services.autopilot.mathx import NAN
 from services.autopilot.mission import Mission
@@ -24,6 +25,7 @@ BRAKE_DECEL_MPS2 = 3.0  # hold: stop at the braking point, not the current point
 TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
 SIM_RESTART_US = 1_000_000  # sim time going back more than this: a new simulation, reset
+SEV_CRITICAL = 2  # MAV_SEVERITY_CRITICAL
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
 _DISARMED, _IDLE, _TAKEOFF, _HOLD = State.DISARMED, State.IDLE, State.TAKEOFF, State.HOLD
@@ -81,6 +83,8 @@ class Autopilot:
         self.land = LandDetector(self.p)
         self.health = Health()
         self.mission = Mission()  # kept over a reset, as PX4 keeps it in storage
+        self.fence_items: list = []  # the uploaded geofence (MAV_MISSION_TYPE_FENCE) as sent, also kept
+        self._fence_shapes: list[fence.Shape] = []
         self.restarts = 0
         self.reset()
 
@@ -121,6 +125,7 @@ class Autopilot:
         self._mis_wait_until_us = 0
         self._mis_speed = NAN  # set by DO_CHANGE_SPEED items
         self.mission.reset()
+        self._fence: fence.LocalFence | None = None  # the shapes projected on the estimator's origin
         self.steps = 0
 
     # -- sensor inputs ---------------------------------------------------------------------
@@ -214,12 +219,47 @@ class Autopilot:
         pos = self.est.pos
         x, y, z = x + be - pos[1], y + bn - pos[0], z - (bd - pos[2])
         p = self.p
+        shape = None
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M:
             h.inside_geofence, h.geofence_reason = False, f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
         elif z > p.GF_MAX_ALT_M:
             h.inside_geofence, h.geofence_reason = False, f"altitude {z:.1f} above {p.GF_MAX_ALT_M:g} m"
+        elif self._fence_shapes and (shape := self._local_fence().violated(bn, be)) is not None:
+            h.inside_geofence, h.geofence_reason = False, ("outside the " if shape.command in fence.INCLUSIONS
+                                                           else "inside the ") + shape.name
         else:
             h.inside_geofence, h.geofence_reason = True, ""
+
+    # -- the uploaded geofence -------------------------------------------------------------
+    def set_fence(self, items) -> None:
+        """A new (uploaded or cleared) geofence: valid items (``fence.check_item``, ``fence.shapes_of``)."""
+        self.fence_items = list(items)
+        self._fence_shapes, _ = fence.shapes_of(self.fence_items)
+        self._fence = None
+        if self.est.origin_set:
+            self._local_fence()
+
+    def _local_fence(self) -> fence.LocalFence:
+        """The fence on the estimator's origin (built again when that changes). As PX4, a shape that home
+        violates is dropped, and so is one that the vehicle's own position violates while it flies with a
+        breach action: each with a critical message."""
+        est = self.est
+        origin = (est.origin_lat_deg, est.origin_lon_deg)
+        f = self._fence
+        if f is not None and f.origin == origin:
+            return f
+        f = fence.LocalFence(self._fence_shapes, *origin)
+        home = self.home if self.cmd.armed else est.pos
+        f, dropped = f.without(home[0], home[1])
+        for shape in dropped:
+            self.cmd.event(SEV_CRITICAL, f"Geofence invalid, doesn't contain Home position: {shape.name} not applied")
+        if self.cmd.armed and not self.land.landed and int(self.p.GF_ACTION) != 0:
+            f, dropped = f.without(est.pos[0], est.pos[1])
+            for shape in dropped:
+                self.cmd.event(SEV_CRITICAL,
+                               f"Geofence invalid, doesn't contain current vehicle position: {shape.name} not applied")
+        self._fence = f
+        return f
 
     def _brake_point(self) -> tuple:
         pos, vel = self.est.pos, self.est.vel
@@ -290,7 +330,8 @@ class Autopilot:
     # -- missions ----------------------------------------------------------------------------
     def mission_check(self) -> str | None:
         """Why the stored mission cannot be flown from here (None: it can): PX4's feasibility checks,
-        here a position estimate and every item's target inside the geofence."""
+        here a position estimate and every item's target inside the geofence (the world's box and the
+        uploaded fence)."""
         m, est, p = self.mission, self.est, self.p
         if not m.items:
             return "no mission"
@@ -305,6 +346,8 @@ class Autopilot:
             x, y, z = e0 + e, n0 + n, est.origin_world_up_m - d
             if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M:
                 return f"item {it.seq} ({x:.0f}, {y:.0f}, {z:.0f}) m is outside the geofence"
+            if self._fence_shapes and (shape := self._local_fence().violated(n, e)) is not None:
+                return f"item {it.seq} ({x:.0f}, {y:.0f}, {z:.0f}) m violates the geofence's {shape.name}"
         return None
 
     def _item_target(self, item, home_z: float) -> tuple[float, float, float]:

@@ -8,8 +8,10 @@ https://mavlink.io/en/services/mission.html
   and after ``MAX_RETRIES`` the upload is cancelled. Another MISSION_COUNT restarts the upload.
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_REQUEST_INT(seq) -> MISSION_ITEM_INT(seq).
 * MISSION_CLEAR_ALL, MISSION_SET_CURRENT; MISSION_ITEM / MISSION_REQUEST (float coordinates) as well.
-* Geofence and rally point lists are not stored: they download empty, and an upload of one that is
-  not empty is refused with MAV_MISSION_UNSUPPORTED.
+* Geofences (MAV_MISSION_TYPE_FENCE): uploaded, checked (``fence.check_item``, ``fence.shapes_of``),
+  stored, downloaded and cleared the same way, at most ``fence.MAX_FENCE_ITEMS`` items; the autopilot
+  applies them (``Autopilot.set_fence``). Rally points are not stored: their list downloads empty, and
+  an upload of one that is not empty is refused with MAV_MISSION_UNSUPPORTED.
 * The last item sent again after the upload ended (our MISSION_ACK was lost) is answered with the ACK
   again. Items from anyone but the uploading partner are ignored (PX4 answers them with an error).
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 
+from services.autopilot import fence
 from services.autopilot import mission as mis
 from services.autopilot.commander import State
 from services.autopilot.core import Autopilot
@@ -28,7 +31,10 @@ log = logging.getLogger("skylane.autopilot.mission")
 
 RETRY_US = 1_500_000  # no item for this long (sim time): request it again
 MAX_RETRIES = 5
-TYPE_MISSION, TYPE_ALL = mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL
+TYPE_MISSION, TYPE_FENCE, TYPE_ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
+                                      mavlink.MAV_MISSION_TYPE_ALL)
+STORED_TYPES = (TYPE_MISSION, TYPE_FENCE)
+MAX_ITEMS = {TYPE_MISSION: mis.MAX_ITEMS, TYPE_FENCE: fence.MAX_FENCE_ITEMS}
 MODE_IN_MISSION, MODE_SUSPENDED = 1, 2  # MISSION_CURRENT.mission_mode (0 unknown; the field's own definition)
 
 
@@ -49,7 +55,7 @@ class MissionLink:
         self.ap = autopilot
         self.ep = ep
         self.upload: _Upload | None = None
-        self._done: tuple | None = None  # (partner, count) of the last upload stored: its ACK may be lost
+        self._done: tuple | None = None  # (partner, count, type) of the last upload stored: its ACK may be lost
         self.counts = {"uploads": 0, "uploads_failed": 0, "items_sent": 0}
 
     # -- helpers -------------------------------------------------------------------------------------
@@ -80,22 +86,23 @@ class MissionLink:
     def on_count(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
         partner = self._partner(m)
-        if mtype != TYPE_MISSION:
+        if mtype not in STORED_TYPES:
             if m.count == 0:
                 self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             else:
                 self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out,
-                          f"mission type {mtype} (fence/rally) not supported")
+                          f"mission type {mtype} (rally points) not supported")
             return
         if self.upload is not None:
             log.info("mission upload restarted by a new MISSION_COUNT")
         self.upload = None
-        if m.count > mis.MAX_ITEMS:
+        if m.count > MAX_ITEMS[mtype]:
+            what = "geofence" if mtype == TYPE_FENCE else "mission"
             self._fail(partner, mavlink.MAV_MISSION_NO_SPACE, mtype, out,
-                       f"mission of {m.count} items: at most {mis.MAX_ITEMS}")
+                       f"{what} of {m.count} items: at most {MAX_ITEMS[mtype]}")
             return
         if m.count == 0:
-            self.ap.set_mission([])
+            self._store(mtype, [])
             self.counts["uploads"] += 1
             self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             return
@@ -108,7 +115,7 @@ class MissionLink:
         u = self.upload
         partner = self._partner(m)
         mtype = getattr(m, "mission_type", TYPE_MISSION)
-        if u is None and self._done == (partner, m.seq + 1) and mtype == TYPE_MISSION:
+        if u is None and self._done == (partner, m.seq + 1, mtype):
             # the last item again: our ACK was lost, say it again (as PX4)
             self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             return
@@ -122,29 +129,39 @@ class MissionLink:
             return
         u.int_items = is_int
         item = dataclasses.replace(mis.MissionItem.from_message(m), current=0)  # the flag is kept in u.current
-        bad = mis.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
+        is_fence = u.mission_type == TYPE_FENCE
+        bad = fence.check_item(item, seq) if is_fence else mis.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
         u.items.append(item)
-        if m.current == 1:
+        if m.current == 1 and not is_fence:
             u.current = seq
         u.retries = 0
         if len(u.items) < u.count:
             self._request(out)
             return
-        bad = mis.check_mission(u.items)
+        bad = fence.shapes_of(u.items)[1] if is_fence else mis.check_mission(u.items)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
         self.upload = None
-        self._done = (u.partner, u.count)
-        self.ap.set_mission(u.items)
+        self._done = (u.partner, u.count, u.mission_type)
+        self._store(u.mission_type, u.items)
         if u.current:  # an item flagged current: the mission starts there
             self.ap.set_mission_current(u.current)
         self.counts["uploads"] += 1
-        log.info("mission of %d items stored", len(u.items))
+        log.info("%s of %d items stored", "geofence" if is_fence else "mission", len(u.items))
         self._ack(u.partner, mavlink.MAV_MISSION_ACCEPTED, u.mission_type, out)  # MISSION_CURRENT: drain()
+
+    def _store(self, mtype: int, items) -> None:
+        if mtype == TYPE_FENCE:
+            self.ap.set_fence(items)
+        else:
+            self.ap.set_mission(items)
+
+    def _items(self, mtype: int):
+        return self.ap.mission.items if mtype == TYPE_MISSION else self.ap.fence_items if mtype == TYPE_FENCE else ()
 
     def on_ack(self, m, out: list) -> None:
         """A MISSION_ACK from the partner during an upload: UNSUPPORTED to MISSION_REQUEST_INT means a
@@ -185,28 +202,32 @@ class MissionLink:
     # -- download and the rest -----------------------------------------------------------------------
     def on_request_list(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
-        n = len(self.ap.mission.items) if mtype == TYPE_MISSION else 0
+        n = len(self._items(mtype))
         p = self._partner(m)
         out.append(self.ep.pack(mavlink.MAVLink_mission_count_message(p[0], p[1], n, mtype)))
 
     def on_request(self, m, out: list) -> None:
         """MISSION_REQUEST_INT, or MISSION_REQUEST (answered in float degrees)."""
         mtype = getattr(m, "mission_type", TYPE_MISSION)
-        items = self.ap.mission.items if mtype == TYPE_MISSION else ()
+        items = self._items(mtype)
         p = self._partner(m)
         if not 0 <= m.seq < len(items):
             self._ack(p, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype, out)
             return
         it = items[m.seq]
         self.counts["items_sent"] += 1
-        out.append(self.ep.pack(it.to_message(p[0], p[1], int(m.seq == self.ap.mission.current), mtype,
+        current = int(mtype == TYPE_MISSION and m.seq == self.ap.mission.current)
+        out.append(self.ep.pack(it.to_message(p[0], p[1], current, mtype,
                                               as_int=m.get_type() == "MISSION_REQUEST_INT")))
 
     def on_clear_all(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
-        if mtype in (TYPE_MISSION, TYPE_ALL):
+        if self.upload is not None and mtype in (self.upload.mission_type, TYPE_ALL):
             self.upload = None
+        if mtype in (TYPE_MISSION, TYPE_ALL):
             self.ap.set_mission([])
+        if mtype in (TYPE_FENCE, TYPE_ALL):
+            self.ap.set_fence([])
         self._ack(self._partner(m), mavlink.MAV_MISSION_ACCEPTED, mtype, out)
 
     def on_set_current(self, m, out: list) -> None:

@@ -295,16 +295,6 @@ def test_given_a_silent_partner_when_uploading_then_re_requested_and_cancelled_a
     assert rig.mi.missions.upload is None and rig.ap.mission.items == ()
 
 
-def test_given_fence_and_rally_lists_then_empty_downloads_and_only_empty_uploads(rig):
-    fence = mavlink.MAV_MISSION_TYPE_FENCE
-    out = rig.send(mavlink.MAVLink_mission_request_list_message(1, 1, fence))
-    assert [(c.count, c.mission_type) for c in _types(out, "MISSION_COUNT")] == [(0, fence)]
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 0, fence))
-    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 4, fence))
-    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_UNSUPPORTED]
-
-
 class FlyingRig(Rig):
     """Rig's MAVLink interface on the closed loop instead (the rigid-body model flies): commands in,
     telemetry out."""

@@ -133,8 +133,9 @@ def test_pymavlink_over_udp_arms_switches_to_offboard_and_moves_the_vehicle(worl
 
 
 def test_pymavlink_over_udp_uploads_a_mission_and_the_vehicle_flies_it_in_auto_mission(world_watch):
-    """A ground station's mission upload (MISSION_COUNT / MISSION_REQUEST_INT / MISSION_ITEM_INT / MISSION_ACK),
-    AUTO.MISSION, arming: take off to 6 m, fly 2 m east (the start street), land there, auto-disarm."""
+    """A ground station's geofence and mission uploads (MISSION_COUNT / MISSION_REQUEST_INT / MISSION_ITEM_INT /
+    MISSION_ACK), AUTO.MISSION, arming: take off to 6 m, fly 2 m east (the start street), land there,
+    auto-disarm."""
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
@@ -155,19 +156,36 @@ def test_pymavlink_over_udp_uploads_a_mission_and_the_vehicle_flies_it_in_auto_m
             items = [(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 6.0),
                      (mavlink.MAV_CMD_NAV_WAYPOINT, int(lat * 1e7), int(lon * 1e7), 6.0),
                      (mavlink.MAV_CMD_NAV_LAND, int(lat * 1e7), int(lon * 1e7), 0.0)]
-            conn.mav.mission_count_send(1, 1, len(items))
-            sent, ack = [], None
-            deadline = time.monotonic() + 30
-            while ack is None and time.monotonic() < deadline:
-                m = conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=1.0)
-                if m is None:
-                    continue
-                if m.get_type() == "MISSION_ACK":
-                    ack = m
-                    break
-                cmd, x, y, z = items[m.seq]
-                conn.mav.mission_item_int_send(1, 1, m.seq, rel, cmd, 0, 1, 0, 0, 0, math.nan, x, y, z)
-                sent.append(m.seq)
+
+            def upload(items, mission_type=mavlink.MAV_MISSION_TYPE_MISSION):
+                """(cmd, lat, lon, alt, param1) items; returns the final MISSION_ACK and the seqs requested."""
+                conn.mav.mission_count_send(1, 1, len(items), mission_type)
+                sent, deadline = [], time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    m = conn.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=1.0)
+                    if m is None or m.mission_type != mission_type:
+                        continue
+                    if m.get_type() == "MISSION_ACK":
+                        return m, sent
+                    cmd, x, y, z, p1 = items[m.seq]
+                    conn.mav.mission_item_int_send(1, 1, m.seq, rel, cmd, 0, 1, p1, 0, 0, math.nan, x, y, z,
+                                                   mission_type)
+                    sent.append(m.seq)
+                return None, sent
+
+            # a geofence first (MAV_MISSION_TYPE_FENCE): 40 m around the start, a 5 m no-fly circle 20 m south
+            fence = mavlink.MAV_MISSION_TYPE_FENCE
+            south = gps_from_ned(-20.0, 0.0, gp.lat * 1e-7, gp.lon * 1e-7)
+            fence_items = [(mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, gp.lat, gp.lon, 0.0, 40.0),
+                           (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, int(south[0] * 1e7), int(south[1] * 1e7),
+                            0.0, 5.0)]
+            ack, sent = upload(fence_items, fence)
+            assert ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED, ack
+            assert sent == [0, 1]
+            conn.mav.mission_request_list_send(1, 1, fence)
+            count = conn.recv_match(type="MISSION_COUNT", blocking=True, timeout=10)
+            assert count is not None and (count.count, count.mission_type) == (2, fence)
+            ack, sent = upload([(*it, 0.0) for it in items])
             assert ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED, ack
             assert sent == [0, 1, 2]
 

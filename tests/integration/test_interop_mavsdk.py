@@ -160,3 +160,60 @@ def test_mavsdk_params_action_offboard_velocity_and_position_then_return_to_laun
     assert abs(dn) < 0.5 and de == pytest.approx(2.0, abs=0.5) and abs(dd) < 0.5
     assert out["disarmed"] and math.hypot(out["end"][0], out["end"][1]) < 1.5  # home again
     assert not last.vehicles[0].collided
+
+
+async def _geofence(port: int) -> dict:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.geofence.geofence import GeofenceAsync
+    from mavsdk.asyncio.plugins.mission.mission import MissionAsync
+    from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
+    from mavsdk.plugins.geofence.geofence import Circle, FenceType, GeofenceData, Point, Polygon
+    from mavsdk.plugins.mission.mission import MissionItem, MissionPlan
+
+    out: dict = {}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as m:
+        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await m.first_autopilot(timeout_s=30.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        tel, geo, mis = TelemetryAsync(system), GeofenceAsync(system), MissionAsync(system)
+        async for h in tel.subscribe_health():
+            if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
+                break
+        async for p in tel.subscribe_position():
+            lat0, lon0 = p.latitude_deg, p.longitude_deg
+            break
+        dlat, dlon = 1.0 / M_PER_DEG_LAT, 1.0 / (M_PER_DEG_LAT * math.cos(math.radians(lat0)))
+        square = [Point(lat0 + n * dlat, lon0 + e * dlon) for n, e in ((-40, -40), (-40, 40), (40, 40), (40, -40))]
+        no_fly = Circle(Point(lat0 + 20 * dlat, lon0), 6.0, FenceType.EXCLUSION)
+        await geo.upload_geofence(GeofenceData([Polygon(square, FenceType.INCLUSION)], [no_fly]))
+        got = await geo.download_geofence()
+        out["polygons"] = [(len(pg.points), pg.fence_type) for pg in got.polygons]
+        out["circles"] = [(c.radius, c.fence_type) for c in got.circles]
+        out["inclusion"], out["exclusion"] = FenceType.INCLUSION, FenceType.EXCLUSION
+
+        async def mission_to(north_m: float) -> str:
+            plan = MissionPlan([MissionItem(latitude_deg=lat0 + north_m * dlat, longitude_deg=lon0,
+                                            relative_altitude_m=6.0, speed_m_s=3.0, is_fly_through=False,
+                                            acceptance_radius_m=1.0)])
+            await mis.upload_mission(plan)
+            try:
+                await mis.start_mission()  # AUTO.MISSION and arming
+            except Exception as exc:  # MAVSDK's MissionError: the vehicle refused it
+                return f"refused: {exc}"
+            return "started"
+
+        out["into_no_fly"] = await mission_to(20.0)
+        out["beside_it"] = await mission_to(5.0)  # the same mission, 5 m north: outside the circle
+        await geo.clear_geofence()
+        out["after_clear"] = len((await geo.download_geofence()).circles)
+    return out
+
+
+def test_mavsdk_uploads_and_downloads_a_geofence_and_a_mission_into_its_no_fly_circle_is_refused(world_watch):
+    out, last = _run_against_a_stack(world_watch, _geofence, 120)
+    assert out["polygons"] == [(4, out["inclusion"])]
+    assert out["circles"] == [(pytest.approx(6.0), out["exclusion"])]
+    assert out["into_no_fly"].startswith("refused"), out["into_no_fly"]
+    assert out["beside_it"] == "started"
+    assert out["after_clear"] == 0

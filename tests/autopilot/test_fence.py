@@ -1,0 +1,232 @@
+"""Uploaded geofences: item checks, shapes, the MAVLink fence protocol and the breach in closed loop."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.autopilot import fence
+from services.autopilot import mission as mis
+from services.autopilot.commander import Result, State
+from services.autopilot.control import Setpoint
+from services.common import mavlink as mavdefs
+from services.common.mavlink import mavlink
+from services.common.plan import MissionItem
+from tests.autopilot.test_flight import airborne, stream
+from tests.autopilot.test_mission import _types, converged, item_at, key, upload
+
+FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+GLOBAL_INT = 5
+ORIGIN = (47.397742, 8.545594)
+
+
+def vertex(seq, north, east, command=fence.CMD_POLYGON_INCLUSION, count=4.0, origin=ORIGIN) -> MissionItem:
+    lat, lon = mavdefs.gps_from_ned(north, east, *origin)
+    return MissionItem(seq=seq, frame=GLOBAL_INT, command=command, param1=count,
+                       x=int(round(lat * 1e7)), y=int(round(lon * 1e7)))
+
+
+def square(first, half, command=fence.CMD_POLYGON_INCLUSION, centre=(0.0, 0.0), origin=ORIGIN) -> list:
+    n, e = centre
+    corners = [(n - half, e - half), (n - half, e + half), (n + half, e + half), (n + half, e - half)]
+    return [vertex(first + i, cn, ce, command, 4.0, origin) for i, (cn, ce) in enumerate(corners)]
+
+
+def circle(seq, north, east, radius, command=fence.CMD_CIRCLE_EXCLUSION, origin=ORIGIN) -> MissionItem:
+    return vertex(seq, north, east, command, radius, origin)
+
+
+def dataclass_replace(it: MissionItem, **kw) -> MissionItem:
+    return MissionItem(**{**it.__dict__, **kw})
+
+
+def local(items) -> fence.LocalFence:
+    shapes, bad = fence.shapes_of(items)
+    assert bad is None
+    return fence.LocalFence(shapes, *ORIGIN)
+
+
+# -- pure: items and shapes --------------------------------------------------------------------------
+@pytest.mark.parametrize("change, code, words", [
+    ({"seq": 3}, mavlink.MAV_MISSION_INVALID_SEQUENCE, "expected"),
+    ({"command": mis.CMD_WAYPOINT}, mavlink.MAV_MISSION_UNSUPPORTED, "not a fence command"),
+    ({"frame": 1}, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, "frame 1"),
+    ({"x": 950_000_000}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "latitude"),
+    ({"x": 0, "y": 0}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "latitude"),
+    ({"y": 1_900_000_000}, mavlink.MAV_MISSION_INVALID_PARAM6_Y, "longitude"),
+    ({"param1": 2.0}, mavlink.MAV_MISSION_INVALID_PARAM1, "vertex count"),
+    ({"param1": 3.5}, mavlink.MAV_MISSION_INVALID_PARAM1, "vertex count"),
+    ({"param1": math.nan}, mavlink.MAV_MISSION_INVALID_PARAM1, "vertex count"),
+    ({"command": fence.CMD_CIRCLE_INCLUSION, "param1": 0.0}, mavlink.MAV_MISSION_INVALID_PARAM1, "radius"),
+    ({"command": fence.CMD_CIRCLE_EXCLUSION, "param1": -5.0}, mavlink.MAV_MISSION_INVALID_PARAM1, "radius"),
+    ({"command": fence.CMD_CIRCLE_EXCLUSION, "param1": math.inf}, mavlink.MAV_MISSION_INVALID_PARAM1, "radius"),
+])
+def test_given_a_bad_fence_item_when_checked_then_its_mission_result_and_reason(change, code, words):
+    good = vertex(0, 10.0, 10.0)
+    assert fence.check_item(good, 0) is None
+    res = fence.check_item(dataclass_replace(good, **change), 0)
+    assert res is not None and res[0] == code and words in res[1]
+
+
+def test_given_polygons_circles_and_a_return_point_then_shapes_in_order_and_bad_groupings_refused():
+    ret = dataclass_replace(vertex(0, 0.0, 0.0), command=fence.CMD_RETURN_POINT, param1=0.0)
+    items = [ret] + square(1, 50.0) + [circle(5, 20.0, 0.0, 8.0)]
+    shapes, bad = fence.shapes_of(items)
+    assert bad is None
+    assert [(s.command, s.seq, len(s.vertices)) for s in shapes] == [
+        (fence.CMD_POLYGON_INCLUSION, 1, 4), (fence.CMD_CIRCLE_EXCLUSION, 5, 1)]
+    assert shapes[1].radius_m == 8.0
+    # three vertices of a polygon that says four
+    short = square(0, 50.0)[:3] + [circle(3, 20.0, 0.0, 8.0)]
+    assert fence.shapes_of(short)[1][0] == mavlink.MAV_MISSION_INVALID_PARAM1
+    assert fence.shapes_of(square(0, 50.0)[:3])[1][0] == mavlink.MAV_MISSION_INVALID_PARAM1
+    # two polygons' vertices interleaved
+    mixed = square(0, 50.0)
+    mixed[2] = dataclass_replace(mixed[2], command=fence.CMD_POLYGON_EXCLUSION)
+    assert "4 vertices" in fence.shapes_of(mixed)[1][1]
+    two_returns = [ret, dataclass_replace(ret, seq=1)]
+    assert "second return point" in fence.shapes_of(two_returns)[1][1]
+
+
+def test_inside_every_inclusion_and_outside_every_exclusion_as_px4():
+    f = local(square(0, 50.0) + [circle(4, 20.0, 0.0, 8.0)])
+    assert f.violated(0.0, 0.0) is None
+    assert f.violated(49.0, -49.0) is None
+    out = f.violated(51.0, 0.0)
+    assert out is not None and out.command == fence.CMD_POLYGON_INCLUSION and out.seq == 0
+    hole = f.violated(20.0, 7.0)
+    assert hole is not None and hole.command == fence.CMD_CIRCLE_EXCLUSION and "fence item 4" in hole.name
+    assert f.violated(20.0, 8.5) is None
+    # two inclusion shapes: inside both (PX4 tests every shape), not inside either
+    g = local(square(0, 50.0) + square(4, 50.0, centre=(60.0, 0.0)))
+    assert g.violated(30.0, 0.0) is None  # in the overlap
+    assert g.violated(0.0, 0.0) is not None and g.violated(90.0, 0.0) is not None
+    # a concave (L-shaped) exclusion polygon
+    ell = [(0, 0), (0, 30), (10, 30), (10, 10), (30, 10), (30, 0)]
+    h = local([vertex(i, n, e, fence.CMD_POLYGON_EXCLUSION, 6.0) for i, (n, e) in enumerate(ell)])
+    assert h.violated(5.0, 20.0) is not None and h.violated(20.0, 5.0) is not None
+    assert h.violated(20.0, 20.0) is None and h.violated(-1.0, 5.0) is None
+
+
+def test_without_drops_only_the_shapes_a_point_violates():
+    f = local(square(0, 50.0) + [circle(4, 0.0, 0.0, 5.0), circle(5, 30.0, 0.0, 5.0)])
+    kept, dropped = f.without(0.0, 0.0)
+    assert [s.seq for s in dropped] == [4]
+    assert [s.seq for s in kept.shapes] == [0, 5]
+    assert kept.violated(30.0, 0.0) is not None and kept.violated(0.0, 0.0) is None
+    same, none = kept.without(0.0, 0.0)
+    assert same is kept and none == []
+
+
+# -- the MAVLink fence protocol ----------------------------------------------------------------------
+def fence_items(rig) -> list:
+    o = (rig.ap.est.origin_lat_deg, rig.ap.est.origin_lon_deg)
+    ret = dataclass_replace(vertex(0, 0.0, 0.0, origin=o), command=fence.CMD_RETURN_POINT, param1=0.0, z=30.0)
+    return [ret] + square(1, 60.0, origin=o) + [circle(5, 30.0, 0.0, 10.0, origin=o)]
+
+
+def fence_item_msg(it: MissionItem, target=1):
+    return mavlink.MAVLink_mission_item_int_message(target, 1, it.seq, it.frame, it.command, 0, 1, it.param1,
+                                                    it.param2, it.param3, it.param4, it.x, it.y, it.z, FENCE)
+
+
+def upload_fence(rig, items) -> list:
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, len(items), FENCE))
+    for it in items:
+        req = _types(out, "MISSION_REQUEST_INT")
+        assert [(r.seq, r.mission_type) for r in req] == [(it.seq, FENCE)]
+        out = rig.send(fence_item_msg(it))
+    return out
+
+
+def test_given_a_fence_upload_then_acked_stored_downloaded_the_same_and_the_mission_untouched(rig):
+    mission = [item_at(rig, 0, 5.0, 5.0, 5.0)]
+    upload(rig, mission)
+    items = fence_items(rig)
+    out = upload_fence(rig, items)
+    assert [(a.type, a.mission_type) for a in _types(out, "MISSION_ACK")] == [(mavlink.MAV_MISSION_ACCEPTED, FENCE)]
+    assert [key(i) for i in rig.ap.fence_items] == [key(i) for i in items]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in mission]
+    out = rig.send(mavlink.MAVLink_mission_request_list_message(1, 1, FENCE))
+    assert [(c.count, c.mission_type) for c in _types(out, "MISSION_COUNT")] == [(len(items), FENCE)]
+    got = []
+    for seq in range(len(items)):
+        got += _types(rig.send(mavlink.MAVLink_mission_request_int_message(1, 1, seq, FENCE)), "MISSION_ITEM_INT")
+    assert [(g.seq, g.command, g.x, g.y, g.param1, g.mission_type, g.current) for g in got] == \
+        [(i.seq, i.command, i.x, i.y, i.param1, FENCE, 0) for i in items]
+    # the lost final ACK: the last item again is acknowledged again
+    again = rig.send(fence_item_msg(items[-1]))
+    assert [(a.type, a.mission_type) for a in _types(again, "MISSION_ACK")] == [(mavlink.MAV_MISSION_ACCEPTED, FENCE)]
+    # clearing the fence leaves the mission; clearing all clears both
+    rig.send(mavlink.MAVLink_mission_clear_all_message(1, 1, FENCE))
+    assert rig.ap.fence_items == [] and len(rig.ap.mission.items) == 1
+    upload_fence(rig, items)
+    rig.send(mavlink.MAVLink_mission_clear_all_message(1, 1, mavlink.MAV_MISSION_TYPE_ALL))
+    assert rig.ap.fence_items == [] and rig.ap.mission.items == ()
+
+
+def test_given_a_bad_fence_upload_then_refused_with_its_result_and_the_old_fence_kept(rig):
+    items = fence_items(rig)
+    upload_fence(rig, items)
+    bad = square(0, 40.0, origin=(rig.ap.est.origin_lat_deg, rig.ap.est.origin_lon_deg))[:3]
+    out = upload_fence(rig, bad)  # a polygon of 4 vertices with 3
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_INVALID_PARAM1]
+    assert any("4 vertices" in s.text for s in _types(out, "STATUSTEXT"))
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2, FENCE))
+    out = rig.send(fence_item_msg(dataclass_replace(items[1], seq=0, param1=2.0)))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_INVALID_PARAM1]
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, fence.MAX_FENCE_ITEMS + 1, FENCE))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_NO_SPACE]
+    assert [key(i) for i in rig.ap.fence_items] == [key(i) for i in items]
+    assert rig.mi.missions.upload is None
+
+
+def test_given_rally_points_then_an_empty_download_and_only_empty_uploads(rig):
+    rally = mavlink.MAV_MISSION_TYPE_RALLY
+    out = rig.send(mavlink.MAVLink_mission_request_list_message(1, 1, rally))
+    assert [(c.count, c.mission_type) for c in _types(out, "MISSION_COUNT")] == [(0, rally)]
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 0, rally))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 4, rally))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_UNSUPPORTED]
+
+
+# -- the fence in closed loop ------------------------------------------------------------------------
+def origin_of(lp) -> tuple[float, float]:
+    return (lp.ap.est.origin_lat_deg, lp.ap.est.origin_lon_deg)
+
+
+def test_given_an_exclusion_circle_ahead_when_flying_into_it_then_held_outside_with_the_reason():
+    lp = airborne()
+    lp.ap.set_fence([circle(0, 30.0, 0.0, 10.0, origin=origin_of(lp))])
+    sp = Setpoint(vel=(4.0, 0.0, 0.0))
+    stream(lp, sp, 0.3)
+    assert lp.ap.offboard()[0] is Result.ACCEPTED
+    assert stream(lp, sp, 15.0, until=lambda l: l.ap.cmd.state is State.HOLD)
+    assert any("geofence" in e[1] and "exclusion circle (fence item 0)" in e[1] for e in lp.ap.cmd.events)
+    lp.run(3.0)
+    n, e = lp.ap.est.pos[0], lp.ap.est.pos[1]
+    assert math.hypot(n - 30.0, e) > 10.0 - 1.0  # the braking point was tested: it stops at the edge
+
+
+def test_given_a_fence_that_does_not_contain_home_then_that_shape_is_not_applied_and_said_so():
+    lp = converged()
+    o = origin_of(lp)
+    lp.ap.set_fence(square(0, 20.0, centre=(100.0, 0.0), origin=o) + [circle(4, 60.0, 0.0, 5.0, origin=o)])
+    lp.ap.supervise()
+    texts = [t for _, t in lp.ap.cmd.events]
+    assert any("doesn't contain Home position" in t and "inclusion polygon (fence item 0)" in t for t in texts)
+    assert lp.ap.health.inside_geofence  # the polygon was dropped; the circle stays
+    assert lp.ap.arm()[0] is Result.ACCEPTED
+
+
+def test_given_a_mission_item_inside_an_exclusion_zone_then_the_mission_is_refused():
+    lp = converged()
+    o = origin_of(lp)
+    lp.ap.set_fence([circle(0, 30.0, 0.0, 10.0, origin=o)])
+    lp.ap.set_mission([item_at(lp, 0, 32.0, 2.0, 10.0)])
+    res, why = lp.ap.start_mission()
+    assert res is Result.DENIED and "item 0" in why and "exclusion circle" in why
+    lp.ap.set_mission([item_at(lp, 0, 0.0, 30.0, 10.0)])
+    assert lp.ap.mission_check() is None
