@@ -94,6 +94,8 @@ class Autopilot:
         self.p.set(name, value)
         self.ctl.update_params()
         self.battery.update_params()
+        if name == "GF_ACTION":
+            self._fence = None  # which uploaded shapes apply depends on it: decided again
 
     def reset(self) -> None:
         """Back to power-on: disarmed, estimator and battery reset."""
@@ -219,7 +221,6 @@ class Autopilot:
         pos = self.est.pos
         x, y, z = x + be - pos[1], y + bn - pos[0], z - (bd - pos[2])
         p = self.p
-        shape = None
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M:
             h.inside_geofence, h.geofence_reason = False, f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
         elif z > p.GF_MAX_ALT_M:
@@ -232,9 +233,13 @@ class Autopilot:
 
     # -- the uploaded geofence -------------------------------------------------------------
     def set_fence(self, items) -> None:
-        """A new (uploaded or cleared) geofence: valid items (``fence.check_item``, ``fence.shapes_of``)."""
+        """A new (uploaded or cleared) geofence of valid items (``fence.check_item``; ``ValueError`` with the
+        reason if ``fence.shapes_of`` refuses them)."""
+        shapes, bad = fence.shapes_of(list(items))
+        if bad is not None:
+            raise ValueError(bad[1])
         self.fence_items = list(items)
-        self._fence_shapes, _ = fence.shapes_of(self.fence_items)
+        self._fence_shapes = shapes
         self._fence = None
         if self.est.origin_set:
             self._local_fence()

@@ -92,7 +92,9 @@ def shapes_of(items) -> tuple[list[Shape], tuple[int, str] | None]:
             out.append(Shape(it.command, it.seq, ((it.lat_deg, it.lon_deg),), it.param1))
             i += 1
         else:
-            count = int(it.param1)
+            count = int(it.param1) if math.isfinite(it.param1) else 0
+            if count < 3:  # check_item refuses these: not a polygon, and no progress through the items
+                return [], (mavlink.MAV_MISSION_INVALID_PARAM1, f"fence item {it.seq}: vertex count {it.param1}")
             run = items[i:i + count]
             if len(run) < count or any(v.command != it.command or v.param1 != it.param1 for v in run):
                 return [], (mavlink.MAV_MISSION_INVALID_PARAM1,

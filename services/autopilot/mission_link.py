@@ -35,6 +35,10 @@ TYPE_MISSION, TYPE_FENCE, TYPE_ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.
                                       mavlink.MAV_MISSION_TYPE_ALL)
 STORED_TYPES = (TYPE_MISSION, TYPE_FENCE)
 MAX_ITEMS = {TYPE_MISSION: mis.MAX_ITEMS, TYPE_FENCE: fence.MAX_FENCE_ITEMS}
+
+
+def _what(mission_type: int) -> str:
+    return "geofence" if mission_type == TYPE_FENCE else "mission"
 MODE_IN_MISSION, MODE_SUSPENDED = 1, 2  # MISSION_CURRENT.mission_mode (0 unknown; the field's own definition)
 
 
@@ -68,7 +72,7 @@ class MissionLink:
         """The upload (if any) ends unstored: counted, logged, acknowledged with ``result`` and the reason."""
         self.upload = None
         self.counts["uploads_failed"] += 1
-        log.info("mission upload failed: %s", why)
+        log.info("%s upload failed: %s", _what(mission_type), why)
         self._ack(partner, result, mission_type, out, why)
 
     def _request(self, out: list) -> None:
@@ -93,8 +97,13 @@ class MissionLink:
                 self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out,
                           f"mission type {mtype} (rally points) not supported")
             return
+        if self.upload is not None and self.upload.mission_type != mtype:
+            # one transfer at a time: the running upload of the other list goes on (PX4 answers busy too)
+            self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,
+                      f"{_what(self.upload.mission_type)} upload in progress: {_what(mtype)} refused")
+            return
         if self.upload is not None:
-            log.info("mission upload restarted by a new MISSION_COUNT")
+            log.info("%s upload restarted by a new MISSION_COUNT", _what(mtype))
         self.upload = None
         if m.count > MAX_ITEMS[mtype]:
             what = "geofence" if mtype == TYPE_FENCE else "mission"
@@ -151,7 +160,7 @@ class MissionLink:
         if u.current:  # an item flagged current: the mission starts there
             self.ap.set_mission_current(u.current)
         self.counts["uploads"] += 1
-        log.info("%s of %d items stored", "geofence" if is_fence else "mission", len(u.items))
+        log.info("%s of %d items stored", _what(u.mission_type), len(u.items))
         self._ack(u.partner, mavlink.MAV_MISSION_ACCEPTED, u.mission_type, out)  # MISSION_CURRENT: drain()
 
     def _store(self, mtype: int, items) -> None:
@@ -174,7 +183,7 @@ class MissionLink:
             u.int_items = False
             self._request(out)
             return
-        log.info("mission upload cancelled by the ground station (MISSION_ACK %d)", m.type)
+        log.info("%s upload cancelled by the ground station (MISSION_ACK %d)", _what(u.mission_type), m.type)
         self.upload = None
         self.counts["uploads_failed"] += 1
 
@@ -193,7 +202,7 @@ class MissionLink:
             return out
         if u.retries >= MAX_RETRIES:
             self._fail(u.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED, u.mission_type, out,
-                       f"mission upload timed out at item {len(u.items)}")
+                       f"{_what(u.mission_type)} upload timed out at item {len(u.items)}")
             return out
         u.retries += 1
         self._request(out)

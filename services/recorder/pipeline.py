@@ -55,7 +55,7 @@ class Sink:
                 return False
             queue = p._queue
             queue.append((self, key, payload, log_time_ns))
-            if p._writer_waiting and len(queue) >= WAKE_BATCH:
+            if p._writer_waiting and len(queue) >= p.wake_batch:
                 p._cond.notify()
         return True
 
@@ -81,6 +81,7 @@ class Pipeline:
         if not isinstance(max_messages, int) or max_messages < 1:
             raise ValueError(f"queue_messages: {max_messages!r} must be an integer >= 1")
         self.max_messages = max_messages
+        self.wake_batch = min(WAKE_BATCH, max(1, max_messages // 4))  # a small queue must not fill up first
         self._open = open_recording
         self._cond = threading.Condition()
         self._queue: collections.deque = collections.deque()
@@ -99,7 +100,7 @@ class Pipeline:
     def _control(self, item: tuple) -> None:
         with self._cond:  # control items bypass the bound: they are few and must not be lost
             self._queue.append(item)
-            self._cond.notify()
+            self._cond.notify_all()  # the writer, not only a wait_idle caller
 
     def bind(self, run_id: str, scenario_json: str | None = None) -> Sink:
         """Close the current file (if any) and record ``run_id`` into a new one; returns its sink."""

@@ -230,3 +230,44 @@ def test_given_a_mission_item_inside_an_exclusion_zone_then_the_mission_is_refus
     assert res is Result.DENIED and "item 0" in why and "exclusion circle" in why
     lp.ap.set_mission([item_at(lp, 0, 0.0, 30.0, 10.0)])
     assert lp.ap.mission_check() is None
+
+
+def test_given_a_mission_upload_in_progress_when_a_fence_count_comes_then_refused_busy_and_the_upload_goes_on(rig):
+    items = [item_at(rig, 0, 5.0, 5.0, 5.0), item_at(rig, 1, 8.0, 5.0, 5.0)]
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2))
+    out = rig.send(mavlink.MAVLink_mission_item_int_message(1, 1, 0, items[0].frame, items[0].command, 0, 1, 0, 0,
+                                                            0, math.nan, items[0].x, items[0].y, items[0].z))
+    assert [r.seq for r in _types(out, "MISSION_REQUEST_INT")] == [1]
+    busy = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 0, FENCE))
+    assert [(a.type, a.mission_type) for a in _types(busy, "MISSION_ACK")] == [(mavlink.MAV_MISSION_ERROR, FENCE)]
+    out = rig.send(mavlink.MAVLink_mission_item_int_message(1, 1, 1, items[1].frame, items[1].command, 0, 1, 0, 0,
+                                                            0, math.nan, items[1].x, items[1].y, items[1].z))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in items]
+
+
+def test_given_items_that_make_no_fence_then_shapes_of_and_set_fence_refuse_them_without_hanging():
+    zero = vertex(0, 10.0, 10.0, count=0.0)
+    assert fence.shapes_of([zero])[1][0] == mavlink.MAV_MISSION_INVALID_PARAM1
+    assert fence.shapes_of([vertex(0, 1.0, 1.0, count=math.nan)])[1][0] == mavlink.MAV_MISSION_INVALID_PARAM1
+    lp = converged()
+    with pytest.raises(ValueError, match="4 vertices"):
+        lp.ap.set_fence(square(0, 50.0, origin=origin_of(lp))[:3])
+    assert lp.ap.fence_items == []
+
+
+def test_given_gf_action_changed_then_which_shapes_apply_is_decided_again():
+    lp = airborne()
+    sp = Setpoint(pos=(20.0, 0.0, -10.0))
+    stream(lp, sp, 0.3)
+    assert lp.ap.offboard()[0] is Result.ACCEPTED
+    stream(lp, sp, 10.0)  # 20 m from home
+    assert lp.ap.est.pos[0] > 18.0
+    lp.ap.set_param("GF_ACTION", 0.0)  # no breach action: a no-fly circle around the flying vehicle is kept
+    lp.ap.set_fence([circle(0, lp.ap.est.pos[0], lp.ap.est.pos[1], 5.0, origin=origin_of(lp))])
+    assert [s.seq for s in lp.ap._local_fence().shapes] == [0]
+    lp.ap.set_param("GF_ACTION", 1.0)  # hold: a fence that the vehicle violates now is not applied
+    assert lp.ap._local_fence().shapes == []
+    assert any("doesn't contain current vehicle position" in t for _, t in lp.ap.cmd.events)
+    stream(lp, sp, 1.0)
+    assert lp.ap.cmd.state is State.OFFBOARD and lp.ap.health.inside_geofence  # no breach failsafe

@@ -238,3 +238,25 @@ def test_seq_tracker_counts_missing_frames_per_sender():
     two.feed(fa[0] + fa[1])  # several frames in one payload
     two.feed(fa[3])
     assert two.gaps == 1
+
+
+def test_pipeline_writer_is_woken_by_a_batch_sized_to_the_queue_and_by_stop(tmp_path, monkeypatch):
+    """The writer sleeps WRITER_PERIOD_S between looks unless a batch (at most a quarter of the queue)
+    or a control item wakes it: with the period made a minute, only those wake-ups can write."""
+    from services.recorder import pipeline as pl
+
+    monkeypatch.setattr(pl, "WRITER_PERIOD_S", 60.0)
+    assert Pipeline(open_in_dir(tmp_path, lambda: T0)).wake_batch == pl.WAKE_BATCH
+    pipeline = Pipeline(open_in_dir(tmp_path, lambda: T0), max_messages=8)
+    assert pipeline.wake_batch == 2
+    sink = pipeline.bind("a")
+    assert pipeline.wait_idle(5.0)
+    key = keys.run_key("a", "clock")
+    for i in range(2):
+        assert sink.offer(key, codec.encode(synthetic.clock("a", i)), T0 + i)
+    assert pipeline.wait_idle(5.0), "a full batch did not wake the writer"
+    assert pipeline.status().totals["written"] == 2
+    assert sink.offer(key, codec.encode(synthetic.clock("a", 2)), T0 + 2)  # below a batch: waits
+    pipeline.stop(10.0)
+    (closed,) = pipeline.closed_files
+    assert closed.counts[key]["written"] == 3 and closed.counts[key]["dropped"] == 0
