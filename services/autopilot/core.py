@@ -15,6 +15,7 @@ from services.autopilot.control import Cascade, Setpoint, check_setpoint
 from services.autopilot.estimator import Estimator
 from services.autopilot import fence
 from services.autopilot import mission as mis
+from services.autopilot import rally
 from services.autopilot.mathx import NAN
 from services.autopilot.mission import Mission
 from services.autopilot.mixer import Mixer
@@ -85,6 +86,7 @@ class Autopilot:
         self.mission = Mission()  # kept over a reset, as PX4 keeps it in storage
         self.fence_items: list = []  # the uploaded geofence (MAV_MISSION_TYPE_FENCE) as sent, also kept
         self._fence_shapes: list[fence.Shape] = []
+        self.rally_items: list = []  # uploaded rally points (MAV_MISSION_TYPE_RALLY), also kept
         self.restarts = 0
         self.reset()
 
@@ -120,6 +122,7 @@ class Autopilot:
         self._hold_sp = None
         self._rtl_phase = ""
         self._rtl_alt_z = 0.0
+        self._rtl_dest = (0.0, 0.0, 0.0)  # local NED of the safe point RTL flies to (home or a rally point)
         self._mis_item = None  # the mission item being flown
         self._mis_phase = ""  # climb, fly, wait, approach, descend, done
         self._mis_after_climb = ""  # the phase after a climb ("next": the item was a takeoff)
@@ -299,7 +302,9 @@ class Autopilot:
             pc.vel_max_up = p.MPC_TKO_SPEED
         elif state is State.RTL:
             self._rtl_phase = "climb"
-            self._rtl_alt_z = min(est.pos[2], self.home[2] - p.RTL_RETURN_ALT)
+            self._rtl_dest = dest = self._rtl_destination()
+            # RTL_RETURN_ALT above home and above the destination, never lower than the vehicle is
+            self._rtl_alt_z = min(est.pos[2], min(self.home[2], dest[2]) - p.RTL_RETURN_ALT)
             self._hold_pos = (est.pos[0], est.pos[1], self._rtl_alt_z)
             self._hold_yaw = est.yaw
         elif state is State.OFFBOARD:
@@ -488,7 +493,8 @@ class Autopilot:
         """PX4's land speed profile on the height above home: fast above MPC_LAND_ALT1, MPC_LAND_SPEED
         below MPC_LAND_ALT2 (a rooftop below home is not known: it lands at the slow speed from ALT2)."""
         p, hp = self.p, self._hold_pos
-        h = self.home[2] - self.est.pos[2]
+        ground_z = self._rtl_dest[2] if self.cmd.state is State.RTL else self.home[2]
+        h = ground_z - self.est.pos[2]
         slow, fast = p.MPC_LAND_SPEED, max(p.MPC_LAND_SPEED, p.MPC_Z_VEL_MAX_DN)
         a1, a2 = max(p.MPC_LAND_ALT1, p.MPC_LAND_ALT2), p.MPC_LAND_ALT2
         if h >= a1:
@@ -501,23 +507,39 @@ class Autopilot:
             return Setpoint(pos=(NAN, NAN, NAN), vel=(NAN, NAN, v), acc=(0.0, 0.0, NAN), yaw=self._hold_yaw)
         return Setpoint(pos=(hp[0], hp[1], NAN), vel=(NAN, NAN, v), yaw=self._hold_yaw)
 
+    def set_rally(self, items) -> None:
+        """New (uploaded or cleared) rally points, each valid (``rally.check_item``)."""
+        self.rally_items = list(items)
+
+    def _rtl_destination(self) -> tuple[float, float, float]:
+        """The closest safe point (PX4's RTL_TYPE 0): home, or a rally point if one is closer."""
+        est = self.est
+        if not self.rally_items or not est.origin_set:
+            return self.home
+        points = [self._item_local(it, self.home[2]) for it in self.rally_items]
+        i, dest = rally.closest((est.pos[0], est.pos[1]), self.home, points)
+        if i >= 0:
+            d = math.hypot(dest[0] - est.pos[0], dest[1] - est.pos[1])
+            self.cmd.event(6, f"RTL: to rally point {self.rally_items[i].seq}, {d:.0f} m")  # MAV_SEVERITY_INFO
+        return dest
+
     def _rtl_sp(self) -> Setpoint:
-        p, est, home = self.p, self.est, self.home
+        p, est, dest = self.p, self.est, self._rtl_dest  # home or the closest rally point
         pos = est.pos
         if self._rtl_phase == "climb":
             if pos[2] <= self._rtl_alt_z + 0.5:
                 self._rtl_phase = "return"
             return Setpoint(pos=self._hold_pos, yaw=self._hold_yaw)
         if self._rtl_phase == "return":
-            if math.hypot(pos[0] - home[0], pos[1] - home[1]) <= p.NAV_ACC_RAD and math.hypot(est.vel[0], est.vel[1]) < 0.5:
+            if math.hypot(pos[0] - dest[0], pos[1] - dest[1]) <= p.NAV_ACC_RAD and math.hypot(est.vel[0], est.vel[1]) < 0.5:
                 self._rtl_phase = "descend"
-            return Setpoint(pos=(home[0], home[1], self._rtl_alt_z), yaw=self._hold_yaw)
-        target_z = home[2] - p.RTL_DESCEND_ALT
+            return Setpoint(pos=(dest[0], dest[1], self._rtl_alt_z), yaw=self._hold_yaw)
+        target_z = dest[2] - p.RTL_DESCEND_ALT
         if self._rtl_phase == "descend":
             if pos[2] >= target_z - 0.5 or self._rtl_alt_z >= target_z:
                 self._rtl_phase = "land"
-                self._hold_pos = (home[0], home[1], pos[2])
-            return Setpoint(pos=(home[0], home[1], max(target_z, self._rtl_alt_z)), yaw=self._hold_yaw)
+                self._hold_pos = (dest[0], dest[1], pos[2])
+            return Setpoint(pos=(dest[0], dest[1], max(target_z, self._rtl_alt_z)), yaw=self._hold_yaw)
         return self._land_sp()
 
     # -- commands (act on the latest sim time) ---------------------------------------------

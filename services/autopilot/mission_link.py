@@ -10,8 +10,8 @@ https://mavlink.io/en/services/mission.html
 * MISSION_CLEAR_ALL, MISSION_SET_CURRENT; MISSION_ITEM / MISSION_REQUEST (float coordinates) as well.
 * Geofences (MAV_MISSION_TYPE_FENCE): uploaded, checked (``fence.check_item``, ``fence.shapes_of``),
   stored, downloaded and cleared the same way, at most ``fence.MAX_FENCE_ITEMS`` items; the autopilot
-  applies them (``Autopilot.set_fence``). Rally points are not stored: their list downloads empty, and
-  an upload of one that is not empty is refused with MAV_MISSION_UNSUPPORTED.
+  applies them (``Autopilot.set_fence``). Rally points (MAV_MISSION_TYPE_RALLY, ``rally.check_item``)
+  the same way, at most ``rally.MAX_RALLY_ITEMS``: RTL goes to the closest of home and them.
 * The last item sent again after the upload ended (our MISSION_ACK was lost) is answered with the ACK
   again. Items from anyone but the uploading partner are ignored (PX4 answers them with an error).
 """
@@ -23,6 +23,7 @@ import logging
 
 from services.autopilot import fence
 from services.autopilot import mission as mis
+from services.autopilot import rally
 from services.autopilot.commander import State
 from services.autopilot.core import Autopilot
 from services.common.mavlink import MavEndpoint, mavlink
@@ -31,14 +32,15 @@ log = logging.getLogger("skylane.autopilot.mission")
 
 RETRY_US = 1_500_000  # no item for this long (sim time): request it again
 MAX_RETRIES = 5
-TYPE_MISSION, TYPE_FENCE, TYPE_ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
-                                      mavlink.MAV_MISSION_TYPE_ALL)
-STORED_TYPES = (TYPE_MISSION, TYPE_FENCE)
-MAX_ITEMS = {TYPE_MISSION: mis.MAX_ITEMS, TYPE_FENCE: fence.MAX_FENCE_ITEMS}
+TYPE_MISSION, TYPE_FENCE, TYPE_RALLY, TYPE_ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
+                                                  mavlink.MAV_MISSION_TYPE_RALLY, mavlink.MAV_MISSION_TYPE_ALL)
+STORED_TYPES = (TYPE_MISSION, TYPE_FENCE, TYPE_RALLY)
+MAX_ITEMS = {TYPE_MISSION: mis.MAX_ITEMS, TYPE_FENCE: fence.MAX_FENCE_ITEMS, TYPE_RALLY: rally.MAX_RALLY_ITEMS}
+_NAMES = {TYPE_MISSION: "mission", TYPE_FENCE: "geofence", TYPE_RALLY: "rally point list"}
 
 
 def _what(mission_type: int) -> str:
-    return "geofence" if mission_type == TYPE_FENCE else "mission"
+    return _NAMES.get(mission_type, f"mission type {mission_type}")
 MODE_IN_MISSION, MODE_SUSPENDED = 1, 2  # MISSION_CURRENT.mission_mode (0 unknown; the field's own definition)
 
 
@@ -94,8 +96,7 @@ class MissionLink:
             if m.count == 0:
                 self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             else:
-                self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out,
-                          f"mission type {mtype} (rally points) not supported")
+                self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out, f"mission type {mtype} not supported")
             return
         if self.upload is not None and self.upload.mission_type != mtype:
             # one transfer at a time: the running upload of the other list goes on (PX4 answers busy too)
@@ -106,9 +107,8 @@ class MissionLink:
             log.info("%s upload restarted by a new MISSION_COUNT", _what(mtype))
         self.upload = None
         if m.count > MAX_ITEMS[mtype]:
-            what = "geofence" if mtype == TYPE_FENCE else "mission"
             self._fail(partner, mavlink.MAV_MISSION_NO_SPACE, mtype, out,
-                       f"{what} of {m.count} items: at most {MAX_ITEMS[mtype]}")
+                       f"{_what(mtype)} of {m.count} items: at most {MAX_ITEMS[mtype]}")
             return
         if m.count == 0:
             self._store(mtype, [])
@@ -138,19 +138,25 @@ class MissionLink:
             return
         u.int_items = is_int
         item = dataclasses.replace(mis.MissionItem.from_message(m), current=0)  # the flag is kept in u.current
-        is_fence = u.mission_type == TYPE_FENCE
-        bad = fence.check_item(item, seq) if is_fence else mis.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
+        is_mission = u.mission_type == TYPE_MISSION
+        if is_mission:
+            bad = mis.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
+        elif u.mission_type == TYPE_FENCE:
+            bad = fence.check_item(item, seq)
+        else:
+            bad = rally.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
         u.items.append(item)
-        if m.current == 1 and not is_fence:
+        if m.current == 1 and is_mission:
             u.current = seq
         u.retries = 0
         if len(u.items) < u.count:
             self._request(out)
             return
-        bad = fence.shapes_of(u.items)[1] if is_fence else mis.check_mission(u.items)
+        bad = (mis.check_mission(u.items) if is_mission else
+               fence.shapes_of(u.items)[1] if u.mission_type == TYPE_FENCE else None)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
@@ -166,11 +172,14 @@ class MissionLink:
     def _store(self, mtype: int, items) -> None:
         if mtype == TYPE_FENCE:
             self.ap.set_fence(items)
+        elif mtype == TYPE_RALLY:
+            self.ap.set_rally(items)
         else:
             self.ap.set_mission(items)
 
     def _items(self, mtype: int):
-        return self.ap.mission.items if mtype == TYPE_MISSION else self.ap.fence_items if mtype == TYPE_FENCE else ()
+        return {TYPE_MISSION: self.ap.mission.items, TYPE_FENCE: self.ap.fence_items,
+                TYPE_RALLY: self.ap.rally_items}.get(mtype, ())
 
     def on_ack(self, m, out: list) -> None:
         """A MISSION_ACK from the partner during an upload: UNSUPPORTED to MISSION_REQUEST_INT means a
@@ -237,6 +246,8 @@ class MissionLink:
             self.ap.set_mission([])
         if mtype in (TYPE_FENCE, TYPE_ALL):
             self.ap.set_fence([])
+        if mtype in (TYPE_RALLY, TYPE_ALL):
+            self.ap.set_rally([])
         self._ack(self._partner(m), mavlink.MAV_MISSION_ACCEPTED, mtype, out)
 
     def on_set_current(self, m, out: list) -> None:

@@ -182,16 +182,6 @@ def test_given_a_bad_fence_upload_then_refused_with_its_result_and_the_old_fence
     assert rig.mi.missions.upload is None
 
 
-def test_given_rally_points_then_an_empty_download_and_only_empty_uploads(rig):
-    rally = mavlink.MAV_MISSION_TYPE_RALLY
-    out = rig.send(mavlink.MAVLink_mission_request_list_message(1, 1, rally))
-    assert [(c.count, c.mission_type) for c in _types(out, "MISSION_COUNT")] == [(0, rally)]
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 0, rally))
-    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, 4, rally))
-    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_UNSUPPORTED]
-
-
 # -- the fence in closed loop ------------------------------------------------------------------------
 def origin_of(lp) -> tuple[float, float]:
     return (lp.ap.est.origin_lat_deg, lp.ap.est.origin_lon_deg)

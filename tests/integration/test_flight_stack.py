@@ -133,7 +133,7 @@ def test_pymavlink_over_udp_arms_switches_to_offboard_and_moves_the_vehicle(worl
 
 
 def test_pymavlink_over_udp_uploads_a_mission_and_the_vehicle_flies_it_in_auto_mission(world_watch):
-    """A ground station's geofence and mission uploads (MISSION_COUNT / MISSION_REQUEST_INT / MISSION_ITEM_INT /
+    """A ground station's geofence, rally point and mission uploads (MISSION_COUNT / MISSION_REQUEST_INT / MISSION_ITEM_INT /
     MISSION_ACK), AUTO.MISSION, arming: take off to 6 m, fly 2 m east (the start street), land there,
     auto-disarm."""
     os.environ.setdefault("MAVLINK20", "1")
@@ -185,6 +185,11 @@ def test_pymavlink_over_udp_uploads_a_mission_and_the_vehicle_flies_it_in_auto_m
             conn.mav.mission_request_list_send(1, 1, fence)
             count = conn.recv_match(type="MISSION_COUNT", blocking=True, timeout=10)
             assert count is not None and (count.count, count.mission_type) == (2, fence)
+            # and a rally point 30 m north (RTL would land there from the north; the mission lands itself)
+            north = gps_from_ned(30.0, 0.0, gp.lat * 1e-7, gp.lon * 1e-7)
+            ack, sent = upload([(mavlink.MAV_CMD_NAV_RALLY_POINT, int(north[0] * 1e7), int(north[1] * 1e7), 0.0, 0.0)],
+                               mavlink.MAV_MISSION_TYPE_RALLY)
+            assert ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED, ack
             ack, sent = upload([(*it, 0.0) for it in items])
             assert ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED, ack
             assert sent == [0, 1, 2]
