@@ -22,6 +22,7 @@ from services.common.plan import MissionItem
 
 MISSION_RETRY_S = 1.0  # no answer for this long: send the last message again (MAVLink's default is 1.5 s)
 MISSION_RETRIES = 5
+MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 
 
 class ZenohMavClient:
@@ -134,47 +135,49 @@ class ZenohMavClient:
         ts, tc = getattr(m, "target_system", 0), getattr(m, "target_component", 0)
         return ts in (0, self.system_id) and tc in (0, self.component_id)
 
-    def upload_mission(self, items: list[MissionItem]) -> tuple[int, str]:
-        """The MAVLink mission upload (MISSION_COUNT, then a MISSION_ITEM_INT per request); returns the
-        vehicle's MAV_MISSION_RESULT (0 accepted) and its reason (a STATUSTEXT), or (-1, why) if it never
-        answered."""
+    def upload_mission(self, items: list[MissionItem], mission_type: int = MISSION) -> tuple[int, str]:
+        """The MAVLink mission upload (MISSION_COUNT, then a MISSION_ITEM_INT per request) of a mission,
+        geofence or rally point list (``mission_type``); returns the vehicle's MAV_MISSION_RESULT (0
+        accepted) and its reason (a STATUSTEXT), or (-1, why) if it never answered."""
         ts = self.target_system
         texts: list[str] = []
+        ours = lambda m: m.mission_type == mission_type  # noqa: E731  (an answer about this list)
         with self.tap("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "STATUSTEXT") as q:
-            msg = mavlink.MAVLink_mission_count_message(ts, 1, len(items))
-            m = self._exchange(lambda: self.send(msg), q, lambda m: True, texts)
+            msg = mavlink.MAVLink_mission_count_message(ts, 1, len(items), mission_type)
+            m = self._exchange(lambda: self.send(msg), q, ours, texts)
             while m is not None and m.get_type() != "MISSION_ACK":
                 if not 0 <= m.seq < len(items):
                     return -1, f"the vehicle asked for item {m.seq} of {len(items)}"
-                msg = dataclasses.replace(items[m.seq], seq=m.seq).to_message(ts, 1)
-                m = self._exchange(lambda: self.send(msg), q, lambda m: True, texts)
+                msg = dataclasses.replace(items[m.seq], seq=m.seq).to_message(ts, 1, mission_type=mission_type)
+                m = self._exchange(lambda: self.send(msg), q, ours, texts)
             if m is None:
                 return -1, "no answer from the vehicle"
             return int(m.type), "; ".join(texts)
 
-    def download_mission(self) -> list[MissionItem] | None:
-        """MISSION_REQUEST_LIST, then MISSION_REQUEST_INT per item; None if the vehicle stops answering."""
-        ts = self.target_system
+    def download_mission(self, mission_type: int = MISSION) -> list[MissionItem] | None:
+        """MISSION_REQUEST_LIST, then MISSION_REQUEST_INT per item, of a mission, geofence or rally point
+        list; None if the vehicle stops answering."""
+        ts, mt = self.target_system, mission_type
         with self.tap("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ACK") as q:
-            c = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_list_message(ts, 1)), q,
-                               lambda m: m.get_type() == "MISSION_COUNT")
+            c = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_list_message(ts, 1, mt)), q,
+                               lambda m: m.get_type() == "MISSION_COUNT" and m.mission_type == mt)
             if c is None:
                 return None
             out = []
             for seq in range(c.count):
-                m = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_int_message(ts, 1, seq)), q,
-                                   lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq)
+                m = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_int_message(ts, 1, seq, mt)), q,
+                                   lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq and m.mission_type == mt)
                 if m is None:
                     return None
                 out.append(MissionItem.from_message(m))
-            self.send(mavlink.MAVLink_mission_ack_message(ts, 1, mavlink.MAV_MISSION_ACCEPTED))
+            self.send(mavlink.MAVLink_mission_ack_message(ts, 1, mavlink.MAV_MISSION_ACCEPTED, mt))
             return out
 
-    def clear_mission(self) -> bool:
-        """MISSION_CLEAR_ALL; whether the vehicle acknowledged it."""
+    def clear_mission(self, mission_type: int = MISSION) -> bool:
+        """MISSION_CLEAR_ALL of one list (or MAV_MISSION_TYPE_ALL); whether the vehicle acknowledged it."""
+        msg = mavlink.MAVLink_mission_clear_all_message(self.target_system, 1, mission_type)
         with self.tap("MISSION_ACK") as q:
-            ack = self._exchange(lambda: self.send(mavlink.MAVLink_mission_clear_all_message(self.target_system, 1)),
-                                 q, lambda m: True)
+            ack = self._exchange(lambda: self.send(msg), q, lambda m: m.mission_type == mission_type)
         return ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED
 
     def command(self, command: int, *params: float) -> tuple[object | None, str]:

@@ -1,6 +1,9 @@
 """Mission items and files (pure): the one ``MissionItem`` (MISSION_ITEM_INT's fields), and QGroundControl
 ``.plan`` JSON and ``QGC WPL 110`` waypoint text (MAVProxy, QGC, Mission Planner) read into it and
-written back as WPL text.
+written back as WPL text. A .plan's ``geoFence`` (polygons and circles, inclusion or exclusion) and
+``rallyPoints`` are read too (``load_plan``), as the items QGroundControl uploads for them: one
+NAV_FENCE_POLYGON_VERTEX_* item per vertex with the vertex count in param1, one NAV_FENCE_CIRCLE_* item
+with the radius in param1, one NAV_RALLY_POINT per point (altitude above home, as QGC sends them).
 
 Only simple items are read: a QGC ComplexItem (survey, corridor scan, structure scan) is an error naming
 the item, as are a missing field, a value of the wrong type and a latitude or longitude out of range.
@@ -13,12 +16,13 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common.mavlink import mavlink
 
 WPL_HEADER = "QGC WPL 110"
+FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
 
 
 class PlanError(ValueError):
@@ -128,6 +132,85 @@ def from_qgc_plan(doc: dict) -> list[MissionItem]:
     return out
 
 
+def _latlon(v, where: str) -> tuple[int, int]:
+    if not isinstance(v, list) or len(v) < 2:
+        raise PlanError(f"{where}: must be [latitude, longitude]")
+    return _e7(_num(v[0], f"{where}.0"), 90.0, f"{where}.0 (latitude)"), _e7(_num(v[1], f"{where}.1"), 180.0,
+                                                                              f"{where}.1 (longitude)")
+
+
+def _inclusion(v, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise PlanError(f"{where}: {v!r} is not true or false")
+    return v
+
+
+def fence_from_qgc_plan(doc: dict) -> list[MissionItem]:
+    """The geofence items of a .plan (``geoFence.polygons`` then ``geoFence.circles``; none if absent)."""
+    fence = doc.get("geoFence") or {}
+    if not isinstance(fence, dict):
+        raise PlanError("geoFence: not an object")
+    out: list[MissionItem] = []
+    polygons = fence.get("polygons", [])
+    if not isinstance(polygons, list):
+        raise PlanError("geoFence.polygons: not a list")
+    for i, pg in enumerate(polygons):
+        where = f"geoFence.polygons.{i}"
+        if not isinstance(pg, dict) or not isinstance(pg.get("polygon"), list):
+            raise PlanError(f"{where}.polygon: missing or not a list")
+        vertices = pg["polygon"]
+        if len(vertices) < 3:
+            raise PlanError(f"{where}.polygon: {len(vertices)} vertices, at least 3 needed")
+        cmd = (mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION if _inclusion(pg.get("inclusion", True), f"{where}.inclusion")
+               else mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
+        for k, v in enumerate(vertices):
+            x, y = _latlon(v, f"{where}.polygon.{k}")
+            out.append(MissionItem(seq=len(out), frame=FRAME_GLOBAL, command=cmd, param1=float(len(vertices)), x=x, y=y))
+    circles = fence.get("circles", [])
+    if not isinstance(circles, list):
+        raise PlanError("geoFence.circles: not a list")
+    for i, c in enumerate(circles):
+        where = f"geoFence.circles.{i}"
+        body = c.get("circle") if isinstance(c, dict) else None
+        if not isinstance(body, dict):
+            raise PlanError(f"{where}.circle: missing or not an object")
+        x, y = _latlon(body.get("center"), f"{where}.circle.center")
+        radius = _num(body.get("radius"), f"{where}.circle.radius")
+        if not (math.isfinite(radius) and radius > 0.0):
+            raise PlanError(f"{where}.circle.radius: {body.get('radius')!r} is not a radius in m")
+        cmd = (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if _inclusion(c.get("inclusion", True), f"{where}.inclusion")
+               else mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)
+        out.append(MissionItem(seq=len(out), frame=FRAME_GLOBAL, command=cmd, param1=radius, x=x, y=y))
+    return out
+
+
+def rally_from_qgc_plan(doc: dict) -> list[MissionItem]:
+    """The rally point items of a .plan (``rallyPoints.points``: [lat, lon, alt above home]; none if absent)."""
+    rally = doc.get("rallyPoints") or {}
+    points = rally.get("points", []) if isinstance(rally, dict) else None
+    if not isinstance(points, list):
+        raise PlanError("rallyPoints.points: not a list")
+    out = []
+    for i, pt in enumerate(points):
+        where = f"rallyPoints.points.{i}"
+        x, y = _latlon(pt, where)
+        alt = _num(pt[2], f"{where}.2 (altitude)") if len(pt) > 2 else 0.0
+        out.append(MissionItem(seq=i, frame=FRAME_GLOBAL_RELATIVE_ALT, command=mavlink.MAV_CMD_NAV_RALLY_POINT,
+                               x=x, y=y, z=alt))
+    return out
+
+
+@dataclass(frozen=True)
+class PlanFile:
+    """What a mission file holds: the mission, and for a .plan its geofence and rally points (``has_fence_rally``:
+    a .plan, whose upload also replaces the vehicle's fence and rally points, as QGroundControl's does)."""
+
+    mission: list[MissionItem]
+    fence: list[MissionItem] = field(default_factory=list)
+    rally: list[MissionItem] = field(default_factory=list)
+    has_fence_rally: bool = False
+
+
 def from_wpl(text: str) -> list[MissionItem]:
     """Items of a ``QGC WPL 110`` file: seq current frame command p1 p2 p3 p4 lat lon alt autocontinue."""
     lines = [ln for ln in text.splitlines() if ln.strip()]
@@ -153,15 +236,20 @@ def from_wpl(text: str) -> list[MissionItem]:
 
 
 def load(path: str | Path) -> list[MissionItem]:
-    """A .plan (JSON) or WPL file, by its content."""
+    """The mission of a .plan (JSON) or WPL file, by its content."""
+    return load_plan(path).mission
+
+
+def load_plan(path: str | Path) -> PlanFile:
+    """A .plan (JSON: mission, geofence, rally points) or WPL file (a mission), by its content."""
     text = Path(path).read_text()
     if text.lstrip().startswith("{"):
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
             raise PlanError(f"{path}: not JSON: {exc}") from None
-        return from_qgc_plan(doc)
-    return from_wpl(text)
+        return PlanFile(from_qgc_plan(doc), fence_from_qgc_plan(doc), rally_from_qgc_plan(doc), True)
+    return PlanFile(from_wpl(text))
 
 
 def to_wpl(items: list[MissionItem]) -> str:

@@ -2,9 +2,12 @@
 that reaches the hub (no UDP port needed), with the MAVLink mission protocol the autopilot speaks.
 
     skylane mission upload PLAN --uav 0 [--start]      # a QGroundControl .plan or a QGC WPL 110 file
-    skylane mission download --uav 0 [--out FILE]      # as QGC WPL 110 text
+    skylane mission download --uav 0 [--type mission|fence|rally] [--out FILE]   # as QGC WPL 110 text
     skylane mission start --uav 0 [--first N]          # MAV_CMD_MISSION_START: AUTO.MISSION, arms
-    skylane mission clear --uav 0
+    skylane mission clear --uav 0 [--type mission|fence|rally|all]
+
+A .plan's geofence and rally points are uploaded with its mission, as QGroundControl does (an empty
+section clears the vehicle's list); a WPL file holds a mission only.
 
 Exit status: 0 done, 1 refused or unanswered by the vehicle, 2 bad arguments or a bad mission file.
 """
@@ -21,6 +24,21 @@ from services.common.mavlink import mavlink
 from services.common.zenoh_settings import SettingsError, ZenohSettings
 
 log = logging.getLogger("skylane.mission")
+TYPES = {"mission": mavlink.MAV_MISSION_TYPE_MISSION, "fence": mavlink.MAV_MISSION_TYPE_FENCE,
+         "rally": mavlink.MAV_MISSION_TYPE_RALLY, "all": mavlink.MAV_MISSION_TYPE_ALL}
+
+
+def _upload(client: ZenohMavClient, items, mission_type: int, what: str) -> bool:
+    result, why = client.upload_mission(items, mission_type)
+    if result < 0:
+        print(f"{what} upload failed: {why}", file=sys.stderr)
+        return False
+    if result != mavlink.MAV_MISSION_ACCEPTED:
+        entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
+        name = entry.name if entry is not None else str(result)
+        print(f"{what} upload refused: {name}{': ' + why if why else ''}", file=sys.stderr)
+        return False
+    return True
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-s", type=float, default=30.0,
                    help="start: keep asking this long while the vehicle is not ready to arm (default 30)")
     p.add_argument("--out", help="download: write the WPL text here instead of stdout")
+    p.add_argument("--type", default="mission", choices=tuple(TYPES),
+                   help="download, clear: which list (default mission; all: clear every list)")
     ZenohSettings.add_arguments(p)
     p.add_argument("--log-level", default="WARNING")
     return p
@@ -57,14 +77,16 @@ def main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     runtime.setup_logging(args.log_level)
-    items = None
+    doc = None
     try:
         zsettings = ZenohSettings.from_args(args)
         keys.uav_key(args.run, args.uav, "mavlink_in")  # a bad run id or vehicle id fails here
         if args.action == "upload":
             if not args.plan:
                 parser.error("upload needs a mission file")
-            items = plan.load(args.plan)
+            doc = plan.load_plan(args.plan)
+        if args.action == "download" and args.type == "all":
+            parser.error("download takes one list: --type mission, fence or rally")
     except (SettingsError, keys.KeyError_, plan.PlanError, OSError) as exc:
         print(f"skylane mission: {exc}", file=sys.stderr)
         return 2
@@ -72,21 +94,21 @@ def main(argv: list[str]) -> int:
         client = ZenohMavClient(session, args.run, args.uav)
         try:
             if args.action == "upload":
-                result, why = client.upload_mission(items)
-                if result < 0:
-                    print(f"mission upload failed: {why}", file=sys.stderr)
+                if doc.has_fence_rally:  # first, so that the mission is checked against the plan's fence
+                    if not _upload(client, doc.fence, TYPES["fence"], "geofence"):
+                        return 1
+                    print(f"geofence of {len(doc.fence)} items uploaded to vehicle {args.uav}")
+                    if not _upload(client, doc.rally, TYPES["rally"], "rally point"):
+                        return 1
+                    print(f"{len(doc.rally)} rally points uploaded to vehicle {args.uav}")
+                if not _upload(client, doc.mission, TYPES["mission"], "mission"):
                     return 1
-                if result != mavlink.MAV_MISSION_ACCEPTED:
-                    entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
-                    name = entry.name if entry is not None else str(result)
-                    print(f"mission upload refused: {name}{': ' + why if why else ''}", file=sys.stderr)
-                    return 1
-                print(f"mission of {len(items)} items uploaded to vehicle {args.uav}")
+                print(f"mission of {len(doc.mission)} items uploaded to vehicle {args.uav}")
                 return _start(client, args.first, args.wait_s) if args.start else 0
             if args.action == "download":
-                got = client.download_mission()
+                got = client.download_mission(TYPES[args.type])
                 if got is None:
-                    print("mission download: no answer from the vehicle", file=sys.stderr)
+                    print(f"{args.type} download: no answer from the vehicle", file=sys.stderr)
                     return 1
                 text = plan.to_wpl(got)
                 if args.out:
@@ -97,10 +119,10 @@ def main(argv: list[str]) -> int:
                 return 0
             if args.action == "start":
                 return _start(client, args.first, args.wait_s)
-            if not client.clear_mission():
-                print("mission clear: not acknowledged", file=sys.stderr)
+            if not client.clear_mission(TYPES[args.type]):
+                print(f"{args.type} clear: not acknowledged", file=sys.stderr)
                 return 1
-            print("mission cleared")
+            print(f"{args.type} cleared")
             return 0
         finally:
             client.close()

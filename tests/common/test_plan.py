@@ -79,3 +79,58 @@ def test_given_a_latitude_out_of_range_then_a_plan_error_not_a_crash(lat):
         plan.from_qgc_plan(doc)
     with pytest.raises(plan.PlanError, match="line 2: latitude"):
         plan.from_wpl(f"QGC WPL 110\n0\t0\t3\t16\t0\t0\t0\t0\t{lat}\t8.5\t6\t1\n")
+
+
+FENCED = {**json.loads(json.dumps(QGC)),
+          "geoFence": {"version": 2,
+                       "polygons": [{"inclusion": True, "version": 1,
+                                     "polygon": [[47.3970, 8.5450], [47.3970, 8.5470], [47.3990, 8.5470],
+                                                 [47.3990, 8.5450]]},
+                                    {"inclusion": False, "version": 1,
+                                     "polygon": [[47.3980, 8.5455], [47.3980, 8.5460], [47.3985, 8.5458]]}],
+                       "circles": [{"inclusion": False, "version": 1,
+                                    "circle": {"center": [47.3975, 8.5462], "radius": 12.5}}]},
+          "rallyPoints": {"version": 2, "points": [[47.3972, 8.5452, 0.0], [47.3988, 8.5468, 15.0]]}}
+
+
+def test_given_a_qgc_plan_with_a_geofence_and_rally_points_then_the_items_qgc_uploads(tmp_path):
+    f = tmp_path / "fenced.plan"
+    f.write_text(json.dumps(FENCED))
+    doc = plan.load_plan(f)
+    assert doc.has_fence_rally and len(doc.mission) == 3
+    incl, excl = 5001, 5002
+    assert [(i.seq, i.command, i.param1) for i in doc.fence] == \
+        [(k, incl, 4.0) for k in range(4)] + [(4 + k, excl, 3.0) for k in range(3)] + [(7, 5004, 12.5)]
+    assert all(i.frame == 0 for i in doc.fence)
+    assert (doc.fence[2].x, doc.fence[2].y) == (473_990_000, 85_470_000)
+    assert (doc.fence[7].x, doc.fence[7].y) == (473_975_000, 85_462_000)
+    assert [(i.seq, i.command, i.frame, i.x, i.y, i.z) for i in doc.rally] == [
+        (0, 5100, 3, 473_972_000, 85_452_000, 0.0), (1, 5100, 3, 473_988_000, 85_468_000, 15.0)]
+    # an empty section (as QGC writes it) is an empty list; a WPL file has neither
+    empty = plan.load_plan(_write(tmp_path / "empty.plan", QGC))
+    assert empty.has_fence_rally and empty.fence == [] and empty.rally == []
+    wpl = tmp_path / "m.txt"
+    wpl.write_text(plan.to_wpl(doc.mission))
+    w = plan.load_plan(wpl)
+    assert not w.has_fence_rally and len(w.mission) == 3 and w.fence == []
+
+
+def _write(path, doc):
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda d: d["geoFence"]["polygons"][1]["polygon"].pop(), "geoFence.polygons.1.polygon: 2 vertices"),
+    (lambda d: d["geoFence"]["polygons"][0]["polygon"][2].__setitem__(0, 95.0), "geoFence.polygons.0.polygon.2.0"),
+    (lambda d: d["geoFence"]["polygons"][0].update(inclusion="yes"), "geoFence.polygons.0.inclusion"),
+    (lambda d: d["geoFence"]["circles"][0]["circle"].pop("radius"), "geoFence.circles.0.circle.radius"),
+    (lambda d: d["geoFence"]["circles"][0].pop("circle"), "geoFence.circles.0.circle"),
+    (lambda d: d["rallyPoints"]["points"][1].__setitem__(2, "high"), "rallyPoints.points.1.2"),
+    (lambda d: d["rallyPoints"].update(points={}), "rallyPoints.points"),
+])
+def test_given_a_bad_geofence_or_rally_section_then_the_error_names_it(tmp_path, change, words):
+    doc = json.loads(json.dumps(FENCED))
+    change(doc)
+    with pytest.raises(plan.PlanError, match=words.replace(".", r"\.")):
+        plan.load_plan(_write(tmp_path / "bad.plan", doc))

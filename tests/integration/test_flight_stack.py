@@ -237,7 +237,8 @@ def test_lockstep_goes_on_after_one_autopilot_is_killed(world_watch):
 
 def test_skylane_mission_cli_uploads_a_qgc_plan_over_zenoh_starts_it_and_downloads_it(world_watch, tmp_path):
     """`skylane mission` as its own process, over Zenoh only (no UDP): a QGroundControl .plan (take off
-    to 6 m, 2 m east, land there), started (MISSION_START arms), then downloaded back as WPL."""
+    to 6 m, 2 m east, land there; a geofence and a rally point with it), started (MISSION_START arms),
+    then mission, fence and rally points downloaded back as WPL."""
     import json
     import subprocess
     import sys
@@ -257,16 +258,24 @@ def test_skylane_mission_cli_uploads_a_qgc_plan_over_zenoh_starts_it_and_downloa
         lat, lon = gps_from_ned(0.0, 2.0, gp.lat * 1e-7, gp.lon * 1e-7)
         item = lambda cmd, frame, p: {"type": "SimpleItem", "command": cmd, "frame": frame,  # noqa: E731
                                       "autoContinue": True, "params": p}
+        home = (gp.lat * 1e-7, gp.lon * 1e-7)
+        corners = [gps_from_ned(n, e, *home) for n, e in ((-30, -30), (-30, 30), (30, 30), (30, -30))]
+        no_fly = gps_from_ned(-15.0, 0.0, *home)
+        rally_pt = gps_from_ned(20.0, 0.0, *home)
         doc = {"fileType": "Plan", "version": 1, "mission": {"items": [
             item(22, 3, [0, 0, 0, None, 0, 0, 6]),
             item(16, 3, [0, 0, 0, None, lat, lon, 6]),
-            item(21, 3, [0, 0, 0, None, lat, lon, 0])]}}
+            item(21, 3, [0, 0, 0, None, lat, lon, 0])]},
+            "geoFence": {"version": 2, "polygons": [{"inclusion": True, "polygon": [list(c) for c in corners]}],
+                         "circles": [{"inclusion": False, "circle": {"center": list(no_fly), "radius": 5.0}}]},
+            "rallyPoints": {"version": 2, "points": [[*rally_pt, 0.0]]}}
         f = tmp_path / "east.plan"
         f.write_text(json.dumps(doc))
         cli = [sys.executable, "-m", "services.cli", "mission"]
         zargs = ["--uav", "0", "--run", stack.cfg.run, "--connect", stack.cfg.hub_listen[0]]
         up = subprocess.run(cli + ["upload", str(f), "--start"] + zargs, capture_output=True, text=True, timeout=60)
         assert up.returncode == 0, up.stderr
+        assert "geofence of 5 items uploaded" in up.stdout and "1 rally points uploaded" in up.stdout
         assert "3 items uploaded" in up.stdout and "mission started" in up.stdout
         assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] - start[2] > 5.0, 60), "did not take off"
         assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] < 0.5 and ws.vehicles[0].pos_enu_m[0] > start[0] + 1.0,
@@ -278,6 +287,18 @@ def test_skylane_mission_cli_uploads_a_qgc_plan_over_zenoh_starts_it_and_downloa
         rows = [r.split("\t") for r in down.stdout.strip().splitlines()]
         assert rows[0] == ["QGC WPL 110"] and [r[3] for r in rows[1:]] == ["22", "16", "21"]
         assert abs(float(rows[2][8]) - lat) < 1e-6
+        fence_rows = subprocess.run(cli + ["download", "--type", "fence"] + zargs, capture_output=True, text=True,
+                                    timeout=60)
+        assert fence_rows.returncode == 0, fence_rows.stderr
+        assert [r.split("\t")[3] for r in fence_rows.stdout.strip().splitlines()[1:]] == ["5001"] * 4 + ["5004"]
+        rally_rows = subprocess.run(cli + ["download", "--type", "rally"] + zargs, capture_output=True, text=True,
+                                    timeout=60)
+        assert [r.split("\t")[3] for r in rally_rows.stdout.strip().splitlines()[1:]] == ["5100"]
+        cleared = subprocess.run(cli + ["clear", "--type", "all"] + zargs, capture_output=True, text=True, timeout=60)
+        assert cleared.returncode == 0 and "all cleared" in cleared.stdout, cleared.stderr
+        after = subprocess.run(cli + ["download", "--type", "fence"] + zargs, capture_output=True, text=True,
+                               timeout=60)
+        assert after.stdout.strip().splitlines() == ["QGC WPL 110"]
         bad = tmp_path / "bad.plan"
         bad.write_text(json.dumps({"fileType": "Plan", "mission": {"items": [item(16, 1, [0] * 7)]}}))
         refused = subprocess.run(cli + ["upload", str(bad)] + zargs, capture_output=True, text=True, timeout=60)
