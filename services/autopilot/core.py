@@ -512,15 +512,31 @@ class Autopilot:
         self.rally_items = list(items)
 
     def _rtl_destination(self) -> tuple[float, float, float]:
-        """The closest safe point (PX4's RTL_TYPE 0): home, or a rally point if one is closer."""
-        est = self.est
+        """The closest safe point (PX4's RTL_TYPE 0): home, or a rally point if one is closer. A rally
+        point whose ground is not within -50 m .. GF_MAX_ALT_M of home, or that lies outside the geofence,
+        is passed over with a warning (a wrong altitude would descend into the ground or climb away)."""
+        est, p, home = self.est, self.p, self.home
         if not self.rally_items or not est.origin_set:
-            return self.home
-        points = [self._item_local(it, self.home[2]) for it in self.rally_items]
-        i, dest = rally.closest((est.pos[0], est.pos[1]), self.home, points)
+            return home
+        n0, e0 = est.origin_world_ne
+        usable, items = [], []
+        for it in self.rally_items:
+            n, e, d = self._item_local(it, home[2])
+            why = ""
+            if not -50.0 <= home[2] - d <= p.GF_MAX_ALT_M:
+                why = f"its ground {home[2] - d:.0f} m above home is out of range"
+            elif abs(e0 + e) > p.GF_MAX_XY_M or abs(n0 + n) > p.GF_MAX_XY_M or (
+                    self._fence_shapes and self._local_fence().violated(n, e) is not None):
+                why = "it is outside the geofence"
+            if why:
+                self.cmd.event(4, f"RTL: rally point {it.seq} passed over: {why}")  # MAV_SEVERITY_WARNING
+                continue
+            usable.append((n, e, d))
+            items.append(it)
+        i, dest = rally.closest((est.pos[0], est.pos[1]), home, usable)
         if i >= 0:
-            d = math.hypot(dest[0] - est.pos[0], dest[1] - est.pos[1])
-            self.cmd.event(6, f"RTL: to rally point {self.rally_items[i].seq}, {d:.0f} m")  # MAV_SEVERITY_INFO
+            dist = math.hypot(dest[0] - est.pos[0], dest[1] - est.pos[1])
+            self.cmd.event(6, f"RTL: to rally point {items[i].seq}, {dist:.0f} m")  # MAV_SEVERITY_INFO
         return dest
 
     def _rtl_sp(self) -> Setpoint:
@@ -536,7 +552,8 @@ class Autopilot:
             return Setpoint(pos=(dest[0], dest[1], self._rtl_alt_z), yaw=self._hold_yaw)
         target_z = dest[2] - p.RTL_DESCEND_ALT
         if self._rtl_phase == "descend":
-            if pos[2] >= target_z - 0.5 or self._rtl_alt_z >= target_z:
+            # the ground higher than the point said (a landed vehicle): land from here, motors to idle
+            if pos[2] >= target_z - 0.5 or self._rtl_alt_z >= target_z or self.land.landed:
                 self._rtl_phase = "land"
                 self._hold_pos = (dest[0], dest[1], pos[2])
             return Setpoint(pos=(dest[0], dest[1], max(target_z, self._rtl_alt_z)), yaw=self._hold_yaw)

@@ -124,3 +124,30 @@ def test_given_a_rally_point_on_a_roof_when_returning_then_it_stays_return_alt_a
     want = lp.ap.home[2] - 8.0 - lp.ap.p.RTL_RETURN_ALT
     assert lp.ap._rtl_alt_z == pytest.approx(min(lp.ap.est.pos[2], want))
     assert lp.ap._rtl_dest[2] == pytest.approx(lp.ap.home[2] - 8.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("bad, words", [
+    (lambda lp: MissionItem(**{**point(lp, 0, 20.0, 0.0).__dict__, "frame": 5, "z": 0.0}), "out of range"),  # AMSL 0 m
+    (lambda lp: MissionItem(**{**point(lp, 0, 20.0, 0.0).__dict__, "frame": 5, "z": 5000.0}), "out of range"),
+    (lambda lp: point(lp, 0, 130.0, 0.0), "outside the geofence"),  # beyond the world's 100 m box
+])
+def test_given_a_rally_point_with_an_impossible_altitude_or_outside_the_fence_then_rtl_goes_home(bad, words):
+    lp = airborne()
+    lp.ap.set_rally([bad(lp)])
+    fly_to(lp, 15.0, 0.0)  # nearer the bad point than home
+    assert lp.ap.rtl()[0] is Result.ACCEPTED
+    assert any("rally point 0 passed over" in t and words in t for _, t in lp.ap.cmd.events)
+    assert lp.run(60, lambda l: l.ap.cmd.state is State.DISARMED), "never landed and disarmed"
+    assert math.hypot(lp.quad.pos[0], lp.quad.pos[1]) < 1.0
+
+
+def test_given_a_rally_point_in_an_uploaded_no_fly_zone_then_it_is_passed_over():
+    from tests.autopilot.test_fence import circle, origin_of
+
+    lp = airborne()
+    lp.ap.set_fence([circle(0, 40.0, 0.0, 6.0, origin=origin_of(lp))])
+    lp.ap.set_rally([point(lp, 0, 40.0, 0.0), point(lp, 1, 20.0, 40.0)])
+    fly_to(lp, 30.0, 15.0)  # rally point 0 would be the closest (18 m; 1: 27 m, home: 34 m)
+    assert lp.ap.rtl()[0] is Result.ACCEPTED
+    texts = [t for _, t in lp.ap.cmd.events]
+    assert any("rally point 0 passed over" in t for t in texts) and any("to rally point 1" in t for t in texts)
