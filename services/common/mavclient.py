@@ -156,18 +156,19 @@ class ZenohMavClient:
 
     def download_mission(self, mission_type: int = MISSION) -> list[MissionItem] | None:
         """MISSION_REQUEST_LIST, then MISSION_REQUEST_INT per item, of a mission, geofence or rally point
-        list; None if the vehicle stops answering."""
+        list; None if the vehicle refuses it (MISSION_ACK) or stops answering."""
         ts, mt = self.target_system, mission_type
         with self.tap("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ACK") as q:
             c = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_list_message(ts, 1, mt)), q,
-                               lambda m: m.get_type() == "MISSION_COUNT" and m.mission_type == mt)
-            if c is None:
+                               lambda m: m.get_type() != "MISSION_ITEM_INT" and m.mission_type == mt)  # or a refusal
+            if c is None or c.get_type() != "MISSION_COUNT":
                 return None
             out = []
             for seq in range(c.count):
                 m = self._exchange(lambda: self.send(mavlink.MAVLink_mission_request_int_message(ts, 1, seq, mt)), q,
-                                   lambda m: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq and m.mission_type == mt)
-                if m is None:
+                                   lambda m: m.mission_type == mt and (m.get_type() == "MISSION_ACK" or (
+                                       m.get_type() == "MISSION_ITEM_INT" and m.seq == seq)))
+                if m is None or m.get_type() != "MISSION_ITEM_INT":
                     return None
                 out.append(MissionItem.from_message(m))
             self.send(mavlink.MAVLink_mission_ack_message(ts, 1, mavlink.MAV_MISSION_ACCEPTED, mt))
@@ -177,7 +178,8 @@ class ZenohMavClient:
         """MISSION_CLEAR_ALL of one list (or MAV_MISSION_TYPE_ALL); whether the vehicle acknowledged it."""
         msg = mavlink.MAVLink_mission_clear_all_message(self.target_system, 1, mission_type)
         with self.tap("MISSION_ACK") as q:
-            ack = self._exchange(lambda: self.send(msg), q, lambda m: m.mission_type == mission_type)
+            ack = self._exchange(lambda: self.send(msg), q,
+                                 lambda m: m.mission_type == mission_type or mission_type == mavlink.MAV_MISSION_TYPE_ALL)
         return ack is not None and ack.type == mavlink.MAV_MISSION_ACCEPTED
 
     def command(self, command: int, *params: float) -> tuple[object | None, str]:

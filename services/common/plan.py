@@ -1,9 +1,10 @@
 """Mission items and files (pure): the one ``MissionItem`` (MISSION_ITEM_INT's fields), and QGroundControl
 ``.plan`` JSON and ``QGC WPL 110`` waypoint text (MAVProxy, QGC, Mission Planner) read into it and
-written back as WPL text. A .plan's ``geoFence`` (polygons and circles, inclusion or exclusion) and
-``rallyPoints`` are read too (``load_plan``), as the items QGroundControl uploads for them: one
-NAV_FENCE_POLYGON_VERTEX_* item per vertex with the vertex count in param1, one NAV_FENCE_CIRCLE_* item
-with the radius in param1, one NAV_RALLY_POINT per point (altitude above home, as QGC sends them).
+written back as WPL text. A .plan's ``geoFence`` (version 2: polygons and circles, inclusion or exclusion,
+and its breach return point) and ``rallyPoints`` are read too (``load_plan``), as the items QGroundControl
+uploads for them: one NAV_FENCE_POLYGON_VERTEX_* item per vertex with the vertex count in param1, one
+NAV_FENCE_CIRCLE_* item with the radius in param1, NAV_FENCE_RETURN_POINT, one NAV_RALLY_POINT per point
+(altitude above home, as QGC sends them). A coordinate there must be a number (``null`` is an error).
 
 Only simple items are read: a QGC ComplexItem (survey, corridor scan, structure scan) is an error naming
 the item, as are a missing field, a value of the wrong type and a latitude or longitude out of range.
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from services.common.mavlink import mavlink
@@ -132,11 +133,21 @@ def from_qgc_plan(doc: dict) -> list[MissionItem]:
     return out
 
 
+def _coord(v, where: str) -> float:
+    """A coordinate or altitude that must be there: a number (``null`` is refused, not "here")."""
+    if v is None:
+        raise PlanError(f"{where}: null where a number is needed")
+    x = _num(v, where)
+    if not math.isfinite(x):
+        raise PlanError(f"{where}: {v!r} is not a finite number")
+    return x
+
+
 def _latlon(v, where: str) -> tuple[int, int]:
     if not isinstance(v, list) or len(v) < 2:
         raise PlanError(f"{where}: must be [latitude, longitude]")
-    return _e7(_num(v[0], f"{where}.0"), 90.0, f"{where}.0 (latitude)"), _e7(_num(v[1], f"{where}.1"), 180.0,
-                                                                              f"{where}.1 (longitude)")
+    return (_e7(_coord(v[0], f"{where}.0"), 90.0, f"{where}.0 (latitude)"),
+            _e7(_coord(v[1], f"{where}.1"), 180.0, f"{where}.1 (longitude)"))
 
 
 def _inclusion(v, where: str) -> bool:
@@ -145,11 +156,31 @@ def _inclusion(v, where: str) -> bool:
     return v
 
 
-def fence_from_qgc_plan(doc: dict) -> list[MissionItem]:
-    """The geofence items of a .plan (``geoFence.polygons`` then ``geoFence.circles``; none if absent)."""
-    fence = doc.get("geoFence") or {}
-    if not isinstance(fence, dict):
-        raise PlanError("geoFence: not an object")
+def _section(doc: dict, name: str) -> dict | None:
+    """A .plan's ``geoFence`` or ``rallyPoints`` object; None if the file has none."""
+    if name not in doc:
+        return None
+    sec = doc[name]
+    if not isinstance(sec, dict):
+        raise PlanError(f"{name}: not an object")
+    if "version" in sec and sec["version"] != 2:
+        raise PlanError(f"{name}.version: {sec['version']!r}, only version 2 (QGroundControl's) is read")
+    return sec
+
+
+def _fence_item(seq: int, command: int, param1: float, x: int, y: int, frame: int = FRAME_GLOBAL,
+                z: float = 0.0) -> MissionItem:
+    # as QGroundControl sends them: autocontinue 0, params 2-4 zero
+    return MissionItem(seq=seq, frame=frame, command=command, param1=param1, param4=0.0, x=x, y=y, z=z,
+                       autocontinue=0)
+
+
+def fence_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
+    """The geofence items of a .plan (``geoFence.polygons``, then ``geoFence.circles``, then its
+    ``breachReturn`` point if set), or None if it has no ``geoFence``."""
+    fence = _section(doc, "geoFence")
+    if fence is None:
+        return None
     out: list[MissionItem] = []
     polygons = fence.get("polygons", [])
     if not isinstance(polygons, list):
@@ -161,11 +192,11 @@ def fence_from_qgc_plan(doc: dict) -> list[MissionItem]:
         vertices = pg["polygon"]
         if len(vertices) < 3:
             raise PlanError(f"{where}.polygon: {len(vertices)} vertices, at least 3 needed")
-        cmd = (mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION if _inclusion(pg.get("inclusion", True), f"{where}.inclusion")
+        cmd = (mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION if _inclusion(pg.get("inclusion"), f"{where}.inclusion")
                else mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
         for k, v in enumerate(vertices):
             x, y = _latlon(v, f"{where}.polygon.{k}")
-            out.append(MissionItem(seq=len(out), frame=FRAME_GLOBAL, command=cmd, param1=float(len(vertices)), x=x, y=y))
+            out.append(_fence_item(len(out), cmd, float(len(vertices)), x, y))
     circles = fence.get("circles", [])
     if not isinstance(circles, list):
         raise PlanError("geoFence.circles: not a list")
@@ -175,40 +206,50 @@ def fence_from_qgc_plan(doc: dict) -> list[MissionItem]:
         if not isinstance(body, dict):
             raise PlanError(f"{where}.circle: missing or not an object")
         x, y = _latlon(body.get("center"), f"{where}.circle.center")
-        radius = _num(body.get("radius"), f"{where}.circle.radius")
-        if not (math.isfinite(radius) and radius > 0.0):
+        radius = _coord(body.get("radius"), f"{where}.circle.radius")
+        if radius <= 0.0:
             raise PlanError(f"{where}.circle.radius: {body.get('radius')!r} is not a radius in m")
-        cmd = (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if _inclusion(c.get("inclusion", True), f"{where}.inclusion")
+        cmd = (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if _inclusion(c.get("inclusion"), f"{where}.inclusion")
                else mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)
-        out.append(MissionItem(seq=len(out), frame=FRAME_GLOBAL, command=cmd, param1=radius, x=x, y=y))
+        out.append(_fence_item(len(out), cmd, radius, x, y))
+    ret = fence.get("breachReturn")
+    if isinstance(ret, list) and ret and ret[0] is not None:  # QGC writes [null, null, null] when unset
+        x, y = _latlon(ret, "geoFence.breachReturn")
+        alt = _coord(ret[2], "geoFence.breachReturn.2 (altitude)") if len(ret) > 2 else 0.0
+        out.append(_fence_item(len(out), mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT, 0.0, x, y,
+                               FRAME_GLOBAL_RELATIVE_ALT, alt))
+    elif ret is not None and not isinstance(ret, list):
+        raise PlanError("geoFence.breachReturn: must be [latitude, longitude, altitude]")
     return out
 
 
-def rally_from_qgc_plan(doc: dict) -> list[MissionItem]:
-    """The rally point items of a .plan (``rallyPoints.points``: [lat, lon, alt above home]; none if absent)."""
-    rally = doc.get("rallyPoints") or {}
-    points = rally.get("points", []) if isinstance(rally, dict) else None
+def rally_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
+    """The rally point items of a .plan (``rallyPoints.points``: [lat, lon, alt above home]), or None if it
+    has no ``rallyPoints``."""
+    rally = _section(doc, "rallyPoints")
+    if rally is None:
+        return None
+    points = rally.get("points", [])
     if not isinstance(points, list):
         raise PlanError("rallyPoints.points: not a list")
     out = []
     for i, pt in enumerate(points):
         where = f"rallyPoints.points.{i}"
         x, y = _latlon(pt, where)
-        alt = _num(pt[2], f"{where}.2 (altitude)") if len(pt) > 2 else 0.0
+        alt = _coord(pt[2], f"{where}.2 (altitude)") if len(pt) > 2 else 0.0
         out.append(MissionItem(seq=i, frame=FRAME_GLOBAL_RELATIVE_ALT, command=mavlink.MAV_CMD_NAV_RALLY_POINT,
-                               x=x, y=y, z=alt))
+                               param4=0.0, x=x, y=y, z=alt, autocontinue=0))
     return out
 
 
 @dataclass(frozen=True)
 class PlanFile:
-    """What a mission file holds: the mission, and for a .plan its geofence and rally points (``has_fence_rally``:
-    a .plan, whose upload also replaces the vehicle's fence and rally points, as QGroundControl's does)."""
+    """What a mission file holds: the mission, and for a .plan its geofence and rally points (None: the
+    file has no such section, and an upload leaves the vehicle's list as it is)."""
 
     mission: list[MissionItem]
-    fence: list[MissionItem] = field(default_factory=list)
-    rally: list[MissionItem] = field(default_factory=list)
-    has_fence_rally: bool = False
+    fence: list[MissionItem] | None = None
+    rally: list[MissionItem] | None = None
 
 
 def from_wpl(text: str) -> list[MissionItem]:
@@ -248,7 +289,7 @@ def load_plan(path: str | Path) -> PlanFile:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
             raise PlanError(f"{path}: not JSON: {exc}") from None
-        return PlanFile(from_qgc_plan(doc), fence_from_qgc_plan(doc), rally_from_qgc_plan(doc), True)
+        return PlanFile(from_qgc_plan(doc), fence_from_qgc_plan(doc), rally_from_qgc_plan(doc))
     return PlanFile(from_wpl(text))
 
 

@@ -6,8 +6,10 @@ that reaches the hub (no UDP port needed), with the MAVLink mission protocol the
     skylane mission start --uav 0 [--first N]          # MAV_CMD_MISSION_START: AUTO.MISSION, arms
     skylane mission clear --uav 0 [--type mission|fence|rally|all]
 
-A .plan's geofence and rally points are uploaded with its mission, as QGroundControl does (an empty
-section clears the vehicle's list); a WPL file holds a mission only.
+A .plan's geofence and rally points are uploaded after its mission, in QGroundControl's order (mission,
+fence, rally points; an empty section clears the vehicle's list, a missing one leaves it as it is), and
+the upload stops at the first list the vehicle refuses, saying which lists it already replaced. A WPL
+file holds a mission only.
 
 Exit status: 0 done, 1 refused or unanswered by the vehicle, 2 bad arguments or a bad mission file.
 """
@@ -87,6 +89,8 @@ def main(argv: list[str]) -> int:
             doc = plan.load_plan(args.plan)
         if args.action == "download" and args.type == "all":
             parser.error("download takes one list: --type mission, fence or rally")
+        if args.action in ("upload", "start") and args.type != "mission":
+            parser.error(f"--type is for download and clear, not {args.action}")
     except (SettingsError, keys.KeyError_, plan.PlanError, OSError) as exc:
         print(f"skylane mission: {exc}", file=sys.stderr)
         return 2
@@ -94,16 +98,19 @@ def main(argv: list[str]) -> int:
         client = ZenohMavClient(session, args.run, args.uav)
         try:
             if args.action == "upload":
-                if doc.has_fence_rally:  # first, so that the mission is checked against the plan's fence
-                    if not _upload(client, doc.fence, TYPES["fence"], "geofence"):
+                lists = [("mission", "mission", doc.mission, f"mission of {len(doc.mission)} items"),
+                         ("fence", "geofence", doc.fence, f"geofence of {len(doc.fence or ())} items"),
+                         ("rally", "rally point", doc.rally, f"{len(doc.rally or ())} rally points")]
+                done: list[str] = []
+                for kind, name, items, summary in lists:
+                    if items is None:  # the file has no such section: the vehicle's list stays
+                        continue
+                    if not _upload(client, items, TYPES[kind], name):
+                        if done:
+                            print(f"the vehicle's {', '.join(done)} already replaced", file=sys.stderr)
                         return 1
-                    print(f"geofence of {len(doc.fence)} items uploaded to vehicle {args.uav}")
-                    if not _upload(client, doc.rally, TYPES["rally"], "rally point"):
-                        return 1
-                    print(f"{len(doc.rally)} rally points uploaded to vehicle {args.uav}")
-                if not _upload(client, doc.mission, TYPES["mission"], "mission"):
-                    return 1
-                print(f"mission of {len(doc.mission)} items uploaded to vehicle {args.uav}")
+                    print(f"{summary} uploaded to vehicle {args.uav}")
+                    done.append(name)
                 return _start(client, args.first, args.wait_s) if args.start else 0
             if args.action == "download":
                 got = client.download_mission(TYPES[args.type])

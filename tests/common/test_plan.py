@@ -89,7 +89,8 @@ FENCED = {**json.loads(json.dumps(QGC)),
                                     {"inclusion": False, "version": 1,
                                      "polygon": [[47.3980, 8.5455], [47.3980, 8.5460], [47.3985, 8.5458]]}],
                        "circles": [{"inclusion": False, "version": 1,
-                                    "circle": {"center": [47.3975, 8.5462], "radius": 12.5}}]},
+                                    "circle": {"center": [47.3975, 8.5462], "radius": 12.5}}],
+                       "breachReturn": [47.3977, 8.5457, 25.0]},
           "rallyPoints": {"version": 2, "points": [[47.3972, 8.5452, 0.0], [47.3988, 8.5468, 15.0]]}}
 
 
@@ -97,22 +98,29 @@ def test_given_a_qgc_plan_with_a_geofence_and_rally_points_then_the_items_qgc_up
     f = tmp_path / "fenced.plan"
     f.write_text(json.dumps(FENCED))
     doc = plan.load_plan(f)
-    assert doc.has_fence_rally and len(doc.mission) == 3
+    assert len(doc.mission) == 3
     incl, excl = 5001, 5002
     assert [(i.seq, i.command, i.param1) for i in doc.fence] == \
-        [(k, incl, 4.0) for k in range(4)] + [(4 + k, excl, 3.0) for k in range(3)] + [(7, 5004, 12.5)]
-    assert all(i.frame == 0 for i in doc.fence)
+        [(k, incl, 4.0) for k in range(4)] + [(4 + k, excl, 3.0) for k in range(3)] + [(7, 5004, 12.5), (8, 5000, 0.0)]
+    assert all(i.frame == 0 for i in doc.fence[:8]) and all(i.autocontinue == 0 for i in doc.fence)
+    assert (doc.fence[8].frame, doc.fence[8].x, doc.fence[8].z) == (3, 473_977_000, 25.0)  # the breach return point
     assert (doc.fence[2].x, doc.fence[2].y) == (473_990_000, 85_470_000)
     assert (doc.fence[7].x, doc.fence[7].y) == (473_975_000, 85_462_000)
     assert [(i.seq, i.command, i.frame, i.x, i.y, i.z) for i in doc.rally] == [
         (0, 5100, 3, 473_972_000, 85_452_000, 0.0), (1, 5100, 3, 473_988_000, 85_468_000, 15.0)]
-    # an empty section (as QGC writes it) is an empty list; a WPL file has neither
-    empty = plan.load_plan(_write(tmp_path / "empty.plan", QGC))
-    assert empty.has_fence_rally and empty.fence == [] and empty.rally == []
+    # an empty section (as QGC writes it, breachReturn unset) is an empty list: it clears the vehicle's;
+    # a missing section, or a WPL file, leaves the vehicle's list as it is
+    unset = {**json.loads(json.dumps(QGC))}
+    unset["geoFence"]["breachReturn"] = [None, None, None]
+    empty = plan.load_plan(_write(tmp_path / "empty.plan", unset))
+    assert empty.fence == [] and empty.rally == []
+    bare = {k: v for k, v in QGC.items() if k not in ("geoFence", "rallyPoints")}
+    none = plan.load_plan(_write(tmp_path / "bare.plan", bare))
+    assert none.fence is None and none.rally is None and len(none.mission) == 3
     wpl = tmp_path / "m.txt"
     wpl.write_text(plan.to_wpl(doc.mission))
     w = plan.load_plan(wpl)
-    assert not w.has_fence_rally and len(w.mission) == 3 and w.fence == []
+    assert len(w.mission) == 3 and w.fence is None and w.rally is None
 
 
 def _write(path, doc):
@@ -128,6 +136,14 @@ def _write(path, doc):
     (lambda d: d["geoFence"]["circles"][0].pop("circle"), "geoFence.circles.0.circle"),
     (lambda d: d["rallyPoints"]["points"][1].__setitem__(2, "high"), "rallyPoints.points.1.2"),
     (lambda d: d["rallyPoints"].update(points={}), "rallyPoints.points"),
+    (lambda d: d["geoFence"]["polygons"][0].pop("inclusion"), "geoFence.polygons.0.inclusion"),
+    (lambda d: d["geoFence"]["polygons"][0]["polygon"][1].__setitem__(0, None), "geoFence.polygons.0.polygon.1.0"),
+    (lambda d: d["geoFence"]["circles"][0]["circle"]["center"].__setitem__(1, None), "geoFence.circles.0.circle.center.1"),
+    (lambda d: d["rallyPoints"]["points"][0].__setitem__(2, None), "rallyPoints.points.0.2"),
+    (lambda d: d["geoFence"].update(version=1), "geoFence.version"),
+    (lambda d: d.update(geoFence=[]), "geoFence: not an object"),
+    (lambda d: d.update(rallyPoints=[]), "rallyPoints: not an object"),
+    (lambda d: d["geoFence"].update(breachReturn="home"), "geoFence.breachReturn"),
 ])
 def test_given_a_bad_geofence_or_rally_section_then_the_error_names_it(tmp_path, change, words):
     doc = json.loads(json.dumps(FENCED))

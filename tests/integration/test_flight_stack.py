@@ -303,3 +303,11 @@ def test_skylane_mission_cli_uploads_a_qgc_plan_over_zenoh_starts_it_and_downloa
         bad.write_text(json.dumps({"fileType": "Plan", "mission": {"items": [item(16, 1, [0] * 7)]}}))
         refused = subprocess.run(cli + ["upload", str(bad)] + zargs, capture_output=True, text=True, timeout=60)
         assert refused.returncode == 1 and "UNSUPPORTED_FRAME" in refused.stderr and "frame 1" in refused.stderr
+        # a good mission, then a fence the vehicle refuses (a 200 km circle): it says what it already replaced
+        wide = dict(doc, geoFence={"version": 2, "polygons": [],
+                                   "circles": [{"inclusion": True, "circle": {"center": list(home), "radius": 2e5}}]})
+        bad2 = tmp_path / "wide.plan"
+        bad2.write_text(json.dumps(wide))
+        partial = subprocess.run(cli + ["upload", str(bad2)] + zargs, capture_output=True, text=True, timeout=60)
+        assert partial.returncode == 1 and "INVALID_PARAM1" in partial.stderr, partial.stderr
+        assert "mission already replaced" in partial.stderr and "mission of 3 items uploaded" in partial.stdout
