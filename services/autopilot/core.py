@@ -603,6 +603,37 @@ class Autopilot:
     def hold(self):
         return self._after(self.cmd.hold(self.now_us, self._h))
 
+    def reposition(self, target_ned: tuple[float, float, float], yaw: float = NAN, speed_mps: float = NAN,
+                   change_mode: bool = True) -> tuple[Result, str]:
+        """MAV_CMD_DO_REPOSITION as PX4's navigator: fly to local NED ``target_ned`` (a NaN component: where
+        the vehicle is along it) and hold there (AUTO.LOITER), heading ``yaw`` (NaN: keep it), at
+        ``speed_mps`` horizontally (NaN or <= 0: MPC_XY_CRUISE; at most MPC_XY_VEL_MAX). In the air only,
+        and inside the geofence; ``change_mode`` False moves the hold point only if already holding."""
+        cmd, est, p = self.cmd, self.est, self.p
+        if not cmd.armed or self.land.landed:
+            return Result.DENIED, "reposition: not flying"
+        if not est.origin_set:
+            return Result.DENIED, "reposition: no position estimate"
+        if cmd.state is not State.HOLD and not change_mode:
+            return Result.DENIED, "reposition: not holding (param2 bit 1 switches to hold)"
+        pos = est.pos
+        t = tuple(pos[i] if target_ned[i] != target_ned[i] else target_ned[i] for i in range(3))
+        n0, e0 = est.origin_world_ne
+        x, y, z = e0 + t[1], n0 + t[0], est.origin_world_up_m - t[2]
+        if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M or (
+                self._fence_shapes and self._local_fence().violated(t[0], t[1]) is not None):
+            return Result.DENIED, f"reposition: ({x:.0f}, {y:.0f}, {z:.0f}) m is outside the geofence"
+        if cmd.state is not State.HOLD:
+            res = self.hold()
+            if res[0] is not Result.ACCEPTED:
+                return res
+        self._hold_pos = t
+        if yaw == yaw:
+            self._hold_yaw = yaw
+        speed = speed_mps if speed_mps == speed_mps and speed_mps > 0.0 else p.MPC_XY_CRUISE
+        self.ctl.pos_ctl.vel_max_xy = min(speed, p.MPC_XY_VEL_MAX)
+        return Result.ACCEPTED, ""
+
     def offboard(self):
         return self._after(self.cmd.offboard(self.now_us, self._h))
 

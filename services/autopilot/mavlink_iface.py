@@ -424,8 +424,51 @@ class MavlinkInterface:
         while self._pending:  # requested messages follow their ACK, as in PX4
             out.append(self.ep.pack(self._pending.pop(0)))
 
-    def _command(self, c: int, p: tuple) -> tuple[Result, str]:
+    def _on_command_int(self, m, out) -> None:
+        """COMMAND_INT: the same commands as COMMAND_LONG; x/y are latitude/longitude in degE7 for the
+        positional ones (DO_REPOSITION), else params 5 and 6 as integers, and ``frame`` says what z is."""
+        if not self._for_us(m):
+            return
+        self.counts["commands"] += 1
+        if m.command in _GLOBAL_COMMANDS:
+            x, y = (m.x * 1e-7 if m.x != 0x7FFFFFFF else NAN), (m.y * 1e-7 if m.y != 0x7FFFFFFF else NAN)
+        else:
+            x, y = float(m.x), float(m.y)
+        res, reason = self._command(m.command, (m.param1, m.param2, m.param3, m.param4, x, y, m.z), m.frame)
+        self._ack(m, m.command, res, reason, out)
+        while self._pending:
+            out.append(self.ep.pack(self._pending.pop(0)))
+
+    def _reposition(self, p: tuple, frame: int | None) -> tuple[Result, str]:
+        """DO_REPOSITION: param1 speed (m/s, -1 default), param2 flags (1: switch to hold), param4 yaw (deg,
+        NaN keep), lat/lon (deg, NaN or INT32_MAX here), z: AMSL (COMMAND_LONG; COMMAND_INT in a GLOBAL
+        frame) or above home (COMMAND_INT in a GLOBAL_RELATIVE_ALT frame)."""
         ap = self.ap
+        est = ap.est
+        if not est.origin_set:
+            return Result.DENIED, "reposition: no position estimate"
+        if frame is None or frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            d = est.origin_alt_m - p[6] if p[6] == p[6] else NAN
+        elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            d = ap.home[2] - p[6] if p[6] == p[6] else NAN
+        else:
+            return Result.UNSUPPORTED, f"reposition: frame {frame} not supported (global frames)"
+        lat, lon = p[4], p[5]
+        if lat == lat and lon == lon:
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                return Result.DENIED, f"reposition: latitude/longitude {lat}, {lon} invalid"
+            n, e = mavdefs.ned_from_gps(lat, lon, est.origin_lat_deg, est.origin_lon_deg)
+        else:
+            n = e = NAN
+        yaw = math.radians(p[3]) if p[3] == p[3] else NAN
+        flags = int(p[1]) if p[1] == p[1] else 0
+        return ap.reposition((n, e, d), yaw, p[0], bool(flags & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE))
+
+    def _command(self, c: int, p: tuple, frame: int | None = None) -> tuple[Result, str]:
+        """One command's (result, reason); ``frame`` is COMMAND_INT's (None: COMMAND_LONG)."""
+        ap = self.ap
+        if c == mavlink.MAV_CMD_DO_REPOSITION:
+            return self._reposition(p, frame)
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = int(round(p[1])) == 21196 if p[1] == p[1] else False
             if p[0] == 1.0:
@@ -700,9 +743,11 @@ _decode_gps = fastmav.decode_hil_gps
 _DISARMED = State.DISARMED
 _MODE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | _MODE
+_GLOBAL_COMMANDS = frozenset((mavlink.MAV_CMD_DO_REPOSITION,))  # COMMAND_INT x/y are degE7 for these
 _HANDLERS = {
     "HEARTBEAT": MavlinkInterface._on_heartbeat,
     "COMMAND_LONG": MavlinkInterface._on_command_long,
+    "COMMAND_INT": MavlinkInterface._on_command_int,
     "SET_MODE": MavlinkInterface._on_set_mode,
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkInterface._on_set_position_target_local_ned,
     "PARAM_REQUEST_LIST": MavlinkInterface._on_param_request_list,

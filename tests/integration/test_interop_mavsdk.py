@@ -138,6 +138,17 @@ async def _action_param_offboard(port: int) -> dict:
         q = await ned(tel)
         out["after_position"] = (q.north_m - p.north_m, q.east_m - p.east_m, q.down_m - p.down_m)
         await off.stop()
+        # goto_location (MAV_CMD_DO_REPOSITION): 3 m south (back over the start street: north is a
+        # building) and 1 m up from here, AMSL altitude
+        async for pos in tel.subscribe_position():
+            here = pos
+            break
+        await act.goto_location(here.latitude_deg - 3.0 / M_PER_DEG_LAT, here.longitude_deg,
+                                here.absolute_altitude_m + 1.0, 0.0)
+        await asyncio.sleep(6.0)
+        r = await ned(tel)
+        out["after_goto"] = (r.north_m - q.north_m, r.east_m - q.east_m, r.down_m - q.down_m)
+        out["mode_goto"] = await mode(tel)
         await act.return_to_launch()
         t0 = time.monotonic()
         async for armed in tel.subscribe_armed():
@@ -149,7 +160,7 @@ async def _action_param_offboard(port: int) -> dict:
     return out
 
 
-def test_mavsdk_params_action_offboard_velocity_and_position_then_return_to_launch(world_watch):
+def test_mavsdk_params_action_offboard_velocity_and_position_goto_then_return_to_launch(world_watch):
     out, last = _run_against_a_stack(world_watch, _action_param_offboard, 240)
     assert out["cruise"] == pytest.approx(5.0)
     assert out["takeoff_alt"] == pytest.approx(4.0)
@@ -158,6 +169,9 @@ def test_mavsdk_params_action_offboard_velocity_and_position_then_return_to_laun
     assert 2.5 < out["after_velocity"][0] - out["after_takeoff"][0] < 6.0  # 2 m/s north for 2 s
     dn, de, dd = out["after_position"]
     assert abs(dn) < 0.5 and de == pytest.approx(2.0, abs=0.5) and abs(dd) < 0.5
+    gn, ge, gd = out["after_goto"]
+    assert gn == pytest.approx(-3.0, abs=0.6) and abs(ge) < 0.6 and gd == pytest.approx(-1.0, abs=0.6)
+    assert out["mode_goto"] == 3  # HOLD (AUTO.LOITER), as PX4 after a reposition
     assert out["disarmed"] and math.hypot(out["end"][0], out["end"][1]) < 1.5  # home again
     assert not last.vehicles[0].collided
 

@@ -1,0 +1,119 @@
+"""MAV_CMD_DO_REPOSITION (QGroundControl's "Go to location", MAVSDK's goto_location) and COMMAND_INT."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.autopilot.commander import Result, State
+from services.common import mavlink as mavdefs
+from services.common.mavlink import mavlink
+from tests.autopilot.test_fence import circle, origin_of
+from tests.autopilot.test_flight import airborne
+from tests.autopilot.test_mission import FlyingRig, _types, converged
+
+FLAG_MODE = mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+
+
+def test_given_flying_when_repositioned_then_it_flies_there_at_the_speed_asked_and_holds_with_the_heading():
+    lp = airborne()
+    speeds = []
+    lp.hooks.append(lambda l: speeds.append(math.hypot(l.quad.vel[0], l.quad.vel[1])))
+    res = lp.ap.reposition((20.0, 10.0, -15.0), yaw=math.radians(90.0), speed_mps=3.0)
+    assert res == (Result.ACCEPTED, "")
+    assert lp.ap.cmd.state is State.HOLD
+    lp.run(20.0)
+    assert math.dist(lp.quad.pos, (20.0, 10.0, -15.0)) < 0.7
+    assert max(speeds) < 3.0 + 0.6 and max(speeds) > 2.5  # the speed it was asked for, not the cruise speed
+    assert abs(math.remainder(lp.ap.est.yaw - math.radians(90.0), 2 * math.pi)) < math.radians(5)
+    assert lp.ap.cmd.state is State.HOLD
+
+
+def test_given_nan_components_then_those_stay_where_the_vehicle_is():
+    lp = airborne()
+    n, e, d = lp.ap.est.pos
+    assert lp.ap.reposition((math.nan, math.nan, d - 5.0))[0] is Result.ACCEPTED  # 5 m up, here
+    lp.run(8.0)
+    assert abs(lp.quad.pos[0] - n) < 0.5 and abs(lp.quad.pos[1] - e) < 0.5 and abs(lp.quad.pos[2] - (d - 5.0)) < 0.5
+
+
+def test_reposition_is_denied_on_the_ground_outside_the_fence_and_without_the_mode_flag_unless_holding():
+    lp = converged()
+    res, why = lp.ap.reposition((5.0, 0.0, -5.0))
+    assert res is Result.DENIED and "not flying" in why
+    lp = airborne()
+    res, why = lp.ap.reposition((0.0, 150.0, -10.0))  # beyond the world's 100 m box
+    assert res is Result.DENIED and "geofence" in why
+    lp.ap.set_fence([circle(0, 30.0, 0.0, 8.0, origin=origin_of(lp))])
+    res, why = lp.ap.reposition((30.0, 2.0, -10.0))  # inside an uploaded no-fly circle
+    assert res is Result.DENIED and "geofence" in why
+    assert lp.ap.cmd.state is State.HOLD
+    assert lp.ap.reposition((5.0, 0.0, -10.0), change_mode=False)[0] is Result.ACCEPTED  # holding: moves the point
+    assert lp.ap.do_land()[0] is Result.ACCEPTED
+    res, why = lp.ap.reposition((5.0, 0.0, -10.0), change_mode=False)
+    assert res is Result.DENIED and "not holding" in why
+
+
+def _flying_rig() -> FlyingRig:
+    rig = FlyingRig()
+    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0).result == 0
+    assert rig.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan).result == 0
+    rig.run(10.0)
+    assert rig.ap.cmd.state is State.HOLD
+    return rig
+
+
+def _command_int(rig, command, frame, x, y, z, p1=0.0, p2=0.0, p4=math.nan):
+    out = rig.send(mavlink.MAVLink_command_int_message(1, 1, frame, command, 0, 0, p1, p2, 0.0, p4, x, y, z))
+    acks = _types(out, "COMMAND_ACK")
+    assert [a.command for a in acks] == [command]
+    return acks[0], out
+
+
+def test_given_command_int_reposition_in_a_relative_frame_then_the_vehicle_goes_there_and_reports_auto_loiter():
+    rig = _flying_rig()
+    e = rig.ap.est
+    lat, lon = mavdefs.gps_from_ned(15.0, -5.0, e.origin_lat_deg, e.origin_lon_deg)
+    ack, _ = _command_int(rig, mavlink.MAV_CMD_DO_REPOSITION, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                          int(round(lat * 1e7)), int(round(lon * 1e7)), 8.0, p1=-1.0, p2=FLAG_MODE)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    rig.tele.clear()
+    rig.run(15.0)
+    want = (15.0, -5.0, rig.ap.home[2] - 8.0)
+    assert math.dist(rig.lp.quad.pos, want) < 0.7, rig.lp.quad.pos
+    hb = rig.telemetry("HEARTBEAT")[-1]
+    assert mavdefs.px4_mode_parts(hb.custom_mode) == (mavdefs.PX4_MAIN_AUTO, mavdefs.PX4_SUB_AUTO_LOITER)
+
+
+def test_given_command_long_reposition_then_its_altitude_is_amsl_and_bad_frames_or_positions_are_refused():
+    rig = _flying_rig()
+    e = rig.ap.est
+    lat, lon = mavdefs.gps_from_ned(-10.0, 5.0, e.origin_lat_deg, e.origin_lon_deg)
+    amsl = e.origin_alt_m + 12.0  # 12 m above the estimator's origin
+    ack = rig.command(mavlink.MAV_CMD_DO_REPOSITION, -1.0, FLAG_MODE, 0.0, math.nan, lat, lon, amsl)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    rig.run(15.0)
+    assert math.dist(rig.lp.quad.pos, (-10.0, 5.0, -12.0)) < 0.7
+    ack, out = _command_int(rig, mavlink.MAV_CMD_DO_REPOSITION, mavlink.MAV_FRAME_LOCAL_NED, 0, 0, 5.0, p2=FLAG_MODE)
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    assert any("frame" in s.text for s in _types(out, "STATUSTEXT"))
+    ack = rig.command(mavlink.MAV_CMD_DO_REPOSITION, -1.0, FLAG_MODE, 0.0, math.nan, 95.0, lon, amsl)
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+
+
+def test_given_other_commands_as_command_int_then_they_act_as_command_long():
+    rig = _flying_rig()
+    ack, _ = _command_int(rig, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_FRAME_GLOBAL_INT, 0, 0, 0.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and rig.ap.cmd.state is State.LAND
+    ack, _ = _command_int(rig, 31999, mavlink.MAV_FRAME_GLOBAL_INT, 0, 0, 0.0)  # not a command we know
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    out = rig.send(mavlink.MAVLink_command_int_message(7, 1, 0, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+    assert _types(out, "COMMAND_ACK") == []  # for another system: ignored
+
+
+@pytest.mark.parametrize("speed", [-1.0, 0.0, math.nan])
+def test_a_default_speed_is_the_cruise_speed(speed):
+    lp = airborne()
+    assert lp.ap.reposition((10.0, 0.0, -10.0), speed_mps=speed)[0] is Result.ACCEPTED
+    assert lp.ap.ctl.pos_ctl.vel_max_xy == lp.ap.p.MPC_XY_CRUISE
