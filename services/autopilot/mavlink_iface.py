@@ -654,6 +654,49 @@ class MavlinkInterface:
         self.counts["setpoints"] += 1
         out.append(self.ep.pack(self._target_msg(self.ap.offboard_sp, m.type_mask)))
 
+    def _on_set_position_target_global_int(self, m, out) -> None:
+        """As SET_POSITION_TARGET_LOCAL_NED (the same type_mask rules), with the position in latitude/
+        longitude degE7 and altitude AMSL (GLOBAL_INT) or above home (GLOBAL_RELATIVE_ALT_INT): PX4's
+        projection onto the local frame of the estimator's origin. Velocities and accelerations are NED."""
+        if not self._for_us(m):
+            return
+        frame = m.coordinate_frame
+        if frame not in (mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            self._reject_sp(f"frame {frame} not supported (GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT)", out)
+            return
+        tm = m.type_mask
+        if tm & TM_FORCE:
+            self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)
+            return
+        est, ap = self.ap.est, self.ap
+        if not est.origin_set:
+            self._reject_sp("no position estimate for a global setpoint", out)
+            return
+        n = e = d = NAN
+        if not tm & (TM_X | TM_Y):
+            if not (-900_000_000 <= m.lat_int <= 900_000_000 and -1_800_000_000 <= m.lon_int <= 1_800_000_000):
+                self._reject_sp(f"latitude/longitude {m.lat_int}, {m.lon_int} (degE7) invalid", out)
+                return
+            n, e = mavdefs.ned_from_gps(m.lat_int * 1e-7, m.lon_int * 1e-7, est.origin_lat_deg, est.origin_lon_deg)
+        elif (tm & (TM_X | TM_Y)) != (TM_X | TM_Y):
+            self._reject_sp("give lat and lon together", out)
+            return
+        if not tm & TM_Z:
+            d = est.origin_alt_m - m.alt if frame == mavlink.MAV_FRAME_GLOBAL_INT else ap.home[2] - m.alt
+
+        def f(bit, v):
+            return NAN if tm & bit else float(v)
+
+        sp = Setpoint(pos=(n, e, d), vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
+                      acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
+                      yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
+        why = ap.set_offboard_setpoint(sp, tm)
+        if why is not None:
+            self._reject_sp(why, out)
+            return
+        self.counts["setpoints"] += 1
+        out.append(self.ep.pack(self._target_msg(ap.offboard_sp, tm)))
+
     def _reject_sp(self, why: str, out) -> None:
         n = self.counts["setpoints_rejected"] = self.counts["setpoints_rejected"] + 1
         if n == 1 or n % 50 == 0:
@@ -750,6 +793,7 @@ _HANDLERS = {
     "COMMAND_INT": MavlinkInterface._on_command_int,
     "SET_MODE": MavlinkInterface._on_set_mode,
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkInterface._on_set_position_target_local_ned,
+    "SET_POSITION_TARGET_GLOBAL_INT": MavlinkInterface._on_set_position_target_global_int,
     "PARAM_REQUEST_LIST": MavlinkInterface._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkInterface._on_param_request_read,
     "PARAM_SET": MavlinkInterface._on_param_set,

@@ -117,3 +117,48 @@ def test_a_default_speed_is_the_cruise_speed(speed):
     lp = airborne()
     assert lp.ap.reposition((10.0, 0.0, -10.0), speed_mps=speed)[0] is Result.ACCEPTED
     assert lp.ap.ctl.pos_ctl.vel_max_xy == lp.ap.p.MPC_XY_CRUISE
+
+
+# -- SET_POSITION_TARGET_GLOBAL_INT (MAVSDK's offboard set_position_global) --------------------------
+POS_ONLY = 0b110111111000
+
+
+def _global_sp(rig, frame, north, east, alt, type_mask=POS_ONLY, yaw=0.0):
+    e = rig.ap.est
+    lat, lon = mavdefs.gps_from_ned(north, east, e.origin_lat_deg, e.origin_lon_deg)
+    return rig.send(mavlink.MAVLink_set_position_target_global_int_message(
+        0, 1, 1, frame, type_mask, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0, 0, 0, 0, 0, 0, yaw, 0))
+
+
+def test_given_global_position_setpoints_in_offboard_then_the_vehicle_flies_to_them():
+    rig = _flying_rig()
+    home_up = -rig.ap.home[2]
+    out = _global_sp(rig, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 8.0, -4.0, 7.0)
+    echo = _types(out, "POSITION_TARGET_LOCAL_NED")
+    assert len(echo) == 1 and echo[0].x == pytest.approx(8.0, abs=0.05) and echo[0].z == pytest.approx(-(home_up + 7.0), abs=0.05)
+    ack = rig.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavdefs.PX4_MAIN_OFFBOARD)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    for _ in range(40):  # a 4 Hz stream for 10 s
+        _global_sp(rig, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 8.0, -4.0, 7.0)
+        rig.run(0.25)
+    assert rig.ap.cmd.state is State.OFFBOARD
+    assert math.dist(rig.lp.quad.pos, (8.0, -4.0, rig.ap.home[2] - 7.0)) < 0.6
+    amsl = rig.ap.est.origin_alt_m + 9.0  # GLOBAL_INT: altitude AMSL
+    for _ in range(40):
+        _global_sp(rig, mavlink.MAV_FRAME_GLOBAL_INT, 0.0, 0.0, amsl)
+        rig.run(0.25)
+    assert math.dist(rig.lp.quad.pos, (0.0, 0.0, -9.0)) < 0.6
+
+
+@pytest.mark.parametrize("frame, mask, words", [
+    (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, POS_ONLY, "frame 11"),
+    (mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY, "frame 1"),
+    (mavlink.MAV_FRAME_GLOBAL_INT, POS_ONLY | 512, "force"),
+    (mavlink.MAV_FRAME_GLOBAL_INT, POS_ONLY | 1, "together"),  # longitude without latitude
+])
+def test_given_a_bad_global_setpoint_then_rejected_with_the_reason_and_not_applied(frame, mask, words):
+    rig = _flying_rig()
+    before = rig.ap.offboard_sp
+    out = _global_sp(rig, frame, 5.0, 0.0, 10.0, type_mask=mask)
+    assert rig.ap.offboard_sp is before and _types(out, "POSITION_TARGET_LOCAL_NED") == []
+    assert any(words in s.text for s in _types(out, "STATUSTEXT"))

@@ -96,7 +96,7 @@ async def _action_param_offboard(port: int) -> dict:
     from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.param.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
-    from mavsdk.plugins.offboard.offboard import PositionNedYaw, VelocityNedYaw
+    from mavsdk.plugins.offboard.offboard import PositionGlobalYaw, PositionNedYaw, VelocityNedYaw
 
     async def ned(tel):
         async for pv in tel.subscribe_position_velocity_ned():
@@ -137,6 +137,17 @@ async def _action_param_offboard(port: int) -> dict:
         await asyncio.sleep(5.0)
         q = await ned(tel)
         out["after_position"] = (q.north_m - p.north_m, q.east_m - p.east_m, q.down_m - p.down_m)
+        # a global position setpoint (SET_POSITION_TARGET_GLOBAL_INT): here, 1.5 m higher above home
+        async for pos in tel.subscribe_position():
+            here = pos
+            break
+        await off.set_position_global(PositionGlobalYaw(here.latitude_deg, here.longitude_deg,
+                                                        here.relative_altitude_m + 1.5, 90.0,
+                                                        PositionGlobalYaw.AltitudeType.REL_HOME))
+        await asyncio.sleep(4.0)
+        g = await ned(tel)
+        out["after_global"] = (g.north_m - q.north_m, g.east_m - q.east_m, g.down_m - q.down_m)
+        q = g
         await off.stop()
         # goto_location (MAV_CMD_DO_REPOSITION): 3 m south (back over the start street: north is a
         # building) and 1 m up from here, AMSL altitude
@@ -169,6 +180,8 @@ def test_mavsdk_params_action_offboard_velocity_and_position_goto_then_return_to
     assert 2.5 < out["after_velocity"][0] - out["after_takeoff"][0] < 6.0  # 2 m/s north for 2 s
     dn, de, dd = out["after_position"]
     assert abs(dn) < 0.5 and de == pytest.approx(2.0, abs=0.5) and abs(dd) < 0.5
+    on, oe, od = out["after_global"]
+    assert abs(on) < 0.5 and abs(oe) < 0.5 and od == pytest.approx(-1.5, abs=0.5)
     gn, ge, gd = out["after_goto"]
     assert gn == pytest.approx(-3.0, abs=0.6) and abs(ge) < 0.6 and gd == pytest.approx(-1.0, abs=0.6)
     assert out["mode_goto"] == 3  # HOLD (AUTO.LOITER), as PX4 after a reposition
