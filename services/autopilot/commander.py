@@ -92,8 +92,10 @@ class Commander:
         if len(self.events) > 32:
             del self.events[:-32]
 
-    def _set(self, state: State) -> None:
-        if state is not self.state:
+    def _set(self, state: State, again: bool = False) -> None:
+        """Switch to ``state``; ``again``: a failsafe or e-stop hold while holding enters it anew (the
+        navigator brakes to a new hold point, as PX4 stops a reposition in progress)."""
+        if state is not self.state or again:
             self.state = state
             self.transitions += 1
 
@@ -255,7 +257,7 @@ class Commander:
             target = State.LAND  # hold and return need a position
         self.failsafe = reason
         self.event(2, f"failsafe: {reason} -> {target.value}")
-        self._set(target)
+        self._set(target, again=target is State.HOLD)
 
     def estop(self, behaviour: str, health: Health) -> tuple[Result, str]:
         """E-stop: 'hover' brakes to a hold at the current position, 'land' lands."""
@@ -267,7 +269,8 @@ class Commander:
         elif behaviour == "hover":
             self.failsafe = "estop"
             if not (health.landed and not self.ever_in_air):
-                self._set(State.HOLD if health.gps_ok else State.LAND)
+                target = State.HOLD if health.gps_ok else State.LAND
+                self._set(target, again=target is State.HOLD)
         else:
             return Result.DENIED, f"unknown e-stop behaviour {behaviour!r}"
         self.event(2, f"e-stop: {behaviour}")

@@ -605,10 +605,12 @@ class Autopilot:
 
     def reposition(self, target_ned: tuple[float, float, float], yaw: float = NAN, speed_mps: float = NAN,
                    change_mode: bool = True) -> tuple[Result, str]:
-        """MAV_CMD_DO_REPOSITION as PX4's navigator: fly to local NED ``target_ned`` (a NaN component: where
-        the vehicle is along it) and hold there (AUTO.LOITER), heading ``yaw`` (NaN: keep it), at
-        ``speed_mps`` horizontally (NaN or <= 0: MPC_XY_CRUISE; at most MPC_XY_VEL_MAX). In the air only,
-        and inside the geofence; ``change_mode`` False moves the hold point only if already holding."""
+        """MAV_CMD_DO_REPOSITION as PX4's navigator: fly to local NED ``target_ned`` and hold there
+        (AUTO.LOITER), heading ``yaw`` (rad; NaN: keep it), at ``speed_mps`` horizontally (NaN or <= 0:
+        MPC_XY_CRUISE, or the speed of the reposition being flown; at most MPC_XY_VEL_MAX). A NaN
+        component keeps the hold point's (the one being flown to, if holding, else the braking point);
+        all NaN is a pause: hold at the braking point. In the air only, not below home - 50 m, and inside
+        the geofence; ``change_mode`` False moves the hold point only if already holding."""
         cmd, est, p = self.cmd, self.est, self.p
         if not cmd.armed or self.land.landed:
             return Result.DENIED, "reposition: not flying"
@@ -616,22 +618,28 @@ class Autopilot:
             return Result.DENIED, "reposition: no position estimate"
         if cmd.state is not State.HOLD and not change_mode:
             return Result.DENIED, "reposition: not holding (param2 bit 1 switches to hold)"
-        pos = est.pos
-        t = tuple(pos[i] if target_ned[i] != target_ned[i] else target_ned[i] for i in range(3))
+        holding = cmd.state is State.HOLD
+        base = self._hold_pos if holding and any(v == v for v in target_ned) else self._brake_point()
+        t = tuple(base[i] if target_ned[i] != target_ned[i] else target_ned[i] for i in range(3))
+        if t[2] > self.home[2] + 50.0:
+            return Result.DENIED, f"reposition: {self.home[2] - t[2]:.0f} m above home is below the ground"
         n0, e0 = est.origin_world_ne
         x, y, z = e0 + t[1], n0 + t[0], est.origin_world_up_m - t[2]
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M or (
                 self._fence_shapes and self._local_fence().violated(t[0], t[1]) is not None):
             return Result.DENIED, f"reposition: ({x:.0f}, {y:.0f}, {z:.0f}) m is outside the geofence"
-        if cmd.state is not State.HOLD:
+        if not holding:
             res = self.hold()
             if res[0] is not Result.ACCEPTED:
                 return res
         self._hold_pos = t
         if yaw == yaw:
             self._hold_yaw = yaw
-        speed = speed_mps if speed_mps == speed_mps and speed_mps > 0.0 else p.MPC_XY_CRUISE
-        self.ctl.pos_ctl.vel_max_xy = min(speed, p.MPC_XY_VEL_MAX)
+        pc = self.ctl.pos_ctl
+        if speed_mps == speed_mps and speed_mps > 0.0:
+            pc.vel_max_xy = min(speed_mps, p.MPC_XY_VEL_MAX)
+        elif not holding:
+            pc.vel_max_xy = p.MPC_XY_CRUISE  # else the speed of the reposition being flown stays
         return Result.ACCEPTED, ""
 
     def offboard(self):

@@ -425,24 +425,24 @@ class MavlinkInterface:
             out.append(self.ep.pack(self._pending.pop(0)))
 
     def _on_command_int(self, m, out) -> None:
-        """COMMAND_INT: the same commands as COMMAND_LONG; x/y are latitude/longitude in degE7 for the
-        positional ones (DO_REPOSITION), else params 5 and 6 as integers, and ``frame`` says what z is."""
+        """COMMAND_INT: the same commands as COMMAND_LONG, x/y as degE7 (PX4 passes x/1e7, y/1e7 as params 5
+        and 6 for every command; INT32_MAX: not given), and ``frame`` says what z is."""
         if not self._for_us(m):
             return
         self.counts["commands"] += 1
-        if m.command in _GLOBAL_COMMANDS:
-            x, y = (m.x * 1e-7 if m.x != 0x7FFFFFFF else NAN), (m.y * 1e-7 if m.y != 0x7FFFFFFF else NAN)
-        else:
-            x, y = float(m.x), float(m.y)
+        x, y = (m.x * 1e-7 if m.x != 0x7FFFFFFF else NAN), (m.y * 1e-7 if m.y != 0x7FFFFFFF else NAN)
         res, reason = self._command(m.command, (m.param1, m.param2, m.param3, m.param4, x, y, m.z), m.frame)
         self._ack(m, m.command, res, reason, out)
         while self._pending:
             out.append(self.ep.pack(self._pending.pop(0)))
 
     def _reposition(self, p: tuple, frame: int | None) -> tuple[Result, str]:
-        """DO_REPOSITION: param1 speed (m/s, -1 default), param2 flags (1: switch to hold), param4 yaw (deg,
-        NaN keep), lat/lon (deg, NaN or INT32_MAX here), z: AMSL (COMMAND_LONG; COMMAND_INT in a GLOBAL
-        frame) or above home (COMMAND_INT in a GLOBAL_RELATIVE_ALT frame)."""
+        """DO_REPOSITION: param1 speed (m/s, -1 default), param2 flags (1: switch to hold), param4 yaw (rad,
+        as PX4 and MAVSDK; NaN keep), lat/lon (deg; NaN or INT32_MAX: not given), z: AMSL (COMMAND_LONG;
+        COMMAND_INT in a GLOBAL frame) or above home (COMMAND_INT in a GLOBAL_RELATIVE_ALT frame). A value
+        that is not finite is not given (PX4_ISFINITE)."""
+        fin = math.isfinite
+        p = tuple(v if fin(v) else NAN for v in p)
         ap = self.ap
         est = ap.est
         if not est.origin_set:
@@ -460,9 +460,12 @@ class MavlinkInterface:
             n, e = mavdefs.ned_from_gps(lat, lon, est.origin_lat_deg, est.origin_lon_deg)
         else:
             n = e = NAN
-        yaw = math.radians(p[3]) if p[3] == p[3] else NAN
         flags = int(p[1]) if p[1] == p[1] else 0
-        return ap.reposition((n, e, d), yaw, p[0], bool(flags & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE))
+        if flags & ~mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE or not 0 <= flags:
+            return Result.UNSUPPORTED, f"reposition: flags {flags} unknown"
+        if not flags and ap.cmd.state is not State.HOLD:
+            return Result.UNSUPPORTED, "reposition: not holding (param2 = 1 switches to hold)"
+        return ap.reposition((n, e, d), p[3], p[0], bool(flags))
 
     def _command(self, c: int, p: tuple, frame: int | None = None) -> tuple[Result, str]:
         """One command's (result, reason); ``frame`` is COMMAND_INT's (None: COMMAND_LONG)."""
@@ -786,7 +789,6 @@ _decode_gps = fastmav.decode_hil_gps
 _DISARMED = State.DISARMED
 _MODE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | _MODE
-_GLOBAL_COMMANDS = frozenset((mavlink.MAV_CMD_DO_REPOSITION,))  # COMMAND_INT x/y are degE7 for these
 _HANDLERS = {
     "HEARTBEAT": MavlinkInterface._on_heartbeat,
     "COMMAND_LONG": MavlinkInterface._on_command_long,

@@ -162,3 +162,70 @@ def test_given_a_bad_global_setpoint_then_rejected_with_the_reason_and_not_appli
     out = _global_sp(rig, frame, 5.0, 0.0, 10.0, type_mask=mask)
     assert rig.ap.offboard_sp is before and _types(out, "POSITION_TARGET_LOCAL_NED") == []
     assert any(words in s.text for s in _types(out, "STATUSTEXT"))
+
+
+# -- what stops or changes a reposition in progress -------------------------------------------------
+def _going_north(far=60.0):
+    lp = airborne()
+    assert lp.ap.reposition((far, 0.0, -10.0), speed_mps=8.0)[0] is Result.ACCEPTED
+    lp.run(4.0)
+    assert 10.0 < lp.ap.est.pos[0] < far - 10.0 and lp.ap.est.vel[0] > 5.0
+    return lp
+
+
+def test_given_a_reposition_in_progress_when_e_stop_hover_then_it_brakes_and_holds_there():
+    lp = _going_north()
+    at = lp.ap.est.pos[0]
+    assert lp.ap.estop("hover")[0] is Result.ACCEPTED
+    lp.run(6.0)
+    assert lp.ap.cmd.state is State.HOLD
+    assert at < lp.quad.pos[0] < at + 14.0  # the braking distance from 8 m/s (~11 m), not the 60 m target
+
+
+def test_given_a_reposition_in_progress_when_its_path_meets_a_no_fly_circle_then_the_failsafe_stops_it_outside():
+    lp = airborne()
+    lp.ap.set_fence([circle(0, 35.0, 0.0, 6.0, origin=origin_of(lp))])
+    assert lp.ap.reposition((60.0, 0.0, -10.0), speed_mps=6.0)[0] is Result.ACCEPTED  # target beyond the circle
+    lp.run(20.0)
+    assert any("geofence" in t and "exclusion circle" in t for _, t in lp.ap.cmd.events)
+    assert lp.quad.pos[0] < 35.0 - 6.0 + 1.0  # stopped at the circle's edge, not flown through it
+
+
+def test_given_a_pause_with_every_component_nan_then_it_holds_at_the_braking_point_not_flying_back():
+    lp = _going_north()
+    at = lp.ap.est.pos[0]
+    assert lp.ap.reposition((math.nan, math.nan, math.nan))[0] is Result.ACCEPTED
+    lp.run(6.0)
+    assert lp.quad.pos[0] > at + 2.0  # ahead of where the pause came (a hold "here" would fly back)
+    assert abs(lp.quad.vel[0]) < 0.3
+
+
+def test_given_an_altitude_only_reposition_during_a_goto_then_the_goto_goes_on_at_the_new_altitude():
+    lp = _going_north(far=50.0)
+    assert lp.ap.reposition((math.nan, math.nan, -14.0))[0] is Result.ACCEPTED
+    lp.run(12.0)
+    assert math.dist(lp.quad.pos, (50.0, 0.0, -14.0)) < 0.8
+    assert lp.ap.ctl.pos_ctl.vel_max_xy == 8.0  # the speed of the reposition being flown
+
+
+def test_a_target_below_the_ground_is_denied():
+    lp = airborne()
+    res, why = lp.ap.reposition((5.0, 0.0, lp.ap.home[2] + 60.0))
+    assert res is Result.DENIED and "below the ground" in why
+
+
+def test_over_mavlink_yaw_is_radians_non_finite_values_are_not_given_and_unknown_flags_unsupported():
+    rig = _flying_rig()
+    e = rig.ap.est
+    lat, lon = mavdefs.gps_from_ned(4.0, 0.0, e.origin_lat_deg, e.origin_lon_deg)
+    amsl = e.origin_alt_m + 6.0
+    ack = rig.command(mavlink.MAV_CMD_DO_REPOSITION, -1.0, FLAG_MODE, 0.0, math.pi / 2, lat, lon, amsl)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and rig.ap._hold_yaw == pytest.approx(math.pi / 2)
+    for p2, p4, p7 in ((FLAG_MODE, math.inf, amsl), (FLAG_MODE, 0.0, -math.inf), (math.inf, 0.0, amsl)):
+        ack = rig.command(mavlink.MAV_CMD_DO_REPOSITION, -1.0, p2, 0.0, p4, lat, lon, p7)
+        assert ack.result in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_UNSUPPORTED)
+    assert all(math.isfinite(v) for v in rig.ap._hold_pos) and math.isfinite(rig.ap._hold_yaw)
+    ack = rig.command(mavlink.MAV_CMD_DO_REPOSITION, -1.0, 6.0, 0.0, 0.0, lat, lon, amsl)
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    rig.run(8.0)
+    assert math.dist(rig.lp.quad.pos, (4.0, 0.0, -6.0)) < 0.7  # still flying, to the last good target
