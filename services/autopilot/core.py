@@ -294,7 +294,15 @@ class Autopilot:
             self.ctl.vel_ctl.reset_xy()
         self._hold_sp = None
         if state is State.HOLD or state is State.LAND:
-            self._hold_pos = self._brake_point() if state is State.HOLD else tuple(est.pos)
+            if state is State.LAND:
+                self._hold_pos = tuple(est.pos)
+            else:
+                bp = self._brake_point()
+                # a hold entered again (failsafe, e-stop) while holding: brake, unless the hold point being
+                # flown to is nearer than that (then braking would carry the vehicle past it, e.g. into
+                # the fence whose breach asked for the hold)
+                if not (prev is State.HOLD and math.dist(est.pos, self._hold_pos) < math.dist(est.pos, bp)):
+                    self._hold_pos = bp
             self._hold_yaw = est.yaw
         elif state is State.TAKEOFF:
             self._hold_pos = (est.pos[0], est.pos[1], self.home[2] - self.cmd.takeoff_alt_m)
@@ -619,10 +627,10 @@ class Autopilot:
         if cmd.state is not State.HOLD and not change_mode:
             return Result.DENIED, "reposition: not holding (param2 bit 1 switches to hold)"
         holding = cmd.state is State.HOLD
-        base = self._hold_pos if holding and any(v == v for v in target_ned) else self._brake_point()
+        base = self._hold_pos if holding and (any(v == v for v in target_ned) or yaw == yaw) else self._brake_point()
         t = tuple(base[i] if target_ned[i] != target_ned[i] else target_ned[i] for i in range(3))
         if t[2] > self.home[2] + 50.0:
-            return Result.DENIED, f"reposition: {self.home[2] - t[2]:.0f} m above home is below the ground"
+            return Result.DENIED, f"reposition: {t[2] - self.home[2]:.0f} m below home is below the ground"
         n0, e0 = est.origin_world_ne
         x, y, z = e0 + t[1], n0 + t[0], est.origin_world_up_m - t[2]
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M or (

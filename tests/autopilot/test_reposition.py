@@ -229,3 +229,26 @@ def test_over_mavlink_yaw_is_radians_non_finite_values_are_not_given_and_unknown
     assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
     rig.run(8.0)
     assert math.dist(rig.lp.quad.pos, (4.0, 0.0, -6.0)) < 0.7  # still flying, to the last good target
+
+
+def test_given_a_hold_point_short_of_a_no_fly_circle_when_the_braking_point_breaches_it_then_it_settles_there():
+    """At 8 m/s the braking point crosses the circle's edge before the vehicle reaches its hold point 2 m
+    short of it: the breach must not move the hold point past the edge (again and again)."""
+    lp = airborne()
+    lp.ap.set_fence([circle(0, 40.0, 0.0, 6.0, origin=origin_of(lp))])  # edge at n = 34
+    assert lp.ap.reposition((32.0, 0.0, -10.0), speed_mps=8.0)[0] is Result.ACCEPTED
+    lp.run(25.0)
+    assert abs(lp.quad.pos[0] - 32.0) < 0.7 and lp.ap.health.inside_geofence
+    lp.ap.cmd.events.clear()
+    lp.run(10.0)
+    assert lp.ap.cmd.state is State.HOLD and not any("geofence" in t for _, t in lp.ap.cmd.events)
+
+
+def test_a_heading_only_reposition_turns_where_the_vehicle_holds():
+    lp = airborne()
+    assert lp.ap.reposition((10.0, 0.0, -10.0))[0] is Result.ACCEPTED
+    lp.run(8.0)
+    assert lp.ap.reposition((math.nan, math.nan, math.nan), yaw=math.radians(45.0))[0] is Result.ACCEPTED
+    assert lp.ap._hold_pos == (10.0, 0.0, -10.0)
+    lp.run(5.0)
+    assert abs(math.remainder(lp.ap.est.yaw - math.radians(45.0), 2 * math.pi)) < math.radians(5)
