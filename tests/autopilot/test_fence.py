@@ -14,7 +14,7 @@ from services.common import mavlink as mavdefs
 from services.common.mavlink import mavlink
 from services.common.plan import MissionItem
 from tests.autopilot.test_flight import airborne, stream
-from tests.autopilot.test_mission import _types, converged, item_at, key, upload
+from tests.autopilot.test_mission import _types, converged, item_at, key, mav_item, upload
 
 FENCE = mavlink.MAV_MISSION_TYPE_FENCE
 GLOBAL_INT = 5
@@ -127,17 +127,11 @@ def fence_items(rig) -> list:
 
 
 def fence_item_msg(it: MissionItem, target=1):
-    return mavlink.MAVLink_mission_item_int_message(target, 1, it.seq, it.frame, it.command, 0, 1, it.param1,
-                                                    it.param2, it.param3, it.param4, it.x, it.y, it.z, FENCE)
+    return mav_item(it, target, FENCE)
 
 
 def upload_fence(rig, items) -> list:
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, len(items), FENCE))
-    for it in items:
-        req = _types(out, "MISSION_REQUEST_INT")
-        assert [(r.seq, r.mission_type) for r in req] == [(it.seq, FENCE)]
-        out = rig.send(fence_item_msg(it))
-    return out
+    return upload(rig, items, FENCE)
 
 
 def test_given_a_fence_upload_then_acked_stored_downloaded_the_same_and_the_mission_untouched(rig):

@@ -215,9 +215,9 @@ def _types(out, kind):
     return [m for m in out if m.get_type() == kind]
 
 
-def mav_item(it: mis.MissionItem, target=1):
+def mav_item(it: mis.MissionItem, target=1, mission_type=mavlink.MAV_MISSION_TYPE_MISSION):
     return mavlink.MAVLink_mission_item_int_message(target, 1, it.seq, it.frame, it.command, 0, 1, it.param1,
-                                                    it.param2, it.param3, it.param4, it.x, it.y, it.z)
+                                                    it.param2, it.param3, it.param4, it.x, it.y, it.z, mission_type)
 
 
 def key(it: mis.MissionItem) -> tuple:
@@ -226,13 +226,14 @@ def key(it: mis.MissionItem) -> tuple:
             None if it.param4 != it.param4 else it.param4, it.x, it.y, it.z, it.autocontinue)
 
 
-def upload(rig, items) -> list:
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, len(items)))
+def upload(rig, items, mission_type=mavlink.MAV_MISSION_TYPE_MISSION) -> list:
+    """The upload of ``items`` (a mission, geofence or rally point list), checking each request."""
+    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, len(items), mission_type))
     for it in items:
         req = _types(out, "MISSION_REQUEST_INT")
-        assert [r.seq for r in req] == [it.seq]
+        assert [(r.seq, r.mission_type) for r in req] == [(it.seq, mission_type)]
         assert (req[0].target_system, req[0].target_component) == (255, 190)
-        out = rig.send(mav_item(it))
+        out = rig.send(mav_item(it, mission_type=mission_type))
     return out
 
 

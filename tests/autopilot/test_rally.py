@@ -50,17 +50,8 @@ def test_closest_is_home_unless_a_rally_point_is_nearer_and_ties_go_home():
     assert rally.closest((9.0, 9.0), home, []) == (-1, home)
 
 
-def rally_msg(it: MissionItem, target=1):
-    return mavlink.MAVLink_mission_item_int_message(target, 1, it.seq, it.frame, it.command, 0, 1, it.param1,
-                                                    it.param2, it.param3, it.param4, it.x, it.y, it.z, RALLY)
-
-
 def upload_rally(rig, items) -> list:
-    out = rig.send(mavlink.MAVLink_mission_count_message(1, 1, len(items), RALLY))
-    for it in items:
-        assert [(r.seq, r.mission_type) for r in _types(out, "MISSION_REQUEST_INT")] == [(it.seq, RALLY)]
-        out = rig.send(rally_msg(it))
-    return out
+    return upload(rig, items, RALLY)
 
 
 def test_given_a_rally_upload_then_stored_downloaded_the_same_cleared_alone_and_bad_ones_refused(rig):

@@ -4,6 +4,7 @@ Not in the default run: it needs the ``interop`` extra (``make test-interop``).
 """
 
 import asyncio
+import contextlib
 import math
 import time
 
@@ -16,19 +17,27 @@ pytestmark = [pytest.mark.integration, pytest.mark.interop]
 M_PER_DEG_LAT = 111_320.0
 
 
-async def _fly(port: int) -> dict:
+@contextlib.asynccontextmanager
+async def _autopilot(port: int):
+    """MAVSDK as a ground station on the vehicle's offboard port: its first autopilot."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as m:
+        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await m.first_autopilot(timeout_s=30.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        yield system
+
+
+async def _fly(port: int) -> dict:
     from mavsdk.asyncio.plugins.action.action import ActionAsync
     from mavsdk.asyncio.plugins.mission.mission import MissionAsync
     from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
     from mavsdk.plugins.mission.mission import MissionItem, MissionPlan
 
     out: dict = {}
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(cfg) as m:
-        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await m.first_autopilot(timeout_s=30.0)
-        assert system is not None, "MAVSDK found no autopilot"
+    async with _autopilot(port) as system:
         out["system_id"] = await system.get_system_id()
         tel, act, mis = TelemetryAsync(system), ActionAsync(system), MissionAsync(system)
         async for h in tel.subscribe_health():
@@ -91,7 +100,6 @@ def test_mavsdk_uploads_a_mission_arms_starts_it_and_the_vehicle_lands_at_the_la
 
 
 async def _action_param_offboard(port: int) -> dict:
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.param.param import ParamAsync
@@ -107,10 +115,7 @@ async def _action_param_offboard(port: int) -> dict:
             return int(fm)
 
     out: dict = {}
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(cfg) as m:
-        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
-        s = await m.first_autopilot(timeout_s=30.0)
+    async with _autopilot(port) as s:
         tel, act, off, par = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s), ParamAsync(s)
         async for h in tel.subscribe_health():
             if h.is_armable:
@@ -190,7 +195,6 @@ def test_mavsdk_params_action_offboard_velocity_and_position_goto_then_return_to
 
 
 async def _geofence(port: int) -> dict:
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.geofence.geofence import GeofenceAsync
     from mavsdk.asyncio.plugins.mission.mission import MissionAsync
     from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
@@ -198,11 +202,7 @@ async def _geofence(port: int) -> dict:
     from mavsdk.plugins.mission.mission import MissionItem, MissionPlan
 
     out: dict = {}
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(cfg) as m:
-        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await m.first_autopilot(timeout_s=30.0)
-        assert system is not None, "MAVSDK found no autopilot"
+    async with _autopilot(port) as system:
         tel, geo, mis = TelemetryAsync(system), GeofenceAsync(system), MissionAsync(system)
         async for h in tel.subscribe_health():
             if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
