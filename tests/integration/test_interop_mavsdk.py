@@ -30,6 +30,15 @@ async def _autopilot(port: int):
         yield system
 
 
+async def _ready_at(tel) -> tuple[float, float]:
+    """Once the vehicle has a global position and home and is armable: its latitude, longitude."""
+    async for h in tel.subscribe_health():
+        if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
+            break
+    async for p in tel.subscribe_position():
+        return p.latitude_deg, p.longitude_deg
+
+
 async def _fly(port: int) -> dict:
     from mavsdk.asyncio.plugins.action.action import ActionAsync
     from mavsdk.asyncio.plugins.mission.mission import MissionAsync
@@ -40,12 +49,7 @@ async def _fly(port: int) -> dict:
     async with _autopilot(port) as system:
         out["system_id"] = await system.get_system_id()
         tel, act, mis = TelemetryAsync(system), ActionAsync(system), MissionAsync(system)
-        async for h in tel.subscribe_health():
-            if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
-                break
-        async for p in tel.subscribe_position():
-            lat0, lon0 = p.latitude_deg, p.longitude_deg
-            break
+        lat0, lon0 = await _ready_at(tel)
         north = lat0 + 3.0 / M_PER_DEG_LAT  # 3 m north: the start street
         plan = MissionPlan([
             MissionItem(latitude_deg=lat0, longitude_deg=lon0, relative_altitude_m=6.0, speed_m_s=3.0,
@@ -204,12 +208,7 @@ async def _geofence(port: int) -> dict:
     out: dict = {}
     async with _autopilot(port) as system:
         tel, geo, mis = TelemetryAsync(system), GeofenceAsync(system), MissionAsync(system)
-        async for h in tel.subscribe_health():
-            if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
-                break
-        async for p in tel.subscribe_position():
-            lat0, lon0 = p.latitude_deg, p.longitude_deg
-            break
+        lat0, lon0 = await _ready_at(tel)
         dlat, dlon = 1.0 / M_PER_DEG_LAT, 1.0 / (M_PER_DEG_LAT * math.cos(math.radians(lat0)))
         square = [Point(lat0 + n * dlat, lon0 + e * dlon) for n, e in ((-40, -40), (-40, 40), (40, 40), (40, -40))]
         no_fly = Circle(Point(lat0 + 20 * dlat, lon0), 6.0, FenceType.EXCLUSION)
