@@ -219,20 +219,23 @@ class Autopilot:
             h.inside_geofence = True
             return
         # predictive, as PX4's GF_PREDICT: test the braking point, so a hold stops near the fence
-        x, y, z = self.est.world_enu()
-        bn, be, bd = self._brake_point()
-        pos = self.est.pos
-        x, y, z = x + be - pos[1], y + bn - pos[0], z - (bd - pos[2])
-        p = self.p
+        why = self.geofence_violation(self._brake_point())
+        h.inside_geofence, h.geofence_reason = why is None, why or ""
+
+    def geofence_violation(self, ned: tuple[float, float, float]) -> str | None:
+        """Why local NED point ``ned`` is outside the geofence (the world's box, GF_MAX_XY_M and GF_MAX_ALT_M,
+        then the uploaded shapes), or None; the estimator's origin must be set. The one test of the
+        breach check, the mission and reposition checks and the rally point choice."""
+        est, p = self.est, self.p
+        n0, e0 = est.origin_world_ne
+        x, y, z = e0 + ned[1], n0 + ned[0], est.origin_world_up_m - ned[2]
         if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M:
-            h.inside_geofence, h.geofence_reason = False, f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
-        elif z > p.GF_MAX_ALT_M:
-            h.inside_geofence, h.geofence_reason = False, f"altitude {z:.1f} above {p.GF_MAX_ALT_M:g} m"
-        elif self._fence_shapes and (shape := self._local_fence().violated(bn, be)) is not None:
-            h.inside_geofence, h.geofence_reason = False, ("outside the " if shape.command in fence.INCLUSIONS
-                                                           else "inside the ") + shape.name
-        else:
-            h.inside_geofence, h.geofence_reason = True, ""
+            return f"xy ({x:.1f}, {y:.1f}) beyond {p.GF_MAX_XY_M:g} m"
+        if z > p.GF_MAX_ALT_M:
+            return f"altitude {z:.1f} above {p.GF_MAX_ALT_M:g} m"
+        if self._fence_shapes and (shape := self._local_fence().violated(ned[0], ned[1])) is not None:
+            return ("outside the " if shape.command in fence.INCLUSIONS else "inside the ") + shape.name
+        return None
 
     # -- the uploaded geofence -------------------------------------------------------------
     def set_fence(self, items) -> None:
@@ -350,22 +353,15 @@ class Autopilot:
         """Why the stored mission cannot be flown from here (None: it can): PX4's feasibility checks,
         here a position estimate and every item's target inside the geofence (the world's box and the
         uploaded fence)."""
-        m, est, p = self.mission, self.est, self.p
+        m, est = self.mission, self.est
         if not m.items:
             return "no mission"
         if not est.origin_set:
             return "no position estimate"
         home_z = self.home[2] if self.cmd.armed else est.pos[2]
-        n0, e0 = est.origin_world_ne
         for it in m.items:
-            if not it.positional:
-                continue
-            n, e, d = self._item_target(it, home_z)
-            x, y, z = e0 + e, n0 + n, est.origin_world_up_m - d
-            if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M:
-                return f"item {it.seq} ({x:.0f}, {y:.0f}, {z:.0f}) m is outside the geofence"
-            if self._fence_shapes and (shape := self._local_fence().violated(n, e)) is not None:
-                return f"item {it.seq} ({x:.0f}, {y:.0f}, {z:.0f}) m violates the geofence's {shape.name}"
+            if it.positional and (why := self.geofence_violation(self._item_target(it, home_z))) is not None:
+                return f"item {it.seq} is outside the geofence: {why}"
         return None
 
     def _item_target(self, item, home_z: float) -> tuple[float, float, float]:
@@ -526,16 +522,13 @@ class Autopilot:
         est, p, home = self.est, self.p, self.home
         if not self.rally_items or not est.origin_set:
             return home
-        n0, e0 = est.origin_world_ne
         usable, items = [], []
         for it in self.rally_items:
-            n, e, d = self._item_local(it, home[2])
-            why = ""
+            n, e, d = point = self._item_local(it, home[2])
             if not -50.0 <= home[2] - d <= p.GF_MAX_ALT_M:
                 why = f"its ground {home[2] - d:.0f} m above home is out of range"
-            elif abs(e0 + e) > p.GF_MAX_XY_M or abs(n0 + n) > p.GF_MAX_XY_M or (
-                    self._fence_shapes and self._local_fence().violated(n, e) is not None):
-                why = "it is outside the geofence"
+            elif (why := self.geofence_violation(point)) is not None:
+                why = "it is outside the geofence: " + why
             if why:
                 self.cmd.event(4, f"RTL: rally point {it.seq} passed over: {why}")  # MAV_SEVERITY_WARNING
                 continue
@@ -631,11 +624,9 @@ class Autopilot:
         t = tuple(base[i] if target_ned[i] != target_ned[i] else target_ned[i] for i in range(3))
         if t[2] > self.home[2] + 50.0:
             return Result.DENIED, f"reposition: {t[2] - self.home[2]:.0f} m below home is below the ground"
-        n0, e0 = est.origin_world_ne
-        x, y, z = e0 + t[1], n0 + t[0], est.origin_world_up_m - t[2]
-        if abs(x) > p.GF_MAX_XY_M or abs(y) > p.GF_MAX_XY_M or z > p.GF_MAX_ALT_M or (
-                self._fence_shapes and self._local_fence().violated(t[0], t[1]) is not None):
-            return Result.DENIED, f"reposition: ({x:.0f}, {y:.0f}, {z:.0f}) m is outside the geofence"
+        why = self.geofence_violation(t)
+        if why is not None:
+            return Result.DENIED, f"reposition: outside the geofence: {why}"
         if not holding:
             res = self.hold()
             if res[0] is not Result.ACCEPTED:
