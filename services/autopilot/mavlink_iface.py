@@ -650,12 +650,16 @@ class MavlinkInterface:
                 self._reject_sp("BODY_NED position setpoints are not supported", out)
                 return
             sp = rotate_by_yaw(sp, self.ap.est.yaw)
-        why = self.ap.set_offboard_setpoint(sp, m.type_mask)
+        self._apply_sp(sp, m.type_mask, out)
+
+    def _apply_sp(self, sp: Setpoint, type_mask: int, out) -> None:
+        """An offboard setpoint to the autopilot, echoed as POSITION_TARGET_LOCAL_NED, or rejected with why."""
+        why = self.ap.set_offboard_setpoint(sp, type_mask)
         if why is not None:
             self._reject_sp(why, out)
             return
         self.counts["setpoints"] += 1
-        out.append(self.ep.pack(self._target_msg(self.ap.offboard_sp, m.type_mask)))
+        out.append(self.ep.pack(self._target_msg(self.ap.offboard_sp, type_mask)))
 
     def _on_set_position_target_global_int(self, m, out) -> None:
         """As SET_POSITION_TARGET_LOCAL_NED (the same type_mask rules), with the position in latitude/
@@ -668,9 +672,6 @@ class MavlinkInterface:
             self._reject_sp(f"frame {frame} not supported (GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT)", out)
             return
         tm = m.type_mask
-        if tm & TM_FORCE:
-            self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)
-            return
         est, ap = self.ap.est, self.ap
         if not est.origin_set:
             self._reject_sp("no position estimate for a global setpoint", out)
@@ -686,19 +687,11 @@ class MavlinkInterface:
             return
         if not tm & TM_Z:
             d = est.origin_alt_m - m.alt if frame == mavlink.MAV_FRAME_GLOBAL_INT else ap.home[2] - m.alt
-
-        def f(bit, v):
-            return NAN if tm & bit else float(v)
-
-        sp = Setpoint(pos=(n, e, d), vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
-                      acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
-                      yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
-        why = ap.set_offboard_setpoint(sp, tm)
-        if why is not None:
-            self._reject_sp(why, out)
+        sp = setpoint_from_mavlink(m, (n, e, d))
+        if sp is None:
+            self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)
             return
-        self.counts["setpoints"] += 1
-        out.append(self.ep.pack(self._target_msg(ap.offboard_sp, tm)))
+        self._apply_sp(sp, tm, out)
 
     def _reject_sp(self, why: str, out) -> None:
         n = self.counts["setpoints_rejected"] = self.counts["setpoints_rejected"] + 1
@@ -746,8 +739,9 @@ class TruthCheck:
                 "vel_max_mps": round(self.vel_max_mps, 3)}
 
 
-def setpoint_from_mavlink(m) -> Setpoint | None:
-    """PX4's type_mask rules: a set bit ignores that field (NaN); None for force setpoints."""
+def setpoint_from_mavlink(m, pos: tuple | None = None) -> Setpoint | None:
+    """PX4's type_mask rules: a set bit ignores that field (NaN); None for force setpoints. ``pos``: the
+    local position already worked out (SET_POSITION_TARGET_GLOBAL_INT), instead of x, y, z."""
     tm = m.type_mask
     if tm & TM_FORCE:
         return None
@@ -755,7 +749,7 @@ def setpoint_from_mavlink(m) -> Setpoint | None:
     def f(bit, v):
         return NAN if tm & bit else float(v)
 
-    return Setpoint(pos=(f(TM_X, m.x), f(TM_Y, m.y), f(TM_Z, m.z)),
+    return Setpoint(pos=pos if pos is not None else (f(TM_X, m.x), f(TM_Y, m.y), f(TM_Z, m.z)),
                     vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
                     acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
                     yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
