@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Callable, Sequence
 
 from services.autopilot import fence
 from services.autopilot import mission as mis
@@ -34,13 +35,35 @@ RETRY_US = 1_500_000  # no item for this long (sim time): request it again
 MAX_RETRIES = 5
 TYPE_MISSION, TYPE_FENCE, TYPE_RALLY, TYPE_ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
                                                   mavlink.MAV_MISSION_TYPE_RALLY, mavlink.MAV_MISSION_TYPE_ALL)
-STORED_TYPES = (TYPE_MISSION, TYPE_FENCE, TYPE_RALLY)
-MAX_ITEMS = {TYPE_MISSION: mis.MAX_ITEMS, TYPE_FENCE: fence.MAX_FENCE_ITEMS, TYPE_RALLY: rally.MAX_RALLY_ITEMS}
-_NAMES = {TYPE_MISSION: "mission", TYPE_FENCE: "geofence", TYPE_RALLY: "rally point list"}
+
+
+@dataclasses.dataclass(frozen=True)
+class _List:
+    """One list the autopilot stores: its name, size, item check, whole-list check, and its place in the
+    autopilot (``items`` reads it, ``store`` replaces it)."""
+
+    name: str
+    max_items: int
+    check_item: Callable[[Autopilot, mis.MissionItem, int], "tuple[int, str] | None"]
+    check_list: Callable[[list], "tuple[int, str] | None"]
+    items: Callable[[Autopilot], Sequence]
+    store: Callable[[Autopilot, list], None]
+
+
+LISTS = {
+    TYPE_MISSION: _List("mission", mis.MAX_ITEMS, lambda ap, it, seq: mis.check_item(it, seq, ap.p.GF_MAX_ALT_M),
+                        mis.check_mission, lambda ap: ap.mission.items, Autopilot.set_mission),
+    TYPE_FENCE: _List("geofence", fence.MAX_FENCE_ITEMS, lambda ap, it, seq: fence.check_item(it, seq),
+                      lambda items: fence.shapes_of(items)[1], lambda ap: ap.fence_items, Autopilot.set_fence),
+    TYPE_RALLY: _List("rally point list", rally.MAX_RALLY_ITEMS,
+                      lambda ap, it, seq: rally.check_item(it, seq, ap.p.GF_MAX_ALT_M), lambda items: None,
+                      lambda ap: ap.rally_items, Autopilot.set_rally),
+}
 
 
 def _what(mission_type: int) -> str:
-    return _NAMES.get(mission_type, f"mission type {mission_type}")
+    kind = LISTS.get(mission_type)
+    return kind.name if kind is not None else f"mission type {mission_type}"
 MODE_IN_MISSION, MODE_SUSPENDED = 1, 2  # MISSION_CURRENT.mission_mode (0 unknown; the field's own definition)
 
 
@@ -92,7 +115,7 @@ class MissionLink:
     def on_count(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
         partner = self._partner(m)
-        if mtype not in STORED_TYPES:
+        if mtype not in LISTS:
             if m.count == 0:
                 self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             else:
@@ -106,12 +129,12 @@ class MissionLink:
         if self.upload is not None:
             log.info("%s upload restarted by a new MISSION_COUNT", _what(mtype))
         self.upload = None
-        if m.count > MAX_ITEMS[mtype]:
+        if m.count > LISTS[mtype].max_items:
             self._fail(partner, mavlink.MAV_MISSION_NO_SPACE, mtype, out,
-                       f"{_what(mtype)} of {m.count} items: at most {MAX_ITEMS[mtype]}")
+                       f"{_what(mtype)} of {m.count} items: at most {LISTS[mtype].max_items}")
             return
         if m.count == 0:
-            self._store(mtype, [])
+            LISTS[mtype].store(self.ap, [])
             self.counts["uploads"] += 1
             self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
             return
@@ -138,48 +161,34 @@ class MissionLink:
             return
         u.int_items = is_int
         item = dataclasses.replace(mis.MissionItem.from_message(m), current=0)  # the flag is kept in u.current
-        is_mission = u.mission_type == TYPE_MISSION
-        if is_mission:
-            bad = mis.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
-        elif u.mission_type == TYPE_FENCE:
-            bad = fence.check_item(item, seq)
-        else:
-            bad = rally.check_item(item, seq, self.ap.p.GF_MAX_ALT_M)
+        kind = LISTS[u.mission_type]
+        bad = kind.check_item(self.ap, item, seq)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
         u.items.append(item)
-        if m.current == 1 and is_mission:
+        if m.current == 1 and u.mission_type == TYPE_MISSION:
             u.current = seq
         u.retries = 0
         if len(u.items) < u.count:
             self._request(out)
             return
-        bad = (mis.check_mission(u.items) if is_mission else
-               fence.shapes_of(u.items)[1] if u.mission_type == TYPE_FENCE else None)
+        bad = kind.check_list(u.items)
         if bad is not None:
             self._fail(u.partner, bad[0], u.mission_type, out, bad[1])
             return
         self.upload = None
         self._done = (u.partner, u.count, u.mission_type)
-        self._store(u.mission_type, u.items)
+        kind.store(self.ap, u.items)
         if u.current:  # an item flagged current: the mission starts there
             self.ap.set_mission_current(u.current)
         self.counts["uploads"] += 1
         log.info("%s of %d items stored", _what(u.mission_type), len(u.items))
         self._ack(u.partner, mavlink.MAV_MISSION_ACCEPTED, u.mission_type, out)  # MISSION_CURRENT: drain()
 
-    def _store(self, mtype: int, items) -> None:
-        if mtype == TYPE_FENCE:
-            self.ap.set_fence(items)
-        elif mtype == TYPE_RALLY:
-            self.ap.set_rally(items)
-        else:
-            self.ap.set_mission(items)
-
-    def _items(self, mtype: int):
-        return {TYPE_MISSION: self.ap.mission.items, TYPE_FENCE: self.ap.fence_items,
-                TYPE_RALLY: self.ap.rally_items}.get(mtype, ())
+    def _items(self, mtype: int) -> Sequence:
+        kind = LISTS.get(mtype)
+        return kind.items(self.ap) if kind is not None else ()
 
     def on_ack(self, m, out: list) -> None:
         """A MISSION_ACK from the partner during an upload: UNSUPPORTED to MISSION_REQUEST_INT means a
@@ -242,12 +251,9 @@ class MissionLink:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
         if self.upload is not None and mtype in (self.upload.mission_type, TYPE_ALL):
             self.upload = None
-        if mtype in (TYPE_MISSION, TYPE_ALL):
-            self.ap.set_mission([])
-        if mtype in (TYPE_FENCE, TYPE_ALL):
-            self.ap.set_fence([])
-        if mtype in (TYPE_RALLY, TYPE_ALL):
-            self.ap.set_rally([])
+        for t, kind in LISTS.items():
+            if mtype in (t, TYPE_ALL):
+                kind.store(self.ap, [])
         self._ack(self._partner(m), mavlink.MAV_MISSION_ACCEPTED, mtype, out)
 
     def on_set_current(self, m, out: list) -> None:
