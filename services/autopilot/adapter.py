@@ -104,8 +104,8 @@ class AutopilotAdapter:
         self.session = session
         self.s = settings
         p = params or Params()
-        p.set("GF_MAX_XY_M", settings.geofence_xy_m)
-        p.set("GF_MAX_ALT_M", settings.ceiling_m)
+        for name, value in zip(WORLD_PARAMS, (settings.geofence_xy_m, settings.ceiling_m)):
+            p.set(name, value)
         self.params = p
         self.ap = Autopilot(p)
         self.iface = MavlinkInterface(self.ap, settings.vehicle_id)
@@ -113,7 +113,7 @@ class AutopilotAdapter:
         self.lock = threading.Lock()  # the core: every link and the sim step
         self._params_file_lock = threading.Lock()  # one writer of the parameters file at a time
         # what the parameters file keeps: its values at start, then every PARAM_SET (not --param overrides)
-        self._kept: dict[str, float] = dict(kept_params or {})
+        self._kept: dict[str, float] = {k: v for k, v in (kept_params or {}).items() if k not in WORLD_PARAMS}
         self._kept_version = self._kept_written = 0
         self._bind_lock = threading.Lock()  # run (re)binding
         self._stop = threading.Event()
