@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from services.autopilot import mission as mis
 from services.common.mavlink import mavlink, ned_from_gps
 from services.common.plan import MissionItem
 
@@ -34,7 +35,6 @@ POLYGONS = (CMD_POLYGON_INCLUSION, CMD_POLYGON_EXCLUSION)
 CIRCLES = (CMD_CIRCLE_INCLUSION, CMD_CIRCLE_EXCLUSION)
 INCLUSIONS = (CMD_POLYGON_INCLUSION, CMD_CIRCLE_INCLUSION)
 FENCE_COMMANDS = frozenset((CMD_RETURN_POINT, *POLYGONS, *CIRCLES))
-GLOBAL_FRAMES = (0, 3, 5, 6)  # MAV_FRAME_GLOBAL, GLOBAL_RELATIVE_ALT and their _INT forms
 MAX_FENCE_ITEMS = 64  # PX4's dataman DM_KEY_FENCE_POINTS_MAX
 MAX_RADIUS_M = 100_000.0
 NAMES = {CMD_POLYGON_INCLUSION: "inclusion polygon", CMD_POLYGON_EXCLUSION: "exclusion polygon",
@@ -62,12 +62,9 @@ def check_item(item: MissionItem, seq: int) -> tuple[int, str] | None:
         return mavlink.MAV_MISSION_INVALID_SEQUENCE, f"fence item {item.seq} where {seq} was expected"
     if item.command not in FENCE_COMMANDS:
         return mavlink.MAV_MISSION_UNSUPPORTED, f"fence item {seq}: command {item.command} is not a fence command"
-    if item.frame not in GLOBAL_FRAMES:
-        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"fence item {seq}: frame {item.frame} not supported (global frames only)"
-    if not -900_000_000 <= item.x <= 900_000_000 or (item.x == 0 and item.y == 0):
-        return mavlink.MAV_MISSION_INVALID_PARAM5_X, f"fence item {seq}: latitude {item.x * 1e-7:.7f} invalid"
-    if not -1_800_000_000 <= item.y <= 1_800_000_000:
-        return mavlink.MAV_MISSION_INVALID_PARAM6_Y, f"fence item {seq}: longitude {item.y * 1e-7:.7f} invalid"
+    bad = mis.check_position(item, f"fence item {seq}", None)  # the altitude is not used
+    if bad is not None:
+        return bad
     p1 = item.param1
     if item.command in POLYGONS and not (math.isfinite(p1) and p1 == int(p1) and 3 <= p1 <= MAX_FENCE_ITEMS):
         return mavlink.MAV_MISSION_INVALID_PARAM1, f"fence item {seq}: vertex count {p1} invalid (3 to {MAX_FENCE_ITEMS})"

@@ -93,14 +93,9 @@ def check_item(item: MissionItem, seq: int, max_alt_m: float) -> tuple[int, str]
         return None
     if not item.positional:  # RTL and the payload commands: nothing else to check
         return None
-    if item.frame not in AMSL_FRAMES + RELATIVE_FRAMES:
-        return UNSUPPORTED_FRAME, f"item {seq}: frame {item.frame} not supported (global frames only)"
-    if not -900_000_000 <= item.x <= 900_000_000 or (item.x == 0 and item.y == 0 and item.command == CMD_WAYPOINT):
-        return INVALID_X, f"item {seq}: latitude {item.x * 1e-7:.7f} invalid"
-    if not -1_800_000_000 <= item.y <= 1_800_000_000:
-        return INVALID_Y, f"item {seq}: longitude {item.y * 1e-7:.7f} invalid"
-    if not math.isfinite(item.z) or (item.frame in RELATIVE_FRAMES and not -50.0 <= item.z <= max_alt_m):
-        return INVALID_Z, f"item {seq}: altitude {item.z} m invalid"
+    bad = check_position(item, f"item {seq}", max_alt_m, here_ok=item.command != CMD_WAYPOINT)
+    if bad is not None:
+        return bad
     if item.command in (CMD_WAYPOINT, CMD_LOITER_TIME):
         if not (math.isfinite(item.param1) and 0.0 <= item.param1 <= 3600.0):
             return INVALID_PARAM1, f"item {seq}: hold time {item.param1} s invalid"
@@ -109,6 +104,23 @@ def check_item(item: MissionItem, seq: int, max_alt_m: float) -> tuple[int, str]
             return INVALID_PARAM2, f"item {seq}: acceptance radius {item.param2} m invalid"
     if item.param4 == item.param4 and not math.isfinite(item.param4):
         return INVALID_PARAM4, f"item {seq}: yaw {item.param4} invalid"
+    return None
+
+
+def check_position(item: MissionItem, label: str, max_alt_m: float | None,
+                   here_ok: bool = False) -> tuple[int, str] | None:
+    """The position checks of mission, geofence and rally items: a global frame, latitude and longitude in
+    range (0, 0 only if ``here_ok``: "here"), and (unless ``max_alt_m`` is None) a finite altitude, within
+    -50 m .. ``max_alt_m`` above home in a relative frame. ``label`` starts the reason ("item 3")."""
+    if item.frame not in AMSL_FRAMES + RELATIVE_FRAMES:
+        return UNSUPPORTED_FRAME, f"{label}: frame {item.frame} not supported (global frames only)"
+    if not -900_000_000 <= item.x <= 900_000_000 or (item.x == 0 and item.y == 0 and not here_ok):
+        return INVALID_X, f"{label}: latitude {item.x * 1e-7:.7f} invalid"
+    if not -1_800_000_000 <= item.y <= 1_800_000_000:
+        return INVALID_Y, f"{label}: longitude {item.y * 1e-7:.7f} invalid"
+    if max_alt_m is not None and (not math.isfinite(item.z) or (
+            item.frame in RELATIVE_FRAMES and not -50.0 <= item.z <= max_alt_m)):
+        return INVALID_Z, f"{label}: altitude {item.z} m invalid"
     return None
 
 

@@ -26,15 +26,7 @@ def check_item(item: MissionItem, seq: int, max_alt_m: float) -> tuple[int, str]
         return mavlink.MAV_MISSION_INVALID_SEQUENCE, f"rally point {item.seq} where {seq} was expected"
     if item.command != CMD_RALLY_POINT:
         return mavlink.MAV_MISSION_UNSUPPORTED, f"rally point {seq}: command {item.command} is not a rally point"
-    if item.frame not in mis.AMSL_FRAMES + mis.RELATIVE_FRAMES:
-        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"rally point {seq}: frame {item.frame} not supported (global frames only)"
-    if not -900_000_000 <= item.x <= 900_000_000 or (item.x == 0 and item.y == 0):
-        return mavlink.MAV_MISSION_INVALID_PARAM5_X, f"rally point {seq}: latitude {item.x * 1e-7:.7f} invalid"
-    if not -1_800_000_000 <= item.y <= 1_800_000_000:
-        return mavlink.MAV_MISSION_INVALID_PARAM6_Y, f"rally point {seq}: longitude {item.y * 1e-7:.7f} invalid"
-    if not math.isfinite(item.z) or (item.frame in mis.RELATIVE_FRAMES and not -50.0 <= item.z <= max_alt_m):
-        return mavlink.MAV_MISSION_INVALID_PARAM7, f"rally point {seq}: altitude {item.z} m invalid"
-    return None
+    return mis.check_position(item, f"rally point {seq}", max_alt_m)
 
 
 def closest(here_ne: tuple[float, float], home: tuple[float, float, float],

@@ -168,9 +168,9 @@ def _section(doc: dict, name: str) -> dict | None:
     return sec
 
 
-def _fence_item(seq: int, command: int, param1: float, x: int, y: int, frame: int = FRAME_GLOBAL,
-                z: float = 0.0) -> MissionItem:
-    # as QGroundControl sends them: autocontinue 0, params 2-4 zero
+def _qgc_item(seq: int, command: int, param1: float, x: int, y: int, frame: int = FRAME_GLOBAL,
+              z: float = 0.0) -> MissionItem:
+    # a fence or rally item as QGroundControl sends it: autocontinue 0, params 2-4 zero
     return MissionItem(seq=seq, frame=frame, command=command, param1=param1, param4=0.0, x=x, y=y, z=z,
                        autocontinue=0)
 
@@ -196,7 +196,7 @@ def fence_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
                else mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
         for k, v in enumerate(vertices):
             x, y = _latlon(v, f"{where}.polygon.{k}")
-            out.append(_fence_item(len(out), cmd, float(len(vertices)), x, y))
+            out.append(_qgc_item(len(out), cmd, float(len(vertices)), x, y))
     circles = fence.get("circles", [])
     if not isinstance(circles, list):
         raise PlanError("geoFence.circles: not a list")
@@ -211,12 +211,12 @@ def fence_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
             raise PlanError(f"{where}.circle.radius: {body.get('radius')!r} is not a radius in m")
         cmd = (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if _inclusion(c.get("inclusion"), f"{where}.inclusion")
                else mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)
-        out.append(_fence_item(len(out), cmd, radius, x, y))
+        out.append(_qgc_item(len(out), cmd, radius, x, y))
     ret = fence.get("breachReturn")
     if isinstance(ret, list) and ret and ret[0] is not None:  # QGC writes [null, null, null] when unset
         x, y = _latlon(ret, "geoFence.breachReturn")
         alt = _coord(ret[2], "geoFence.breachReturn.2 (altitude)") if len(ret) > 2 else 0.0
-        out.append(_fence_item(len(out), mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT, 0.0, x, y,
+        out.append(_qgc_item(len(out), mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT, 0.0, x, y,
                                FRAME_GLOBAL_RELATIVE_ALT, alt))
     elif ret is not None and not isinstance(ret, list):
         raise PlanError("geoFence.breachReturn: must be [latitude, longitude, altitude]")
@@ -237,8 +237,7 @@ def rally_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
         where = f"rallyPoints.points.{i}"
         x, y = _latlon(pt, where)
         alt = _coord(pt[2], f"{where}.2 (altitude)") if len(pt) > 2 else 0.0
-        out.append(MissionItem(seq=i, frame=FRAME_GLOBAL_RELATIVE_ALT, command=mavlink.MAV_CMD_NAV_RALLY_POINT,
-                               param4=0.0, x=x, y=y, z=alt, autocontinue=0))
+        out.append(_qgc_item(i, mavlink.MAV_CMD_NAV_RALLY_POINT, 0.0, x, y, FRAME_GLOBAL_RELATIVE_ALT, alt))
     return out
 
 
