@@ -93,6 +93,9 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
     return specs
 
 
+LOG_TAIL_LINES = 15  # of a service's log, in a LaunchError
+
+
 class LaunchError(RuntimeError):
     pass
 
@@ -125,13 +128,24 @@ class Launcher:
         if spec.name == "hub":
             for ep in self.cfg.hub_listen:
                 if not procs.wait_tcp(ep, self.ready_timeout_s):
-                    raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}")
+                    raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
+                                      + self._log_tail("hub"))
         if self.session is None:
             self.session = self.cfg.zenoh_settings().open()
             self.watch = procs.LivelinessWatch(self.session)
         if spec.ready_key and not self._wait_ready(spec, child):
             raise LaunchError(f"{spec.name} not live after {self.ready_timeout_s:.0f} s "
-                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}")
+                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}"
+                              + self._log_tail(spec.name))
+
+    def _log_tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
+        """The last lines of a service's log, for an error that outlives a temporary work directory."""
+        try:
+            text = (self.log_dir / f"{name}.log").read_text(errors="replace")
+        except OSError as exc:
+            return f" (log unreadable: {exc})"
+        tail = text.splitlines()[-lines:]
+        return "; its log ends:\n" + "\n".join("  | " + ln for ln in tail) if tail else "; its log is empty"
 
     def _wait_ready(self, spec: ProcessSpec, child: procs.ServiceProcess) -> bool:
         deadline = time.monotonic() + self.ready_timeout_s

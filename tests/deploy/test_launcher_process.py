@@ -1,0 +1,28 @@
+"""The launcher with real processes: a service that fails at start is reported with its own words."""
+
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from services.common import procs
+from services.deploy.config import LaunchConfig
+from services.deploy.launcher import LaunchError, Launcher, plan, write_zenoh_file
+
+pytestmark = pytest.mark.integration
+
+
+def test_a_service_that_fails_at_start_is_named_with_the_end_of_its_log():
+    """The error must carry the log's last lines: callers often run in a temporary work directory that is
+    gone by the time anybody reads 'see <log>'."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = LaunchConfig(hub_listen=[f"tcp/127.0.0.1:{procs.free_port()}"], drones=1, services=["physics"],
+                           work_dir=tmp, log_level="WARNING", control_port=procs.free_port())
+        launcher = Launcher(cfg, plan(cfg, "/nonexistent/world.sdf", None, write_zenoh_file(cfg)),
+                            Path(tmp) / "logs", ready_timeout_s=60.0)
+        with pytest.raises(LaunchError) as err:
+            launcher.start()
+        msg = str(err.value)
+        assert "physics not live" in msg and "exit code" in msg
+        assert "its log ends:" in msg and "/nonexistent/world.sdf" in msg
+        assert all(not c.alive() for c in launcher.children.values())  # start() stopped what it had started
