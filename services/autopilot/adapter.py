@@ -28,7 +28,8 @@ from services.autopilot.mavlink_iface import MavlinkInterface
 from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
 from services.common import codec, keys
-from services.common.messages import EstopAck, EstopCommand, RunAnnounce
+from services.autopilot import fence
+from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, VehicleFence
 
 log = logging.getLogger("skylane.autopilot")
 
@@ -67,6 +68,11 @@ class AutopilotSettings:
             v = getattr(self, name)
             if v is not None and not 0 <= v <= 65535:
                 raise ValueError(f"{name}: {v} is not a port number")
+
+
+def fence_shape_wire(shape: fence.Shape) -> FenceShape:
+    return FenceShape(kind="inclusion" if shape.command in fence.INCLUSIONS else "exclusion", seq=shape.seq,
+                      vertices_deg=list(shape.vertices), radius_m=shape.radius_m if shape.command in fence.CIRCLES else 0.0)
 
 
 class _UdpLink:
@@ -122,7 +128,9 @@ class AutopilotAdapter:
         self._threads: list[threading.Thread] = []
         self.links: list[_UdpLink] = []
         self.run = None
-        self._act_pub = self._out_pub = self._ack_pub = None
+        self._act_pub = self._out_pub = self._ack_pub = self._fence_pub = None
+        self._fence_sent = None  # the last VehicleFence put (housekeeping puts it again every period)
+        self._fence_lock = threading.Lock()
         self._sim_payloads = 0  # sim payloads received (housekeeping: is the simulation paused?)
         self._sim_payloads_seen = 0
         self.steps = 0
@@ -157,8 +165,10 @@ class AutopilotAdapter:
         self._act_pub = s.declare_publisher(keys.uav_key(run, vid, "sim_actuator"))
         self._out_pub = s.declare_publisher(keys.uav_key(run, vid, "mavlink_out"))
         self._ack_pub = s.declare_publisher(keys.run_key(run, "safety_estop_ack"))
+        self._fence_pub = s.declare_publisher(keys.uav_key(run, vid, "fence"))
+        self._fence_sent = None
         self._run_decl = [
-            self._act_pub, self._out_pub, self._ack_pub,
+            self._act_pub, self._out_pub, self._ack_pub, self._fence_pub,
             s.declare_subscriber(keys.uav_key(run, vid, "sim_sensor"), self._on_sensor),
             s.declare_subscriber(keys.uav_key(run, vid, "mavlink_in"), self._on_mavlink_in),
             s.declare_subscriber(keys.run_key(run, "safety_estop"), self._on_estop),
@@ -173,6 +183,24 @@ class AutopilotAdapter:
                 hb = self.iface.heartbeat()
             self._broadcast([hb])
         self._sim_payloads_seen = n
+        self._publish_fence(again=True)
+
+    def _publish_fence(self, again: bool = False) -> None:
+        """Put the shapes the vehicle applies (VehicleFence) when they changed, or ``again`` in any case (a
+        late subscriber, e.g. a restarted safety monitor, has them within a housekeeping period)."""
+        with self.lock:
+            applied, dropped = self.ap.applied_fence()
+            run = self.run
+        msg = VehicleFence(run_id=run, uav_id=self.s.vehicle_id, shapes=[fence_shape_wire(sh) for sh in applied],
+                           not_applied_seqs=[sh.seq for sh in dropped])
+        with self._fence_lock:  # links and housekeeping: one compare-and-put at a time, in order
+            if msg == self._fence_sent and not again:
+                return
+            self._fence_sent = msg
+            try:
+                self._fence_pub.put(codec.encode(msg))
+            except Exception as exc:  # rebinding or closing
+                log.debug("fence put failed: %s", exc)
 
     def close(self) -> None:
         self._stop.set()
@@ -244,6 +272,7 @@ class AutopilotAdapter:
             self._save_params(*save)
         if out:
             self._broadcast(out, origin)
+        self._publish_fence()
 
     def _save_params(self, version: int, values: dict[str, float]) -> None:
         """The parameters file (settings.params_file) after a PARAM_SET, outside the core lock; links write

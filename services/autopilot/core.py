@@ -250,6 +250,14 @@ class Autopilot:
         if self.est.origin_set:
             self._local_fence()
 
+    def applied_fence(self) -> tuple[list[fence.Shape], list[fence.Shape]]:
+        """The uploaded shapes this vehicle applies now, and those it does not (PX4's drop rules, decided on
+        the estimator's origin); before there is an origin, every shape counts as applied."""
+        if not self._fence_shapes or not self.est.origin_set:
+            return list(self._fence_shapes), []
+        applied = self._local_fence().shapes
+        return list(applied), [s for s in self._fence_shapes if s not in applied]
+
     def _local_fence(self) -> fence.LocalFence:
         """The fence on the estimator's origin (built again when that changes). As PX4, a shape that home
         violates is dropped, and so is one that the vehicle's own position violates while it flies with a

@@ -14,7 +14,9 @@ shape (PX4's ``Geofence::isInsidePolygonOrCircle``), on top of the world's box (
 GF_MAX_ALT_M). As PX4 does, a shape that home violates, or (flying, with a breach action) the vehicle's
 own position, is not applied: the upload is still accepted and downloads as sent, and the autopilot says
 which shape it dropped. Polygons are tested with PNPOLY on the local north/east plane (non-self-
-intersecting polygons, as PX4). The fence is not kept over a restart of the autopilot.
+intersecting polygons, as PX4), by ``services.common.fence_geometry``, which the safety monitor uses too.
+The applied shapes are published (``VehicleFence``) for the safety monitor. The fence is not kept over a
+restart of the autopilot.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 from services.autopilot import mission as mis
+from services.common import fence_geometry as geometry
 from services.common.mavlink import mavlink, ned_from_gps
 from services.common.plan import MissionItem
 
@@ -101,26 +104,9 @@ def shapes_of(items) -> tuple[list[Shape], tuple[int, str] | None]:
     return out, None
 
 
-def _inside_polygon(ne: list[tuple[float, float]], n: float, e: float) -> bool:
-    """PNPOLY (W. R. Franklin) on north/east: True inside a non-self-intersecting polygon."""
-    inside = False
-    j = len(ne) - 1
-    for i in range(len(ne)):
-        ni, ei = ne[i]
-        nj, ej = ne[j]
-        if (ei >= e) != (ej >= e) and n <= (nj - ni) * (e - ei) / (ej - ei) + ni:
-            inside = not inside
-        j = i
-    return inside
-
-
 def _violates(shape: Shape, ne: list[tuple[float, float]], n: float, e: float) -> bool:
-    if shape.command in CIRCLES:
-        cn, ce = ne[0]
-        inside = (n - cn) ** 2 + (e - ce) ** 2 < shape.radius_m ** 2
-    else:
-        inside = _inside_polygon(ne, n, e)
-    return inside != (shape.command in INCLUSIONS)
+    return geometry.violates(ne, shape.radius_m if shape.command in CIRCLES else 0.0,
+                             shape.command in INCLUSIONS, n, e)
 
 
 class LocalFence:

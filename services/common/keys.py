@@ -42,6 +42,7 @@ UAV_CHANNELS = {
     "mavlink_out": "mavlink/out",
     "mavlink_in": "mavlink/in",
     "state": "state",
+    "fence": "fence",
 }
 # Run-wide channels: name -> path below <run>/
 RUN_CHANNELS = {

@@ -168,6 +168,58 @@ class SafetyMetrics(Message):
     summary_json: str
 
 
+FENCE_KINDS = ("inclusion", "exclusion")  # FenceShape.kind
+MAX_FENCE_SHAPES = 64  # as the autopilot's fence items (PX4's dataman size)
+
+
+@dataclass
+class FenceShape(Message):
+    """One uploaded geofence shape (MAV_MISSION_TYPE_FENCE): a polygon (3 or more vertices, ``radius_m`` 0)
+    or a circle (one vertex, its centre, ``radius_m`` > 0). ``inclusion``: the vehicle must stay inside;
+    ``exclusion``: outside. ``seq``: its first fence item. Vertices are WGS84 (latitude, longitude) in degrees."""
+
+    kind: str
+    seq: int
+    vertices_deg: list[tuple[float, float]]
+    radius_m: float = 0.0
+
+    def check(self) -> str | None:
+        if self.kind not in FENCE_KINDS:
+            return f"kind {self.kind!r} is not one of {FENCE_KINDS}"
+        for lat, lon in self.vertices_deg:
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):  # NaN fails both
+                return f"vertex ({lat}, {lon}) is not a latitude/longitude in degrees"
+        if not (self.radius_m >= 0.0):
+            return f"radius_m {self.radius_m} is not >= 0"
+        if self.radius_m > 0.0 and len(self.vertices_deg) != 1:
+            return f"a circle has one vertex (its centre), got {len(self.vertices_deg)}"
+        if self.radius_m == 0.0 and not 3 <= len(self.vertices_deg) <= MAX_FENCE_SHAPES:
+            return f"a polygon has 3 to {MAX_FENCE_SHAPES} vertices, got {len(self.vertices_deg)}"
+        return None
+
+
+@dataclass
+class VehicleFence(Message):
+    """The uploaded geofence shapes one vehicle's autopilot applies (on top of the world's box), from the
+    autopilot on every change and every second. Shapes that PX4's rules drop (home, or the flying vehicle,
+    violating them) are not in ``shapes`` but in ``not_applied_seqs``. No shapes: no uploaded fence."""
+
+    run_id: str
+    uav_id: int
+    shapes: list[FenceShape]
+    not_applied_seqs: list[int] = field(default_factory=list)
+
+    def check(self) -> str | None:
+        try:
+            keys.check_chunk(self.run_id, "run_id")
+            keys.check_uav_id(self.uav_id)
+        except keys.KeyError_ as exc:
+            return str(exc)
+        if len(self.shapes) > MAX_FENCE_SHAPES:
+            return f"{len(self.shapes)} shapes, more than {MAX_FENCE_SHAPES}"
+        return None
+
+
 #: Every msgpack wire message, by name (recorder schemas, replay, docs).
 
 
@@ -276,6 +328,6 @@ class SafetyStatus(Message):
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
-                MissionProgress, SafetyMetrics, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
+                MissionProgress, SafetyMetrics, FenceShape, VehicleFence, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
                 RecorderStatus, SafetyStatus)
 }

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 from services.common import codec, keys
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
-                                      SafetyEvent, SafetyMetrics, VehicleState, WorldState)
+                                      SafetyEvent, SafetyMetrics, VehicleFence, VehicleState,
+                                      WorldState)
 
 MAVLINK = "mavlink2"
 
@@ -29,6 +30,7 @@ CHANNEL_TYPES: dict[tuple[str, str], type[Message] | str] = {
     ("uav", "mavlink_out"): MAVLINK,
     ("uav", "mavlink_in"): MAVLINK,
     ("uav", "state"): VehicleState,
+    ("uav", "fence"): VehicleFence,
     ("run", "world_state"): WorldState,
     ("run", "world_collision"): CollisionEvent,
     ("run", "clock"): Clock,

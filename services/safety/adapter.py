@@ -28,7 +28,7 @@ import zenoh
 from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
-                                      SafetyMetrics, SafetyStatus, WorldState)
+                                      SafetyMetrics, SafetyStatus, VehicleFence, WorldState)
 from services.common.scenario import ScenarioError, parse_scenario
 from services.safety import commands
 from services.safety.core import Action, Output, SafetyMonitor
@@ -110,6 +110,7 @@ class SafetyAdapter:
             s.declare_subscriber(keys.run_key(run, "mission_progress"), self._queued("progress")),
             s.declare_subscriber(keys.run_key(run, "safety_estop_ack"), self._queued("estop_ack")),
             s.declare_subscriber(keys.uav_wildcard(run, "mavlink_out"), self._on_mavlink_out),
+            s.declare_subscriber(keys.uav_wildcard(run, "fence"), self._queued("fence")),
         ]
 
     def _unbind(self) -> None:
@@ -214,6 +215,8 @@ class SafetyAdapter:
                     self.estop_acks[ack.request_id].append(ack.source)
             elif kind == "mavlink":
                 self._mavlink(key, payload, now)
+            elif kind == "fence":
+                self._fence(key, payload)
         with self._slot_lock:
             backlog, self._ws_backlog = self._ws_backlog, deque()
         for key, payload in backlog:
@@ -250,6 +253,22 @@ class SafetyAdapter:
                 self._command_ack(uav, msg)
         if rx.bad_frames > bad:
             self.rejects.reject(key, "mavlink_out: frame with a bad CRC")
+
+    def _fence(self, key: str, payload: bytes) -> None:
+        msg = self.rejects.decode(VehicleFence, key, payload)
+        if msg is None:
+            return
+        try:
+            uav = keys.parse_key(key).uav_id
+        except keys.KeyError_ as exc:
+            self.rejects.reject(key, str(exc))
+            return
+        if msg.uav_id != uav or msg.run_id != self.run:
+            self.rejects.reject(key, f"VehicleFence of uav {msg.uav_id} in run {msg.run_id!r} on this key")
+            return
+        if self.monitor.vehicle_fence(msg):
+            log.info("run %s: uav %d applies %d uploaded fence shape(s)%s", self.run, uav, len(msg.shapes),
+                     f", not {msg.not_applied_seqs}" if msg.not_applied_seqs else "")
 
     def _announce(self, key: str, payload: bytes) -> None:
         ann = self.rejects.decode(RunAnnounce, key, payload)

@@ -12,8 +12,10 @@ Kinds, keys and rules:
 * ``loss_of_separation`` (pair): closer than ``separation_m`` now; ends at ``separation_m +
   clear_margin_m``. Pairs are only checked when BOTH vehicles are airborne (z > ``airborne_alt_m``):
   drones parked next to each other on their pads are not a loss of separation.
-* ``geofence`` (vehicle): outside +-``geofence_xy_m`` X/Y or above ``ceiling_m``; ends when
-  ``clear_margin_m`` back inside.
+* ``geofence`` (vehicle): outside +-``geofence_xy_m`` X/Y or above ``ceiling_m``, or breaking one of the
+  shapes its autopilot applies from an uploaded fence (``vehicle_fence``: outside an inclusion polygon or
+  circle, inside an exclusion one, on ground truth); ends when ``clear_margin_m`` back inside every limit
+  and at least that far from every shape's edge.
 * ``collision`` (vehicle, or the pair for drone-drone): from CollisionEvent; a ground touch below
   ``ground_crash_speed_mps`` is a landing and ignored (default 0: the physics server already drops
   landings). Ends ``collision_quiet_s`` (sim) after the last contact report.
@@ -36,7 +38,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from services.common.messages import CollisionEvent, SafetyEvent, WorldState
+from services.common import fence_geometry as geometry
+from services.common import mavlink as mav
+from services.common.messages import CollisionEvent, SafetyEvent, VehicleFence, WorldState
 from services.common.scenario import SafetySpec
 from services.safety import rules
 from services.safety.cpa import MODES, pairwise
@@ -141,6 +145,25 @@ def _pair_text(key: tuple) -> str:
     return f"uav {key[1]} and uav {key[2]}"
 
 
+@dataclass(frozen=True)
+class _EnuShape:
+    """An uploaded fence shape on the world's ENU plane (x east, y north, metres)."""
+
+    name: str
+    inclusion: bool
+    pts: list[tuple[float, float]]
+    radius_m: float
+
+    @classmethod
+    def of(cls, sh) -> "_EnuShape":
+        pts = []
+        for lat, lon in sh.vertices_deg:
+            n, e = mav.ned_from_gps(lat, lon, mav.WORLD_ORIGIN_LAT_DEG, mav.WORLD_ORIGIN_LON_DEG)
+            pts.append((e, n))
+        form = "circle" if sh.radius_m > 0.0 else "polygon"
+        return cls(f"{sh.kind} {form} (fence item {sh.seq})", sh.kind == "inclusion", pts, sh.radius_m)
+
+
 class SafetyMonitor:
     """See the module docstring. Not thread-safe: the adapter calls it from one thread."""
 
@@ -156,6 +179,7 @@ class SafetyMonitor:
         self._stale_ep = EpisodeTracker(0.0)
         self.stale = StaleTracker(config.stale_timeout_s, config.require_heartbeat)
         self._last_contact: dict[tuple, float] = {}
+        self._fences: dict[int, list[_EnuShape]] = {}  # uav -> the uploaded shapes its autopilot applies
         self._speed: dict[int, float] = {}
         self._commanded: dict[int, tuple[int, set]] = {}  # uav -> (level, episode keys that caused it)
         self.estop_latched = False
@@ -197,10 +221,11 @@ class SafetyMonitor:
         look = set(np.flatnonzero(self.geofence.outside(pos, cfg.clear_margin_m)).tolist())
         index = {u: k for k, u in enumerate(ids)}
         look.update(index[key[1]] for key in self._fence.active if key[1] in index)
+        look.update(index[u] for u in self._fences if u in index)
         for k in sorted(look):
             p = tuple(pos[k].tolist())
-            why = self.geofence.breach(p)
-            clear = not self.geofence.breach(p, cfg.clear_margin_m)
+            why = self.fence_breach(ids[k], p)
+            clear = not self.fence_breach(ids[k], p, cfg.clear_margin_m)
             self._edge(out, self._fence.update(("geofence", ids[k]), bool(why), clear, t, why), t)
         for e in self._fence.clear_missing({k for k in self._fence.active if k[1] in present}, t):
             self._edge(out, e, t)
@@ -215,6 +240,33 @@ class SafetyMonitor:
                 self._edge(out, e, t)
         out.extend(self._collision_ends(t))
         return out
+
+    def vehicle_fence(self, msg: VehicleFence) -> bool:
+        """The uploaded shapes vehicle ``msg.uav_id`` applies (replacing those it had); checked from the next
+        WorldState on. Vertices are projected on the world's ENU plane around the world origin. True if they
+        changed (the autopilot also repeats them every second)."""
+        shapes = [_EnuShape.of(sh) for sh in msg.shapes]
+        if shapes == self._fences.get(msg.uav_id, []):
+            return False
+        if shapes:
+            self._fences[msg.uav_id] = shapes
+        else:
+            self._fences.pop(msg.uav_id)
+        return True
+
+    def fence_breach(self, uav_id: int, pos_enu_m, margin_m: float = 0.0) -> str:
+        """'' when ``pos_enu_m`` is inside the box and the vehicle's shapes, and (``margin_m`` > 0) at least that
+        far inside every limit and from every shape's edge; else the first limit or shape at fault."""
+        x, y = float(pos_enu_m[0]), float(pos_enu_m[1])
+        why = self.geofence.breach(tuple(pos_enu_m), margin_m)
+        if why:
+            return why
+        for sh in self._fences.get(uav_id, ()):
+            if geometry.violates(sh.pts, sh.radius_m, sh.inclusion, x, y):
+                return ("outside the " if sh.inclusion else "inside the ") + sh.name
+            if margin_m > 0.0 and geometry.boundary_distance(sh.pts, sh.radius_m, x, y) < margin_m:
+                return f"within {margin_m:g} m of the edge of the {sh.name}"
+        return ""
 
     def _pairs(self, out: Output, ids: list[int], pos: np.ndarray, vel: np.ndarray, t: float,
                seen_pairs: set) -> None:
@@ -390,5 +442,6 @@ class SafetyMonitor:
             for key, ep in tr.active.items():
                 active.append({"kind": key[0], "uav_ids": _ids(key), "since": ep.started_s})
         return {"run_id": self.run_id, "t_sim_s": self.t_sim_s, "samples": self.samples, "epochs": self.epochs,
-                "active": active, "event_counts": dict(self.counts), "actions": dict(self.actions_taken),
+                "active": active, "fence_shapes": {str(u): len(v) for u, v in sorted(self._fences.items())},
+                "event_counts": dict(self.counts), "actions": dict(self.actions_taken),
                 "estop_latched": self.estop_latched, "paused": self._paused, "stopped": self.stopped}

@@ -203,6 +203,11 @@ def test_given_a_fence_that_does_not_contain_home_then_that_shape_is_not_applied
     assert any("doesn't contain Home position" in t and "inclusion polygon (fence item 0)" in t for t in texts)
     assert lp.ap.health.inside_geofence  # the polygon was dropped; the circle stays
     assert lp.ap.arm()[0] is Result.ACCEPTED
+    # what the vehicle reports applying (VehicleFence, for the safety monitor): the circle only
+    applied, dropped = lp.ap.applied_fence()
+    assert [s.seq for s in applied] == [4] and [s.seq for s in dropped] == [0]
+    lp.ap.set_fence([])
+    assert lp.ap.applied_fence() == ([], [])
 
 
 def test_given_a_mission_item_inside_an_exclusion_zone_then_the_mission_is_refused():
