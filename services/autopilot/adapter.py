@@ -354,7 +354,10 @@ class AutopilotAdapter:
                 time.sleep(0.01)  # ICMP error of an earlier send: retry
                 continue
             link.client = addr
-            self._client_frames(data, f"udp:{link.name}", link)
+            try:
+                self._client_frames(data, f"udp:{link.name}", link)
+            except Exception:  # never lose the link to one datagram
+                log.exception("udp:%s: a datagram from %s could not be handled", link.name, addr)
 
     def _broadcast(self, frames: list[bytes], origin: "_UdpLink | None" = None) -> None:
         """Every link gets the frames; the link a command came from first (ACK / echo latency)."""

@@ -2,7 +2,8 @@
 
 States: DISARMED, IDLE (armed on the ground), TAKEOFF, HOLD (loiter), OFFBOARD, MISSION, LAND, RTL.
 Requests return a ``Result`` (and a reason); they never raise. ``update(now_us, health)`` runs the
-failsafes and auto-disarm on sim time. Failsafe meanings follow PX4's defaults:
+failsafes and auto-disarm on sim time. Failsafe meanings follow PX4's defaults, and the parameters take
+PX4's values (``GF_ACTIONS``, ``OBL_ACTIONS``, ``DLL_ACTIONS``):
 
 * offboard setpoint loss for COM_OF_LOSS_T (1.0 s) -> COM_OBL_ACT (hold)
 * data link loss (no GCS HEARTBEAT for COM_DL_LOSS_T, once one was seen) -> NAV_DLL_ACT (return)
@@ -40,8 +41,11 @@ class Result(enum.IntEnum):
     FAILED = 4
 
 
-# Failsafe action codes (COM_OBL_ACT, NAV_DLL_ACT, GF_ACTION)
-ACT_NONE, ACT_HOLD, ACT_LAND, ACT_RETURN = 0, 1, 2, 3
+# Failsafe actions, and what each parameter's (PX4) values mean
+ACT_NONE, ACT_HOLD, ACT_LAND, ACT_RETURN, ACT_WARN = 0, 1, 2, 3, 4
+GF_ACTIONS = {0: ACT_NONE, 1: ACT_WARN, 2: ACT_HOLD, 3: ACT_RETURN, 5: ACT_LAND}  # GF_ACTION
+OBL_ACTIONS = {0: ACT_LAND, 1: ACT_HOLD, 2: ACT_RETURN}  # COM_OBL_ACT
+DLL_ACTIONS = {0: ACT_NONE, 1: ACT_HOLD, 2: ACT_RETURN, 3: ACT_LAND}  # NAV_DLL_ACT
 FORCE_ARM_MAGIC = 21196
 
 
@@ -165,6 +169,8 @@ class Commander:
     def _disarm(self, why: str) -> None:
         self._set(State.DISARMED)
         self.selected = State.HOLD
+        self.failsafe = ""  # on the ground, disarmed: the failsafe is over (HEARTBEAT back to STANDBY)
+        self.takeoff_alt_m = self.p.MIS_TAKEOFF_ALT  # a NAV_TAKEOFF altitude is used once, as PX4's triplet
         self.event(6, why)
 
     def takeoff(self, now_us: int, health: Health, alt_above_home_m: float | None = None) -> tuple[Result, str]:
@@ -182,6 +188,7 @@ class Commander:
 
     def takeoff_done(self) -> None:
         if self.state is State.TAKEOFF:
+            self.takeoff_alt_m = self.p.MIS_TAKEOFF_ALT
             self._set(State.HOLD)
 
     def land(self, now_us: int, health: Health) -> tuple[Result, str]:
@@ -247,6 +254,9 @@ class Commander:
         if action == ACT_NONE or not self.armed:
             return
         if health.landed and not self.ever_in_air:
+            return
+        if action == ACT_WARN:  # PX4's GF_ACTION 1: a critical message, no mode change
+            self.event(2, f"failsafe: {reason} (warning only)")
             return
         target = {ACT_HOLD: State.HOLD, ACT_LAND: State.LAND, ACT_RETURN: State.RTL}.get(action)
         if target is None:
@@ -316,18 +326,19 @@ class Commander:
         if not health.inside_geofence:
             if not self._gf_latched:
                 self._gf_latched = True
-                self._failsafe(int(p.GF_ACTION), "geofence breach " + health.geofence_reason, health)
+                self._failsafe(GF_ACTIONS.get(int(p.GF_ACTION), ACT_HOLD), "geofence breach " + health.geofence_reason,
+                               health)
         else:
             self._gf_latched = False
         # offboard loss
         if self.state is _OFFBOARD and not self.offboard_ready(now_us):
-            self._failsafe(int(p.COM_OBL_ACT), "offboard setpoints lost", health)
+            self._failsafe(OBL_ACTIONS.get(int(p.COM_OBL_ACT), ACT_HOLD), "offboard setpoints lost", health)
             if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)
         # data link loss
         if self.gcs_seen and not self._dl_lost and now_us - self.last_gcs_us > p.COM_DL_LOSS_T * 1e6:
             self._dl_lost = True
-            self._failsafe(int(p.NAV_DLL_ACT), "data link lost", health)
+            self._failsafe(DLL_ACTIONS.get(int(p.NAV_DLL_ACT), ACT_RETURN), "data link lost", health)
 
 
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path

@@ -27,6 +27,7 @@ TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
 SIM_RESTART_US = 1_000_000  # sim time going back more than this: a new simulation, reset
 SEV_CRITICAL = 2  # MAV_SEVERITY_CRITICAL
+MISSION_ITEMS_PER_STEP = 8  # items a mission may pass in one control step (zero-hold items, jumps)
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
 _DISARMED, _IDLE, _TAKEOFF, _HOLD = State.DISARMED, State.IDLE, State.TAKEOFF, State.HOLD
@@ -316,7 +317,11 @@ class Autopilot:
                     self._hold_pos = bp
             self._hold_yaw = est.yaw
         elif state is State.TAKEOFF:
-            self._hold_pos = (est.pos[0], est.pos[1], self.home[2] - self.cmd.takeoff_alt_m)
+            z = self.home[2] - self.cmd.takeoff_alt_m
+            if z > est.pos[2]:  # NED: never down to a take-off altitude (PX4's Takeoff::set_takeoff_position)
+                self.cmd.event(6, "Already higher than takeoff altitude")
+                z = est.pos[2]
+            self._hold_pos = (est.pos[0], est.pos[1], z)
             self._hold_yaw = est.yaw
             pc.vel_max_up = p.MPC_TKO_SPEED
         elif state is State.RTL:
@@ -449,7 +454,10 @@ class Autopilot:
         self._mis_phase = "wait"
         self._mis_wait_until_us = self.now_us + int(seconds * 1e6) if seconds < math.inf else 1 << 62
 
-    def _mission_sp(self) -> Setpoint:
+    def _mission_sp(self, depth: int = 0) -> Setpoint:
+        """The mission's setpoint of this step; an item reached without a hold time is left at once for the next
+        one, up to MISSION_ITEMS_PER_STEP items in a step (a loop of zero-hold items jumped over and over goes
+        on in the next steps, as PX4's navigator advances one item per cycle)."""
         est, p = self.est, self.p
         pos = est.pos
         phase = self._mis_phase
@@ -461,7 +469,7 @@ class Autopilot:
                 self._mis_next()
             else:
                 self._mis_phase = self._mis_after_climb
-            return self._mission_sp() if self._mis_phase != "climb" else self._hold_setpoint()
+            return self._mission_next_sp(depth) if self._mis_phase != "climb" else self._hold_setpoint()
         t = self._mis_target
         if phase == "fly" or phase == "wait":
             item = self._mis_item
@@ -475,10 +483,10 @@ class Autopilot:
                         self._mis_wait(hold_s)
                     else:
                         self._mis_next()
-                        return self._mission_sp()
+                        return self._mission_next_sp(depth)
             elif self.now_us >= self._mis_wait_until_us:
                 self._mis_next()
-                return self._mission_sp()
+                return self._mission_next_sp(depth)
             return Setpoint(pos=t, yaw=self._hold_yaw)
         if phase == "approach":
             if math.hypot(pos[0] - t[0], pos[1] - t[1]) <= p.NAV_ACC_RAD:
@@ -493,6 +501,11 @@ class Autopilot:
                 self.cmd.event(6, "mission finished: landed")
             return self._land_sp()
         return self._hold_setpoint()  # done: hold where it ended
+
+    def _mission_next_sp(self, depth: int) -> Setpoint:
+        if depth + 1 >= MISSION_ITEMS_PER_STEP:
+            return self._hold_setpoint()
+        return self._mission_sp(depth + 1)
 
     def _hold_setpoint(self) -> Setpoint:
         """Hold at _hold_pos, _hold_yaw: the same Setpoint object every step until either changes."""

@@ -9,9 +9,9 @@ Items (MISSION_ITEM_INT, global frames; latitude/longitude in degrees * 1e7, alt
 * MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION (5003) / _EXCLUSION (5004): the centre, param1 the radius in m;
 * MAV_CMD_NAV_FENCE_RETURN_POINT (5000): stored and downloaded, not used (as PX4).
 
-The vehicle is inside the fence when it is inside every inclusion shape and outside every exclusion
-shape (PX4's ``Geofence::isInsidePolygonOrCircle``), on top of the world's box (GF_MAX_XY_M,
-GF_MAX_ALT_M). As PX4 does, a shape that home violates, or (flying, with a breach action) the vehicle's
+The vehicle is inside the fence when it is inside at least one inclusion shape (if there are any) and
+outside every exclusion shape (PX4's ``Geofence::isInsidePolygonOrCircle``), on top of the world's box
+(GF_MAX_XY_M, GF_MAX_ALT_M). As PX4 does, a shape that home violates, or (flying, with a breach action) the vehicle's
 own position, is not applied: the upload is still accepted and downloads as sent, and the autopilot says
 which shape it dropped. Polygons are tested with PNPOLY on the local north/east plane (non-self-
 intersecting polygons, as PX4), by ``services.common.fence_geometry``, which the safety monitor uses too.
@@ -104,30 +104,28 @@ def shapes_of(items) -> tuple[list[Shape], tuple[int, str] | None]:
     return out, None
 
 
-def _violates(shape: Shape, ne: list[tuple[float, float]], n: float, e: float) -> bool:
-    return geometry.violates(ne, shape.radius_m if shape.command in CIRCLES else 0.0,
-                             shape.command in INCLUSIONS, n, e)
-
-
 class LocalFence:
     """Shapes projected onto the local north/east plane of an origin (the estimator's)."""
 
     def __init__(self, shapes: list[Shape], origin_lat_deg: float, origin_lon_deg: float):
         self.origin = (origin_lat_deg, origin_lon_deg)
         self.shapes = list(shapes)
-        self._local = [(s, [ned_from_gps(lat, lon, origin_lat_deg, origin_lon_deg) for lat, lon in s.vertices])
-                       for s in self.shapes]
+        self._geometry = [([ned_from_gps(lat, lon, origin_lat_deg, origin_lon_deg) for lat, lon in s.vertices],
+                           s.radius_m if s.command in CIRCLES else 0.0, s.command in INCLUSIONS) for s in self.shapes]
 
     def violated(self, n: float, e: float) -> Shape | None:
-        """The first shape that local point (n, e) violates, or None: inside the fence."""
-        for shape, ne in self._local:
-            if _violates(shape, ne, n, e):
-                return shape
-        return None
+        """The shape that local point (n, e) violates (PX4's rule: outside every exclusion shape, inside at
+        least one inclusion shape if there are any), or None: inside the fence."""
+        k = geometry.violation(self._geometry, n, e)
+        return None if k is None else self.shapes[k]
 
     def without(self, n: float, e: float) -> tuple["LocalFence", list[Shape]]:
-        """This fence without the shapes that point (n, e) violates, and those shapes."""
-        dropped = [shape for shape, ne in self._local if _violates(shape, ne, n, e)]
+        """This fence without the shapes that point (n, e) violates, and those shapes: the exclusion shapes it
+        is inside, and every inclusion shape if it is inside none of them."""
+        inside = [geometry.inside(ne, r, n, e) for ne, r, _ in self._geometry]
+        in_an_inclusion = any(i for i, (_, _, inclusion) in zip(inside, self._geometry) if inclusion)
+        dropped = [s for s, i, (_, _, inclusion) in zip(self.shapes, inside, self._geometry)
+                   if (not inclusion and i) or (inclusion and not in_an_inclusion)]
         if not dropped:
             return self, []
         return LocalFence([s for s in self.shapes if s not in dropped], *self.origin), dropped

@@ -64,6 +64,14 @@ _STATE_MODE = {
 }
 
 
+def _whole(v: float) -> int | None:
+    """A float command parameter as the whole number it stands for, or None (NaN, infinite, fractional or
+    beyond int32), so that no parameter value can raise."""
+    if not (math.isfinite(v) and v == int(v) and -2**31 <= v < 2**31):
+        return None
+    return int(v)
+
+
 class MavlinkInterface:
     def __init__(self, autopilot: Autopilot, vehicle_id: int):
         self.ap = autopilot
@@ -76,7 +84,7 @@ class MavlinkInterface:
         self._next_due_us = 0
         self.counts = {"sim_payloads": 0, "hil_sensor": 0, "hil_gps": 0, "commands": 0,
                        "setpoints": 0, "setpoints_rejected": 0, "wrong_target": 0, "bad_frames": 0,
-                       "param_set": 0, "param_refused": 0, "param_unknown": 0}
+                       "param_set": 0, "param_refused": 0, "param_unknown": 0, "handler_errors": 0}
         self.boot_us = None
         self.truth = TruthCheck()
         self._state_logged = State.DISARMED
@@ -389,7 +397,11 @@ class MavlinkInterface:
             t = m.get_type()
             h = _HANDLERS.get(t)
             if h is not None:
-                h(self, m, out)
+                try:
+                    h(self, m, out)
+                except Exception:  # a bug must cost this message only, never the link or the callback
+                    self.counts["handler_errors"] += 1
+                    log.exception("%s from %d/%d could not be handled", t, m.get_srcSystem(), m.get_srcComponent())
         out.extend(self.drain_events())
         return out
 
@@ -473,7 +485,7 @@ class MavlinkInterface:
         if c == mavlink.MAV_CMD_DO_REPOSITION:
             return self._reposition(p, frame)
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(round(p[1])) == 21196 if p[1] == p[1] else False
+            force = p[1] == 21196.0  # PX4's magic number for a forced arm or disarm
             if p[0] == 1.0:
                 return ap.arm(force)
             if p[0] == 0.0:
@@ -486,22 +498,26 @@ class MavlinkInterface:
         if c == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return ap.rtl()
         if c == mavlink.MAV_CMD_DO_SET_MODE:
+            if not all(_whole(v) is not None for v in p[:3]):
+                return Result.DENIED, f"set mode params {p[0]}, {p[1]}, {p[2]} are not whole numbers"
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return Result.UNSUPPORTED, "only PX4 custom modes are supported"
             return self._set_mode(int(p[1]), int(p[2]))
         if c == mavlink.MAV_CMD_MISSION_START:
             # as PX4: param1 the first item (-1 or NaN: the current one); switches to AUTO.MISSION and arms
-            if p[0] == p[0] and (p[0] < -1 or p[0] != int(p[0])):
+            if p[0] == p[0] and (_whole(p[0]) is None or p[0] < -1):
                 return Result.DENIED, f"mission start item {p[0]} invalid"
             return ap.start_mission(int(p[0]) if p[0] == p[0] and p[0] >= 0 else None, arm=True)
         if c == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
-            if p[0] != p[0] or p[0] < 0:
+            if _whole(p[0]) is None or p[0] < 0:
                 return Result.DENIED, f"mission item {p[0]} invalid"
             return ap.set_mission_current(int(p[0]))
         if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(p[0], p[1])
         if c in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            msg_id = int(p[0]) if c == mavlink.MAV_CMD_REQUEST_MESSAGE else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            msg_id = _whole(p[0]) if c == mavlink.MAV_CMD_REQUEST_MESSAGE else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            if msg_id is None:
+                return Result.DENIED, f"message id {p[0]} is not a whole number"
             name = _STREAM_BY_ID.get(msg_id)
             if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._pending.append(self._msg_autopilot_version())
@@ -517,14 +533,14 @@ class MavlinkInterface:
 
     def _set_interval(self, msg_id: float, interval_us: float) -> tuple[Result, str]:
         """MAV_CMD_SET_MESSAGE_INTERVAL on the streams above: -1 stops, 0 restores the default."""
-        name = _STREAM_BY_ID.get(int(msg_id)) if msg_id == msg_id else None
+        name = _STREAM_BY_ID.get(_whole(msg_id))
         if name is None:
             return Result.UNSUPPORTED, f"message {msg_id} is not a stream"
         if interval_us == -1:
             self._period_us[name] = _NEVER_US
         elif interval_us == 0:
             self._period_us[name] = int(1e6 / STREAM_RATES_HZ[name])
-        elif interval_us > 0 and interval_us == interval_us:
+        elif interval_us > 0 and math.isfinite(interval_us):
             self._period_us[name] = max(MIN_STREAM_INTERVAL_US, int(interval_us))
         else:
             return Result.DENIED, f"interval {interval_us} us is invalid"

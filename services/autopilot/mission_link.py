@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from typing import Callable, Sequence
 
 from services.autopilot import fence
@@ -28,6 +29,8 @@ from services.autopilot import rally
 from services.autopilot.commander import State
 from services.autopilot.core import Autopilot
 from services.common.mavlink import MavEndpoint, mavlink
+
+NOT_GIVEN_E7 = 2**31 - 1  # INT32_MAX: a MISSION_ITEM's NaN latitude/longitude, stored as MISSION_ITEM_INT's x/y
 
 log = logging.getLogger("skylane.autopilot.mission")
 
@@ -160,6 +163,15 @@ class MissionLink:
             self._request(out)  # one was lost: ask for it again
             return
         u.int_items = is_int
+        if not is_int:  # MISSION_ITEM: degrees as floats, NaN where an item has no position
+            for name, limit, code in (("x", 90.0, mavlink.MAV_MISSION_INVALID_PARAM5_X),
+                                      ("y", 180.0, mavlink.MAV_MISSION_INVALID_PARAM6_Y)):
+                v = getattr(m, name)
+                if not math.isfinite(v):  # not given: INT32_MAX, as MAVLink's int fields say it, which an item
+                    setattr(m, name, NOT_GIVEN_E7 * 1e-7)  # that needs a position fails in its check below
+                elif abs(v) > limit:
+                    self._fail(u.partner, code, u.mission_type, out, f"item {seq}: {name} {v} is not in degrees")
+                    return
         item = dataclasses.replace(mis.MissionItem.from_message(m), current=0)  # the flag is kept in u.current
         kind = LISTS[u.mission_type]
         bad = kind.check_item(self.ap, item, seq)

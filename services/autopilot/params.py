@@ -24,6 +24,7 @@ class Param:
     hi: float
     unit: str
     description: str
+    values: tuple[float, ...] = ()  # an enum's allowed values, when not every whole number in [lo, hi]
 
 
 _TABLE = (
@@ -79,14 +80,15 @@ _TABLE = (
     Param("EKF_CONV_S", 1.0, 0.0, 30.0, "s", "good GPS time before the estimator reports converged"),
     # --- commander / failsafes ---
     Param("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
-    Param("COM_OBL_ACT", 1.0, 1.0, 3.0, "enum", "offboard loss action: 1 hold, 2 land, 3 return"),
+    Param("COM_OBL_ACT", 1.0, 0.0, 2.0, "enum", "offboard loss action (PX4's values): 0 land, 1 hold, 2 return"),
     Param("COM_DL_LOSS_T", 10.0, 1.0, 300.0, "s", "data link (GCS heartbeat) loss timeout"),
-    Param("NAV_DLL_ACT", 3.0, 0.0, 3.0, "enum", "data link loss action: 0 none, 1 hold, 2 land, 3 return"),
+    Param("NAV_DLL_ACT", 2.0, 0.0, 3.0, "enum", "data link loss action (PX4's values): 0 off, 1 hold, 2 return, 3 land"),
     Param("COM_DISARM_LAND", 2.0, 0.0, 20.0, "s", "auto-disarm this long after landing"),
     Param("COM_DISARM_PRFLT", 10.0, 0.0, 60.0, "s", "auto-disarm when armed on the ground without taking off"),
     Param("GF_MAX_XY_M", 100.0, 1.0, 10_000.0, "m", "geofence: |x|, |y| limit in the world frame"),
     Param("GF_MAX_ALT_M", 120.0, 1.0, 10_000.0, "m", "geofence: altitude ceiling above the world ground"),
-    Param("GF_ACTION", 1.0, 0.0, 3.0, "enum", "geofence breach action: 0 none, 1 hold, 2 land, 3 return"),
+    Param("GF_ACTION", 2.0, 0.0, 5.0, "enum", "geofence breach action (PX4's values): 0 none, 1 warning, 2 hold, "
+          "3 return, 5 land (4, flight termination, is refused)", values=(0.0, 1.0, 2.0, 3.0, 5.0)),
     Param("RTL_RETURN_ALT", 30.0, 2.0, 120.0, "m", "return altitude above home (never descend to reach it)"),
     Param("RTL_DESCEND_ALT", 10.0, 1.0, 120.0, "m", "altitude above home at which RTL descends to land"),
     Param("NAV_ACC_RAD", 1.0, 0.1, 20.0, "m", "acceptance radius of auto waypoints"),
@@ -123,6 +125,8 @@ class Params:
         value = float(value)
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
             raise ValueError(f"{name}={value} outside [{p.lo}, {p.hi}] {p.unit}")
+        if p.unit == "enum" and (value != int(value) or (p.values and value not in p.values)):
+            raise ValueError(f"{name}={value:g} is not one of its values: {p.description}")
         setattr(self, name, value)
 
     def as_dict(self) -> dict[str, float]:

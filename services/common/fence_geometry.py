@@ -46,7 +46,28 @@ def boundary_distance(pts: list[Point], radius_m: float, a: float, b: float) -> 
     return min(_segment_distance(pts[i - 1], pts[i], a, b) for i in range(len(pts)))
 
 
-def violates(pts: list[Point], radius_m: float, inclusion: bool, a: float, b: float) -> bool:
-    """True if (a, b) breaks the shape: outside an inclusion shape, or inside an exclusion shape."""
-    inside = inside_circle(pts[0], radius_m, a, b) if radius_m > 0.0 else inside_polygon(pts, a, b)
-    return inside != inclusion
+def inside(pts: list[Point], radius_m: float, a: float, b: float) -> bool:
+    """True if (a, b) is inside the circle (``radius_m`` > 0, ``pts`` its centre) or polygon (``radius_m`` 0)."""
+    return inside_circle(pts[0], radius_m, a, b) if radius_m > 0.0 else inside_polygon(pts, a, b)
+
+
+Shape = tuple[list[Point], float, bool]  # (points, radius_m: 0 for a polygon, inclusion)
+
+
+def violation(shapes: list[Shape], a: float, b: float, margin_m: float = 0.0) -> int | None:
+    """Which shape point (a, b) breaks, by PX4's rule (``Geofence::isInsidePolygonOrCircle``): the point must
+    be outside every exclusion shape and, if there are inclusion shapes, inside at least one of them (their
+    union). The index of the first exclusion shape it is inside, else of the first inclusion shape when it is
+    inside none; None when it is inside the fence. With ``margin_m`` > 0, being closer than that to an edge
+    counts as on the wrong side of it (the test for a breach being over)."""
+    first_inclusion, in_one = None, False
+    for k, (pts, radius_m, inclusion) in enumerate(shapes):
+        near = margin_m > 0.0 and boundary_distance(pts, radius_m, a, b) < margin_m
+        is_in = inside(pts, radius_m, a, b)
+        if inclusion:
+            if first_inclusion is None:
+                first_inclusion = k
+            in_one = in_one or (is_in and not near)
+        elif is_in or near:
+            return k
+    return first_inclusion if first_inclusion is not None and not in_one else None

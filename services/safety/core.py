@@ -255,18 +255,22 @@ class SafetyMonitor:
         return True
 
     def fence_breach(self, uav_id: int, pos_enu_m, margin_m: float = 0.0) -> str:
-        """'' when ``pos_enu_m`` is inside the box and the vehicle's shapes, and (``margin_m`` > 0) at least that
-        far inside every limit and from every shape's edge; else the first limit or shape at fault."""
-        x, y = float(pos_enu_m[0]), float(pos_enu_m[1])
+        """'' when ``pos_enu_m`` is inside the box and the vehicle's uploaded fence (PX4's rule: outside every
+        exclusion shape, inside one inclusion shape if there are any), and (``margin_m`` > 0) at least that
+        far inside every limit and from the shapes' edges; else the first limit or shape at fault."""
         why = self.geofence.breach(tuple(pos_enu_m), margin_m)
         if why:
             return why
-        for sh in self._fences.get(uav_id, ()):
-            if geometry.violates(sh.pts, sh.radius_m, sh.inclusion, x, y):
-                return ("outside the " if sh.inclusion else "inside the ") + sh.name
-            if margin_m > 0.0 and geometry.boundary_distance(sh.pts, sh.radius_m, x, y) < margin_m:
-                return f"within {margin_m:g} m of the edge of the {sh.name}"
-        return ""
+        shapes = self._fences.get(uav_id)
+        if not shapes:
+            return ""
+        k = geometry.violation([(sh.pts, sh.radius_m, sh.inclusion) for sh in shapes], float(pos_enu_m[0]),
+                               float(pos_enu_m[1]), margin_m)
+        if k is None:
+            return ""
+        sh = shapes[k]
+        side = "outside the " if sh.inclusion else "inside the "
+        return side + sh.name if margin_m == 0.0 else f"within {margin_m:g} m of the edge of, or {side}{sh.name}"
 
     def _pairs(self, out: Output, ids: list[int], pos: np.ndarray, vel: np.ndarray, t: float,
                seen_pairs: set) -> None:

@@ -136,15 +136,15 @@ def test_given_offboard_when_setpoints_stop_then_hold_after_exactly_com_of_loss_
     assert c.state is State.HOLD and "offboard" in c.failsafe
 
 
-@pytest.mark.parametrize("action, want", [(1, State.HOLD), (2, State.LAND), (3, State.RTL)])
+@pytest.mark.parametrize("action, want", [(1, State.HOLD), (0, State.LAND), (2, State.RTL)])  # PX4's COM_OBL_ACT
 def test_given_offboard_loss_action_param_when_lost_then_that_action(action, want):
     c, t = in_state(State.OFFBOARD, Params(COM_OBL_ACT=action))
     c.update(t + 2 * S, health(landed=False))
     assert c.state is want
 
 
-@pytest.mark.parametrize("action, want", [(1, State.HOLD), (3, State.RTL), (2, State.LAND), (0, State.OFFBOARD)])
-def test_given_flying_when_geofence_breached_then_configured_action_once(action, want):
+@pytest.mark.parametrize("action, want", [(2, State.HOLD), (3, State.RTL), (5, State.LAND), (0, State.OFFBOARD)])
+def test_given_flying_when_geofence_breached_then_configured_action_once(action, want):  # PX4's GF_ACTION
     c, t = in_state(State.OFFBOARD, Params(GF_ACTION=action))
     c.update(t + 1000, health(landed=False, inside_geofence=False, geofence_reason="xy"))
     assert c.state is want
@@ -266,3 +266,38 @@ def test_given_no_position_when_failsafe_or_estop_hover_then_land_instead():
     c, t = in_state(State.OFFBOARD)
     assert c.estop("hover", health(landed=False, gps_ok=False))[0] is Result.ACCEPTED
     assert c.state is State.LAND
+
+
+def test_given_a_failsafe_when_disarmed_then_it_is_over_and_a_takeoff_altitude_is_not_kept():
+    c, t = in_state(State.HOLD)
+    c.failsafe = "data link lost"  # as a failsafe sets it
+    assert c.land(t, health(landed=False))[0] is Result.ACCEPTED
+    c._disarm("landed")  # the auto-disarm after landing
+    assert c.failsafe == ""  # HEARTBEAT is STANDBY again, not CRITICAL
+    # a NAV_TAKEOFF altitude (60 m) is used once: AUTO.TAKEOFF selected later takes MIS_TAKEOFF_ALT
+    assert c.arm(t, health())[0] is Result.ACCEPTED
+    assert c.takeoff(t, health(), 60.0)[0] is Result.ACCEPTED
+    assert c.takeoff_alt_m == 60.0
+    assert c.disarm(t, health())[0] is Result.ACCEPTED
+    c.select_takeoff()
+    assert c.arm(t, health())[0] is Result.ACCEPTED and c.state is State.TAKEOFF
+    assert c.takeoff_alt_m == c.p.MIS_TAKEOFF_ALT
+
+
+def test_given_gf_action_warning_when_breached_then_a_critical_message_and_no_mode_change():
+    c, t = in_state(State.OFFBOARD, Params(GF_ACTION=1))
+    c.update(t + 1000, health(landed=False, inside_geofence=False, geofence_reason="xy"))
+    assert c.state is State.OFFBOARD and c.failsafe == ""
+    assert [(sev, text) for sev, text in c.events if "geofence" in text] == \
+        [(2, "failsafe: geofence breach xy (warning only)")]
+
+
+@pytest.mark.parametrize("name, value", [("GF_ACTION", 4.0), ("GF_ACTION", 2.5), ("COM_OBL_ACT", 3.0),
+                                         ("NAV_DLL_ACT", 5.0), ("NAV_DLL_ACT", 1.5)])
+def test_failsafe_actions_take_px4_values_only(name, value):
+    with pytest.raises(ValueError, match=name):
+        Params().set(name, value)
+
+
+def test_data_link_loss_default_is_return_with_px4_value_2():
+    assert Params().NAV_DLL_ACT == 2.0 and Params().GF_ACTION == 2.0 and Params().COM_OBL_ACT == 1.0

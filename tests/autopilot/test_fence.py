@@ -89,7 +89,7 @@ def test_given_polygons_circles_and_a_return_point_then_shapes_in_order_and_bad_
     assert "second return point" in fence.shapes_of(two_returns)[1][1]
 
 
-def test_inside_every_inclusion_and_outside_every_exclusion_as_px4():
+def test_inside_an_inclusion_and_outside_every_exclusion_as_px4():
     f = local(square(0, 50.0) + [circle(4, 20.0, 0.0, 8.0)])
     assert f.violated(0.0, 0.0) is None
     assert f.violated(49.0, -49.0) is None
@@ -98,10 +98,10 @@ def test_inside_every_inclusion_and_outside_every_exclusion_as_px4():
     hole = f.violated(20.0, 7.0)
     assert hole is not None and hole.command == fence.CMD_CIRCLE_EXCLUSION and "fence item 4" in hole.name
     assert f.violated(20.0, 8.5) is None
-    # two inclusion shapes: inside both (PX4 tests every shape), not inside either
+    # two inclusion shapes: their union (inside one is enough), outside both is a violation
     g = local(square(0, 50.0) + square(4, 50.0, centre=(60.0, 0.0)))
-    assert g.violated(30.0, 0.0) is None  # in the overlap
-    assert g.violated(0.0, 0.0) is not None and g.violated(90.0, 0.0) is not None
+    assert g.violated(30.0, 0.0) is None and g.violated(0.0, 0.0) is None and g.violated(90.0, 0.0) is None
+    assert g.violated(130.0, 0.0).seq == 0 and g.violated(0.0, 60.0).seq == 0
     # a concave (L-shaped) exclusion polygon
     ell = [(0, 0), (0, 30), (10, 30), (10, 10), (30, 10), (30, 0)]
     h = local([vertex(i, n, e, fence.CMD_POLYGON_EXCLUSION, 6.0) for i, (n, e) in enumerate(ell)])
@@ -255,8 +255,21 @@ def test_given_gf_action_changed_then_which_shapes_apply_is_decided_again():
     lp.ap.set_param("GF_ACTION", 0.0)  # no breach action: a no-fly circle around the flying vehicle is kept
     lp.ap.set_fence([circle(0, lp.ap.est.pos[0], lp.ap.est.pos[1], 5.0, origin=origin_of(lp))])
     assert [s.seq for s in lp.ap._local_fence().shapes] == [0]
-    lp.ap.set_param("GF_ACTION", 1.0)  # hold: a fence that the vehicle violates now is not applied
+    lp.ap.set_param("GF_ACTION", 2.0)  # hold: a fence that the vehicle violates now is not applied
     assert lp.ap._local_fence().shapes == []
     assert any("doesn't contain current vehicle position" in t for _, t in lp.ap.cmd.events)
     stream(lp, sp, 1.0)
     assert lp.ap.cmd.state is State.OFFBOARD and lp.ap.health.inside_geofence  # no breach failsafe
+
+
+def test_several_inclusion_shapes_are_their_union_as_in_px4():
+    """PX4's Geofence::isInsidePolygonOrCircle: inside ANY inclusion shape (and outside every exclusion)."""
+    f = local([circle(0, 0.0, 0.0, 30.0, fence.CMD_CIRCLE_INCLUSION), circle(1, 0.0, 20.0, 30.0, fence.CMD_CIRCLE_INCLUSION),
+               circle(2, 0.0, 10.0, 3.0)])
+    assert f.violated(0.0, 45.0) is None and f.violated(0.0, -25.0) is None  # in one of the two
+    assert f.violated(0.0, 60.0).seq == 0  # in neither: the first inclusion shape is named
+    assert f.violated(0.0, 10.0).seq == 2  # in both, but in the exclusion circle
+    same, dropped = f.without(0.0, 45.0)  # home in one inclusion circle only: nothing dropped
+    assert same is f and dropped == []
+    kept, dropped = f.without(0.0, 60.0)  # home in neither: both inclusion circles go
+    assert [s.seq for s in dropped] == [0, 1] and [s.seq for s in kept.shapes] == [2]

@@ -98,7 +98,7 @@ def test_given_far_from_home_when_rtl_then_returns_descends_lands_and_disarms():
 
 def test_given_flying_towards_the_fence_when_breached_then_hold_inside_the_world_limits():
     # the vehicle starts at world ENU x = 90 (east 90 m); fence at |x| <= 100
-    lp = airborne(world_ne=(0.0, 90.0), params=Params(GF_ACTION=1))
+    lp = airborne(world_ne=(0.0, 90.0), params=Params(GF_ACTION=2))
     sp = Setpoint(pos=(0.0, 30.0, -10.0), yaw=0.0)  # 30 m east: would reach x = 120
     stream(lp, sp, 0.2)
     lp.ap.offboard()
@@ -263,7 +263,7 @@ def test_a_geofence_breach_is_caught_however_many_steps_a_sim_payload_carries(k)
     GEOFENCE_EVERY steps (a step-count modulo would never hit for K = 5 or 10)."""
     lp = airborne()
     ap, q = lp.ap, lp.quad
-    ap.p.set("GF_ACTION", 2.0)  # land
+    ap.p.set("GF_ACTION", 5.0)  # land
     ap.p.set("GF_MAX_ALT_M", 5.0)  # hovering at 10 m: outside
     for _ in range(int(1.0 * 250) // k):
         for _ in range(k):
@@ -277,3 +277,13 @@ def test_a_geofence_breach_is_caught_however_many_steps_a_sim_payload_carries(k)
         ap.supervise()  # one sim_after per payload of k frames
     assert ap.cmd.state is State.LAND
     assert any("geofence" in e[1] for e in ap.cmd.events)
+
+
+def test_given_flying_above_the_takeoff_altitude_when_takeoff_commanded_then_it_does_not_descend():
+    lp = airborne(alt=20.0)
+    lp.run(2.0)
+    z0 = lp.ap.est.pos[2]
+    assert lp.ap.takeoff(None)[0] is Result.ACCEPTED  # MIS_TAKEOFF_ALT (2.5 m) below the vehicle
+    assert any("Already higher than takeoff altitude" in text for _, text in lp.ap.cmd.events)
+    lp.run(10.0)
+    assert lp.ap.est.pos[2] == pytest.approx(z0, abs=0.5)  # PX4: stays, never down to 2.5 m

@@ -441,3 +441,59 @@ def test_given_a_resent_sim_payload_when_handled_twice_then_its_proximity_readin
     rig.run(0.2)
     obs = rig.telemetry("OBSTACLE_DISTANCE")
     assert len(obs) == 1 and obs[0].distances[0] == 700
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize("cmd, params", [
+    (mavlink.MAV_CMD_DO_SET_MODE, (NAN, 4, 3)),
+    (mavlink.MAV_CMD_DO_SET_MODE, (1, NAN, 3)),
+    (mavlink.MAV_CMD_DO_SET_MODE, (1, 4, INF)),
+    (mavlink.MAV_CMD_REQUEST_MESSAGE, (NAN,)),
+    (mavlink.MAV_CMD_REQUEST_MESSAGE, (INF,)),
+    (mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, (INF,)),
+    (mavlink.MAV_CMD_MISSION_START, (INF,)),
+    (mavlink.MAV_CMD_MISSION_START, (1.5,)),
+    (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (INF, 1000)),
+    (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (30, INF)),
+])
+def test_given_a_command_with_non_finite_or_fractional_params_then_an_error_ack_not_an_exception(cmd, params):
+    rig = Rig()
+    rig.run(0.1)
+    ack = rig.command(cmd, *params)
+    assert ack is not None and ack.result in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_UNSUPPORTED)
+    assert rig.mi.counts["handler_errors"] == 0  # answered by the checks, not by the safety net
+    # an infinite force parameter is not the magic number: a normal arm (refused before convergence)
+    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, INF).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_given_a_float_mission_item_with_nan_or_huge_coordinates_then_no_exception():
+    rig = Rig()
+    rig.run(0.1)
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2, 0))
+    rtl = mavlink.MAVLink_mission_item_message(1, 1, 0, 2, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 1,
+                                               0, 0, 0, 0, NAN, NAN, 0, 0)
+    rig.send(rtl)  # no position: NaN is "not given"
+    for x in (INF, 500.0):
+        bad = mavlink.MAVLink_mission_item_message(1, 1, 1, 3, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                   0, 0, 0, 0, x, 8.5, 10, 0)
+        out = rig.send(bad)
+        acks = [m for m in out if m.get_type() == "MISSION_ACK"]
+        assert [a.type for a in acks] == [mavlink.MAV_MISSION_INVALID_PARAM5_X]
+        rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2, 0))
+        rig.send(rtl)
+    assert rig.mi.counts["handler_errors"] == 0
+
+
+def test_a_handler_bug_costs_that_message_only(monkeypatch):
+    rig = Rig()
+    rig.run(0.1)
+    from services.autopilot import mavlink_iface
+    monkeypatch.setitem(mavlink_iface._HANDLERS, "HEARTBEAT", lambda self, m, out: 1 / 0)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    data = GCS.pack(hb) + GCS.pack(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_SERVO, 0,
+                                                                        1, 1500, 0, 0, 0, 0, 0))
+    out = GCS.parse(b"".join(rig.mi.handle_mavlink(data)))  # does not raise
+    assert rig.mi.counts["handler_errors"] == 1
+    assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_UNSUPPORTED]

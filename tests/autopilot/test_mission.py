@@ -682,3 +682,24 @@ def test_the_navigator_is_told_once_when_the_mission_starts_from_its_beginning_n
     assert m.advance().seq == 0 and not m.take_from_start()  # jumped back to 0: the same flight goes on
     m.advance(), m.advance()
     assert m.complete and m.resume().seq == 0 and m.take_from_start()  # flown again from the start
+
+
+def test_given_a_zero_hold_waypoint_jumped_to_thousands_of_times_then_passed_over_steps_not_a_recursion():
+    """A waypoint where the vehicle is, and DO_JUMP back to it 2000 times: both valid items. At most
+    core.MISSION_ITEMS_PER_STEP items pass in one control step (it used to recurse once per item: RecursionError,
+    and no lockstep reply for that payload); the jumps run out over the next steps and the mission goes on."""
+    from services.autopilot.core import MISSION_ITEMS_PER_STEP
+    from services.common.plan import MissionItem
+    from tests.autopilot.test_flight import airborne
+    lp = airborne(alt=10.0)
+    lat, lon, alt = lp.ap.est.global_position()
+    wp = MissionItem(seq=0, frame=5, command=mis.CMD_WAYPOINT, x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=alt)
+    jump = MissionItem(seq=1, frame=2, command=mis.CMD_JUMP, param1=0, param2=2000)
+    end = MissionItem(seq=2, frame=5, command=mis.CMD_WAYPOINT, x=wp.x, y=wp.y, z=alt, param1=1e6)  # wait there
+    lp.ap.set_mission([wp, jump, end])
+    assert lp.ap.start_mission()[0] is Result.ACCEPTED
+    lp.run(0.02)  # a few control steps: fewer items than the jumps
+    assert lp.ap.mission.current in (0, 1)
+    assert 2000 // (MISSION_ITEMS_PER_STEP * 5) > 1  # (the test is meaningful: more steps than one are needed)
+    assert lp.run(30.0, lambda l: l.ap.mission.current == 2), "the jumps never ran out"
+    assert lp.ap.cmd.state is State.MISSION

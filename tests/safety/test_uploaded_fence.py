@@ -79,3 +79,13 @@ def test_malformed_fence_shapes_are_rejected_by_the_codec_with_the_reason(shape,
     bad = codec.encode(VehicleFence(run_id="r1", uav_id=0, shapes=[FenceShape(**shape)]))
     with pytest.raises(codec.DecodeError, match=why):
         codec.decode(VehicleFence, bad)
+
+
+def test_several_inclusion_circles_are_their_union_and_the_margin_holds_inside_the_union():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    m.vehicle_fence(fence(0, FenceShape(kind="inclusion", seq=0, vertices_deg=[latlon(0, 0)], radius_m=30),
+                          FenceShape(kind="inclusion", seq=1, vertices_deg=[latlon(20, 0)], radius_m=30)))
+    assert m.fence_breach(0, (45, 0, 10)) == "" and m.fence_breach(0, (-25, 0, 10)) == ""
+    assert m.fence_breach(0, (60, 0, 10)) == "outside the inclusion circle (fence item 0)"
+    assert m.fence_breach(0, (49.8, 0, 10), margin_m=0.5) != ""  # 0.2 m inside the union's edge
+    assert m.fence_breach(0, (29.8, 0, 10), margin_m=0.5) == ""  # near circle 0's edge, deep inside circle 1
