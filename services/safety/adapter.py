@@ -55,9 +55,10 @@ class SafetyAdapter:
         self._rx: dict[int, MavEndpoint] = {}
         self._tx = MavEndpoint(commands.SAFETY_SYSTEM_ID, commands.SAFETY_COMPONENT_ID)
         self._pending: dict[tuple[int, int], list] = {}  # (uav, command) -> [attempts, next_send_s, msg]
+        self._estops_pending: dict[str, list] = {}  # request id -> [attempts, next_send_s, payload, expected acks]
         self.counters = {"world_states": 0, "world_states_dropped": 0, "events": 0, "estops": 0,
                          "commands_sent": 0, "commands_acked": 0, "commands_failed": 0, "heartbeats": 0,
-                         "run_changes": 0}
+                         "run_changes": 0, "estops_unacked": 0}
         self.estop_acks: dict[str, list[str]] = {}
         self._announce_json: str | None = None
         self._bind(settings.run, settings.monitor_config())
@@ -91,6 +92,7 @@ class SafetyAdapter:
         self.metrics = RunMetrics(run, config.separation_m, config.airborne_alt_m, config.collision_quiet_s,
                                   config.ground_crash_speed_mps)
         self._pending.clear()
+        self._estops_pending.clear()
         self.estop_acks.clear()
         log.info("monitoring run %s: separation %.1f m, look-ahead %.1f s, %s, actions conflict=%s los=%s "
                  "geofence=%s collision=%s (e-stop %s)", run, config.separation_m, config.lookahead_s, config.cpa_mode,
@@ -101,8 +103,11 @@ class SafetyAdapter:
         """Declare every run-scoped key and start a fresh monitor."""
         self._reset(run, config)
         s = self.session
-        self._pub = {ch: s.declare_publisher(keys.run_key(run, ch))
-                     for ch in ("safety_event", "safety_estop", "safety_metrics")}
+        self._pub = {ch: s.declare_publisher(keys.run_key(run, ch)) for ch in ("safety_event", "safety_metrics")}
+        # as the control plane's e-stop: never dropped under congestion, the highest priority, no batching
+        self._pub["safety_estop"] = s.declare_publisher(keys.run_key(run, "safety_estop"),
+                                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                                        priority=zenoh.Priority.REAL_TIME, express=True)
         self._run_decls = [
             s.declare_subscriber(keys.run_key(run, "world_state"), self._on_world_state),
             s.declare_subscriber(keys.run_key(run, "world_collision"), self._queued("collision")),
@@ -325,7 +330,9 @@ class SafetyAdapter:
             cmd = EstopCommand(run_id=self.run, request_id=req, t_wall_s=time.time(), uav_ids=[],
                                behaviour=act.behaviour, pause_physics=act.pause_physics, reason=act.reason)
             log.warning("E-STOP %s (%s, pause_physics=%s): %s", req, act.behaviour, act.pause_physics, act.reason)
-            self._pub["safety_estop"].put(codec.encode(cmd))
+            expected = {f"autopilot-{u}" for u in self._mavlink_in} | ({"physics"} if act.pause_physics else set())
+            self._estops_pending[req] = [0, time.monotonic(), codec.encode(cmd), expected]
+            self._retry_commands(time.monotonic())
             return
         build, command = commands.COMMANDS[act.kind]
         now = time.monotonic()
@@ -336,6 +343,21 @@ class SafetyAdapter:
         self._retry_commands(now)
 
     def _retry_commands(self, now: float) -> None:
+        for req, entry in list(self._estops_pending.items()):
+            attempts, due, payload, expected = entry
+            missing = expected - set(self.estop_acks.get(req, ()))
+            if attempts and not missing:
+                del self._estops_pending[req]
+                continue
+            if now < due:
+                continue
+            if attempts >= commands.CMD_ATTEMPTS:
+                self.counters["estops_unacked"] += 1
+                log.error("e-stop %s: no acknowledgement from %s after %d sends", req, sorted(missing), attempts)
+                del self._estops_pending[req]
+                continue
+            self._pub["safety_estop"].put(payload)  # the same request id: receivers stop (and ack) again
+            entry[0], entry[1] = attempts + 1, now + commands.CMD_RETRY_S
         for (uav, command), entry in list(self._pending.items()):
             attempts, due, msg = entry
             if now < due:

@@ -28,7 +28,8 @@ Geometry hysteresis runs on simulation time (``WorldState.t_sim_s``); a sim cloc
 Actions (``SafetySpec.on_<kind>``): ``hold``/``land`` command each vehicle of the event (both of a
 pair), once per vehicle while any episode that caused it is active, never downgraded (land beats
 hold); ``estop`` stops every vehicle once, latched until the simulation is resumed after a pause
-(Clock.paused true -> false) or the run changes. While e-stopped, hold/land are not sent.
+(Clock.paused true -> false) or the run changes; with ``estop_pause_physics`` off (nothing to resume),
+until every episode that asked for it has ended. While e-stopped, hold/land are not sent.
 """
 
 from __future__ import annotations
@@ -183,6 +184,7 @@ class SafetyMonitor:
         self._speed: dict[int, float] = {}
         self._commanded: dict[int, tuple[int, set]] = {}  # uav -> (level, episode keys that caused it)
         self.estop_latched = False
+        self._estop_causes: set[tuple] = set()  # the episodes that asked for an e-stop while latched
         self._paused = False
         self.stopped = False
         self.t_sim_s = 0.0
@@ -325,6 +327,7 @@ class SafetyMonitor:
     def clock(self, paused: bool, now_s: float) -> None:
         if self._paused and not paused:
             self.estop_latched = False  # resumed after the e-stop pause: the monitor may stop again
+            self._estop_causes.clear()
         self._paused = paused
         if not self.stopped:
             self.stale.set_paused(paused, now_s)
@@ -363,6 +366,9 @@ class SafetyMonitor:
             tr.reset()
         self._last_contact.clear()
         self._commanded.clear()
+        self._estop_causes.clear()
+        if not self.config.estop_pause_physics:
+            self.estop_latched = False
 
     def _edge(self, out: Output, edge: Edge | None, t_sim: float) -> None:
         if edge is None:
@@ -410,6 +416,7 @@ class SafetyMonitor:
         if want == "none":
             return "none", []
         if want == "estop":
+            self._estop_causes.add(key)
             if self.estop_latched:
                 return "none", []
             self.estop_latched = True
@@ -431,6 +438,11 @@ class SafetyMonitor:
         return want, [Action(want, targets, f"{kind}: {detail}")]
 
     def _release(self, key: tuple) -> None:
+        if key in self._estop_causes:
+            self._estop_causes.discard(key)
+            if not self._estop_causes and self.estop_latched and not self.config.estop_pause_physics:
+                # no pause (and so no resume) to wait for: the e-stop is over with what caused it
+                self.estop_latched = False
         for uav in _ids(key):
             entry = self._commanded.get(uav)
             if entry is None:

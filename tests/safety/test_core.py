@@ -224,3 +224,30 @@ def test_config_from_scenario_spec_and_field_named_errors():
         MonitorConfig(on_geofence="explode")
     with pytest.raises(ValueError, match="^cpa_mode"):
         MonitorConfig(cpa_mode="cube")
+
+
+def test_without_a_physics_pause_the_estop_latch_ends_with_the_episodes_that_asked_for_it():
+    """Nothing will be resumed when the e-stop does not pause physics: once what caused it is over, the
+    monitor acts again (it used to stay latched, every later hold, land or e-stop suppressed)."""
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop", on_geofence="land",
+                                    estop_pause_physics=False, collision_quiet_s=0.5, clear_hold_s=0.2), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0))]), 0.0)
+    out = m.collision(CollisionEvent(run_id="r1", t_sim_s=0.1, uav_id=0, other="building_3", pos_enu_m=(0, 0, 10)))
+    assert [(a.kind, a.pause_physics) for a in out.actions] == [("estop", False)] and m.estop_latched
+    for k in range(2, 12):  # the collision episode ends 0.5 s after the last contact
+        m.world_state(world(k * 0.1, [(0, (0, 0, 10), (0, 0, 0))]), k * 0.1)
+    assert not m.estop_latched
+    out = m.world_state(world(1.5, [(0, (150, 0, 10), (0, 0, 0))]), 1.5)  # then a geofence breach: acted on
+    assert [(a.kind, a.uav_ids) for a in out.actions] == [("land", [0])]
+
+
+def test_with_a_physics_pause_the_estop_latch_waits_for_the_resume():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop", collision_quiet_s=0.5), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0))]), 0.0)
+    m.collision(CollisionEvent(run_id="r1", t_sim_s=0.1, uav_id=0, other="building_3", pos_enu_m=(0, 0, 10)))
+    for k in range(2, 12):
+        m.world_state(world(k * 0.1, [(0, (0, 0, 10), (0, 0, 0))]), k * 0.1)
+    assert m.estop_latched  # the episode ended, but the pause is not resumed yet
+    m.clock(True, 2.0)
+    m.clock(False, 3.0)
+    assert not m.estop_latched

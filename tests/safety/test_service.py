@@ -13,6 +13,7 @@ from services.common.messages import EstopCommand, RunAnnounce, SafetyEvent, Saf
 from services.common.procs import LivelinessWatch, ServiceProcess, free_port
 from services.common.scenario import DroneSpec, SafetySpec, Scenario
 from services.common.zenoh_settings import ZenohSettings
+from services.safety.commands import CMD_ATTEMPTS
 
 from .helpers import head_on, status_view, world
 
@@ -117,6 +118,10 @@ def test_converging_drones_give_conflict_then_los_then_estop_and_garbage_is_coun
         stop = wait_for(estops, lambda e: True, "an EstopCommand")
         assert (stop.run_id, stop.uav_ids, stop.behaviour, stop.pause_physics) == ("t1", [], "hover", True)
         assert "loss_of_separation" in stop.reason
+        # nobody acknowledges it here (no physics, no autopilot): the same request is sent again, CMD_ATTEMPTS
+        # times in all, then counted as unacknowledged
+        again = [wait_for(estops, lambda e: True, "the e-stop sent again") for _ in range(CMD_ATTEMPTS - 1)]
+        assert {e.request_id for e in again} == {stop.request_id}
         m = wait_for(metrics, lambda m: '"counted_samples": ' in m.summary_json, "live metrics")
         assert m.run_id == "t1"
         # still alive, and it counted the two bad payloads
@@ -124,6 +129,11 @@ def test_converging_drones_give_conflict_then_los_then_estop_and_garbage_is_coun
         assert safety.alive()
         assert st["rejects"]["total"] >= 2 and st["rejects"]["by_key"][keys.run_key("t1", "world_state")] >= 2
         assert st["counters"]["world_states"] >= 1 and st["counters"]["estops"] == 1
+        deadline = time.monotonic() + 10
+        while st["counters"]["estops_unacked"] != 1 and time.monotonic() < deadline:
+            time.sleep(0.1)  # polling the status the monitor serves, not waiting for readiness
+            st = status(session)
+        assert st["counters"]["estops_unacked"] == 1
         assert st["monitor"]["estop_latched"] is True
         assert st["metrics"]["min_distance_m"] < 5.0
     finally:
