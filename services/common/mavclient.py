@@ -17,7 +17,7 @@ from typing import Callable, Iterator
 import zenoh
 
 from services.common import keys
-from services.common.mavlink import MavEndpoint, mavlink
+from services.common.mavlink import MavEndpoint, TextAssembler, mavlink
 from services.common.plan import MissionItem
 
 MISSION_RETRY_S = 1.0  # no answer for this long: send the last message again (MAVLink's default is 1.5 s)
@@ -40,6 +40,7 @@ class ZenohMavClient:
         self.counts: dict[str, int] = {}
         self._on_message = on_message
         self._taps: list[tuple[frozenset, queue.Queue]] = []
+        self._texts = TextAssembler()
         self._pub = session.declare_publisher(keys.uav_key(run, uav_id, "mavlink_in"))
         self._sub = session.declare_subscriber(keys.uav_key(run, uav_id, "mavlink_out"), self._on_sample)
 
@@ -123,8 +124,9 @@ class ZenohMavClient:
                 if m.get_srcSystem() != self.target_system or not self._for_us(m):
                     continue
                 if m.get_type() == "STATUSTEXT":
-                    if texts is not None:
-                        texts.append(m.text)
+                    whole = self._texts.feed(m)
+                    if texts is not None and whole is not None:
+                        texts.append(whole)
                 elif ok(m):
                     return m
         return None

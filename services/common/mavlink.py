@@ -78,6 +78,38 @@ def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
+STATUSTEXT_BYTES = 50  # of text in one STATUSTEXT
+STATUSTEXT_MAX_CHUNKS = 256  # chunk_seq is a uint8
+TEXTS_IN_PROGRESS = 16  # chunked texts a TextAssembler waits for at once
+
+
+class TextAssembler:
+    """Puts chunked STATUSTEXTs (MavEndpoint.statustext) back together, per sender and id."""
+
+    def __init__(self) -> None:
+        self._parts: dict[tuple[int, int, int], tuple[int, list[str]]] = {}  # -> (next chunk_seq, texts)
+
+    def feed(self, m) -> str | None:
+        """The whole text once ``m`` (a STATUSTEXT) completes one; None while chunks are missing."""
+        text_id = getattr(m, "id", 0)
+        if not text_id:
+            return m.text
+        key = (m.get_srcSystem(), m.get_srcComponent(), text_id)
+        want, parts = self._parts.get(key, (0, []))
+        if m.chunk_seq < want:
+            return None  # a duplicate
+        if m.chunk_seq > want:  # chunks lost on the way: marked
+            parts.append("[...]")
+        parts.append(m.text)
+        self._parts[key] = (m.chunk_seq + 1, parts)
+        if len(m.text.encode()) < STATUSTEXT_BYTES or m.chunk_seq + 1 >= STATUSTEXT_MAX_CHUNKS:
+            del self._parts[key]
+            return "".join(parts)
+        if len(self._parts) > TEXTS_IN_PROGRESS:  # texts never finished
+            del self._parts[next(iter(self._parts))]
+        return None
+
+
 class MavEndpoint:
     """Packs messages as one MAVLink 2 system/component and parses incoming bytes.
 
@@ -91,6 +123,7 @@ class MavEndpoint:
         self._rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx.robust_parsing = True
         self.bad_frames = 0
+        self._text_id = 0  # the last STATUSTEXT id of a chunked text
 
     def pack(self, msg) -> bytes:
         """Frame bytes; the sequence number goes up by one per frame (as pymavlink's ``send`` does)."""
@@ -99,8 +132,19 @@ class MavEndpoint:
         return data
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> bytes:
-        """A STATUSTEXT frame (the text cut to MAVLink's 50 characters)."""
-        return self.pack(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
+        """STATUSTEXT frames of ``text``: one (id 0) if it fits MAVLink's 50 bytes, else chunks of 50 bytes with
+        one non-zero ``id`` and ``chunk_seq`` 0, 1, ..., the last shorter than 50 (an empty one if needed), as
+        MAVLink 2's STATUSTEXT extension says, for ground stations to put back together."""
+        data = text.encode("utf-8", "replace")
+        if len(data) <= STATUSTEXT_BYTES:
+            return self.pack(mavlink.MAVLink_statustext_message(severity, data))
+        chunks = [data[i:i + STATUSTEXT_BYTES] for i in range(0, len(data), STATUSTEXT_BYTES)]
+        if len(chunks[-1]) == STATUSTEXT_BYTES:
+            chunks.append(b"")
+        del chunks[STATUSTEXT_MAX_CHUNKS:]  # (about 12 kB of text)
+        self._text_id = self._text_id % 65535 + 1
+        return b"".join(self.pack(mavlink.MAVLink_statustext_message(severity, c, self._text_id, k))
+                        for k, c in enumerate(chunks))
 
     def parse(self, data: bytes) -> list:
         out = []

@@ -11,7 +11,7 @@ from services.autopilot.commander import State
 from services.autopilot.core import Autopilot
 from services.autopilot.mavlink_iface import MavlinkInterface, setpoint_from_mavlink
 from services.common import mavlink as mavdefs
-from services.common.mavlink import MavEndpoint, mavlink
+from services.common.mavlink import MavEndpoint, TextAssembler, mavlink
 from services.common.vehicle import GRAVITY_MPS2
 
 SIM = MavEndpoint(0, 0)
@@ -28,6 +28,12 @@ def sensor(t_us: int) -> bytes:
 def gps(t_us: int) -> bytes:
     return SIM.pack(mavlink.MAVLink_hil_gps_message(
         t_us, 3, int(LAT * 1e7), int(LON * 1e7), 490_000, 30, 50, 0, 0, 0, 0, 65535, 12))
+
+
+def whole_text(msgs) -> str:
+    """The STATUSTEXTs of ``msgs`` put back together (chunked when longer than 50 bytes)."""
+    asm = TextAssembler()
+    return " | ".join(t for t in (asm.feed(m) for m in msgs if m.get_type() == "STATUSTEXT") if t is not None)
 
 
 class Rig:
@@ -224,7 +230,8 @@ def test_given_type_mask_when_setpoint_parsed_then_ignored_fields_are_nan(mask, 
 
 def test_given_force_bit_when_setpoint_received_then_rejected_not_applied(rig):
     out = rig.send(sp_msg(POS_ONLY | 512))
-    assert [m.get_type() for m in out] == ["STATUSTEXT"]
+    assert {m.get_type() for m in out} == {"STATUSTEXT"}  # its reason, in chunks if longer than 50 bytes
+    assert "force" in whole_text(out)
     assert rig.mi.counts["setpoints_rejected"] == 1 and rig.ap.cmd.last_sp_us < 0
 
 
@@ -319,7 +326,8 @@ def test_given_body_ned_velocity_when_received_then_rotated_by_heading_into_loca
     (echo,) = out
     assert echo.vx == pytest.approx(0.0, abs=1e-6) and echo.vy == pytest.approx(2.0) and echo.vz == pytest.approx(-0.5)
     out = rig.send(sp_msg(POS_ONLY, frame=mavlink.MAV_FRAME_BODY_NED))
-    assert [m.get_type() for m in out] == ["STATUSTEXT"]
+    assert {m.get_type() for m in out} == {"STATUSTEXT"}
+    assert "setpoint rejected" in whole_text(out)
 
 
 # -- parameter protocol ---------------------------------------------------------------------------

@@ -40,3 +40,23 @@ def test_given_acks_for_another_station_first_then_the_client_takes_only_its_own
     finally:
         gcs.close()
         vehicle.close()
+
+
+def test_a_statustext_longer_than_50_bytes_goes_in_chunks_and_is_put_back_together():
+    from services.common.mavlink import MavEndpoint, TextAssembler
+    vehicle, gcs = MavEndpoint(1), MavEndpoint(255, 190)
+    short = gcs.parse(vehicle.statustext("ok"))
+    assert [(m.text, m.id) for m in short] == [("ok", 0)]
+    text = "Geofence invalid, doesn't contain current vehicle position: exclusion circle (fence item 4) not applied"
+    frames = gcs.parse(vehicle.statustext(text))
+    assert len(text) > 100 and [m.chunk_seq for m in frames] == [0, 1, 2] and len({m.id for m in frames}) == 1
+    assert frames[0].id != 0 and all(len(m.text) <= 50 for m in frames)
+    asm = TextAssembler()
+    assert [asm.feed(m) for m in frames] == [None, None, text]
+    exact = "x" * 100  # a multiple of 50: an empty chunk ends it
+    frames = gcs.parse(vehicle.statustext(exact))
+    assert [len(m.text) for m in frames] == [50, 50, 0] and frames[0].id != 0
+    assert [asm.feed(m) for m in frames][-1] == exact
+    # a lost middle chunk is marked, and a text never finished does not pile up
+    lossy = gcs.parse(vehicle.statustext("y" * 120))
+    assert asm.feed(lossy[0]) is None and asm.feed(lossy[2]) == "y" * 50 + "[...]" + "y" * 20
