@@ -33,7 +33,7 @@ VERSION = "@v1"
 PREFIX = f"{ROOT}/{VERSION}"
 DEFAULT_RUN = "default"
 
-_CHUNK = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_CHUNK = re.compile(r"[A-Za-z0-9_-]{1,64}")  # whole string only (fullmatch: no "$" before a trailing newline)
 
 # Per-vehicle channels: name -> path below uav/<id>/
 UAV_CHANNELS = {
@@ -64,7 +64,7 @@ class KeyError_(ValueError):
 
 
 def check_chunk(value: str, what: str) -> str:
-    if not isinstance(value, str) or not _CHUNK.match(value):
+    if not isinstance(value, str) or not _CHUNK.fullmatch(value):
         raise KeyError_(f"{what} {value!r} must be 1-64 characters of [A-Za-z0-9_-]")
     return value
 
@@ -73,6 +73,15 @@ def check_uav_id(uav_id: int) -> int:
     if not isinstance(uav_id, int) or isinstance(uav_id, bool) or uav_id < 0 or uav_id > 9999:
         raise KeyError_(f"uav id {uav_id!r} must be an integer in [0, 9999]")
     return uav_id
+
+
+def parse_uav_id(text: str) -> int:
+    """A vehicle id from a key chunk, only as ``uav_key`` writes it (``str(uav_id)``): ASCII digits without a
+    leading zero, in [0, 9999]; "01", "+1", " 1", "1_0", "-1" or non-ASCII digits name no vehicle."""
+    if not (isinstance(text, str) and text.isascii() and text.isdigit() and len(text) <= 4
+            and str(int(text)) == text):
+        raise KeyError_(f"uav id {text!r} is not an integer in [0, 9999] as str(id) writes it")
+    return int(text)
 
 
 def uav_key(run: str, uav_id: int, channel: str) -> str:
@@ -156,10 +165,9 @@ def parse_key(key: str) -> ParsedKey:
     rest = parts[1:]
     if len(rest) >= 3 and rest[0] == "uav":
         try:
-            uav_id = int(rest[1])
-        except ValueError:
-            raise KeyError_(f"uav id {rest[1]!r} in {key!r} is not an integer") from None
-        check_uav_id(uav_id)
+            uav_id = parse_uav_id(rest[1])
+        except KeyError_ as exc:
+            raise KeyError_(f"{exc} (in {key!r})") from None
         path = "/".join(rest[2:])
         if path not in _UAV_BY_PATH:
             raise KeyError_(f"unknown uav channel {path!r} in {key!r}")

@@ -97,7 +97,10 @@ def _num(v, where: str) -> float:
         return math.nan
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise PlanError(f"{where}: {v!r} is not a number")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:  # a JSON integer beyond a double's range
+        raise PlanError(f"{where}: an integer too large for a number") from None
 
 
 def _int(v, where: str) -> int:
@@ -110,7 +113,10 @@ def from_qgc_plan(doc: dict) -> list[MissionItem]:
     """Items of a QGroundControl .plan document (its ``mission.items``)."""
     if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
         raise PlanError('not a QGroundControl plan: "fileType" is not "Plan"')
-    items = (doc.get("mission") or {}).get("items")
+    mission = doc.get("mission", {})
+    if not isinstance(mission, dict):
+        raise PlanError("mission: not an object")
+    items = mission.get("items")
     if not isinstance(items, list):
         raise PlanError("mission.items: missing or not a list")
     out = []
@@ -158,6 +164,8 @@ def _inclusion(v, where: str) -> bool:
 
 def _section(doc: dict, name: str) -> dict | None:
     """A .plan's ``geoFence`` or ``rallyPoints`` object; None if the file has none."""
+    if not isinstance(doc, dict):
+        raise PlanError("not a QGroundControl plan: not an object")
     if name not in doc:
         return None
     sec = doc[name]
@@ -286,7 +294,7 @@ def load_plan(path: str | Path) -> PlanFile:
     if text.lstrip().startswith("{"):
         try:
             doc = json.loads(text)
-        except json.JSONDecodeError as exc:
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer of > 4300 digits, deep nesting
             raise PlanError(f"{path}: not JSON: {exc}") from None
         return PlanFile(from_qgc_plan(doc), fence_from_qgc_plan(doc), rally_from_qgc_plan(doc))
     return PlanFile(from_wpl(text))

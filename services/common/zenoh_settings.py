@@ -18,6 +18,7 @@ import zenoh
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
 MODES = ("client", "peer", "router")
+MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses values beyond an i64 with a raw error
 
 
 class SettingsError(ValueError):
@@ -66,8 +67,9 @@ class ZenohSettings:
             raise SettingsError("zenoh.connect: a client needs at least one endpoint to connect to")
         if self.mode == "router" and not self.listen:
             raise SettingsError("zenoh.listen: a router needs at least one endpoint to listen on")
-        if not isinstance(self.connect_timeout_ms, int) or self.connect_timeout_ms < -1:
-            raise SettingsError("zenoh.connect_timeout_ms: must be an integer >= -1")
+        t = self.connect_timeout_ms
+        if isinstance(t, bool) or not isinstance(t, int) or not -1 <= t <= MAX_CONNECT_TIMEOUT_MS:  # bool is an int
+            raise SettingsError(f"zenoh.connect_timeout_ms: {t!r} must be an integer in [-1, {MAX_CONNECT_TIMEOUT_MS}]")
         for name in ("multicast_scouting", "gossip", "low_latency"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"zenoh.{name}: must be true or false")

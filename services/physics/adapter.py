@@ -33,6 +33,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -55,6 +56,7 @@ REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its de
 CTL_REPLY_TIMEOUT_S = 20.0
 SUMMARY_EVERY_S = 10.0  # an INFO line with step, sim time, RTF and live vehicles
 ACT_FIFO_PER_VEHICLE = 256  # real-time actuator FIFO capacity per vehicle (~1 s of replies at 250 Hz)
+MAX_LOCKSTEP_TIMEOUT_S = 3600.0
 VERBS = ("pause", "resume", "status", "start", "stop")
 _packer = msgpack.Packer(use_bin_type=True)
 
@@ -90,6 +92,13 @@ class PhysicsSettings:
     # less physics CPU at 30 vehicles); "per-vehicle": one subscriber (and Zenoh callback thread) each
 
     def validate(self) -> None:
+        for name in ("drones", "rate_hz", "telemetry_hz", "gps_hz", "state_hz", "seed", "wait_for", "realtime_batch"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ValueError(f"{name}: {v!r} is not an integer")
+        for name in ("gusts", "express", "step_in_callback", "realtime_drain"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: {getattr(self, name)!r} is not true or false")
         if self.actuator_sub not in ("per-vehicle", "wildcard"):
             raise ValueError(f"actuator_sub: {self.actuator_sub!r} is not 'per-vehicle' or 'wildcard'")
         if self.clock not in runspec.CLOCKS:
@@ -103,8 +112,9 @@ class PhysicsSettings:
             raise ValueError(f"drones: {self.drones} must be in [1, 100]")
         if not 1 <= self.realtime_batch <= 10:
             raise ValueError(f"realtime_batch: {self.realtime_batch} must be in [1, 10]")
-        if self.lockstep_timeout_s <= 0:
-            raise ValueError("lockstep_timeout_s: must be > 0")
+        t = self.lockstep_timeout_s  # NaN never times out (a busy spin), inf overflows Condition.wait
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= MAX_LOCKSTEP_TIMEOUT_S:
+            raise ValueError(f"lockstep_timeout_s: {t!r} must be a number in (0, {MAX_LOCKSTEP_TIMEOUT_S:g}] s")
         keys.check_chunk(self.run_id, "run_id")
 
 
@@ -152,6 +162,7 @@ class Run:
     act_ids: dict = field(default_factory=dict)  # sim_actuator key -> uav id (wildcard subscriber)
     act_fifo: object = None  # real time: the wildcard sim_actuator subscriber's FIFO (drained per step)
     rt_batch: list = field(default_factory=list)  # real time: per vehicle, the sensor frames not yet put
+    nonfinite: set = field(default_factory=set)  # vehicles whose state went NaN or infinite (logged once)
 
 
 def vehicle_wire(run: Run, i: int) -> dict:
@@ -267,10 +278,11 @@ class PhysicsAdapter:
 
     # -- callbacks (Zenoh threads) -----------------------------------------------------------------
     def _on_token(self, sample: zenoh.Sample) -> None:
-        try:
+        try:  # only an instance named as the launcher names it (str(uav id)) is a vehicle's autopilot
             pk = keys.parse_key(str(sample.key_expr))
-            uav = int(pk.instance)
-        except (keys.KeyError_, ValueError, TypeError):
+            uav = keys.parse_uav_id(pk.instance)
+        except keys.KeyError_ as exc:
+            log.debug("liveliness token %s ignored: %s", sample.key_expr, exc)
             return
         put = sample.kind == zenoh.SampleKind.PUT
         with self._cv:
@@ -716,6 +728,10 @@ class PhysicsAdapter:
         k = core.step_count
         parts = [pk.sensor(t_usec, d)]
         if k % self._every_gps == 0:
+            if i not in run.nonfinite and not all(map(math.isfinite, d.pos)):
+                run.nonfinite.add(i)  # its frames carry NaN floats and clamped (0) integers from here on
+                log.error("run %s: vehicle %d's state is not finite at t=%.3f s (pos %s)", run.spec.run_id, i,
+                          core.t_sim_s, d.pos)
             parts.append(pk.gps(t_usec, d))
         if k % self._every_state == 0:
             lat, lon = mav.gps_from_ned(d.pos[1], d.pos[0], core.world.origin_lat_deg, core.world.origin_lon_deg)

@@ -69,8 +69,14 @@ class CoreConfig:
             hz = getattr(self, name)
             if not isinstance(hz, int) or hz <= 0 or self.rate_hz % hz:
                 raise CoreError(f"{name}: {hz!r} must be a positive integer dividing rate_hz={self.rate_hz}")
-        if self.ray_count < 1 or self.ray_range_m <= 1.0:
-            raise CoreError("ray_count must be >= 1 and ray_range_m > 1")
+        if self.ray_count < 1:
+            raise CoreError(f"ray_count: {self.ray_count!r} must be >= 1")
+        if not 1.0 < self.ray_range_m < math.inf:  # NaN fails too
+            raise CoreError(f"ray_range_m: {self.ray_range_m!r} must be a finite number > 1")
+        if not 0.0 <= self.gust_sigma_mps < math.inf:
+            raise CoreError(f"gust_sigma_mps: {self.gust_sigma_mps!r} must be a finite number >= 0")
+        if not 0.0 < self.gust_tau_s < math.inf:
+            raise CoreError(f"gust_tau_s: {self.gust_tau_s!r} must be a finite number > 0")
         if self.static_world not in ("primitives", "sdf"):
             raise CoreError(f"static_world: {self.static_world!r} is not 'primitives' or 'sdf'")
 
@@ -209,7 +215,9 @@ class PhysicsCore:
             pb.changeDynamics(body, -1, lateralFriction=1.0, rollingFriction=0.1, spinningFriction=0.05,
                               linearDamping=0.0, angularDamping=0.0, restitution=0.0,
                               localInertiaDiagonal=vehicle.INERTIA_KGM2, physicsClientId=cid)
-            d = Drone(uav_id=i, body=body, suite=SensorSuite(config.seed, i, config.noise, world.origin_alt_m))
+            suite = SensorSuite(config.seed, i, config.noise, world.origin_alt_m, world.origin_lat_deg,
+                                world.origin_lon_deg)
+            d = Drone(uav_id=i, body=body, suite=suite)
             d.pos, d.quat = pos, qz
             d.rot = rot_from_xyzw(qz)
             d.ranges = [math.inf] * config.ray_count

@@ -59,7 +59,12 @@ except Exception:  # pragma: no cover
         return c.crc
 
 
+_LAT_E7, _LON_E7 = 900_000_000, 1_800_000_000
+_I32_MIN, _I32_MAX = -(2 ** 31), 2 ** 31 - 1
+
+
 def _clamp_i(v: float, lo: int, hi: int) -> int:
+    """An integer field: rounded, clamped to [lo, hi]; NaN (a state gone bad) is 0, never an exception."""
     if v != v:
         return 0
     return lo if v < lo else hi if v > hi else int(round(v))
@@ -94,9 +99,9 @@ class HilPacker:
         lat, lon, alt, vn, ve, vd = d.gps
         vel = math.hypot(vn, ve)
         return self.frame(_GPS.id, _GPS.crc_extra, _GPS.unpacker.pack(
-            time_usec, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
-            30, 50, _clamp_i(vel * 100, 0, 65534), _clamp_i(vn * 100, -32767, 32767),
-            _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
+            time_usec, _clamp_i(lat * 1e7, -_LAT_E7, _LAT_E7), _clamp_i(lon * 1e7, -_LON_E7, _LON_E7),
+            _clamp_i(alt * 1000.0, _I32_MIN, _I32_MAX), 30, 50, _clamp_i(vel * 100, 0, 65534),
+            _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
             _clamp_i(cog_deg(vn, ve) * 100, 0, 35999) if vel > 0.2 else 65535, 3, 12, 0, 0))
 
     def state(self, time_usec: int, d: Drone, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> bytes:
@@ -107,10 +112,11 @@ class HilPacker:
         ax, ay, az = d.imu[0:3]
         speed = _clamp_i(d.airspeed_mps * 100, 0, 65535)
         return self.frame(_STATE.id, _STATE.crc_extra, _STATE.unpacker.pack(
-            time_usec, *q, p, qr, r, int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)),
-            int(round(alt_amsl_m * 1000.0)), _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767),
-            _clamp_i(vd * 100, -32767, 32767), speed, speed, _clamp_i(ax * MG_PER_MPS2, -32767, 32767),
-            _clamp_i(ay * MG_PER_MPS2, -32767, 32767), _clamp_i(az * MG_PER_MPS2, -32767, 32767)))
+            time_usec, *q, p, qr, r, _clamp_i(lat_deg * 1e7, -_LAT_E7, _LAT_E7),
+            _clamp_i(lon_deg * 1e7, -_LON_E7, _LON_E7), _clamp_i(alt_amsl_m * 1000.0, _I32_MIN, _I32_MAX),
+            _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
+            speed, speed, _clamp_i(ax * MG_PER_MPS2, -32767, 32767), _clamp_i(ay * MG_PER_MPS2, -32767, 32767),
+            _clamp_i(az * MG_PER_MPS2, -32767, 32767)))
 
     def obstacles(self, time_usec: int, ranges, max_range_m: float) -> bytes:
         n = len(ranges)
@@ -137,17 +143,22 @@ _ACT_MODE_AT = 10 + 8 + 8 + 16 * 4  # offset of ``mode`` in a full-length frame
 
 
 class ActuatorParser:
-    """Parses one Zenoh payload of HIL_ACTUATOR_CONTROLS; ``parse`` returns (command, None) or (None, reason).
+    """Parses one Zenoh payload of HIL_ACTUATOR_CONTROLS; ``parse`` returns (command, None) or (None, reason)
+    and never raises.
 
-    Fast path: unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames only, CRC-checked (the last one counts).
-    Anything else goes through pymavlink.
+    Fast path: unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frames only, CRC-checked (the last one counts); a
+    payload longer than the known fields (extensions of a newer dialect) is read up to them, as MAVLink 2
+    requires. Anything else goes through pymavlink, with a fresh parser per payload (no bytes of one
+    payload are taken for the start of the next).
     """
 
-    def __init__(self):
-        self._slow = ml.MAVLink(None)
-        self._slow.robust_parsing = True
-
     def parse(self, data: bytes) -> tuple[ActuatorCommand | None, str | None]:
+        try:
+            return self._parse(data)
+        except Exception as exc:  # a payload must never take the caller (a Zenoh callback, the main loop) down
+            return None, f"unparseable HIL_ACTUATOR_CONTROLS: {type(exc).__name__}: {exc}"
+
+    def _parse(self, data: bytes) -> tuple[ActuatorCommand | None, str | None]:
         if not isinstance(data, bytes):
             data = bytes(data)
         n = len(data)
@@ -164,13 +175,15 @@ class ActuatorParser:
                 return None, "bad CRC"
             last, plen, off = off, p, end
         if last >= 0 and off == n:
-            if plen == _ACT_LEN:
+            if plen >= _ACT_LEN:  # bytes past the known fields: extensions we do not know, ignored
                 t, flags, c0, c1, c2, c3 = _ACT_HEAD.unpack_from(data, last + 10)
                 return _command(t, flags, c0, c1, c2, c3, data[last + _ACT_MODE_AT])
             v = _ACT.unpacker.unpack(data[last + 10:last + 10 + plen] + bytes(_ACT_LEN - plen))  # zero-truncated
             return _command(v[0], v[1], v[2], v[3], v[4], v[5], v[18])
+        slow = ml.MAVLink(None)
+        slow.robust_parsing = True
         try:
-            msgs = self._slow.parse_buffer(bytes(data)) or []
+            msgs = slow.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises several types on garbage
             return None, f"not MAVLink: {exc}"
         acts = [m for m in msgs if m.get_type() == "HIL_ACTUATOR_CONTROLS"]

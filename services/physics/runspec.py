@@ -44,10 +44,24 @@ _RAND_KEYS = {"building_height_m": "rand_building_height_m", "tree_position_m": 
               "tree_count": "rand_tree_count", "wind_mps": "rand_wind_mps"}
 
 
+# a generator parameter that the scenario names elsewhere than ``world.<name>``
+_SCENARIO_FIELD = {**{v: f"randomization.{k}" for k, v in _RAND_KEYS.items()},
+                   "geofence_xy_m": "geofence_xy_m", "ceiling_m": "ceiling_m", "wind_mps": "wind_mps"}
+
+
 def _num(v, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise SpecError(f"{where}: expected a finite number, got {v!r}")
     return float(v)
+
+
+def _world_error(exc: world_mod.WorldError) -> SpecError:
+    """A generator error ("world.<param>: ...") as the scenario field at fault."""
+    msg = str(exc)
+    name = msg[len("world."):].split(":", 1)[0] if msg.startswith("world.") else ""
+    if name in _SCENARIO_FIELD:
+        msg = _SCENARIO_FIELD[name] + msg[len("world.") + len(name):]
+    return SpecError(f"scenario.{msg}")
 
 
 def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
@@ -97,12 +111,16 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
             params["wind_mps"] = _num(sc["wind_mps"], "scenario.wind_mps")
         try:
             world = world_mod.generate(world_mod.WorldParams.from_dict(params))
-        except (world_mod.WorldError, TypeError) as exc:
-            raise SpecError(f"scenario.{exc}" if isinstance(exc, world_mod.WorldError) else
-                            f"scenario.world: {exc}") from None
+        except world_mod.WorldError as exc:
+            raise _world_error(exc) from None
+        except TypeError as exc:
+            raise SpecError(f"scenario.world: {exc}") from None
     wind = world.wind_enu_mps
     if "file" in wspec and "wind_mps" in sc:
-        wind = (_num(sc["wind_mps"], "scenario.wind_mps"), 0.0, 0.0)
+        wind_mps = _num(sc["wind_mps"], "scenario.wind_mps")
+        if not 0.0 <= wind_mps <= world_mod.MAX_WIND_MPS:
+            raise SpecError(f"scenario.wind_mps: {wind_mps} is not in [0, {world_mod.MAX_WIND_MPS:g}] m/s")
+        wind = (wind_mps, 0.0, 0.0)
     drones = sc.get("drones")
     if drones is None:
         try:

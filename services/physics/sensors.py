@@ -1,7 +1,7 @@
 """Sensor models with seeded noise: IMU, barometer, magnetometer, GPS (pure, plain floats).
 
 Outputs are in the units and frames PX4's HIL messages use: body FRD, NED velocities,
-geodetic position from the world origin of ``services.common.mavlink``.
+geodetic position from the world's origin (default: the one of ``services.common.mavlink``).
 Every suite draws from its own seeded ``GaussStream``s seeded from (seed, uav id), so a run
 is reproducible and one sensor's rate does not change another's noise.
 """
@@ -98,7 +98,8 @@ class SensorSuite:
     """One vehicle's sensors; call with the true state, get noisy readings."""
 
     def __init__(self, seed: int, uav_id: int, noise: NoiseParams = NoiseParams(),
-                 origin_alt_m: float = mav.WORLD_ORIGIN_ALT_M):
+                 origin_alt_m: float = mav.WORLD_ORIGIN_ALT_M, origin_lat_deg: float = mav.WORLD_ORIGIN_LAT_DEG,
+                 origin_lon_deg: float = mav.WORLD_ORIGIN_LON_DEG):
         base = [abs(int(seed)), int(uav_id)]
         self._imu = GaussStream(base + [1])
         self._mag = GaussStream(base + [2])
@@ -107,6 +108,7 @@ class SensorSuite:
         self.ranges = GaussStream(base + [5])
         self.noise = noise
         self.origin_alt_m = origin_alt_m
+        self.origin_lat_deg, self.origin_lon_deg = origin_lat_deg, origin_lon_deg
 
     def imu(self, f_enu, r, w_frd):
         """(ax, ay, az, gx, gy, gz): accel m/s^2 and gyro rad/s in FRD."""
@@ -138,7 +140,7 @@ class SensorSuite:
         z0, z1, z2, z3, z4, z5 = self._gps.take(6)
         north = pos_enu[1] + n.gps_xy_m * z0
         east = pos_enu[0] + n.gps_xy_m * z1
-        lat, lon = mav.gps_from_ned(north, east)
+        lat, lon = mav.gps_from_ned(north, east, self.origin_lat_deg, self.origin_lon_deg)
         alt = self.origin_alt_m + pos_enu[2] + n.gps_z_m * z2
         sv = n.gps_vel_mps
         return (lat, lon, alt, vel_enu[1] + sv * z3, vel_enu[0] + sv * z4, -vel_enu[2] + sv * z5)

@@ -30,6 +30,10 @@ FORMAT_VERSION = 1
 _META_RE = re.compile(r"<!-- skylane-world: (.*?) -->", re.S)
 
 
+MAX_LENGTH_M = 10_000.0  # any length or distance of the generator
+MAX_WIND_MPS = 50.0  # the steady wind, randomized or not
+
+
 class WorldError(ValueError):
     """Bad generator parameters or an unreadable world file; the message names the field."""
 
@@ -65,27 +69,46 @@ class WorldParams:
         def bad(name, why):
             raise WorldError(f"world.{name}: {why} (got {getattr(self, name)!r})")
 
+        def integer(name, lo=None, hi=None):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and not lo <= v <= hi):
+                bad(name, "must be an integer" + (f" in [{lo}, {hi}]" if lo is not None else ""))
+
+        def number(name, lo, hi, above=False):  # finite: NaN and inf fail every comparison with the bounds
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo < v if above else lo <= v) or v > hi:
+                bad(name, f"must be a number in {'(' if above else '['}{lo:g}, {hi:g}]")
+
+        def pair(name, kind, lo, hi):
+            v = getattr(self, name)
+            if (not isinstance(v, tuple) or len(v) != 2
+                    or any(isinstance(x, bool) or not isinstance(x, kind) for x in v) or not lo <= v[0] <= v[1] <= hi):
+                bad(name, f"must be [low, high] with {lo:g} <= low <= high <= {hi:g}")
+
         for name in ("rows", "cols"):
-            if not isinstance(getattr(self, name), int) or not 1 <= getattr(self, name) <= 20:
-                bad(name, "must be an integer in [1, 20]")
+            integer(name, 1, 20)
+        integer("seed")
+        if not isinstance(self.randomize, bool):
+            bad("randomize", "must be true or false")
+        for name in ("spacing_m", "building_size_m", "building_height_m", "tree_radius_m", "tree_height_m",
+                     "geofence_xy_m", "ceiling_m"):
+            number(name, 0, MAX_LENGTH_M, above=True)
+        for name in ("min_clearance_m", "road_length_m", "road_width_m", "rand_building_height_m",
+                     "rand_tree_position_m"):
+            number(name, 0, MAX_LENGTH_M)
+        number("wind_mps", 0, MAX_WIND_MPS)
         if self.spacing_m - self.building_size_m < self.min_clearance_m:
             bad("spacing_m", f"leaves less than {self.min_clearance_m} m between {self.building_size_m} m buildings")
         half = self.half_extent_m()
         if half > self.geofence_xy_m:
             bad("spacing_m", f"puts buildings {half:.1f} m from the centre, "
                              f"outside the {self.geofence_xy_m} m geofence")
-        if not 0 <= self.tree_count <= 200:
-            bad("tree_count", "must be in [0, 200]")
-        lo, hi = self.rand_tree_count
-        if not 0 <= lo <= hi <= 200:
-            bad("rand_tree_count", "must be [low, high] with 0 <= low <= high <= 200")
-        lo, hi = self.rand_wind_mps
-        if not 0 <= lo <= hi:
-            bad("rand_wind_mps", "must be [low, high] with 0 <= low <= high")
+        integer("tree_count", 0, 200)
+        pair("rand_tree_count", int, 0, 200)
+        pair("rand_wind_mps", (int, float), 0, MAX_WIND_MPS)
         if self.building_height_m - (self.rand_building_height_m if self.randomize else 0) <= 1.0:
             bad("rand_building_height_m", "would make buildings lower than 1 m")
-        if not 0 <= self.pedestrian_count <= 50:
-            bad("pedestrian_count", "must be in [0, 50]")
+        integer("pedestrian_count", 0, 50)
 
     def half_extent_m(self) -> float:
         """Largest |x| or |y| reached by a building."""
@@ -99,7 +122,7 @@ class WorldParams:
             raise WorldError(f"world.{sorted(unknown)[0]}: unknown parameter (known: {sorted(known)})")
         data = dict(data)
         for k in ("rand_tree_count", "rand_wind_mps"):
-            if k in data:
+            if isinstance(data.get(k), list):  # anything else is refused by ``validate``, naming the field
                 data[k] = tuple(data[k])
         return cls(**data)
 
@@ -189,6 +212,14 @@ class WorldDescription:
             d = dict(d)
             if d.get("version") != FORMAT_VERSION:
                 raise WorldError(f"world.version: {d.get('version')!r} is not {FORMAT_VERSION}")
+            where = _nonfinite(d, "world")
+            if where is not None:
+                raise WorldError(f"{where}: not a finite number")
+            for name, lo, hi in (("origin_lat_deg", -90.0, 90.0), ("origin_lon_deg", -180.0, 180.0),
+                                 ("origin_alt_m", -500.0, 9000.0)):  # the ISA barometer model needs < 44 km
+                v = d.get(name, 0.0)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                    raise WorldError(f"world.{name}: {v!r} is not a number in [{lo:g}, {hi:g}]")
             d["buildings"] = [Building(b["name"], tuple(b["center_enu_m"]), tuple(b["size_m"])) for b in d["buildings"]]
             d["trees"] = [Tree(t["name"], tuple(t["center_enu_m"]), t["radius_m"], t["height_m"]) for t in d["trees"]]
             d["roads"] = [Road(r["name"], tuple(r["center_enu_m"]), r["length_m"], r["width_m"], r["yaw_rad"])
@@ -204,6 +235,18 @@ class WorldDescription:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), separators=(",", ":"))
+
+
+def _nonfinite(v, where: str) -> str | None:
+    """The path of the first NaN or infinity in a JSON-like value (JSON files may hold them), or None."""
+    if isinstance(v, float):
+        return None if math.isfinite(v) else where
+    items = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, (list, tuple)) else ()
+    for k, x in items:
+        found = _nonfinite(x, f"{where}.{k}")
+        if found is not None:
+            return found
+    return None
 
 
 def _box_distance(x, y, center, size) -> float:

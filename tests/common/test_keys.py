@@ -63,3 +63,26 @@ def test_wildcards_cover_their_keys():
     # '@' chunks are never matched by wildcards: liveliness and control traffic stay out of recordings
     assert not zenoh.KeyExpr("skylane/@v1/**").intersects(zenoh.KeyExpr(keys.liveliness_key("hub", "1")))
     assert not zenoh.KeyExpr(keys.run_wildcard("r")).intersects(zenoh.KeyExpr(keys.run_key("q", "clock")))
+
+
+def test_a_chunk_is_the_whole_string_not_a_line_of_it():
+    """``$`` matched before a trailing newline: "r1\\n" was a valid run id."""
+    with pytest.raises(keys.KeyError_):
+        keys.check_chunk("r1\n", "run_id")
+    with pytest.raises(keys.KeyError_):
+        keys.parse_key("skylane/@v1/r1\n/clock")
+
+
+@pytest.mark.parametrize("uav_id", ["01", "00", "+1", " 1", "1 ", "1_0", "-0", "\u0661", "\uff11", "1e3", "10000"])
+def test_only_canonical_vehicle_ids_parse(uav_id):
+    """A key names vehicle n only as ``uav_key`` writes it (str(n)): "01", "+1", "1_0" or Arabic-Indic digits
+    are other keys, not aliases of vehicle 1 (10)."""
+    with pytest.raises(keys.KeyError_, match="uav id"):
+        keys.parse_key(f"skylane/@v1/r/uav/{uav_id}/sim/actuator")
+    with pytest.raises(keys.KeyError_):
+        keys.parse_uav_id(uav_id)
+
+
+def test_canonical_vehicle_ids_parse():
+    assert [keys.parse_uav_id(s) for s in ("0", "7", "9999")] == [0, 7, 9999]
+    assert keys.parse_key("skylane/@v1/r/uav/0/state").uav_id == 0

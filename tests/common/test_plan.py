@@ -150,3 +150,53 @@ def test_given_a_bad_geofence_or_rally_section_then_the_error_names_it(tmp_path,
     change(doc)
     with pytest.raises(plan.PlanError, match=words.replace(".", r"\.")):
         plan.load_plan(_write(tmp_path / "bad.plan", doc))
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda d: d.update(mission=[1]), "mission: not an object"),
+    (lambda d: d.update(mission="items"), "mission: not an object"),
+    (lambda d: d["mission"]["items"][0]["params"].__setitem__(6, 10 ** 400), "mission.items.0.params.6"),
+])
+def test_given_a_plan_of_the_wrong_shape_then_a_plan_error_naming_the_field(change, words):
+    doc = json.loads(json.dumps(QGC))
+    change(doc)
+    with pytest.raises(plan.PlanError, match=words.replace(".", r"\.")):
+        plan.from_qgc_plan(doc)
+
+
+def _nodes(v, path=()):
+    yield path
+    children = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
+    for k, x in children:
+        yield from _nodes(x, path + (k,))
+
+
+def test_given_any_part_of_a_plan_replaced_by_another_json_type_then_only_plan_errors():
+    """Every place of a .plan document where a value of the wrong type (a list for an object, a number for a
+    list, a huge integer, ...) would raise AttributeError, TypeError, KeyError or OverflowError."""
+    found = []
+    for path in _nodes(FENCED):
+        for value in ([1], "x", 1, None, {}, [], {"a": 1}, [[1]], True, 10 ** 400, [None]):
+            doc = json.loads(json.dumps(FENCED))
+            if path:
+                node = doc
+                for k in path[:-1]:
+                    node = node[k]
+                node[path[-1]] = value
+            else:
+                doc = value
+            for read in (plan.from_qgc_plan, plan.fence_from_qgc_plan, plan.rally_from_qgc_plan):
+                try:
+                    read(doc)
+                except plan.PlanError:
+                    pass
+                except Exception as exc:  # noqa: BLE001 - what the test is looking for
+                    found.append((read.__name__, path, value if value != 10 ** 400 else "10**400", repr(exc)))
+    assert found == []
+
+
+def test_given_a_json_integer_beyond_the_parser_limit_then_a_plan_error(tmp_path):
+    f = tmp_path / "huge.plan"
+    f.write_text('{"fileType": "Plan", "mission": {"items": [' + "1" * 5000 + "]}}")
+    with pytest.raises(plan.PlanError, match="not JSON"):
+        plan.load_plan(f)

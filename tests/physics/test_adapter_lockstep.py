@@ -193,7 +193,85 @@ def test_realtime_drains_actuator_replies_right_before_a_step(realtime):
     assert a._drain_actuators(run) == 0  # all taken
 
 
+@pytest.mark.parametrize("realtime", [True], indirect=True)
+def test_realtime_main_thread_survives_any_actuator_payload(realtime, monkeypatch):
+    """The main thread parses the drained replies: a longer (newer-dialect) frame is a command, and an error
+    nobody foresaw inside the parser is a counted reject, never the end of the main loop."""
+    from services.common import keys
+
+    a, run, session = realtime
+    key = keys.uav_key("t", 1, "sim_actuator")
+    session.put(key, _longer_actuator_frame(1, 0, (0.4,) * 4))
+    a._realtime_once(run, threading.Event())
+    assert run.links[1].latest.motors == pytest.approx((0.4,) * 4) and a.rejects.total == 0
+
+    def boom(*_args):
+        raise RuntimeError("unforeseen")
+
+    monkeypatch.setattr(hil, "_command", boom)
+    session.put(key, hil.pack_actuator(hil.HilPacker(2), 4000, (0.5,) * 4))
+    a._realtime_once(run, threading.Event())  # drains (and parses) before it waits for the next deadline
+    assert a.rejects.total == 1 and a.rejects.by_key == {key: 1}
+
+
 @pytest.mark.parametrize("realtime", [False], indirect=True)
 def test_realtime_callbacks_variant_has_no_fifo(realtime):
     a, run, _session = realtime
     assert run.act_fifo is None and a._drain_actuators(run) == 0
+
+
+def _longer_actuator_frame(uav, time_usec, motors):
+    """HIL_ACTUATOR_CONTROLS with one payload byte past the known fields (a newer dialect's extension)."""
+    act = hil._ACT
+    payload = act.unpacker.pack(time_usec, hil.FLAG_LOCKSTEP, *motors, *([0.0] * 12), hil.ARMED) + b"\x07"
+    return hil.HilPacker(uav + 1, 1).frame(act.id, act.crc_extra, payload)
+
+
+def _sample(key, data):
+    import types
+    return types.SimpleNamespace(key_expr=key, payload=types.SimpleNamespace(to_bytes=lambda: data))
+
+
+def test_a_longer_actuator_payload_answers_the_step_in_the_callback(phys):
+    from services.common import keys
+
+    a, run = phys
+    a._on_actuator(run, 0, _sample(keys.uav_key("t", 0, "sim_actuator"),
+                                   _longer_actuator_frame(0, run.awaiting_usec, (0.6,) * 4)))
+    assert run.links[0].answered and run.links[0].step_cmd.motors == pytest.approx((0.6,) * 4)
+    assert a.rejects.total == 0
+
+
+@pytest.mark.parametrize("instance", ["-1", "01", "0_1", "1_0", "00"])
+def test_a_liveliness_token_that_is_no_canonical_vehicle_id_is_ignored(phys, instance):
+    """Only ``@live/autopilot/<str(id)>`` is vehicle ``id``'s autopilot: "-1" is not the last vehicle, "01" not 1."""
+    import types
+
+    import zenoh
+
+    from services.common import keys
+
+    a, run = phys
+    key = f"{keys.PREFIX}/@live/autopilot/{instance}"
+    a._on_token(types.SimpleNamespace(key_expr=key, kind=zenoh.SampleKind.PUT))
+    assert a._tokens == set()
+    a._on_token(types.SimpleNamespace(key_expr=key, kind=zenoh.SampleKind.DELETE))
+    assert [lk.alive for lk in run.links] == [True, True] and not any(lk.token_gone for lk in run.links)
+    a._on_token(types.SimpleNamespace(key_expr=keys.liveliness_key("autopilot", "1"), kind=zenoh.SampleKind.DELETE))
+    assert [lk.alive for lk in run.links] == [True, False] and run.links[1].token_gone  # a real one counts
+
+
+def test_a_state_gone_bad_is_logged_once_and_its_frames_still_go_out(phys, caplog):
+    import math
+
+    from services.common.mavlink import MavEndpoint
+
+    a, run = phys
+    d = run.core.drones[0]
+    d.pos, d.vel, d.gps = (math.nan,) * 3, (math.nan,) * 3, (math.nan,) * 6
+    with caplog.at_level("ERROR", logger="skylane.physics"):
+        frames = [a._sensor_payload(run, 0, run.core.time_usec) for _ in range(2)]
+    assert [r.getMessage() for r in caplog.records if "not finite" in r.getMessage()] == \
+        [f"run t: vehicle 0's state is not finite at t=0.000 s (pos {d.pos})"]
+    kinds = [m.get_type() for m in MavEndpoint(0, 0).parse(frames[1])]
+    assert kinds[:3] == ["HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"]

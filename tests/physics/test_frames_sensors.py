@@ -122,3 +122,20 @@ def test_noise_is_seeded():
     mean = sum(xs) / len(xs)
     std = math.sqrt(sum((x - mean) ** 2 for x in xs) / len(xs))
     assert abs(mean) < 0.01 and std == pytest.approx(sensors.NoiseParams().accel_mps2, rel=0.1)
+
+
+def test_gps_is_geodetic_from_the_worlds_own_origin():
+    """HIL_GPS and HIL_STATE_QUATERNION (the adapter: gps_from_ned from the world's origin) agree for a world
+    with its own origin, e.g. one loaded from a file."""
+    import dataclasses
+
+    from services.physics import world as w
+    from services.physics.core import CoreConfig, PhysicsCore
+
+    s = sensors.SensorSuite(0, 0, sensors.NoiseParams.zero(), 35.0, 52.0, 13.0)
+    lat, lon, alt, *_ = s.gps((30.0, 40.0, 12.0), (0.0, 0.0, 0.0))
+    assert mav.ned_from_gps(lat, lon, 52.0, 13.0) == pytest.approx((40.0, 30.0), abs=1e-6) and alt == 47.0
+    world = dataclasses.replace(w.generate(), origin_lat_deg=52.0, origin_lon_deg=13.0, origin_alt_m=35.0)
+    with PhysicsCore(world, [(1.0, 2.0, 0.0)], CoreConfig(noise=sensors.NoiseParams.zero())) as core:
+        d = core.drones[0]
+        assert d.gps[:2] == pytest.approx(mav.gps_from_ned(d.pos[1], d.pos[0], 52.0, 13.0), abs=1e-9)

@@ -144,3 +144,63 @@ def test_bad_crc_and_wrong_message_rejected():
 def test_hover_command_order_is_px4s():
     # the autopilot's mixer and physics agree through vehicle.allocation_matrix(); motor 1 is front-right
     assert vehicle.ROTORS[0][0] > 0 and vehicle.ROTORS[0][1] > 0
+
+
+def _act_payload(time_usec, motors, mode=hil.ARMED):
+    return ml.MAVLink_hil_actuator_controls_message.unpacker.pack(time_usec, hil.FLAG_LOCKSTEP, *motors,
+                                                                   *([0.0] * 12), mode)
+
+
+@pytest.mark.parametrize("extra", [b"\x07", bytes(range(1, 40))], ids=["1 byte more", "39 bytes more"])
+def test_a_longer_payload_of_a_newer_dialect_is_read_up_to_the_known_fields(extra):
+    """MAVLink 2: a receiver ignores payload bytes past the fields it knows (extensions), as pymavlink does."""
+    act = ml.MAVLink_hil_actuator_controls_message
+    frame = hil.HilPacker(2, 1).frame(act.id, act.crc_extra, _act_payload(4000, [0.25, 0.5, 0.75, 1.0]) + extra)
+    assert frame[1] == 81 + len(extra)
+    (ref,) = _parse(frame)
+    cmd, err = hil.ActuatorParser().parse(frame)
+    assert err is None and cmd.time_usec == ref.time_usec == 4000 and cmd.armed and cmd.lockstep
+    assert cmd.motors == tuple(ref.controls[:4]) == (0.25, 0.5, 0.75, 1.0)
+
+
+def test_parse_never_raises_an_unexpected_error_becomes_a_reason(monkeypatch):
+    def boom(*_args):
+        raise RuntimeError("unforeseen")
+
+    monkeypatch.setattr(hil, "_command", boom)
+    cmd, err = hil.ActuatorParser().parse(hil.pack_actuator(hil.HilPacker(1), 4000, (0.5,) * 4))
+    assert cmd is None and "RuntimeError: unforeseen" in err
+
+
+def test_each_payload_is_parsed_on_its_own_a_truncated_one_spoils_nothing():
+    """The slow path (here MAVLink 1 framing) keeps no bytes of one payload for the next."""
+    m1 = ml.MAVLink(None, 1, 1)
+    v1 = ml.MAVLink_hil_actuator_controls_message(8000, [0.75] * 4 + [0.0] * 12, hil.ARMED, 1).pack(
+        m1, force_mavlink1=True)
+    parser = hil.ActuatorParser()
+    cmd, err = parser.parse(hil.pack_actuator(hil.HilPacker(1), 4000, (0.5,) * 4)[:40])
+    assert cmd is None and "no HIL_ACTUATOR_CONTROLS" in err
+    cmd, err = parser.parse(v1[:20])
+    assert cmd is None
+    cmd, err = parser.parse(v1)
+    assert err is None and cmd.time_usec == 8000 and cmd.motors == (0.75,) * 4
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e30])
+def test_gps_and_state_of_a_state_gone_bad_pack_clamped_not_raise(drone, bad):
+    """Defence in depth: integer fields of a NaN or infinite state are clamped (NaN: 0), never an exception."""
+    import copy
+
+    _c, d = drone
+    sick = copy.copy(d)
+    sick.pos = sick.vel = (bad,) * 3
+    sick.gps = (bad,) * 6
+    pk = hil.HilPacker(1, 1)
+    (g,) = _parse(pk.gps(1, sick))
+    (s,) = _parse(pk.state(1, sick, bad, bad, bad))
+    if bad != bad:
+        assert (g.lat, g.lon, g.alt, g.vn) == (0, 0, 0, 0) and (s.lat, s.lon, s.alt) == (0, 0, 0)
+    else:
+        sign = 1 if bad > 0 else -1
+        assert (g.lat, g.lon) == (sign * 900_000_000, sign * 1_800_000_000) and (s.lat, s.lon) == (g.lat, g.lon)
+        assert g.alt == s.alt == (2 ** 31 - 1 if bad > 0 else -(2 ** 31))

@@ -1,5 +1,7 @@
 """Start requests: the control plane's scenario and the minimal form; errors name the field."""
 
+import math
+
 import pytest
 
 from services.common.scenario import load_scenario, builtin_names
@@ -41,3 +43,24 @@ def test_control_plane_scenario_is_accepted():
 def test_bad_start_names_the_field(payload, field):
     with pytest.raises(runspec.SpecError, match=field.replace(".", r"\.")):
         runspec.spec_from_start(payload)
+
+
+@pytest.mark.parametrize("randomization, field", [
+    ({"wind_mps": [1.0, math.inf]}, "scenario.randomization.wind_mps"),
+    ({"wind_mps": 3.0}, "scenario.randomization.wind_mps"),
+    ({"building_height_m": math.nan}, "scenario.randomization.building_height_m"),
+    ({"tree_position_m": math.nan}, "scenario.randomization.tree_position_m"),
+    ({"tree_count": [5, 15, 20]}, "scenario.randomization.tree_count"),
+])
+def test_a_non_finite_randomization_is_refused_naming_the_scenario_field(randomization, field):
+    """An infinite wind range was accepted, then NaN states killed the server when HIL_GPS was packed."""
+    payload = {"run_id": "r", "scenario": {"world": {"randomize": True}, "drones": [{"start_enu_m": [0, -17.5, 0]}],
+                                           "randomization": randomization}}
+    with pytest.raises(runspec.SpecError, match=f"^{field.replace('.', r'[.]')}: "):
+        runspec.spec_from_start(payload)
+
+
+def test_the_wind_of_a_world_file_run_must_be_in_range(tmp_path):
+    path = w.write(w.generate(), tmp_path / "c.sdf")
+    with pytest.raises(runspec.SpecError, match=r"^scenario\.wind_mps: "):
+        runspec.spec_from_start({"run_id": "x", "scenario": {"world": {"file": str(path)}, "wind_mps": 1e300}})

@@ -184,3 +184,55 @@ def test_committed_default_world_is_current():
     path = Path(__file__).resolve().parents[2] / "deploy" / "worlds" / "default.sdf"
     assert path.read_text() == w.to_sdf(w.generate()), \
         "regenerate: skylane world generate --out deploy/worlds/default.sdf"
+
+
+@pytest.mark.parametrize("field, value", [
+    ("rand_wind_mps", (1.0, math.inf)),  # an infinite wind: NaN states, then HIL_GPS packing raised
+    ("rand_wind_mps", (1.0, 1e300)),
+    ("rand_wind_mps", 3.0),
+    ("rand_building_height_m", math.nan),
+    ("rand_tree_position_m", math.nan),
+    ("rand_tree_position_m", math.inf),
+    ("rand_tree_position_m", -1.0),
+    ("rand_tree_count", (5, 15, 20)),
+    ("rand_tree_count", (5.0, 15.0)),
+    ("building_height_m", math.inf),
+    ("building_size_m", math.nan),
+    ("min_clearance_m", math.nan),
+    ("tree_radius_m", math.nan),
+    ("tree_height_m", math.inf),
+    ("road_length_m", math.nan),
+    ("road_width_m", math.inf),
+    ("wind_mps", math.inf),
+    ("wind_mps", math.nan),
+    ("ceiling_m", math.nan),
+    ("geofence_xy_m", math.inf),
+    ("spacing_m", math.nan),
+    ("rows", True),
+    ("tree_count", 3.5),
+    ("pedestrian_count", 3.5),
+    ("seed", "1"),
+    ("randomize", "yes"),
+])
+def test_every_generator_parameter_must_be_finite_and_in_range(field, value):
+    with pytest.raises(w.WorldError, match=f"^world\\.{field}: "):
+        w.generate(w.WorldParams(**{"randomize": True, field: value}))
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda d: d.update(wind_enu_mps=[math.inf, 0.0, 0.0]), "world.wind_enu_mps.0"),
+    (lambda d: d["buildings"][3]["size_m"].__setitem__(2, math.nan), "world.buildings.3.size_m.2"),
+    (lambda d: d.update(origin_lat_deg=math.nan), "world.origin_lat_deg"),
+    (lambda d: d.update(origin_lat_deg=91.0), "world.origin_lat_deg"),
+    (lambda d: d.update(origin_lon_deg="east"), "world.origin_lon_deg"),
+    (lambda d: d.update(origin_alt_m=50_000.0), "world.origin_alt_m"),
+])
+def test_a_world_file_with_a_non_finite_or_out_of_range_number_names_it(tmp_path, change, field):
+    import json
+
+    d = json.loads(w.generate().to_json())
+    change(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))  # Python's json writes (and reads) NaN and Infinity
+    with pytest.raises(w.WorldError, match=f"^{field.replace('.', r'[.]')}: "):
+        w.load(path)

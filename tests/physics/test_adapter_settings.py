@@ -1,0 +1,41 @@
+"""The physics server's settings fail at start naming the field that is wrong (no Zenoh needed)."""
+
+import math
+
+import pytest
+
+from services.physics.adapter import PhysicsSettings
+from services.physics.core import CoreConfig, CoreError
+
+
+def test_default_settings_are_valid():
+    PhysicsSettings().validate()
+    CoreConfig().validate()
+
+
+@pytest.mark.parametrize("field, value", [
+    ("lockstep_timeout_s", math.inf),  # Condition.wait(inf) raises OverflowError in the main loop
+    ("lockstep_timeout_s", math.nan),  # never times out: a busy spin, a silent vehicle never lost
+    ("lockstep_timeout_s", 1e12),
+    ("lockstep_timeout_s", True),
+    ("lockstep_timeout_s", "0.5"),
+    ("drones", 2.5),
+    ("drones", True),
+    ("realtime_batch", True),
+    ("wait_for", 1.5),
+    ("seed", "7"),
+    ("gusts", "no"),
+    ("realtime_drain", 1),
+])
+def test_bad_physics_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        PhysicsSettings(**{field: value}).validate()
+
+
+@pytest.mark.parametrize("field, value", [
+    ("ray_range_m", math.nan), ("ray_range_m", math.inf), ("gust_sigma_mps", math.nan), ("gust_sigma_mps", -1.0),
+    ("gust_tau_s", math.inf), ("gust_tau_s", 0.0),
+])
+def test_bad_core_settings_name_the_field(field, value):
+    with pytest.raises(CoreError, match=f"^{field}: "):
+        CoreConfig(**{field: value}).validate()
