@@ -28,7 +28,7 @@ from services.autopilot.mavlink_iface import MavlinkInterface
 from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
 from services.common import codec, keys
-from services.autopilot import fence
+from services.autopilot import fence, storage
 from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, VehicleFence
 
 log = logging.getLogger("skylane.autopilot")
@@ -56,6 +56,7 @@ class AutopilotSettings:
     geofence_xy_m: float = 100.0
     ceiling_m: float = 120.0
     params_file: str | None = None  # parameters set over MAVLink are saved here (main.py loads it at start)
+    storage_file: str | None = None  # mission, geofence and rally points are saved here (storage.py; PX4's dataman)
 
     def __post_init__(self) -> None:
         keys.check_uav_id(self.vehicle_id)
@@ -118,6 +119,9 @@ class AutopilotAdapter:
         self.rejects = codec.Rejects(log)
         self.lock = threading.Lock()  # the core: every link and the sim step
         self._params_file_lock = threading.Lock()  # one writer of the parameters file at a time
+        self._storage_lock = threading.Lock()  # one writer of the storage file at a time
+        self._stored = self._stored_lists()  # the lists as last saved (compared by identity: each change is new)
+        self._stored_version = self._stored_written = 0
         # what the parameters file keeps: its values at start, then every PARAM_SET (not --param overrides)
         self._kept: dict[str, float] = {k: v for k, v in (kept_params or {}).items() if k not in WORLD_PARAMS}
         self._kept_version = self._kept_written = 0
@@ -266,13 +270,42 @@ class AutopilotAdapter:
                     self._kept_version += 1
                     save = (self._kept_version, dict(self._kept))
                 iface.params_set.clear()
+            lists = self._stored_lists()
+            store = None
+            if self.s.storage_file and any(a is not b for a, b in zip(lists, self._stored)):
+                self._stored = lists
+                self._stored_version += 1
+                store = (self._stored_version, storage.lists_of(self.ap))
         if bad:
             self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
         if save is not None:
             self._save_params(*save)
+        if store is not None:
+            self._save_storage(*store)
         if out:
             self._broadcast(out, origin)
         self._publish_fence()
+
+    def stored_loaded(self) -> None:
+        """Lists were loaded from the storage file (before start): they are what the file holds."""
+        with self.lock:
+            self._stored = self._stored_lists()
+
+    def _stored_lists(self) -> tuple:
+        """Under the core lock: the stored lists' objects (a change replaces the object)."""
+        return (self.ap.mission.items, self.ap.fence_items, self.ap.rally_items)
+
+    def _save_storage(self, version: int, lists: dict) -> None:
+        """The storage file after a change of a stored list, outside the core lock; an older copy than the one
+        written is not written. A failure is logged (the lists stay in memory)."""
+        with self._storage_lock:
+            if version <= self._stored_written:
+                return
+            try:
+                storage.save(self.s.storage_file, lists)
+                self._stored_written = version
+            except OSError as exc:
+                log.error("could not save mission, geofence and rally points to %s: %s", self.s.storage_file, exc)
 
     def _save_params(self, version: int, values: dict[str, float]) -> None:
         """The parameters file (settings.params_file) after a PARAM_SET, outside the core lock; links write

@@ -15,8 +15,8 @@ outside every exclusion shape (PX4's ``Geofence::isInsidePolygonOrCircle``), on 
 own position, is not applied: the upload is still accepted and downloads as sent, and the autopilot says
 which shape it dropped. Polygons are tested with PNPOLY on the local north/east plane (non-self-
 intersecting polygons, as PX4), by ``services.common.fence_geometry``, which the safety monitor uses too.
-The applied shapes are published (``VehicleFence``) for the safety monitor. The fence is not kept over a
-restart of the autopilot.
+The applied shapes are published (``VehicleFence``) for the safety monitor. The fence is stored as the
+mission (``storage.py``).
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from services.autopilot import storage
 from services.autopilot.adapter import HEARTBEAT_FALLBACK_S, AutopilotAdapter, AutopilotSettings
 from services.autopilot.params import Params, load_file
 from services.common import keys, runtime
@@ -31,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params-file", metavar="PATH",
                    help="keep parameters set over MAVLink here (JSON), loaded at start, as PX4 SITL's "
                         "parameters.bson; --param values override it")
+    p.add_argument("--storage-file", metavar="PATH",
+                   help="keep the mission, geofence and rally points here (JSON), loaded at start, as PX4's "
+                        "dataman file")
     ZenohSettings.add_arguments(p)
     p.add_argument("--log-level", default="INFO")
     return p
@@ -44,7 +48,8 @@ def main(argv: list[str]) -> int:
         settings = AutopilotSettings(
             vehicle_id=args.id, run=args.run, udp=args.udp, udp_offboard_port=args.udp_offboard_port,
             udp_local_port=args.udp_local_port, udp_gcs_port=args.udp_gcs_port or None,
-            geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m, params_file=args.params_file)
+            geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m, params_file=args.params_file,
+            storage_file=args.storage_file)
         params = Params()
         kept: dict[str, float] = {}
         if args.params_file and Path(args.params_file).exists():
@@ -61,6 +66,16 @@ def main(argv: list[str]) -> int:
     stop = runtime.shutdown_event()
     with runtime.session_scope(zsettings) as session:
         adapter = AutopilotAdapter(session, settings, params, kept)
+        if args.storage_file and Path(args.storage_file).exists():
+            try:
+                loaded, refused = storage.load(args.storage_file, adapter.ap)
+            except ValueError as exc:  # the vehicle starts without them; the next change writes the file anew
+                log.error("%s; starting without stored lists", exc)
+            else:
+                adapter.stored_loaded()
+                log.info("stored lists from %s: %s", args.storage_file, loaded)
+                for why in refused:
+                    log.error("storage file %s: %s not loaded", args.storage_file, why)
         try:
             adapter.start()
             while not stop.wait(HOUSEKEEPING_PERIOD_S):

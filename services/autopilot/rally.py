@@ -5,7 +5,7 @@ return altitude, flies to the closest of home and the rally points, descends and
 
 Items: MAV_CMD_NAV_RALLY_POINT (5100), latitude/longitude in degrees * 1e7, altitude (the point's
 ground) AMSL (GLOBAL frames) or above home (GLOBAL_RELATIVE_ALT frames); at most ``MAX_RALLY_ITEMS``
-(PX4's dataman DM_KEY_SAFE_POINTS_MAX). Kept in memory only, as the mission.
+(PX4's dataman DM_KEY_SAFE_POINTS_MAX). Stored as the mission (``storage.py``).
 """
 
 from __future__ import annotations
