@@ -135,6 +135,7 @@ class AutopilotAdapter:
         self._act_pub = self._out_pub = self._ack_pub = self._fence_pub = None
         self._fence_sent = None  # the last VehicleFence put (housekeeping puts it again every period)
         self._fence_lock = threading.Lock()
+        self._fence_seen = -1  # Autopilot.fence_changes when VehicleFence was last built
         self._sim_payloads = 0  # sim payloads received (housekeeping: is the simulation paused?)
         self._sim_payloads_seen = 0
         self.steps = 0
@@ -191,13 +192,15 @@ class AutopilotAdapter:
 
     def _publish_fence(self, again: bool = False) -> None:
         """Put the shapes the vehicle applies (VehicleFence) when they changed, or ``again`` in any case (a
-        late subscriber, e.g. a restarted safety monitor, has them within a housekeeping period)."""
-        with self.lock:
-            applied, dropped = self.ap.applied_fence()
-            run = self.run
-        msg = VehicleFence(run_id=run, uav_id=self.s.vehicle_id, shapes=[fence_shape_wire(sh) for sh in applied],
-                           not_applied_seqs=[sh.seq for sh in dropped])
-        with self._fence_lock:  # links and housekeeping: one compare-and-put at a time, in order
+        late subscriber, e.g. a restarted safety monitor, has them within a housekeeping period). Never
+        called under the core lock (it takes it, after _fence_lock: what is read last is put last)."""
+        with self._fence_lock:
+            with self.lock:
+                applied, dropped = self.ap.applied_fence()
+                self._fence_seen = self.ap.fence_changes
+                run = self.run
+            msg = VehicleFence(run_id=run, uav_id=self.s.vehicle_id, shapes=[fence_shape_wire(sh) for sh in applied],
+                               not_applied_seqs=[sh.seq for sh in dropped])
             if msg == self._fence_sent and not again:
                 return
             self._fence_sent = msg
@@ -251,8 +254,11 @@ class AutopilotAdapter:
             if iface is not self.iface:  # reset in between (a run announcement): its telemetry is stale
                 return
             tele = iface.sim_after()
+            fence_changed = self.ap.fence_changes != self._fence_seen  # e.g. decided on the first GPS fix
         if tele:
             self._broadcast(tele)
+        if fence_changed:
+            self._publish_fence()
 
     def _on_mavlink_in(self, sample: zenoh.Sample) -> None:
         self._client_frames(sample.payload.to_bytes(), str(sample.key_expr), None)

@@ -87,6 +87,7 @@ class Autopilot:
         self.mission = Mission()  # kept over a reset, as PX4 keeps it in storage
         self.fence_items: list = []  # the uploaded geofence (MAV_MISSION_TYPE_FENCE) as sent, also kept
         self._fence_shapes: list[fence.Shape] = []
+        self.fence_changes = 0  # counts every change of what may apply (the adapter publishes VehicleFence on one)
         self.rally_items: list = []  # uploaded rally points (MAV_MISSION_TYPE_RALLY), also kept
         self.restarts = 0
         self.reset()
@@ -99,6 +100,7 @@ class Autopilot:
         self.battery.update_params()
         if name == "GF_ACTION":
             self._fence = None  # which uploaded shapes apply depends on it: decided again
+            self.fence_changes += 1
 
     def reset(self) -> None:
         """Back to power-on: disarmed, estimator and battery reset."""
@@ -132,6 +134,7 @@ class Autopilot:
         self._mis_speed = NAN  # set by DO_CHANGE_SPEED items
         self.mission.reset()
         self._fence: fence.LocalFence | None = None  # the shapes projected on the estimator's origin
+        self.fence_changes += 1
         self.steps = 0
 
     # -- sensor inputs ---------------------------------------------------------------------
@@ -248,14 +251,15 @@ class Autopilot:
         self.fence_items = list(items)
         self._fence_shapes = shapes
         self._fence = None
+        self.fence_changes += 1
         if self.est.origin_set:
             self._local_fence()
 
     def applied_fence(self) -> tuple[list[fence.Shape], list[fence.Shape]]:
         """The uploaded shapes this vehicle applies now, and those it does not (PX4's drop rules, decided on
-        the estimator's origin); before there is an origin, every shape counts as applied."""
+        the estimator's origin). Before there is an origin it applies none (nor has it dropped any)."""
         if not self._fence_shapes or not self.est.origin_set:
-            return list(self._fence_shapes), []
+            return [], []
         applied = self._local_fence().shapes
         return list(applied), [s for s in self._fence_shapes if s not in applied]
 
@@ -279,6 +283,7 @@ class Autopilot:
                 self.cmd.event(SEV_CRITICAL,
                                f"Geofence invalid, doesn't contain current vehicle position: {shape.name} not applied")
         self._fence = f
+        self.fence_changes += 1
         return f
 
     def _brake_point(self) -> tuple:

@@ -30,7 +30,6 @@ from services.autopilot.commander import State
 from services.autopilot.core import Autopilot
 from services.common.mavlink import MavEndpoint, mavlink
 
-NOT_GIVEN_E7 = 2**31 - 1  # INT32_MAX: a MISSION_ITEM's NaN latitude/longitude, stored as MISSION_ITEM_INT's x/y
 
 log = logging.getLogger("skylane.autopilot.mission")
 
@@ -80,6 +79,21 @@ class _Upload:
         self.current = 0  # the item flagged current (0 unless one is)
         self.requested_us = now_us
         self.retries = 0
+
+
+def _float_position_error(m) -> tuple[int, str] | None:
+    """Why a MISSION_ITEM's float latitude/longitude cannot be stored: one NaN without the other, an infinite
+    value, or degrees out of range; None if both are NaN (not given) or both are degrees."""
+    x, y = m.x, m.y
+    if (x != x) != (y != y):
+        return mavlink.MAV_MISSION_INVALID_PARAM5_X, f"latitude {x} and longitude {y}: given one without the other"
+    if x != x:
+        return None
+    if not (math.isfinite(x) and abs(x) <= 90.0):
+        return mavlink.MAV_MISSION_INVALID_PARAM5_X, f"latitude {x} is not in degrees"
+    if not (math.isfinite(y) and abs(y) <= 180.0):
+        return mavlink.MAV_MISSION_INVALID_PARAM6_Y, f"longitude {y} is not in degrees"
+    return None
 
 
 class MissionLink:
@@ -163,15 +177,13 @@ class MissionLink:
             self._request(out)  # one was lost: ask for it again
             return
         u.int_items = is_int
-        if not is_int:  # MISSION_ITEM: degrees as floats, NaN where an item has no position
-            for name, limit, code in (("x", 90.0, mavlink.MAV_MISSION_INVALID_PARAM5_X),
-                                      ("y", 180.0, mavlink.MAV_MISSION_INVALID_PARAM6_Y)):
-                v = getattr(m, name)
-                if not math.isfinite(v):  # not given: INT32_MAX, as MAVLink's int fields say it, which an item
-                    setattr(m, name, NOT_GIVEN_E7 * 1e-7)  # that needs a position fails in its check below
-                elif abs(v) > limit:
-                    self._fail(u.partner, code, u.mission_type, out, f"item {seq}: {name} {v} is not in degrees")
-                    return
+        if not is_int:  # MISSION_ITEM: degrees as floats; NaN for both is "not given" (as 0 in MISSION_ITEM_INT)
+            bad = _float_position_error(m)
+            if bad is not None:
+                self._fail(u.partner, bad[0], u.mission_type, out, f"item {seq}: {bad[1]}")
+                return
+            if m.x != m.x:
+                m.x = m.y = 0.0
         item = dataclasses.replace(mis.MissionItem.from_message(m), current=0)  # the flag is kept in u.current
         kind = LISTS[u.mission_type]
         bad = kind.check_item(self.ap, item, seq)

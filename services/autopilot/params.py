@@ -135,7 +135,17 @@ class Params:
 
 
 # -- the parameters file: PX4 SITL keeps each instance's parameters (parameters.bson in its folder) over
-#    restarts; here a JSON object {name: value} of the changed ones, loaded at start, saved on each change
+#    restarts; here a JSON object {name: value} of the changed ones, loaded at start, saved on each change,
+#    with FORMAT_KEY: FORMAT. A file without it (format 1) is from before the failsafe actions took PX4's
+#    values: its GF_ACTION, COM_OBL_ACT and NAV_DLL_ACT are read with their old meaning (FORMAT_1_ENUMS).
+FORMAT_KEY, FORMAT = "_format", 2
+FORMAT_1_ENUMS = {  # old value -> the PX4 value of the same action
+    "GF_ACTION": {0: 0.0, 1: 2.0, 2: 5.0, 3: 3.0},  # none, hold, land, return
+    "COM_OBL_ACT": {1: 1.0, 2: 0.0, 3: 2.0},  # hold, land, return
+    "NAV_DLL_ACT": {0: 0.0, 1: 1.0, 2: 3.0, 3: 2.0},  # none, hold, land, return
+}
+
+
 def load_file(path: str | Path, params: "Params") -> tuple[dict[str, float], list[str]]:
     """Set the parameters of a file into ``params`` (each range-checked by ``Params.set``); returns them, and
     the names it has that this version does not know (skipped: a parameter renamed or removed by an upgrade
@@ -147,6 +157,13 @@ def load_file(path: str | Path, params: "Params") -> tuple[dict[str, float], lis
         raise ValueError(f"parameters file {path}: {exc}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"parameters file {path}: expected a JSON object of name: value")
+    fmt = data.pop(FORMAT_KEY, 1)
+    if fmt not in (1, FORMAT) or isinstance(fmt, bool):
+        raise ValueError(f"parameters file {path}: {FORMAT_KEY} {fmt!r} is not 1 or {FORMAT}")
+    if fmt == 1:
+        for name, old in FORMAT_1_ENUMS.items():
+            if name in data and data[name] in old and not isinstance(data[name], bool):
+                data[name] = old[data[name]]
     values, unknown = {}, []
     for name, value in data.items():
         if name not in PARAMS:
@@ -163,12 +180,12 @@ def load_file(path: str | Path, params: "Params") -> tuple[dict[str, float], lis
 
 
 def save_file(path: str | Path, values: dict[str, float]) -> None:
-    """Write ``values``, atomically (a crash leaves the old file or the new one)."""
+    """Write ``values`` (and the format), atomically (a crash leaves the old file or the new one)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        f.write(json.dumps(values, indent=1, sort_keys=True) + "\n")
+        f.write(json.dumps({FORMAT_KEY: FORMAT, **values}, indent=1, sort_keys=True) + "\n")
         f.flush()
         os.fsync(f.fileno())  # on disk before it replaces the old file
     os.replace(tmp, path)

@@ -20,6 +20,7 @@ from services.common.plan import MissionItem
 
 VERSION = 1
 _FIELDS = tuple(f.name for f in dataclasses.fields(MissionItem))
+_INTS = {"seq", "frame", "command", "x", "y", "autocontinue", "current"}  # the other fields are floats
 
 
 def lists_of(ap: Autopilot) -> dict[str, list[MissionItem]]:
@@ -70,11 +71,15 @@ def _load_list(ap: Autopilot, kind, raw) -> str:
     for seq, d in enumerate(raw):
         if not isinstance(d, dict) or set(d) != set(_FIELDS):
             return f"item {seq} is not a mission item with the fields {list(_FIELDS)}"
+        for name, v in d.items():
+            want = int if name in _INTS else (int, float)
+            if isinstance(v, bool) or not isinstance(v, want) or (name in _INTS and not -2**31 <= v < 2**31):
+                return f"item {seq}: {name} {v!r} is not {'an integer' if name in _INTS else 'a number'}"
+        item = MissionItem(**{k: (v if k in _INTS else float(v)) for k, v in d.items()})
         try:
-            item = MissionItem(**d)
-        except TypeError as exc:
+            bad = kind.check_item(ap, item, seq)
+        except (TypeError, ValueError, OverflowError) as exc:  # a check that did not expect such a value
             return f"item {seq}: {exc}"
-        bad = kind.check_item(ap, item, seq)
         if bad is not None:
             return bad[1]
         items.append(item)

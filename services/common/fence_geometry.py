@@ -58,16 +58,30 @@ def violation(shapes: list[Shape], a: float, b: float, margin_m: float = 0.0) ->
     """Which shape point (a, b) breaks, by PX4's rule (``Geofence::isInsidePolygonOrCircle``): the point must
     be outside every exclusion shape and, if there are inclusion shapes, inside at least one of them (their
     union). The index of the first exclusion shape it is inside, else of the first inclusion shape when it is
-    inside none; None when it is inside the fence. With ``margin_m`` > 0, being closer than that to an edge
-    counts as on the wrong side of it (the test for a breach being over)."""
-    first_inclusion, in_one = None, False
+    inside none; None when it is inside the fence.
+
+    With ``margin_m`` > 0 (the test for a breach being over), the point must also be that far from the edges:
+    from every exclusion shape's, and inside the union of the inclusion shapes by that much (one shape that
+    holds it that deep, or else every point of a ring of that radius around it inside the union: the seam
+    of two adjacent inclusion shapes is not an edge)."""
+    first_inclusion, inclusions = None, []
     for k, (pts, radius_m, inclusion) in enumerate(shapes):
-        near = margin_m > 0.0 and boundary_distance(pts, radius_m, a, b) < margin_m
-        is_in = inside(pts, radius_m, a, b)
         if inclusion:
             if first_inclusion is None:
                 first_inclusion = k
-            in_one = in_one or (is_in and not near)
-        elif is_in or near:
+            inclusions.append((pts, radius_m))
+        elif inside(pts, radius_m, a, b) or (margin_m > 0.0 and boundary_distance(pts, radius_m, a, b) < margin_m):
             return k
-    return first_inclusion if first_inclusion is not None and not in_one else None
+    if first_inclusion is None:
+        return None
+    holders = [(pts, r) for pts, r in inclusions if inside(pts, r, a, b)]
+    if not holders:
+        return first_inclusion
+    if margin_m <= 0.0 or any(boundary_distance(pts, r, a, b) >= margin_m for pts, r in holders):
+        return None
+    ring_inside = all(any(inside(pts, r, a + margin_m * c, b + margin_m * s) for pts, r in inclusions)
+                      for c, s in _RING)
+    return None if ring_inside else first_inclusion
+
+
+_RING = [(math.cos(2 * math.pi * k / 16), math.sin(2 * math.pi * k / 16)) for k in range(16)]

@@ -343,6 +343,8 @@ class SafetyAdapter:
         self._retry_commands(now)
 
     def _retry_commands(self, now: float) -> None:
+        if not self.monitor.estop_latched:  # resumed, or what caused it is over: never stop anything again
+            self._estops_pending.clear()
         for req, entry in list(self._estops_pending.items()):
             attempts, due, payload, expected = entry
             missing = expected - set(self.estop_acks.get(req, ()))

@@ -10,6 +10,7 @@ from services.autopilot import fence
 from services.autopilot import mission as mis
 from services.autopilot.commander import Result, State
 from services.autopilot.control import Setpoint
+from services.autopilot.core import Autopilot
 from services.common import mavlink as mavdefs
 from services.common.mavlink import mavlink
 from services.common.plan import MissionItem
@@ -203,7 +204,11 @@ def test_given_a_fence_that_does_not_contain_home_then_that_shape_is_not_applied
     assert any("doesn't contain Home position" in t and "inclusion polygon (fence item 0)" in t for t in texts)
     assert lp.ap.health.inside_geofence  # the polygon was dropped; the circle stays
     assert lp.ap.arm()[0] is Result.ACCEPTED
-    # what the vehicle reports applying (VehicleFence, for the safety monitor): the circle only
+    # what the vehicle reports applying (VehicleFence, for the safety monitor): the circle only; before the
+    # estimator has an origin, nothing (it applies nothing yet, and has dropped nothing)
+    bare = Autopilot()
+    bare.set_fence(lp.ap.fence_items)
+    assert bare.applied_fence() == ([], [])
     applied, dropped = lp.ap.applied_fence()
     assert [s.seq for s in applied] == [4] and [s.seq for s in dropped] == [0]
     lp.ap.set_fence([])
@@ -273,3 +278,45 @@ def test_several_inclusion_shapes_are_their_union_as_in_px4():
     assert same is f and dropped == []
     kept, dropped = f.without(0.0, 60.0)  # home in neither: both inclusion circles go
     assert [s.seq for s in dropped] == [0, 1] and [s.seq for s in kept.shapes] == [2]
+
+
+def test_the_adapter_publishes_the_applied_fence_once_the_first_gps_fix_decides_it():
+    """A fence loaded (or uploaded) before the estimator has an origin applies nothing yet; when the sim
+    path sets the origin and the drop rule runs, VehicleFence goes out at once (not a housekeeping period
+    later), without the shape that home violates."""
+    import queue as _queue
+
+    from services.autopilot.adapter import AutopilotAdapter, AutopilotSettings
+    from services.common import codec, keys
+    from services.common.messages import VehicleFence
+    from services.common.zenoh_settings import ZenohSettings
+    from tests.autopilot.test_mavlink_iface import gps, sensor
+
+    class _Sample:
+        def __init__(self, data, key):
+            self.payload, self.key_expr = type("P", (), {"to_bytes": lambda _self: data})(), key
+
+    got: _queue.Queue = _queue.Queue()
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        a = AutopilotAdapter(session, AutopilotSettings(vehicle_id=0, udp=False, run="fz"))
+        a.bind_run("fz")
+        sub = session.declare_subscriber(keys.uav_key("fz", 0, "fence"),
+                                         lambda s: got.put(codec.decode(VehicleFence, s.payload.to_bytes())))
+        try:
+            a.ap.set_fence(square(0, 20.0, centre=(100.0, 0.0)) + [circle(4, 60.0, 0.0, 5.0)])  # polygon misses home
+            a._publish_fence(again=True)
+            first = got.get(timeout=5)
+            assert first.shapes == [] and first.not_applied_seqs == []  # no origin: nothing applies yet
+            t = 1_000_000
+            while not a.ap.est.origin_set:
+                data = sensor(t) + (gps(t) if (t // 4000) % 25 == 0 else b"")
+                a._on_sensor(_Sample(data, keys.uav_key("fz", 0, "sim_sensor")))
+                t += 4000
+            for _ in range(30):  # the next geofence test (every 25 steps) decides it
+                a._on_sensor(_Sample(sensor(t), keys.uav_key("fz", 0, "sim_sensor")))
+                t += 4000
+            decided = got.get(timeout=5)
+            assert [s.seq for s in decided.shapes] == [4] and decided.not_applied_seqs == [0]
+        finally:
+            sub.undeclare()
+            a.close()

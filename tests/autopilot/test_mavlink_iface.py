@@ -483,15 +483,22 @@ def test_given_a_float_mission_item_with_nan_or_huge_coordinates_then_no_excepti
     rtl = mavlink.MAVLink_mission_item_message(1, 1, 0, 2, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 1,
                                                0, 0, 0, 0, NAN, NAN, 0, 0)
     rig.send(rtl)  # no position: NaN is "not given"
-    for x in (INF, 500.0):
+    for x, y, code in ((INF, 8.5, mavlink.MAV_MISSION_INVALID_PARAM5_X), (500.0, 8.5, mavlink.MAV_MISSION_INVALID_PARAM5_X),
+                       (NAN, 8.5, mavlink.MAV_MISSION_INVALID_PARAM5_X), (47.4, INF, mavlink.MAV_MISSION_INVALID_PARAM6_Y)):
         bad = mavlink.MAVLink_mission_item_message(1, 1, 1, 3, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1,
-                                                   0, 0, 0, 0, x, 8.5, 10, 0)
+                                                   0, 0, 0, 0, x, y, 10, 0)
         out = rig.send(bad)
         acks = [m for m in out if m.get_type() == "MISSION_ACK"]
-        assert [a.type for a in acks] == [mavlink.MAV_MISSION_INVALID_PARAM5_X]
+        assert [a.type for a in acks] == [code], (x, y)
         rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2, 0))
         rig.send(rtl)
     assert rig.mi.counts["handler_errors"] == 0
+    # a take-off "here" (NaN, NaN) is stored as MISSION_ITEM_INT's 0, 0 and accepted, as a .plan's null
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 1, 0))
+    out = rig.send(mavlink.MAVLink_mission_item_message(1, 1, 0, 3, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 1,
+                                                        0, 0, 0, NAN, NAN, NAN, 5.0, 0))
+    assert [a.type for a in out if a.get_type() == "MISSION_ACK"] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert (rig.ap.mission.items[0].x, rig.ap.mission.items[0].y) == (0, 0)
 
 
 def test_a_handler_bug_costs_that_message_only(monkeypatch):

@@ -10,7 +10,7 @@ from services.autopilot.params import Params, load_file, save_file
 def test_saved_values_load_back_into_the_parameters(tmp_path):
     path = tmp_path / "sub" / "ap.json"
     save_file(path, {"MPC_XY_CRUISE": 6.5})
-    assert json.loads(path.read_text()) == {"MPC_XY_CRUISE": 6.5}
+    assert json.loads(path.read_text()) == {"_format": 2, "MPC_XY_CRUISE": 6.5}
     assert not path.with_name("ap.json.tmp").exists()
     p = Params()
     assert load_file(path, p) == ({"MPC_XY_CRUISE": 6.5}, [])
@@ -50,4 +50,23 @@ def test_an_older_copy_is_never_written_over_a_newer_one(tmp_path):
                              kept_params={"MPC_XY_CRUISE": 6.5})
         a._save_params(2, {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0, "MC_PITCH_P": 7.0})
         a._save_params(1, {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0})  # the older copy, late
-        assert json.loads(path.read_text()) == {"MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0, "MC_PITCH_P": 7.0}
+        assert json.loads(path.read_text()) == {"_format": 2, "MPC_XY_CRUISE": 6.5, "MC_ROLL_P": 8.0, "MC_PITCH_P": 7.0}
+
+
+def test_a_parameters_file_from_before_px4_enum_values_keeps_each_actions_meaning(tmp_path):
+    """Files the launcher kept before GF_ACTION, COM_OBL_ACT and NAV_DLL_ACT took PX4's values (no _format):
+    old 'hold', 'land', 'return' are read as PX4's values of the same actions; new files say their format."""
+    import json
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"GF_ACTION": 1, "COM_OBL_ACT": 3, "NAV_DLL_ACT": 3}))
+    p = Params()
+    values, unknown = load_file(path, p)
+    assert (p.GF_ACTION, p.COM_OBL_ACT, p.NAV_DLL_ACT) == (2.0, 2.0, 2.0) and unknown == []  # hold, return, return
+    save_file(path, values)
+    assert json.loads(path.read_text())["_format"] == 2
+    q = Params()
+    load_file(path, q)  # format 2: read as written
+    assert (q.GF_ACTION, q.COM_OBL_ACT, q.NAV_DLL_ACT) == (2.0, 2.0, 2.0)
+    path.write_text(json.dumps({"_format": 7}))
+    with pytest.raises(ValueError, match="_format 7"):
+        load_file(path, Params())

@@ -260,7 +260,7 @@ def test_given_a_params_file_when_a_parameter_is_set_then_saved_and_in_force_aft
             while json.loads(pfile.read_text()).get("MPC_XY_VEL_MAX") != 9.0:
                 assert time.monotonic() < deadline, f"not saved: {pfile.read_text()}"
                 time.sleep(0.05)
-            assert json.loads(pfile.read_text()) == {"MPC_XY_CRUISE": 6.5, "MPC_XY_VEL_MAX": 9.0}
+            assert json.loads(pfile.read_text()) == {"_format": 2, "MPC_XY_CRUISE": 6.5, "MPC_XY_VEL_MAX": 9.0}
         finally:
             conn.close()
         assert ap.stop(grace_s=15) == 0

@@ -116,3 +116,19 @@ def test_an_autopilot_restarted_with_its_storage_file_has_its_mission_fence_and_
         watch.close()
         session.close()
         hub.stop()
+
+
+@pytest.mark.parametrize("field, value", [("x", "abc"), ("param1", None), ("x", 473978320.5), ("autocontinue", "yes"),
+                                          ("seq", True), ("z", [1]), ("x", 2**40)])
+def test_a_stored_item_of_the_wrong_type_is_refused_with_its_field_never_a_crash(tmp_path, field, value):
+    ap = Autopilot()
+    ap.set_mission(mission())
+    path = tmp_path / "s.json"
+    storage.save(path, storage.lists_of(ap))
+    data = json.loads(path.read_text())
+    data["mission"][1][field] = value
+    path.write_text(json.dumps(data))
+    fresh = Autopilot()
+    loaded, refused = storage.load(path, fresh)
+    assert "mission" not in loaded and len(refused) == 1 and f"item 1: {field}" in refused[0]
+    assert fresh.mission.items == ()

@@ -89,3 +89,16 @@ def test_several_inclusion_circles_are_their_union_and_the_margin_holds_inside_t
     assert m.fence_breach(0, (60, 0, 10)) == "outside the inclusion circle (fence item 0)"
     assert m.fence_breach(0, (49.8, 0, 10), margin_m=0.5) != ""  # 0.2 m inside the union's edge
     assert m.fence_breach(0, (29.8, 0, 10), margin_m=0.5) == ""  # near circle 0's edge, deep inside circle 1
+
+
+def test_the_seam_of_two_adjacent_inclusion_polygons_is_not_an_edge():
+    """Hovering on the shared edge of two squares is deep inside their union: the episode must end there."""
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, clear_hold_s=0.2), "r1")
+    west = [latlon(-20, -20), latlon(0, -20), latlon(0, 20), latlon(-20, 20)]
+    east = [latlon(0, -20), latlon(20, -20), latlon(20, 20), latlon(0, 20)]
+    m.vehicle_fence(fence(0, FenceShape(kind="inclusion", seq=0, vertices_deg=west),
+                          FenceShape(kind="inclusion", seq=4, vertices_deg=east)))
+    assert m.fence_breach(0, (0.2, 0, 10), margin_m=0.5) == ""
+    assert m.fence_breach(0, (19.8, 0, 10), margin_m=0.5) != ""  # the union's real edge
+    events, _ = fly(m, [10, 22, 22, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2])
+    assert [(e.kind, e.phase) for e in events] == [("geofence", "start"), ("geofence", "end")]

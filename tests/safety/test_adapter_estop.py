@@ -1,0 +1,75 @@
+"""The safety adapter's e-stop sending, on a recording stand-in session (its publishers only record puts:
+what is tested is when the adapter sends, which a real Zenoh session would only make slower to observe)."""
+
+from services.common import codec, keys
+from services.common.messages import EstopAck, EstopCommand
+from services.safety import adapter as safety_adapter
+from services.safety.adapter import SafetyAdapter
+from services.safety.core import Action, Output
+from services.safety.settings import SafetySettings
+
+
+class _Pub:
+    def __init__(self, key, puts, qos):
+        self.key, self.puts, self.qos = key, puts, qos
+
+    def put(self, data):
+        self.puts.append((self.key, data))
+
+    def undeclare(self):
+        pass
+
+
+class _Decl:
+    def undeclare(self):
+        pass
+
+
+class RecordingSession:
+    def __init__(self):
+        self.puts, self.publishers = [], {}
+
+    def declare_publisher(self, key, **qos):
+        pub = self.publishers[str(key)] = _Pub(str(key), self.puts, qos)
+        return pub
+
+    def declare_subscriber(self, key, cb):
+        return _Decl()
+
+    def declare_queryable(self, key, cb):
+        return _Decl()
+
+
+def estops(session):
+    return [codec.decode(EstopCommand, d) for k, d in session.puts if k == keys.run_key("r1", "safety_estop")]
+
+
+def test_the_estop_is_sent_again_until_acknowledged_and_never_after_a_resume(monkeypatch):
+    clock = [1000.0]
+    monkeypatch.setattr(safety_adapter.time, "monotonic", lambda: clock[0])
+    s = RecordingSession()
+    a = SafetyAdapter(s, SafetySettings(run="r1"))
+    qos = s.publishers[keys.run_key("r1", "safety_estop")].qos
+    assert {k: str(v) for k, v in qos.items()} == {"congestion_control": "CongestionControl.BLOCK",
+                                                   "priority": "Priority.REAL_TIME", "express": "True"}
+    a._ensure_vehicle(0)
+    a._ensure_vehicle(1)
+    a.monitor.estop_latched = True  # as the core latches it when it asks for an e-stop
+    a._handle(Output(actions=[Action("estop", [], "collision: uav 1", "hover", True)]))
+    first = estops(s)
+    assert len(first) == 1 and first[0].pause_physics
+    req = first[0].request_id
+    for src in ("physics", "autopilot-0"):  # autopilot-1 never answers
+        a._inbox.put(("estop_ack", keys.run_key("r1", "safety_estop_ack"),
+                      codec.encode(EstopAck(run_id="r1", request_id=req, source=src, t_wall_s=0.0))))
+    a._drain()
+    clock[0] += 0.6
+    a._retry_commands(clock[0])
+    assert [e.request_id for e in estops(s)] == [req, req]  # sent again: autopilot-1 is missing
+    a.monitor.clock(True, clock[0])  # paused by it ...
+    a.monitor.clock(False, clock[0] + 0.1)  # ... and resumed by the operator: the e-stop is over
+    for _ in range(10):
+        clock[0] += 0.6
+        a._retry_commands(clock[0])
+    assert len(estops(s)) == 2  # not a single send after the resume (each would pause physics again)
+    assert a.counters["estops_unacked"] == 0
