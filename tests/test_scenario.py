@@ -8,8 +8,8 @@ import math
 
 import pytest
 
-from services.common.scenario import (Scenario, ScenarioError, builtin_names, load_scenario,
-                                      parse_scenario)
+from services.common.scenario import (MAX_SEED, MAX_WAYPOINTS, Scenario, ScenarioError, builtin_names,
+                                      load_scenario, parse_scenario)
 
 MINIMAL = {"name": "t", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10]]}]}
 
@@ -111,6 +111,15 @@ def _with(path: str, value):
     ("name", "has space", "name"),
     ("typo_field", 1, "typo_field"),
     ("randomization", {"wind_mps": [4, 1]}, "randomization.wind_mps"),
+    ("randomization", {"wind_mps": [math.nan, 1.0]}, "randomization.wind_mps"),
+    ("randomization", {"wind_mps": [1.0, math.inf]}, "randomization.wind_mps"),
+    ("randomization", {"building_height_m": math.nan}, "randomization.building_height_m"),
+    ("randomization", {"tree_position_m": math.nan}, "randomization.tree_position_m"),
+    ("randomization", {"tree_count": [0, 10**12]}, "randomization.tree_count"),
+    ("drones.0.waypoints_enu_m", [[0, 0, 10]] * (MAX_WAYPOINTS + 1), "drones.0.waypoints_enu_m"),
+    ("seed", 2**64, "seed"),
+    ("seed", -1, "seed"),
+    ("world", {"seed": 2**64}, "world.seed"),
 ])
 def test_invalid_scenario_names_the_field(path, value, field):
     with pytest.raises(ScenarioError) as err:
@@ -118,6 +127,12 @@ def test_invalid_scenario_names_the_field(path, value, field):
     fields = [loc for loc, _ in err.value.errors]
     assert any(f == field or f.startswith(field + ".") for f in fields), (fields, str(err.value))
     assert field in str(err.value)
+
+
+def test_the_limits_themselves_are_valid():
+    sc = parse_scenario(_with("drones.0.waypoints_enu_m", [[0, 0, 10]] * MAX_WAYPOINTS))
+    assert len(sc.drones[0].waypoints_enu_m) == MAX_WAYPOINTS
+    assert parse_scenario(_with("seed", MAX_SEED)).seed == MAX_SEED == 2**64 - 1  # msgpack's largest integer
 
 
 def test_unknown_builtin_lists_the_builtins():

@@ -2,6 +2,8 @@
 
 Validated with pydantic; an invalid scenario raises ``ScenarioError`` whose message names the
 field at fault (``drones.1.waypoints_enu_m.0``). Positions are world ENU metres.
+A drone flies at most ``MAX_WAYPOINTS`` waypoints (1000); seeds are integers in [0, 2**64 - 1]
+(what msgpack carries to physics).
 Built-in scenarios live in ``services/deploy/scenarios/<name>.yaml``.
 """
 
@@ -19,6 +21,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 
 Vec3 = tuple[float, float, float]
+
+MAX_WAYPOINTS = 1000  # per drone; the whole scenario must also fit in one RunAnnounce (codec.MAX_PAYLOAD_BYTES)
+MAX_SEED = 2**64 - 1  # msgpack's largest integer: the seed travels to physics in the start query
 
 
 class ScenarioError(ValueError):
@@ -46,29 +51,33 @@ class WorldSpec(_Strict):
     cols: int = Field(5, ge=1, le=20, description="building columns along X")
     spacing_m: float = Field(35.0, ge=35.0, le=200.0,
                              description="centre-to-centre building spacing (>= 15 m buildings + 20 m streets)")
-    seed: int | None = Field(None, description="world seed (default: the scenario seed)")
+    seed: int | None = Field(None, ge=0, le=MAX_SEED, description="world seed (default: the scenario seed)")
     randomize: bool = Field(False, description="apply domain randomization (heights, trees, wind)")
 
 
 class RandomizationSpec(_Strict):
-    """Domain-randomization ranges (paper §3.2.4)."""
+    """Domain-randomization ranges (paper §3.2.4); every number finite."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     building_height_m: float = Field(10.0, ge=0, le=30, description="+- around the 40 m height")
     tree_position_m: float = Field(5.0, ge=0, le=20, description="+- jitter of tree positions")
-    tree_count: tuple[int, int] = Field((5, 15), description="inclusive range of tree count")
-    wind_mps: tuple[float, float] = Field((1.0, 4.0), description="range of the steady wind speed")
+    tree_count: tuple[int, int] = Field((5, 15), description="inclusive range of tree count (at most 200)")
+    wind_mps: tuple[float, float] = Field((1.0, 4.0), description="range of the steady wind speed (at most 20 m/s)")
 
     @field_validator("tree_count", "wind_mps")
     @classmethod
-    def _ordered(cls, v):
-        if v[0] > v[1] or v[0] < 0:
-            raise ValueError("must be [low, high] with 0 <= low <= high")
+    def _ordered(cls, v, info):
+        high = 200 if info.field_name == "tree_count" else 20.0
+        if not 0 <= v[0] <= v[1] <= high:
+            raise ValueError(f"must be [low, high] with 0 <= low <= high <= {high:g}")
         return v
 
 
 class DroneSpec(_Strict):
     start_enu_m: Vec3 = Field(description="start position on the ground, world ENU")
-    waypoints_enu_m: list[Vec3] = Field(min_length=1, description="waypoint sequence, world ENU")
+    waypoints_enu_m: list[Vec3] = Field(min_length=1, max_length=MAX_WAYPOINTS,
+                                        description=f"waypoint sequence, world ENU (at most {MAX_WAYPOINTS})")
     speed_mps: float = Field(5.0, gt=0, le=15.0, description="cruise ground speed")
     acceptance_radius_m: float = Field(2.0, gt=0, le=20.0)
 
@@ -98,7 +107,7 @@ class SafetySpec(_Strict):
 class Scenario(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
     description: str = ""
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     world: WorldSpec = WorldSpec()
     wind_mps: float = Field(2.5, ge=0, le=20, description="steady wind along +X (east)")
     gusts: bool = False

@@ -112,6 +112,7 @@ class ControlBus:
         self._settings = settings
         self._metrics = metrics
         self._lock = threading.RLock()
+        self._settled = threading.Condition(self._lock)  # notified when a run leaves the active states
         self.book = core.RunBook()
         self.rejects = Rejects(log)
         self._alive: set[str] = set()
@@ -122,7 +123,8 @@ class ControlBus:
         self._clock_limiters: dict[str, core.RateLimiter] = {}
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control-stop")
         self._decl: list = []
-        self._closed = False
+        self._closing = False  # no new run starts
+        self._closed = False  # the keys are undeclared
 
     # -- lifetime ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -136,13 +138,21 @@ class ControlBus:
         log.info("control bus up: announcing on %s", keys.run_announce_key())
 
     def close(self) -> None:
-        """Stop the active run (briefly waiting for physics), then undeclare everything."""
+        """Stop the active run (briefly waiting for physics; a run still starting is stopped once
+        its start completed), then undeclare everything."""
         if self._closed:
             return
+        with self._lock:
+            self._closing = True
+            active = self.book.active()
+            if active is not None and active.state == core.STARTING:
+                self.book.request_stop(active.run_id, core.END_SHUTDOWN)  # start_run stops it
+                self._settled.wait_for(lambda: active.state not in core.ACTIVE_STATES, self._start_bound_s())
         active = self.book.active()
         if active is not None and active.state == core.RUNNING:
             self.stop_run(active.run_id, core.END_SHUTDOWN, timeout_s=SHUTDOWN_STOP_TIMEOUT_S)
-        self._closed = True
+        with self._lock:
+            self._closed = True
         self._worker.shutdown(wait=True, cancel_futures=True)
         with self._lock:
             for run_id in list(self._run_subs):
@@ -235,9 +245,16 @@ class ControlBus:
         return data, ""
 
     # -- runs -------------------------------------------------------------------------------------
+    def _start_bound_s(self) -> float:
+        """How long a start (and the stop that may follow it) can take."""
+        return self._settings.start_timeout_s + max(1.0, self._settings.stop_timeout_s) + 2.0
+
     def start_run(self, scenario: Scenario) -> dict:
-        """Start a run (raises core.RunBusy or StartError); returns its view."""
+        """Start a run (raises core.RunBusy or StartError); returns its view. A stop requested
+        while it was starting stops it as soon as physics started it (the view is then stopped)."""
         with self._lock:
+            if self._closing:
+                raise StartError(503, "the control plane is shutting down")
             rec = self.book.begin(scenario, time.time())
             run_id = rec.run_id
             try:
@@ -251,16 +268,30 @@ class ControlBus:
             # physics did not answer in time but may still carry the start out later: tell it to
             # stop that run, so no run nobody announced is left simulating
             self._query_physics("stop", {"run_id": run_id}, 1.0)
+        status = 502 if reply is not None else 504
         with self._lock:
+            undo = not err and self._closed  # close() gave up waiting for this start (it outlived the bound)
+            if undo:
+                status, err = 503, "the control plane shut down while the run was starting"
             if err:
                 self._fail_start(run_id, err)
-                raise StartError(502 if reply is not None else 504, err)
-            ann = self.book.started(run_id, time.time())
-            self._announce(ann)
-            self._metrics.runs_started.inc()
-            view = rec.view()
+            else:
+                ann = self.book.started(run_id, time.time())
+                self._announce(ann)
+                self._metrics.runs_started.inc()
+                view = rec.view()
+                stop_reason = rec.stop_requested
+        if err:
+            if undo:  # physics started it: stop it, if the session still carries the query
+                self._query_physics("stop", {"run_id": run_id}, SHUTDOWN_STOP_TIMEOUT_S)
+            self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.FAILED, "error": err})
+            raise StartError(status, err)
         self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.RUNNING})
         log.info("run %s started (%s, %d drones)", run_id, scenario.name, len(scenario.drones))
+        if stop_reason is not None:  # stopped while starting: now physics runs it, stop it
+            log.info("run %s: stop requested while starting (%s)", run_id, stop_reason)
+            return self.stop_run(run_id, stop_reason,
+                                 SHUTDOWN_STOP_TIMEOUT_S if stop_reason == core.END_SHUTDOWN else None)
         return view
 
     def _fail_start(self, run_id: str, err: str) -> None:
@@ -268,6 +299,7 @@ class ControlBus:
         self.book.start_failed(run_id, err, time.time())
         self._close_run_subs(run_id)
         self._metrics.runs_failed.inc()
+        self._settled.notify_all()
         log.warning("run %s did not start: %s", run_id, err)
 
     def resume_run(self, run_id: str) -> dict:
@@ -285,10 +317,15 @@ class ControlBus:
             return rec.view()
 
     def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None) -> dict:
-        """Stop a running run (idempotent); raises core.UnknownRun; returns its view."""
+        """Stop a running run (idempotent); raises core.UnknownRun; returns its view. A run still
+        starting is stopped as soon as its start completes: this waits for that, then returns the
+        view (stopped, or failed if it did not start; still starting, with ``stop_requested``, only
+        if the start outlived its bound)."""
         with self._lock:
             rec = self.book.get(run_id)
             if not self.book.request_stop(run_id, reason):
+                if rec.state == core.STARTING:
+                    self._settled.wait_for(lambda: rec.state not in core.ACTIVE_STATES, self._start_bound_s())
                 return rec.view()
         _, err = self._query_physics("stop", {"run_id": run_id}, timeout_s or self._settings.stop_timeout_s)
         if err:
@@ -296,6 +333,7 @@ class ControlBus:
         with self._lock:
             self._close_run_subs(run_id)
             ann = self.book.finished(run_id, time.time(), error=err)
+            self._settled.notify_all()
             self._announce(ann)
             self._metrics.runs_finished.labels(reason).inc()
             view = rec.view()

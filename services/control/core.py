@@ -6,6 +6,9 @@ Run lifecycle (one run is active at a time; the services serve one run)::
     begin() -> starting --started()--> running --request_stop()--> stopping --finished()--> stopped
                   \\--start_failed()--> failed
 
+A stop requested while the run is starting is kept (``stop_requested``): the adapter stops the run
+as soon as physics has started it (or the start fails).
+
 A running run ends when every drone's MissionProgress is done or failed (an e-stop's "aborted"
 holds the run, paused, for the operator to stop), when
 sim time exceeds the scenario's ``duration_s``, or on a stop request; the ``on_*`` handlers
@@ -21,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from services.common import keys
+from services.common.codec import encode
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyEvent, WorldState)
 from services.common.scenario import Scenario
@@ -156,6 +160,13 @@ class RateLimiter:
         return True
 
 
+def announce_bytes(scenario: Scenario) -> int:
+    """The encoded size of the scenario's RunAnnounce (with the longest run id): what every service
+    must decode (``codec.MAX_PAYLOAD_BYTES`` at most)."""
+    return len(encode(RunAnnounce(run_id="r" * 64, state=STARTING, scenario_json=scenario.to_json(),
+                                  t_wall_s=0.0)))
+
+
 def world_state_frame(ws: WorldState) -> dict:
     return {"type": "world_state", **jsonable(ws)}
 
@@ -185,6 +196,7 @@ class RunRecord:
     accumulator: Accumulator | None = None
     frozen_summary: dict | None = None
     end_signalled: str | None = None  # the end reason already returned to the adapter
+    stop_requested: str | None = None  # the reason of a stop asked for while starting (honoured once started)
 
     @property
     def uav_ids(self) -> list[int]:
@@ -212,6 +224,7 @@ class RunRecord:
             "step": self.step,
             "rtf": self.rtf,
             "paused": self.paused,
+            "stop_requested": self.stop_requested,
             "progress": {str(i): {"phase": p.phase, "waypoint_index": p.waypoint_index,
                                   "waypoint_count": p.waypoint_count, "success": p.success}
                          for i, p in sorted(self.progress.items())},
@@ -302,8 +315,11 @@ class RunBook:
             self.active_id = None
 
     def request_stop(self, run_id: str, reason: str) -> bool:
-        """Move a running run to stopping; True only for the call that did (so a run ends once)."""
+        """Move a running run to stopping; True only for the call that did (so a run ends once).
+        A starting run keeps the (first) request in ``stop_requested``: stop it once started."""
         rec = self.get(run_id)
+        if rec.state == STARTING and rec.stop_requested is None:
+            rec.stop_requested = reason
         if rec.state != RUNNING:
             return False
         rec.state = STOPPING

@@ -9,16 +9,19 @@ Unknown or wrong fields fail at start with the field's name.
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from services.common.keys import DEFAULT_RUN, check_chunk
+from services.common.scenario import MAX_SEED
 from services.common.zenoh_settings import DEFAULT_HUB, SettingsError, ZenohSettings
 
 #: Services as gossiping peers: they find each other through the hub, then talk directly (one hop
 #: instead of two; the lockstep exchange is latency-bound). Measured in bench/zenoh_lockstep_ceiling.py.
 PEER_MODE = {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:0"]}
 SERVICES = ("physics", "autopilots", "safety", "recorder", "policy", "control")
+LOG_LEVELS = tuple(logging.getLevelNamesMapping())  # any case: the services upper-case it
 
 
 class ConfigError(ValueError):
@@ -35,9 +38,14 @@ class LaunchConfig:
     realtime_batch: real time only: physics sends each vehicle its sensor frames every this many
         steps, all of them in one message (2 holds 35 vehicles on 2 cores; commands change every 2 steps).
     services: which services run on this host.
+    udp: PX4-style UDP MAVLink ports for each autopilot here (vehicle i: offboard port
+        udp_offboard_base + i, local port udp_local_base + i, GCS traffic to udp_gcs_port); the
+        three must not overlap for the ids that run here (the defaults hold 10 vehicles).
     persist_params: each autopilot keeps the parameters set over MAVLink in
-        ``work_dir/params/autopilot-<id>.json`` and loads them when it starts again, as PX4 SITL keeps
-        parameters.bson in each instance's folder (false: every start from the defaults).
+        ``work_dir/params/autopilot-<id>.json``, and its mission, geofence and rally points in
+        ``work_dir/storage/autopilot-<id>.json``, and loads them when it starts again, as PX4 SITL keeps
+        parameters.bson and its dataman file in each instance's folder (false: every start from the defaults,
+        with nothing stored).
     """
 
     hub_listen: list[str] = field(default_factory=lambda: [DEFAULT_HUB])
@@ -61,33 +69,87 @@ class LaunchConfig:
     persist_params: bool = True
 
     def __post_init__(self) -> None:
+        def integer(v) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def text(name: str) -> None:
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ConfigError(f"{name}: must be a non-empty string")
+
+        if not isinstance(self.hub_listen, list) or not all(isinstance(e, str) for e in self.hub_listen):
+            raise ConfigError("hub_listen: must be a list of endpoint strings")
+        try:
+            if self.hub_listen:
+                ZenohSettings(mode="router", connect=[], listen=list(self.hub_listen))
+        except SettingsError as exc:
+            raise ConfigError(f"hub_listen: {str(exc).split(': ', 1)[-1]}") from None
+        if not isinstance(self.zenoh, dict):
+            raise ConfigError("zenoh: must be an object of Zenoh settings")
         try:
             self.zenoh_settings()
-        except SettingsError as exc:
-            raise ConfigError(str(exc)) from None
+        except (ValueError, TypeError) as exc:
+            msg = str(exc)
+            raise ConfigError(msg if msg.startswith("zenoh") else f"zenoh: {msg}") from None
         try:
             check_chunk(self.run, "run")
         except ValueError as exc:
             raise ConfigError(f"run: {exc}") from None
-        if not isinstance(self.drones, int) or not 1 <= self.drones <= 200:
+        if not integer(self.drones) or not 1 <= self.drones <= 200:
             raise ConfigError("drones: must be an integer in [1, 200]")
-        if self.autopilot_ids is not None and any(
-                not isinstance(i, int) or not 0 <= i < self.drones for i in self.autopilot_ids):
-            raise ConfigError(f"autopilot_ids: every id must be in [0, {self.drones - 1}]")
+        if self.autopilot_ids is not None:
+            if not isinstance(self.autopilot_ids, list) or any(
+                    not integer(i) or not 0 <= i < self.drones for i in self.autopilot_ids):
+                raise ConfigError(f"autopilot_ids: every id must be an integer in [0, {self.drones - 1}]")
+            twice = sorted({i for i in self.autopilot_ids if self.autopilot_ids.count(i) > 1})
+            if twice:
+                raise ConfigError(f"autopilot_ids: {twice[0]} is listed twice (each autopilot runs once)")
         if self.clock not in ("realtime", "lockstep"):
             raise ConfigError("clock: must be 'realtime' or 'lockstep'")
-        if isinstance(self.realtime_batch, bool) or not isinstance(self.realtime_batch, int) \
-                or not 1 <= self.realtime_batch <= 10:
+        if not integer(self.realtime_batch) or not 1 <= self.realtime_batch <= 10:
             raise ConfigError("realtime_batch: must be an integer in [1, 10]")
-        if not isinstance(self.persist_params, bool):
-            raise ConfigError("persist_params: must be true or false")
+        if self.world is not None:
+            text("world")
+        if not integer(self.seed) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed: must be an integer in [0, {MAX_SEED}]")
+        if not isinstance(self.services, list) or not all(isinstance(s, str) for s in self.services):
+            raise ConfigError(f"services: must be a list of service names (known: {list(SERVICES)})")
         bad = [s for s in self.services if s not in SERVICES]
         if bad:
             raise ConfigError(f"services: unknown service {bad[0]!r} (known: {list(SERVICES)})")
+        for name in ("udp", "persist_params"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}: must be true or false")
         for name in ("udp_offboard_base", "udp_local_base", "udp_gcs_port", "control_port"):
             v = getattr(self, name)
-            if not isinstance(v, int) or not 1 <= v <= 65535:
+            if not integer(v) or not 1 <= v <= 65535:
                 raise ConfigError(f"{name}: must be a port number")
+        text("control_host")
+        text("work_dir")
+        if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
+            raise ConfigError(f"log_level: must be one of {list(LOG_LEVELS)}")
+        if self.udp:
+            self._check_udp_ports()
+
+    def _check_udp_ports(self) -> None:
+        """Vehicle i's offboard and local ports (base + i) and the GCS port: no two the same."""
+        ids = self.ids_here()
+        if not ids:
+            return
+        top = max(ids)
+        for name in ("udp_offboard_base", "udp_local_base"):
+            if getattr(self, name) + top > 65535:
+                raise ConfigError(f"{name}: {getattr(self, name)} + vehicle id {top} is past port 65535")
+        offboard = {self.udp_offboard_base + i: i for i in ids}
+        local = {self.udp_local_base + i: i for i in ids}
+        both = sorted(offboard.keys() & local.keys())
+        if both:
+            raise ConfigError(f"udp_offboard_base, udp_local_base: port {both[0]} is both the offboard port of "
+                              f"vehicle {offboard[both[0]]} and the local port of vehicle {local[both[0]]} "
+                              f"({len(ids)} vehicles here); move one base")
+        for name, what, ports in (("udp_offboard_base", "offboard", offboard), ("udp_local_base", "local", local)):
+            if self.udp_gcs_port in ports:
+                raise ConfigError(f"udp_gcs_port, {name}: the GCS port {self.udp_gcs_port} is also the {what} port "
+                                  f"of vehicle {ports[self.udp_gcs_port]} ({name} + id); move one of them")
 
     def zenoh_settings(self) -> ZenohSettings:
         data = {"connect": list(self.hub_listen) or [DEFAULT_HUB], "connect_timeout_ms": -1}

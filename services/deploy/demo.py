@@ -5,7 +5,8 @@ safety, recorder, control plane) on free local ports, starts the `demo` scenario
 REST control plane, and watches the run while the policy service flies every drone over MAVLink
 (arm, take off, waypoints whose paths cross in the city under a 2.5 m/s wind, land). Then it
 prints the run summary per drone and overall, and the CPU and memory of every service, stops
-everything, and exits 0 if every mission succeeded (1 otherwise).
+everything, and exits 0 if every mission succeeded (1 otherwise). Ctrl-C (exit 130) or SIGTERM
+(exit 143) stops the run and the whole stack first.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import json
 import logging
 import os
 import secrets
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,9 +26,9 @@ import httpx
 
 from services.common import procs
 from services.common.scenario import ScenarioError, load_scenario
-from services.deploy.config import SERVICES
+from services.deploy.config import SERVICES, ConfigError
 from services.deploy.harness import local_stack
-from services.deploy.launcher import LaunchError
+from services.deploy.launcher import LaunchCancelled, LaunchError
 from services.deploy.resources import ResourceMeter, table
 
 log = logging.getLogger("skylane.demo")
@@ -72,7 +75,14 @@ def report(view: dict, summary: dict, usage: list, wall_s: float) -> str:
     return "\n".join(out)
 
 
-def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: str) -> tuple[int, dict]:
+class Interrupted(Exception):
+    """A signal stopped the demo; the stack is stopped."""
+
+
+def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: str,
+             stop: threading.Event | None = None) -> tuple[int, dict]:
+    """``stop`` (set by a signal) ends it at the next safe point, the stack stopped: Interrupted."""
+    stop = stop or threading.Event()
     scenario = load_scenario(scenario_name)
     token = secrets.token_urlsafe(16)
     os.environ["SKYLANE_API_TOKEN"] = token  # inherited by the control plane process
@@ -82,7 +92,8 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
     print(f"skylane demo: scenario {scenario.name!r}, {len(scenario.drones)} drones, {scenario.clock} clock, "
           f"wind {scenario.wind_mps} m/s; logs in {work_dir / 'logs'}", flush=True)
     with local_stack(drones=len(scenario.drones), clock=scenario.clock, services=SERVICES, udp=True,
-                     work_dir=work_dir, log_level=log_level, seed=scenario.seed, control_port=port) as stack:
+                     work_dir=work_dir, log_level=log_level, seed=scenario.seed, control_port=port,
+                     cancel=stop) as stack:
         print(f"stack up: {', '.join(stack.children)}; control plane {base}/docs", flush=True)
         meter = ResourceMeter({n: c.pid for n, c in stack.children.items()})
         with httpx.Client(base_url=base, timeout=30.0) as http:
@@ -104,13 +115,18 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
                     last_line = line
                 if view.get("state") in FINAL_STATES:
                     break
-                time.sleep(1.0)  # polling cadence of the status display, not a synchronisation
+                if stop.wait(1.0):  # the polling cadence of the status display, or a signal
+                    print("demo: interrupted; stopping the run and the stack", flush=True)
+                    http.post(f"/runs/{run_id}/stop", headers=auth)
+                    break
             else:
                 print(f"demo: timeout after {timeout_s:.0f} s; stopping the run", flush=True)
                 http.post(f"/runs/{run_id}/stop", headers=auth)
                 view = http.get(f"/runs/{run_id}").json()
             wall_s = time.monotonic() - t0
             usage = meter.stop()
+            if stop.is_set():
+                raise Interrupted("interrupted")
             summary = http.get(f"/runs/{run_id}/metrics").json().get("summary", {})
             rec = http.get(f"/runs/{run_id}/recording")
             rec_note = (f"{len(rec.content) / 1e6:.1f} MB MCAP" if rec.status_code == 200
@@ -124,6 +140,22 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
     return (0 if ok else 1), result
 
 
+class _Signals:
+    """SIGINT and SIGTERM set ``stop`` (the first one's number is kept for the exit code). Nothing is raised
+    from the handler: an exception between starting a service and recording it would leave it behind
+    (each service runs in its own session, which no signal to this process reaches)."""
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.signum = 0
+        signal.signal(signal.SIGINT, self._handler)
+        signal.signal(signal.SIGTERM, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        self.signum = self.signum or signum
+        self.stop.set()
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="skylane demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -134,9 +166,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--log-level", default="WARNING", help="log level of the services")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname).1s %(name)s: %(message)s")
+    signals = _Signals()
     try:
-        code, result = run_demo(args.scenario, Path(args.work_dir), args.timeout_s, args.log_level)
-    except (ScenarioError, LaunchError, RuntimeError, httpx.HTTPError) as exc:
+        code, result = run_demo(args.scenario, Path(args.work_dir), args.timeout_s, args.log_level, signals.stop)
+    except (Interrupted, LaunchCancelled):
+        print("skylane demo: interrupted; the stack is stopped", file=sys.stderr)
+        return 128 + signals.signum
+    except (ScenarioError, ConfigError, LaunchError, RuntimeError, httpx.HTTPError) as exc:
         print(f"skylane demo: {exc}", file=sys.stderr)
         return 2
     if args.json:

@@ -69,7 +69,8 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
             udp = (["--udp", "--udp-offboard-port", str(cfg.udp_offboard_base + i),
                     "--udp-local-port", str(cfg.udp_local_base + i), "--udp-gcs-port", str(cfg.udp_gcs_port)]
                    if cfg.udp else ["--no-udp"])
-            keep = ["--params-file", str(Path(cfg.work_dir) / "params" / f"autopilot-{i}.json")] \
+            keep = ["--params-file", str(Path(cfg.work_dir) / "params" / f"autopilot-{i}.json"),
+                    "--storage-file", str(Path(cfg.work_dir) / "storage" / f"autopilot-{i}.json")] \
                 if cfg.persist_params else []
             specs.append(ProcessSpec(f"autopilot-{i}", [
                 "autopilot", "--id", str(i), *run, *udp, *keep, *z, *common, *extra.get("autopilot", [])],
@@ -100,14 +101,22 @@ class LaunchError(RuntimeError):
     pass
 
 
-class Launcher:
-    """Runs a plan: start in order, wait for each token, supervise, stop in reverse order."""
+class LaunchCancelled(LaunchError):
+    """The start was cancelled (a signal): what had started is stopped."""
 
-    def __init__(self, cfg: LaunchConfig, specs: list[ProcessSpec], log_dir: Path, ready_timeout_s: float = 60.0):
+
+class Launcher:
+    """Runs a plan: start in order, wait for each token, supervise, stop in reverse order.
+    ``cancel`` (e.g. set on SIGTERM) cuts a start short: ``start`` stops what it started and raises
+    LaunchCancelled."""
+
+    def __init__(self, cfg: LaunchConfig, specs: list[ProcessSpec], log_dir: Path, ready_timeout_s: float = 60.0,
+                 cancel: threading.Event | None = None):
         self.cfg = cfg
         self.specs = specs
         self.log_dir = log_dir
         self.ready_timeout_s = ready_timeout_s
+        self.cancel = cancel
         self.children: dict[str, procs.ServiceProcess] = {}
         self.session = None
         self.watch: procs.LivelinessWatch | None = None
@@ -121,15 +130,25 @@ class Launcher:
             self.stop()
             raise
 
+    def _check_cancel(self, name: str) -> None:
+        if self.cancel is not None and self.cancel.is_set():
+            raise LaunchCancelled(f"start cancelled while starting {name}")
+
     def _start_one(self, spec: ProcessSpec) -> None:
+        if spec.name in self.children:  # a second one would replace the first, never to be stopped
+            raise LaunchError(f"the plan starts two processes named {spec.name}")
+        self._check_cancel(spec.name)
         log.info("starting %s", spec.name)
         child = procs.ServiceProcess(spec.name, spec.argv, log_dir=self.log_dir, env=spec.env)
         self.children[spec.name] = child
         if spec.name == "hub":
+            deadline = time.monotonic() + self.ready_timeout_s
             for ep in self.cfg.hub_listen:
-                if not procs.wait_tcp(ep, self.ready_timeout_s):
-                    raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
-                                      + self._log_tail("hub"))
+                while not procs.wait_tcp(ep, 0.25):
+                    self._check_cancel(spec.name)
+                    if time.monotonic() > deadline or not child.alive():
+                        raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
+                                          + self._log_tail("hub"))
         if self.session is None:
             self.session = self.cfg.zenoh_settings().open()
             self.watch = procs.LivelinessWatch(self.session)
@@ -154,6 +173,7 @@ class Launcher:
                 return True
             if not child.alive():
                 return False
+            self._check_cancel(spec.name)
         return False
 
     def supervise(self, stop: threading.Event, until=None, poll_s: float = 0.2) -> None:
@@ -181,7 +201,12 @@ class Launcher:
                 pass
             self.session = None
         for name in reversed(list(self.children)):
-            codes[name] = self.children[name].stop()
+            try:
+                codes[name] = self.children[name].stop()
+            except BaseException:  # interrupted (a signal handler raised): leave no child behind
+                for child in self.children.values():
+                    child.kill()
+                raise
             log.info("%s stopped (exit %s)", name, codes[name])
         return codes
 

@@ -1,5 +1,6 @@
 """`skylane up`: start the hub, physics, N autopilots (one process each) and the operations
-services, wait until every one is live, supervise them, and stop them all on Ctrl-C.
+services, wait until every one is live, supervise them, and stop them all on Ctrl-C or SIGTERM
+(also while they are starting).
 
 Until the control plane starts a run, the stack simulates the default run: the default world,
 the vehicles on the ground at their start positions, real-time clock, so any MAVLink client can
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from services.common import runtime
 from services.deploy.config import SERVICES, ConfigError, LaunchConfig
-from services.deploy.launcher import LaunchError, Launcher, ensure_world, plan, write_zenoh_file
+from services.deploy.launcher import LaunchCancelled, LaunchError, Launcher, ensure_world, plan, write_zenoh_file
 
 log = logging.getLogger("skylane.up")
 
@@ -74,9 +75,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--without", nargs="+", choices=SERVICES, help="do not start these services")
     p.add_argument("--log-level", dest="log_level")
     args = p.parse_args(argv)
-    runtime.setup_logging(args.log_level)
     try:
-        cfg = build_config(args)
+        cfg = build_config(args)  # first: a bad --log-level is a ConfigError, not a logging traceback
+        runtime.setup_logging(args.log_level)
         world = ensure_world(cfg) if "physics" in cfg.services else (cfg.world or "")
     except (ConfigError, LaunchError) as exc:
         print(f"skylane up: {exc}", file=sys.stderr)
@@ -85,9 +86,12 @@ def main(argv: list[str]) -> int:
     if "control" in cfg.services:
         ensure_api_token(Path(cfg.work_dir))
     stop = runtime.shutdown_event()
-    launcher = Launcher(cfg, plan(cfg, world, zenoh_file=write_zenoh_file(cfg)), log_dir)
+    launcher = Launcher(cfg, plan(cfg, world, zenoh_file=write_zenoh_file(cfg)), log_dir, cancel=stop)
     try:
         launcher.start()
+    except LaunchCancelled as exc:  # SIGINT/SIGTERM while starting: start() stopped what it had started
+        log.info("%s; everything stopped", exc)
+        return 0
     except LaunchError as exc:
         log.error("%s", exc)
         return 1

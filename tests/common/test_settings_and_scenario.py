@@ -56,6 +56,9 @@ def test_minimal_scenario_gets_defaults():
     ({"wind_mps": -1}, "wind_mps"),
     ({"surprise": 1}, "surprise"),
     ({"controller": "policy"}, "policy_checkpoint"),
+    ({"randomization": {"wind_mps": [float("nan"), 1.0]}}, "randomization.wind_mps"),
+    ({"seed": 2**64}, "seed"),
+    ({"drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10]] * 1001}]}, "drones.0.waypoints_enu_m"),
 ])
 def test_bad_scenarios_name_the_field(over, field):
     with pytest.raises(ScenarioError) as err:

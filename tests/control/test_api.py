@@ -17,7 +17,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from services.common import codec, keys
 from services.common.messages import (Clock, EstopAck, MissionProgress, RunAnnounce, SafetyEvent, VehicleState,
                                       WorldState)
-from services.common.scenario import load_scenario
+from services.common.scenario import MAX_WAYPOINTS, load_scenario
+from services.control.routers.estop import MAX_UAV_ID
 
 from .conftest import AUTH, TOKEN, wait_until
 
@@ -117,6 +118,28 @@ def test_estop_body_is_validated(client, standin):
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "behaviour"]
     r = client.post(f"/runs/{run}/estop", json={"uav_ids": [7]}, headers=AUTH)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "uav_ids"]
+
+
+def test_estop_uav_ids_outside_the_id_range_are_422_even_with_no_run(client):
+    for ids in ([2**64], [-1], [MAX_UAV_ID + 1], [0, -5]):
+        r = client.post("/estop", json={"uav_ids": ids}, headers=AUTH)
+        assert r.status_code == 422, (ids, r.status_code, r.text)
+        assert r.json()["detail"][0]["loc"][:2] == ["body", "uav_ids"]
+    keys.check_uav_id(MAX_UAV_ID)  # the bound is the keyspace's
+    with pytest.raises(keys.KeyError_):
+        keys.check_uav_id(MAX_UAV_ID + 1)
+
+
+def test_a_scenario_too_big_for_its_announcement_is_422_before_physics_is_asked(client, standin):
+    s = standin()
+    wp = [12.345678901234567, 45.678901234567891, 15.123456789012345]  # 100 x 1000 of them: ~6 MB of JSON
+    big = {"name": "big", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [wp] * MAX_WAYPOINTS}
+                                     for _ in range(100)]}
+    r = client.post("/runs", json={"scenario": big}, headers=AUTH)
+    assert r.status_code == 422, r.text[:300]
+    detail = r.json()["detail"][0]
+    assert detail["field"] == "scenario" and str(codec.MAX_PAYLOAD_BYTES) in detail["msg"]
+    assert s.starts == [] and client.get("/runs").json()["runs"] == []  # nothing started
 
 
 def test_docs_and_openapi(client):

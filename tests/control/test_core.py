@@ -82,6 +82,23 @@ def test_start_failure_clears_the_active_run_and_keeps_the_error():
     book.begin(_scenario(), T0 + 2)
 
 
+def test_a_stop_requested_while_starting_is_kept_for_when_the_run_has_started():
+    book = core.RunBook()
+    rec = book.begin(_scenario(), T0)
+    assert book.request_stop(rec.run_id, core.END_REQUEST) is False  # nothing to stop in physics yet
+    assert book.request_stop(rec.run_id, core.END_SHUTDOWN) is False
+    assert rec.state == core.STARTING and rec.stop_requested == core.END_REQUEST  # the first reason
+    assert rec.view()["stop_requested"] == core.END_REQUEST
+    book.started(rec.run_id, T0 + 1)
+    assert rec.stop_requested == core.END_REQUEST  # the adapter stops it now
+    assert book.request_stop(rec.run_id, rec.stop_requested) is True and rec.end_reason == core.END_REQUEST
+
+
+def test_announce_bytes_is_the_encoded_size_of_the_scenario_announcement():
+    for sc in (_scenario(1), _scenario(5)):  # the scenario JSON, the longest run id and a few bytes of framing
+        assert len(sc.to_json()) + 64 < core.announce_bytes(sc) < len(sc.to_json()) + 200
+
+
 def test_unknown_run():
     with pytest.raises(core.UnknownRun):
         core.RunBook().get("nope")

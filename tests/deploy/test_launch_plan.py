@@ -1,10 +1,12 @@
 """Launch configs: every shipped config is valid, bad ones name the field, plans are what they say."""
 
+import json
 from pathlib import Path
 
 import pytest
 
 from services.common import keys
+from services.deploy import launcher, up
 from services.deploy.config import ConfigError, LaunchConfig
 from services.deploy.launcher import plan
 
@@ -34,7 +36,9 @@ def test_default_plan_starts_hub_first_then_physics_and_one_autopilot_per_drone(
 def test_each_autopilot_keeps_its_parameters_in_the_work_dir_unless_told_not_to():
     ap1 = plan(LaunchConfig(drones=3, work_dir="/tmp/w"), "w.sdf")[3].argv
     assert ap1[ap1.index("--params-file") + 1] == "/tmp/w/params/autopilot-1.json"
-    assert "--params-file" not in plan(LaunchConfig(drones=3, persist_params=False), "w.sdf")[3].argv
+    assert ap1[ap1.index("--storage-file") + 1] == "/tmp/w/storage/autopilot-1.json"  # mission, fence, rally
+    bare = plan(LaunchConfig(drones=3, persist_params=False), "w.sdf")[3].argv
+    assert "--params-file" not in bare and "--storage-file" not in bare
     with pytest.raises(ConfigError, match="persist_params"):
         LaunchConfig(persist_params="yes")
 
@@ -57,7 +61,86 @@ def test_multihost_vehicle_host_runs_only_its_autopilots_against_the_remote_rout
     ({"realtime_batch": 0}, "realtime_batch"),
     ({"realtime_batch": 2.5}, "realtime_batch"),
     ({"dornes": 3}, "dornes"),
+    ({"drones": True}, "drones"),
+    ({"drones": 3, "autopilot_ids": [0, 0]}, "autopilot_ids"),
+    ({"drones": 3, "autopilot_ids": [True]}, "autopilot_ids"),
+    ({"zenoh": "peer"}, "zenoh"),
+    ({"zenoh": {"connect": 5}}, "zenoh.connect"),
+    ({"hub_listen": "tcp/127.0.0.1:7447"}, "hub_listen"),
+    ({"hub_listen": ["127.0.0.1:7447"]}, "hub_listen"),
+    ({"udp": "false"}, "udp"),
+    ({"udp_offboard_base": True}, "udp_offboard_base"),
+    ({"log_level": "LOUD"}, "log_level"),
+    ({"work_dir": 5}, "work_dir"),
+    ({"control_host": ""}, "control_host"),
+    ({"world": 5}, "world"),
+    ({"seed": "abc"}, "seed"),
+    ({"seed": 2**64}, "seed"),
+    ({"services": "physics"}, "services"),
 ])
 def test_bad_launch_config_names_the_field(data, field):
     with pytest.raises(ConfigError, match=field):
         LaunchConfig.from_dict(data)
+
+
+@pytest.mark.parametrize("data, fields", [
+    ({"drones": 11}, "udp_gcs_port, udp_offboard_base"),  # vehicle 10's offboard port is 14550
+    ({"drones": 41, "udp_gcs_port": 15000}, "udp_offboard_base, udp_local_base"),  # 14540 + 40 == 14580 + 0
+    ({"drones": 3, "udp_local_base": 14548}, "udp_gcs_port, udp_local_base"),
+    ({"drones": 3, "udp_offboard_base": 65534}, "udp_offboard_base"),  # 65534 + 2 is no port
+    ({"drones": 20, "autopilot_ids": [10]}, "udp_gcs_port, udp_offboard_base"),  # only the ids run here count
+])
+def test_overlapping_udp_port_ranges_fail_naming_the_fields(data, fields):
+    with pytest.raises(ConfigError, match=fields):
+        LaunchConfig.from_dict(data)
+
+
+def test_udp_port_ranges_that_do_not_overlap_are_accepted():
+    assert LaunchConfig.from_dict({"drones": 10}).udp  # the defaults hold 10 vehicles
+    LaunchConfig.from_dict({"drones": 200, "udp": False})  # no UDP: no ports to clash
+    LaunchConfig.from_dict({"drones": 20, "autopilot_ids": [0, 1, 11, 19]})
+    cfg = LaunchConfig.from_dict({"drones": 100, "udp_offboard_base": 20000, "udp_local_base": 20100,
+                                  "udp_gcs_port": 14550})
+    ports = [int(s.argv[s.argv.index(flag) + 1]) for s in plan(cfg, "w.sdf") if s.name.startswith("autopilot-")
+             for flag in ("--udp-offboard-port", "--udp-local-port")]
+    assert len(ports) == 200 and len(set(ports) | {14550}) == 201
+
+
+def test_a_plan_with_two_processes_of_one_name_is_refused_and_the_first_is_stopped(monkeypatch, tmp_path):
+    started, stopped = [], []
+
+    class FakeProcess:
+        def __init__(self, name, argv, log_dir=None, env=None):
+            self.name = name
+            started.append(name)
+
+        def stop(self):
+            stopped.append(self.name)
+            return 0
+
+    monkeypatch.setattr(launcher.procs, "ServiceProcess", FakeProcess)
+    cfg = LaunchConfig(hub_listen=[], zenoh={"mode": "peer", "connect": [], "listen": []}, drones=1,
+                       services=["autopilots"], udp=False, work_dir=str(tmp_path))
+    spec = plan(cfg, "w.sdf")[0]
+    spec.ready_key = None
+    la = launcher.Launcher(cfg, [spec, spec], tmp_path / "logs")
+    with pytest.raises(launcher.LaunchError, match="two processes named autopilot-0"):
+        la.start()
+    assert started == ["autopilot-0"] and stopped == ["autopilot-0"]
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--log-level", "LOUD"], "log_level"),
+    (["--seed", "-3"], "seed"),
+])
+def test_skylane_up_refuses_a_bad_config_naming_the_field_before_starting_anything(argv, field, tmp_path, capsys):
+    assert up.main([*argv, "--work-dir", str(tmp_path)]) == 2
+    assert field in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # not even a world was generated
+
+
+def test_skylane_up_config_file_errors_name_the_field(tmp_path, capsys):
+    f = tmp_path / "up.json"
+    f.write_text(json.dumps({"zenoh": "peer"}))
+    assert up.main(["--config", str(f)]) == 2
+    assert "zenoh: must be an object" in capsys.readouterr().err

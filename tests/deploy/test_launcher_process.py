@@ -1,13 +1,15 @@
 """The launcher with real processes: a service that fails at start is reported with its own words."""
 
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import pytest
 
-from services.common import procs
+from services.common import keys, procs
 from services.deploy.config import LaunchConfig
-from services.deploy.launcher import LaunchError, Launcher, plan, write_zenoh_file
+from services.deploy.launcher import LaunchCancelled, LaunchError, Launcher, plan, write_zenoh_file
 
 pytestmark = pytest.mark.integration
 
@@ -26,3 +28,22 @@ def test_a_service_that_fails_at_start_is_named_with_the_end_of_its_log():
         assert "physics not live" in msg and "exit code" in msg
         assert "its log ends:" in msg and "/nonexistent/world.sdf" in msg
         assert all(not c.alive() for c in launcher.children.values())  # start() stopped what it had started
+
+
+def test_a_cancelled_start_stops_what_it_started_without_waiting_out_the_ready_timeout(tmp_path):
+    """`skylane up` cancels its start on SIGINT/SIGTERM: no waiting minutes for services to come up first."""
+    endpoint = f"tcp/127.0.0.1:{procs.free_port()}"
+    cfg = LaunchConfig(hub_listen=[endpoint], drones=1, services=[], udp=False, work_dir=str(tmp_path),
+                       log_level="WARNING", control_port=procs.free_port())
+    specs = plan(cfg, "", None, write_zenoh_file(cfg))
+    specs[0].ready_key = keys.liveliness_key("hub", "never")  # nobody declares it: the start waits for it
+    cancel = threading.Event()
+    launcher = Launcher(cfg, specs, tmp_path / "logs", ready_timeout_s=120.0, cancel=cancel)
+    signaller = threading.Thread(target=lambda: procs.wait_tcp(endpoint, 60) and cancel.set())  # the signal
+    signaller.start()
+    t0 = time.monotonic()
+    with pytest.raises(LaunchCancelled, match="hub"):
+        launcher.start()
+    signaller.join()
+    assert time.monotonic() - t0 < 30
+    assert list(launcher.children) == ["hub"] and not launcher.children["hub"].alive()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, status
 from pydantic import BaseModel, ConfigDict, Field
@@ -14,12 +14,15 @@ from services.control.deps import AUTH_RESPONSES, Authorized, BusDep
 
 router = APIRouter(tags=["estop"])
 
+MAX_UAV_ID = 9999  # the largest vehicle id of the keyspace (services.common.keys.check_uav_id)
+
 
 class EstopRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     behaviour: Literal["hover", "land"] | None = Field(
         None, description="brake to a hover or land; default: the scenario's safety.estop_behaviour")
-    uav_ids: list[int] = Field(default_factory=list, description="vehicles to stop; empty means every vehicle")
+    uav_ids: list[Annotated[int, Field(ge=0, le=MAX_UAV_ID)]] = Field(
+        default_factory=list, description=f"vehicles to stop (ids 0..{MAX_UAV_ID}); empty means every vehicle")
     pause_physics: bool = Field(True, description="also pause the physics (and expect its acknowledgement)")
     reason: str = Field("", max_length=500)
 

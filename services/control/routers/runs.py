@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, st
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.common.codec import MAX_PAYLOAD_BYTES
 from services.common.scenario import Scenario, ScenarioError, builtin_names, load_scenario, parse_scenario
 from services.control import core
 from services.control.bus import TELEMETRY_QUEUE, StartError
@@ -19,6 +20,7 @@ from services.control.deps import AUTH_RESPONSES, Authorized, BusDep, SettingsDe
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 RECORDING_FINALISE_WAIT_S = 3.0
+TERMINAL_STATES = (core.STOPPED, core.FAILED)  # the telemetry socket closes on these
 
 
 class StartRunRequest(BaseModel):
@@ -35,6 +37,15 @@ def _scenario_error(err: ScenarioError) -> HTTPException:
 
 
 def _scenario(body: StartRunRequest) -> Scenario:
+    scenario = _parsed(body)
+    size = core.announce_bytes(scenario)
+    if size > MAX_PAYLOAD_BYTES:  # no service could decode the run's announcement
+        raise _scenario_error(ScenarioError([("scenario", f"encodes to {size} bytes, more than the {MAX_PAYLOAD_BYTES} "
+                                                          f"a message may carry: fewer drones or waypoints")]))
+    return scenario
+
+
+def _parsed(body: StartRunRequest) -> Scenario:
     if isinstance(body.scenario, str):
         if body.scenario not in builtin_names():
             raise _scenario_error(ScenarioError([("scenario", f"no built-in scenario {body.scenario!r} "
@@ -100,6 +111,8 @@ def resume_run(run_id: str, bus: BusDep) -> dict:
 @router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)",
              responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}})
 def stop_run(run_id: str, bus: BusDep) -> dict:
+    """A run still starting is stopped as soon as physics has started it: the answer waits for that and
+    is the stopped run (or the failed one, if it did not start)."""
     try:
         return bus.stop_run(run_id)
     except core.UnknownRun:
@@ -139,14 +152,9 @@ def run_recording(run_id: str, bus: BusDep, settings: SettingsDep) -> FileRespon
 @router.websocket("/{run_id}/telemetry")
 async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
     """JSON frames: hello (the run), world_state (downsampled), mission_progress (on change), clock (1 Hz and
-    on pause/resume), collision, safety_event, estop, run_state; closes after the run stopped (code 1000),
+    on pause/resume), collision, safety_event, estop, run_state; closes after the run stopped or failed (code 1000),
     or 4404 for an unknown run."""
     await ws.accept()
-    try:
-        view = bus.run_view(run_id, with_metrics=False)
-    except core.UnknownRun:
-        await ws.close(code=4404, reason=f"no run {run_id!r}")
-        return
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue[dict] = asyncio.Queue(maxsize=TELEMETRY_QUEUE)
 
@@ -155,11 +163,16 @@ async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
             queue.get_nowait()
         queue.put_nowait(frame)
 
-    unsubscribe = bus.subscribe_telemetry(run_id, lambda frame: loop.call_soon_threadsafe(put, frame))
+    try:  # subscribed before the view is read, so a run that ends in between still closes the socket
+        unsubscribe = bus.subscribe_telemetry(run_id, lambda frame: loop.call_soon_threadsafe(put, frame))
+        view = bus.run_view(run_id, with_metrics=False)
+    except core.UnknownRun:
+        await ws.close(code=4404, reason=f"no run {run_id!r}")
+        return
     receiver = asyncio.ensure_future(_drain(ws))
     try:
         await ws.send_json({"type": "hello", "run": view})
-        if view["state"] in (core.STOPPED, core.FAILED):
+        if view["state"] in TERMINAL_STATES:
             await ws.close(code=1000)
             return
         while True:
@@ -170,7 +183,7 @@ async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
                 return
             frame = getter.result()
             await ws.send_json(frame)
-            if frame.get("type") == "run_state" and frame.get("state") == core.STOPPED:
+            if frame.get("type") == "run_state" and frame.get("state") in TERMINAL_STATES:
                 await ws.close(code=1000)
                 return
     except (WebSocketDisconnect, RuntimeError):
