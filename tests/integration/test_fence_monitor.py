@@ -51,8 +51,12 @@ def test_the_monitor_holds_a_vehicle_whose_autopilot_only_warns_inside_an_upload
             gp = c.wait_message("GLOBAL_POSITION_INT", 30, lambda m: m.lat != 0)
             assert gp is not None
             lat, lon = mavdefs.gps_from_ned(0.0, 12.0, gp.lat * 1e-7, gp.lon * 1e-7)
-            c.send(mavlink.MAVLink_param_set_message(1, 1, b"GF_ACTION", 0.0, mavlink.MAV_PARAM_TYPE_INT32))
-            assert c.wait_message("PARAM_VALUE", 10, lambda m: m.param_id == "GF_ACTION" and m.param_value == 0.0)
+            with c.tap("PARAM_VALUE") as values:  # every PARAM_VALUE from before the PARAM_SET goes out
+                c.send(mavlink.MAVLink_param_set_message(1, 1, b"GF_ACTION", 0.0, mavlink.MAV_PARAM_TYPE_INT32))
+                v = values.get(timeout=10)
+                while v.param_id != "GF_ACTION":
+                    v = values.get(timeout=10)
+            assert v.param_value == 0.0
             circle = MissionItem(seq=0, frame=mavlink.MAV_FRAME_GLOBAL_INT, command=mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
                                  param1=5.0, x=int(round(lat * 1e7)), y=int(round(lon * 1e7)))
             result, why = c.upload_mission([circle], mavlink.MAV_MISSION_TYPE_FENCE)
