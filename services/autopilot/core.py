@@ -27,6 +27,7 @@ TAKEOFF_DONE_M = 0.3  # takeoff complete this close below the target altitude
 MAX_STEP_DT_S = 0.05  # larger gaps between HIL_SENSORs are clamped
 SIM_RESTART_US = 1_000_000  # sim time going back more than this: a new simulation, reset
 SEV_CRITICAL = 2  # MAV_SEVERITY_CRITICAL
+LAND_OVER_DEST_M = 5.0  # a LAND this close (horizontally) to an RTL's destination lands on its ground
 MISSION_ITEMS_PER_STEP = 8  # items a mission may pass in one control step (zero-hold items, jumps)
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
@@ -126,6 +127,7 @@ class Autopilot:
         self._rtl_phase = ""
         self._rtl_alt_z = 0.0
         self._rtl_dest = (0.0, 0.0, 0.0)  # local NED of the safe point RTL flies to (home or a rally point)
+        self._land_ground_z = 0.0  # LAND: the ground's z (home's, or the rally point's it was brought over)
         self._mis_item = None  # the mission item being flown
         self._mis_phase = ""  # climb, fly, wait, approach, descend, done
         self._mis_after_climb = ""  # the phase after a climb ("next": the item was a takeoff)
@@ -313,6 +315,11 @@ class Autopilot:
         if state is State.HOLD or state is State.LAND:
             if state is State.LAND:
                 self._hold_pos = tuple(est.pos)
+                # the ground it lands on: a (raised) rally point an RTL brought it over, else home's
+                dest = self._rtl_dest
+                over = prev is State.RTL and math.hypot(est.pos[0] - dest[0], est.pos[1] - dest[1]) <= max(
+                    p.NAV_ACC_RAD, LAND_OVER_DEST_M)
+                self._land_ground_z = dest[2] if over else self.home[2]
             else:
                 bp = self._brake_point()
                 # a hold entered again (failsafe, e-stop) while holding: brake, unless the hold point being
@@ -523,7 +530,9 @@ class Autopilot:
         """PX4's land speed profile on the height above home: fast above MPC_LAND_ALT1, MPC_LAND_SPEED
         below MPC_LAND_ALT2 (a rooftop below home is not known: it lands at the slow speed from ALT2)."""
         p, hp = self.p, self._hold_pos
-        ground_z = self._rtl_dest[2] if self.cmd.state is State.RTL else self.home[2]
+        state = self.cmd.state
+        ground_z = self._rtl_dest[2] if state is State.RTL else self._land_ground_z if state is State.LAND \
+            else self.home[2]
         h = ground_z - self.est.pos[2]
         slow, fast = p.MPC_LAND_SPEED, max(p.MPC_LAND_SPEED, p.MPC_Z_VEL_MAX_DN)
         a1, a2 = max(p.MPC_LAND_ALT1, p.MPC_LAND_ALT2), p.MPC_LAND_ALT2

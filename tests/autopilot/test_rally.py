@@ -142,3 +142,24 @@ def test_given_a_rally_point_in_an_uploaded_no_fly_zone_then_it_is_passed_over()
     assert lp.ap.rtl()[0] is Result.ACCEPTED
     texts = [t for _, t in lp.ap.cmd.events]
     assert any("rally point 0 passed over" in t for t in texts) and any("to rally point 1" in t for t in texts)
+
+
+def test_given_a_land_command_over_a_raised_rally_point_during_rtl_then_it_lands_on_that_ground():
+    """A LAND commanded while an RTL descends over a rally point 8 m above home: the land speed profile
+    takes the point's ground, not home's (8 m lower: it would come down fast onto the roof)."""
+    lp = airborne()
+    lp.ap.set_rally([point(lp, 0, 30.0, 0.0, 8.0)])
+    fly_to(lp, 25.0, 0.0)
+    assert lp.ap.rtl()[0] is Result.ACCEPTED
+    roof_z = lp.ap._rtl_dest[2]
+    over = lambda l: math.hypot(l.ap.est.pos[0] - 30.0, l.ap.est.pos[1]) < 1.0  # noqa: E731
+    assert lp.run(40, over), "never over the rally point"
+    assert lp.ap.do_land()[0] is Result.ACCEPTED and lp.ap.cmd.state is State.LAND
+    assert lp.ap._land_ground_z == pytest.approx(roof_z)
+    # the same LAND far from the rally point (after a new take-off elsewhere) takes home's ground
+    lp2 = airborne()
+    lp2.ap.set_rally([point(lp2, 0, 30.0, 0.0, 8.0)])
+    fly_to(lp2, 5.0, 0.0)
+    assert lp2.ap.rtl()[0] is Result.ACCEPTED
+    assert lp2.ap.do_land()[0] is Result.ACCEPTED
+    assert lp2.ap._land_ground_z == pytest.approx(lp2.ap.home[2])
