@@ -35,8 +35,8 @@ def _run(send, samples: int, rate_hz: float, echoes: dict, cond: threading.Condi
     period = 1.0 / rate_hz
     next_t = time.perf_counter()
     for k in range(samples):
+        t0 = time.perf_counter()  # before packing and sending: all of the client's share is in the sample
         vx = send(k)
-        t0 = time.perf_counter()
         with cond:
             ok = cond.wait_for(lambda: vx in echoes, timeout_s)
             t1 = echoes.pop(vx, None) if ok else None
@@ -82,6 +82,9 @@ def main(argv: list[str]) -> int:
                     return round(vx, 6)
                 _run(send_z, 20, args.rate_hz, echoes, cond, 1.0)  # warm-up
                 results["zenoh"] = _run(send_z, args.samples, args.rate_hz, echoes, cond, 1.0)
+            # the UDP samples are UDP echoes only: the autopilot echoes on every link, so the Zenoh client
+            # (and its parsing of all telemetry) goes away first
+            client.close()
             if args.transport in ("udp", "both"):
                 port = stack.cfg.udp_offboard_base
                 conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
@@ -112,7 +115,7 @@ def main(argv: list[str]) -> int:
                     th.join(2)
                     conn.close()
         finally:
-            client.close()
+            client.close()  # (again: closing twice is harmless)
     rows, out = [], {"bench": "latency", "samples": args.samples, "rate_hz": args.rate_hz, "results": {}}
     for name, rtts in results.items():
         stats = {"received": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),

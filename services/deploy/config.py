@@ -28,6 +28,9 @@ class ConfigError(ValueError):
     """A bad launch configuration; the message names the field."""
 
 
+MAX_DRONES = 100  # as physics (PhysicsSettings) and scenarios allow
+
+
 @dataclass
 class LaunchConfig:
     """What `skylane up` starts on this host.
@@ -40,7 +43,8 @@ class LaunchConfig:
     services: which services run on this host.
     udp: PX4-style UDP MAVLink ports for each autopilot here (vehicle i: offboard port
         udp_offboard_base + i, local port udp_local_base + i, GCS traffic to udp_gcs_port); the
-        three must not overlap for the ids that run here (the defaults hold 10 vehicles).
+        local (bound) ports must be nobody's destination for the ids that run here (the defaults hold 40
+        vehicles; an offboard port that is the GCS port, from vehicle 10 on, is allowed as in PX4's SITL).
     persist_params: each autopilot keeps the parameters set over MAVLink in
         ``work_dir/params/autopilot-<id>.json``, and its mission, geofence and rally points in
         ``work_dir/storage/autopilot-<id>.json``, and loads them when it starts again, as PX4 SITL keeps
@@ -94,8 +98,8 @@ class LaunchConfig:
             check_chunk(self.run, "run")
         except ValueError as exc:
             raise ConfigError(f"run: {exc}") from None
-        if not integer(self.drones) or not 1 <= self.drones <= 200:
-            raise ConfigError("drones: must be an integer in [1, 200]")
+        if not integer(self.drones) or not 1 <= self.drones <= MAX_DRONES:
+            raise ConfigError(f"drones: must be an integer in [1, {MAX_DRONES}] (the physics server's limit)")
         if self.autopilot_ids is not None:
             if not isinstance(self.autopilot_ids, list) or any(
                     not integer(i) or not 0 <= i < self.drones for i in self.autopilot_ids):
@@ -131,8 +135,11 @@ class LaunchConfig:
             self._check_udp_ports()
 
     def _check_udp_ports(self) -> None:
-        """Vehicle i's offboard and local ports (base + i) and the GCS port: no two the same."""
-        ids = self.ids_here()
+        """Vehicle i binds its local port (udp_local_base + i) and sends to its offboard port (udp_offboard_base
+        + i) and to the GCS port. A bound port may be nobody else's destination (vehicle 40's telemetry would
+        go into vehicle 0's command socket with the defaults). An offboard port that is the GCS port is
+        allowed, as in PX4's SITL (vehicle 10's offboard stream goes to 14550 too)."""
+        ids = self.ids_here() if "autopilots" in self.services else []
         if not ids:
             return
         top = max(ids)
@@ -146,10 +153,9 @@ class LaunchConfig:
             raise ConfigError(f"udp_offboard_base, udp_local_base: port {both[0]} is both the offboard port of "
                               f"vehicle {offboard[both[0]]} and the local port of vehicle {local[both[0]]} "
                               f"({len(ids)} vehicles here); move one base")
-        for name, what, ports in (("udp_offboard_base", "offboard", offboard), ("udp_local_base", "local", local)):
-            if self.udp_gcs_port in ports:
-                raise ConfigError(f"udp_gcs_port, {name}: the GCS port {self.udp_gcs_port} is also the {what} port "
-                                  f"of vehicle {ports[self.udp_gcs_port]} ({name} + id); move one of them")
+        if self.udp_gcs_port in local:
+            raise ConfigError(f"udp_gcs_port, udp_local_base: the GCS port {self.udp_gcs_port} is also the local port "
+                              f"of vehicle {local[self.udp_gcs_port]} (udp_local_base + id); move one of them")
 
     def zenoh_settings(self) -> ZenohSettings:
         data = {"connect": list(self.hub_listen) or [DEFAULT_HUB], "connect_timeout_ms": -1}

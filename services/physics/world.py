@@ -220,6 +220,12 @@ class WorldDescription:
                 v = d.get(name, 0.0)
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
                     raise WorldError(f"world.{name}: {v!r} is not a number in [{lo:g}, {hi:g}]")
+            for name, ref in (("origin_lat_deg", mav.WORLD_ORIGIN_LAT_DEG), ("origin_lon_deg", mav.WORLD_ORIGIN_LON_DEG),
+                              ("origin_alt_m", mav.WORLD_ORIGIN_ALT_M)):
+                # the autopilots, the policy and the safety monitor place the world by this one reference
+                if abs(d.get(name, ref) - ref) > 1e-9:
+                    raise WorldError(f"world.{name}: {d[name]!r}: every service takes the world origin to be "
+                                     f"{ref} (services.common.mavlink.WORLD_ORIGIN_*); another origin is not supported")
             d["buildings"] = [Building(b["name"], tuple(b["center_enu_m"]), tuple(b["size_m"])) for b in d["buildings"]]
             d["trees"] = [Tree(t["name"], tuple(t["center_enu_m"]), t["radius_m"], t["height_m"]) for t in d["trees"]]
             d["roads"] = [Road(r["name"], tuple(r["center_enu_m"]), r["length_m"], r["width_m"], r["yaw_rad"])

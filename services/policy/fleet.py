@@ -82,8 +82,9 @@ class Fleet:
         return ev.uav_id, self._pack(ev.uav_id, self.missions[ev.uav_id].on_collision(ev.other))
 
     def on_estop(self, cmd: EstopCommand) -> list[int]:
-        """Abort the named vehicles (all when ``uav_ids`` is empty); returns the ids aborted."""
-        ids = [i for i in (cmd.uav_ids or self.uav_ids) if i in self.missions]
+        """Abort the named vehicles (all when ``uav_ids`` is empty) still in a mission; returns the ids aborted
+        (a finished mission keeps its outcome: a collision that caused the e-stop stays its reason)."""
+        ids = [i for i in (cmd.uav_ids or self.uav_ids) if i in self.missions and not self.missions[i].finished]
         for i in ids:
             self.missions[i].abort(cmd.reason or cmd.request_id)
         return ids

@@ -24,7 +24,8 @@ from services.common.mavlink import mavlink, ned_from_gps
 from services.common.scenario import DroneSpec
 from services.policy import link
 from services.policy.controller import VehicleObservation, VelocityCommand
-from services.policy.follower import MAX_CLIMB_MPS, MAX_SPEED_MPS, Vec3, WaypointFollower, enu_to_local_ned
+from services.policy.follower import (MAX_CLIMB_MPS, MAX_DESCENT_MPS, MAX_SPEED_MPS, Vec3, WaypointFollower,
+                                     enu_to_local_ned)
 
 # --- named constants (telemetry-time seconds) ---------------------------------------------------
 #: Setpoints must stream this long (and at least OFFBOARD_PRESTREAM_MIN_SETPOINTS of them, i.e.
@@ -64,6 +65,14 @@ _PHASE_OF_STEP = {"wait_link": IDLE, "prestream": ARMING, "offboard": ARMING, "a
                   "enroute": ENROUTE, "land": LANDING, "done": DONE, "failed": FAILED, "aborted": ABORTED}
 _RETRYABLE = {mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_FAILED}
 _RESULT_NAME = {v: k for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
+
+
+def leg_time_s(a: Vec3, b: Vec3, speed_mps: float) -> float:
+    """How long a leg a -> b (NED) takes flown as the follower flies it: at ``speed_mps`` along the line, the
+    whole velocity scaled down if its vertical part passes the climb or descent limit (limit_velocity)."""
+    dz = b[2] - a[2]
+    vertical_cap = MAX_DESCENT_MPS if dz > 0 else MAX_CLIMB_MPS  # NED: positive z is down
+    return max(math.dist(a, b) / speed_mps, abs(dz) / vertical_cap)
 
 
 @dataclass
@@ -226,8 +235,9 @@ class DroneMission:
         return self._fail(f"collision with {other}")
 
     def abort(self, reason: str) -> list:
-        """E-stop: stop sending setpoints and commands; the autopilot brakes or lands by itself."""
-        if self.step in ("done", "aborted"):
+        """E-stop: stop sending setpoints and commands; the autopilot brakes or lands by itself. A finished
+        mission (done, failed, aborted) keeps its outcome and reason."""
+        if self.finished:
             return []
         self._streaming = False
         self._cmd = None
@@ -309,11 +319,15 @@ class DroneMission:
         out: list = []
         t = self.t_s
         hb = self.heartbeat
-        if t is not None and self.t0_s is not None and t - self.t0_s > self.duration_s and self.step != "wait_link":
-            return self._fail(f"mission exceeded duration_s={self.duration_s:g}")
+        if t is not None and self.t0_s is not None and t - self.t0_s > self.duration_s and \
+                (self.step != "wait_link" or hb is not None):  # a live vehicle that never had a position counts
+            return self._fail(f"mission exceeded duration_s={self.duration_s:g}"
+                              + (" waiting for a position estimate" if self.step == "wait_link" else ""))
         if t is not None and t - self._step_t0 > self._step_timeout_s:
             return self._fail(f"{self.step} timed out after {self._step_timeout_s:.0f} s")
         if self.step == "wait_link":
+            if hb is not None and self.pos_ned_m is None and self.detail == "waiting for HEARTBEAT":
+                self._set_step("wait_link", "waiting for a position estimate (LOCAL_POSITION_NED)")
             if hb is not None and self.pos_ned_m is not None and t is not None:
                 self._set_step("prestream", "streaming setpoints before OFFBOARD")
                 self._streaming = True
@@ -390,7 +404,7 @@ class DroneMission:
         self._climb = WaypointFollower([(x, y, target_z)], min(self.speed_mps, MAX_CLIMB_MPS), CLIMB_ACCEPTANCE_M,
                                        yaw_rad=self.yaw_rad, start_ned_m=(x, y, z))
         self._set_step("climb", f"climbing to {-target_z:.1f} m")
-        self._step_timeout_s = TIMEOUT_MARGIN_S + TIMEOUT_FACTOR * abs(target_z - z) / MAX_CLIMB_MPS
+        self._step_timeout_s = TIMEOUT_MARGIN_S + TIMEOUT_FACTOR * leg_time_s((x, y, z), (x, y, target_z), self.speed_mps)
 
     def _start_enroute(self) -> None:
         self._set_step("enroute", f"to waypoint {self.waypoint_index}")
@@ -399,9 +413,8 @@ class DroneMission:
     def _leg_timeout(self) -> None:
         i = min(self.waypoint_index, len(self._route_ned) - 1)
         a = self.pos_ned_m if self.pos_ned_m is not None else self._route_ned[i]
-        dist = math.dist(a, self._route_ned[i])
         self._step_t0 = self.t_s or 0.0
-        self._step_timeout_s = TIMEOUT_MARGIN_S + TIMEOUT_FACTOR * dist / self.speed_mps
+        self._step_timeout_s = TIMEOUT_MARGIN_S + TIMEOUT_FACTOR * leg_time_s(a, self._route_ned[i], self.speed_mps)
 
     def _start_land(self) -> list:
         self._set_step("land", "landing")

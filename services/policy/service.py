@@ -115,7 +115,7 @@ class PolicyService:
             try:
                 scenario = parse_scenario(json.loads(ann.scenario_json))
                 self.bind(ann.run_id, scenario)
-            except (ValueError, ScenarioError, ControllerError) as exc:  # JSONDecodeError is a ValueError
+            except (ValueError, RecursionError, ScenarioError, ControllerError) as exc:  # JSONDecodeError: a ValueError
                 self.rejects.reject(keys.run_announce_key(), f"run {ann.run_id}: cannot fly: {exc}")
         elif ann.state == "stopped":
             if ann.run_id == self.run_id:

@@ -109,9 +109,10 @@ class Transcoder:
             raise ValueError(f"schema {schema_name!r} is not a Skylane message")
         try:
             obj = channels.from_json_obj(json.loads(data))
-        except ValueError as exc:
-            raise ValueError(f"not JSON: {exc}") from None
-        msg = codec.decode(cls, msgpack.packb(obj, use_bin_type=True))  # validates (DecodeError is a ValueError)
+            packed = msgpack.packb(obj, use_bin_type=True)
+        except (ValueError, RecursionError, OverflowError, TypeError) as exc:  # deep nesting, huge integers
+            raise ValueError(f"not a JSON message: {type(exc).__name__}: {exc}") from None
+        msg = codec.decode(cls, packed)  # validates (DecodeError is a ValueError)
         if self.new_run is not None and hasattr(msg, "run_id"):
             msg = dataclasses.replace(msg, run_id=self.new_run)
         return codec.encode(msg)

@@ -291,7 +291,7 @@ class SafetyAdapter:
             scenario = parse_scenario(json.loads(ann.scenario_json)) if ann.scenario_json else None
             if scenario is not None:
                 config = self.settings.monitor_config(scenario)
-        except (ValueError, ScenarioError) as exc:  # JSONDecodeError is a ValueError
+        except (ValueError, RecursionError, ScenarioError) as exc:  # JSONDecodeError is a ValueError
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
         self._announce_json = ann.scenario_json
         self.counters["run_changes"] += 1

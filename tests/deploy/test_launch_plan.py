@@ -84,11 +84,11 @@ def test_bad_launch_config_names_the_field(data, field):
 
 
 @pytest.mark.parametrize("data, fields", [
-    ({"drones": 11}, "udp_gcs_port, udp_offboard_base"),  # vehicle 10's offboard port is 14550
-    ({"drones": 41, "udp_gcs_port": 15000}, "udp_offboard_base, udp_local_base"),  # 14540 + 40 == 14580 + 0
+    ({"drones": 41}, "udp_offboard_base, udp_local_base"),  # 14540 + 40 == 14580 + 0: into vehicle 0's socket
     ({"drones": 3, "udp_local_base": 14548}, "udp_gcs_port, udp_local_base"),
     ({"drones": 3, "udp_offboard_base": 65534}, "udp_offboard_base"),  # 65534 + 2 is no port
-    ({"drones": 20, "autopilot_ids": [10]}, "udp_gcs_port, udp_offboard_base"),  # only the ids run here count
+    ({"drones": 60, "autopilot_ids": [0, 40], "udp_gcs_port": 15000}, "udp_offboard_base, udp_local_base"),
+    ({"drones": 101, "udp": False}, "drones"),  # more than physics takes
 ])
 def test_overlapping_udp_port_ranges_fail_naming_the_fields(data, fields):
     with pytest.raises(ConfigError, match=fields):
@@ -96,9 +96,12 @@ def test_overlapping_udp_port_ranges_fail_naming_the_fields(data, fields):
 
 
 def test_udp_port_ranges_that_do_not_overlap_are_accepted():
-    assert LaunchConfig.from_dict({"drones": 10}).udp  # the defaults hold 10 vehicles
-    LaunchConfig.from_dict({"drones": 200, "udp": False})  # no UDP: no ports to clash
-    LaunchConfig.from_dict({"drones": 20, "autopilot_ids": [0, 1, 11, 19]})
+    assert LaunchConfig.from_dict({"drones": 40}).udp  # the defaults hold 40 vehicles
+    # vehicle 10's offboard port is the GCS port 14550, as in PX4's SITL: both are destinations, allowed
+    LaunchConfig.from_dict({"drones": 11})
+    LaunchConfig.from_dict({"drones": 100, "udp": False})  # no UDP: no ports to clash
+    LaunchConfig.from_dict({"drones": 60, "services": ["physics"]})  # no autopilot on this host: no UDP port
+    LaunchConfig.from_dict({"drones": 60, "autopilot_ids": [0, 1, 11, 39]})
     cfg = LaunchConfig.from_dict({"drones": 100, "udp_offboard_base": 20000, "udp_local_base": 20100,
                                   "udp_gcs_port": 14550})
     ports = [int(s.argv[s.argv.index(flag) + 1]) for s in plan(cfg, "w.sdf") if s.name.startswith("autopilot-")

@@ -226,6 +226,10 @@ def test_every_generator_parameter_must_be_finite_and_in_range(field, value):
     (lambda d: d.update(origin_lat_deg=91.0), "world.origin_lat_deg"),
     (lambda d: d.update(origin_lon_deg="east"), "world.origin_lon_deg"),
     (lambda d: d.update(origin_alt_m=50_000.0), "world.origin_alt_m"),
+    # a legal origin, but not the one every service places the world by (the autopilots' geofence box, the
+    # policy's start check): refused, not flown 600 km away
+    (lambda d: d.update(origin_lat_deg=52.0), "world.origin_lat_deg"),
+    (lambda d: d.update(origin_alt_m=35.0), "world.origin_alt_m"),
 ])
 def test_a_world_file_with_a_non_finite_or_out_of_range_number_names_it(tmp_path, change, field):
     import json

@@ -336,3 +336,54 @@ def test_any_controller_plugs_into_the_fleet():
     assert ctl.calls and all(len(ids) == 1 for _, ids in ctl.calls)
     assert any(obs == [0, 1] for obs, _ in ctl.calls)
     assert all(math.hypot(v.pos[0], v.pos[1]) < 1.0 for v in vs.values())  # landed where it climbed
+
+
+def test_an_estop_after_a_collision_keeps_the_collision_as_the_missions_outcome():
+    """The safety default on_collision=estop: the e-stop follows the collision; the failure stays the reason."""
+    f, v = make_fleet(), FakeVehicle(0)
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "enroute")
+    f.on_collision(CollisionEvent("r1", 0.0, 0, "building_3", START))
+    assert f.on_estop(EstopCommand("r1", "req-1", 0.0, reason="collision uav 0")) == []
+    assert phase(f) == "failed" and f.missions[0].detail == "collision with building_3"
+
+
+@pytest.mark.parametrize("drone", [
+    {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 30]], "speed_mps": 0.5},  # a slow climb
+    {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 110], [0, 0, 10]], "speed_mps": 10.0},  # a fast descent
+])
+def test_phase_timeouts_allow_for_the_speeds_the_vehicle_is_really_commanded(drone):
+    """A climb is flown at min(speed, MAX_CLIMB_MPS) and a descending leg at most MAX_DESCENT_MPS: a perfect
+    vehicle flying them must not time out (it did: timed at 2.5 m/s, and at speed_mps)."""
+    f = Fleet("r1", parse_scenario({"name": "t", "duration_s": 600.0, "geofence_xy_m": 200, "drones": [drone]}))
+    v = FakeVehicle(0)
+    fly(f, {0: v}, 600, dt=0.05, until=lambda: f.finished)
+    assert f.missions[0].success, f.missions[0].detail
+    assert M.leg_time_s((0, 0, -110), (0, 0, -10), 10.0) == pytest.approx(100 / M.MAX_DESCENT_MPS)
+
+
+def test_a_live_vehicle_that_never_gets_a_position_fails_after_the_duration_and_says_why():
+    f = make_fleet()
+    m = f.missions[0]
+    end = m.duration_s + 5
+    t = 0.0
+    parsed(f, hb())
+    assert m.detail == "waiting for a position estimate (LOCAL_POSITION_NED)"  # not "for HEARTBEAT" any more
+    while t < end and not f.finished:  # HEARTBEAT and time-stamped ATTITUDE, never LOCAL_POSITION_NED
+        parsed(f, hb() + AP.pack(mavlink.MAVLink_attitude_message(int(t * 1000), 0, 0, 0, 0, 0, 0)))
+        t += 1.0
+    assert m.step == "failed" and "waiting for a position estimate" in m.detail
+
+
+def test_a_run_announcement_nested_too_deep_is_rejected_not_a_crash_of_the_service():
+    """A 6 KB scenario_json of nested arrays raised RecursionError out of the policy's main loop (it exited,
+    and every drone it flew lost its GCS link)."""
+    from services.common.messages import RunAnnounce
+    from services.common.zenoh_settings import ZenohSettings
+    from services.policy.service import PolicyService
+
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        svc = PolicyService(session)
+        deep = '{"name": "x", "drones": ' + "[" * 3000 + "]" * 3000 + "}"
+        svc.handle_announce(RunAnnounce(run_id="r9", state="running", scenario_json=deep, t_wall_s=0.0))
+        assert svc.run_id is None and svc.rejects.total == 1
+        svc.close()

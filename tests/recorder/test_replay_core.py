@@ -90,6 +90,13 @@ def test_json_channel_that_does_not_validate_is_skipped_not_crashing():
     ok = t.payload_for("json", "Clock", b'{"run_id":"r","t_sim_s":1.0,"step":1,"t_wall_s":2.0,"rtf":1.0,'
                                         b'"mode":"lockstep","paused":false}')
     assert codec.decode(Clock, ok).step == 1
+    # an integer msgpack cannot hold, or nesting past the recursion limit: a ValueError (a skipped record), not
+    # an OverflowError or RecursionError that ended the whole replay
+    with pytest.raises(ValueError, match="OverflowError"):
+        t.payload_for("json", "Clock", b'{"run_id":"r","t_sim_s":1.0,"step":' + str(10**31).encode() + b',"t_wall_s":2.0,'
+                                       b'"rtf":1.0,"mode":"lockstep","paused":false}')
+    with pytest.raises(ValueError, match="RecursionError"):
+        t.payload_for("json", "Clock", b"[" * 100_000 + b"]" * 100_000)
 
 
 def test_unfinished_file_replays_its_complete_chunks(tmp_path):
