@@ -172,6 +172,7 @@ class AutopilotAdapter:
         self._ack_pub = s.declare_publisher(keys.run_key(run, "safety_estop_ack"))
         self._fence_pub = s.declare_publisher(keys.uav_key(run, vid, "fence"))
         self._fence_sent = None
+        self._fence_seen = -1  # the next client frame or sim payload puts the fence on the new keys
         self._run_decl = [
             self._act_pub, self._out_pub, self._ack_pub, self._fence_pub,
             s.declare_subscriber(keys.uav_key(run, vid, "sim_sensor"), self._on_sensor),
@@ -282,6 +283,7 @@ class AutopilotAdapter:
                 self._stored = lists
                 self._stored_version += 1
                 store = (self._stored_version, storage.lists_of(self.ap))
+            fence_changed = self.ap.fence_changes != self._fence_seen  # an upload, a clear, a GF_ACTION change
         if bad:
             self.rejects.reject(where, f"{bad} bad MAVLink frame(s)")
         if save is not None:
@@ -290,7 +292,8 @@ class AutopilotAdapter:
             self._save_storage(*store)
         if out:
             self._broadcast(out, origin)
-        self._publish_fence()
+        if fence_changed:
+            self._publish_fence()
 
     def stored_loaded(self) -> None:
         """Lists were loaded from the storage file (before start): they are what the file holds."""
