@@ -147,22 +147,27 @@ def _pair_text(key: tuple) -> str:
 
 
 @dataclass(frozen=True)
-class _EnuShape:
-    """An uploaded fence shape on the world's ENU plane (x east, y north, metres)."""
+class _EnuFence:
+    """A vehicle's uploaded fence shapes on the world's ENU plane (x east, y north, metres): their names, and
+    their ``fence_geometry`` shapes (points, radius_m, inclusion)."""
 
-    name: str
-    inclusion: bool
-    pts: list[tuple[float, float]]
-    radius_m: float
+    names: tuple[str, ...]
+    shapes: tuple[tuple, ...]
 
     @classmethod
-    def of(cls, sh) -> "_EnuShape":
-        pts = []
-        for lat, lon in sh.vertices_deg:
-            n, e = mav.ned_from_gps(lat, lon, mav.WORLD_ORIGIN_LAT_DEG, mav.WORLD_ORIGIN_LON_DEG)
-            pts.append((e, n))
-        form = "circle" if sh.radius_m > 0.0 else "polygon"
-        return cls(f"{sh.kind} {form} (fence item {sh.seq})", sh.kind == "inclusion", pts, sh.radius_m)
+    def of(cls, msg: VehicleFence) -> "_EnuFence":
+        names, shapes = [], []
+        for sh in msg.shapes:
+            pts = []
+            for lat, lon in sh.vertices_deg:
+                n, e = mav.ned_from_gps(lat, lon, mav.WORLD_ORIGIN_LAT_DEG, mav.WORLD_ORIGIN_LON_DEG)
+                pts.append((e, n))
+            names.append(f"{sh.kind} {'circle' if sh.radius_m > 0.0 else 'polygon'} (fence item {sh.seq})")
+            shapes.append((tuple(pts), sh.radius_m, sh.kind == "inclusion"))
+        return cls(tuple(names), tuple(shapes))
+
+
+_NO_FENCE = _EnuFence((), ())
 
 
 class SafetyMonitor:
@@ -180,7 +185,7 @@ class SafetyMonitor:
         self._stale_ep = EpisodeTracker(0.0)
         self.stale = StaleTracker(config.stale_timeout_s, config.require_heartbeat)
         self._last_contact: dict[tuple, float] = {}
-        self._fences: dict[int, list[_EnuShape]] = {}  # uav -> the uploaded shapes its autopilot applies
+        self._fences: dict[int, _EnuFence] = {}  # uav -> the uploaded shapes its autopilot applies
         self._speed: dict[int, float] = {}
         self._commanded: dict[int, tuple[int, set]] = {}  # uav -> (level, episode keys that caused it)
         self.estop_latched = False
@@ -247,11 +252,11 @@ class SafetyMonitor:
         """The uploaded shapes vehicle ``msg.uav_id`` applies (replacing those it had); checked from the next
         WorldState on. Vertices are projected on the world's ENU plane around the world origin. True if they
         changed (the autopilot also repeats them every second)."""
-        shapes = [_EnuShape.of(sh) for sh in msg.shapes]
-        if shapes == self._fences.get(msg.uav_id, []):
+        fence = _EnuFence.of(msg)
+        if fence == self._fences.get(msg.uav_id, _NO_FENCE):
             return False
-        if shapes:
-            self._fences[msg.uav_id] = shapes
+        if fence.shapes:
+            self._fences[msg.uav_id] = fence
         else:
             self._fences.pop(msg.uav_id)
         return True
@@ -263,16 +268,14 @@ class SafetyMonitor:
         why = self.geofence.breach(tuple(pos_enu_m), margin_m)
         if why:
             return why
-        shapes = self._fences.get(uav_id)
-        if not shapes:
+        fence = self._fences.get(uav_id)
+        if fence is None:
             return ""
-        k = geometry.violation([(sh.pts, sh.radius_m, sh.inclusion) for sh in shapes], float(pos_enu_m[0]),
-                               float(pos_enu_m[1]), margin_m)
+        k = geometry.violation(fence.shapes, float(pos_enu_m[0]), float(pos_enu_m[1]), margin_m)
         if k is None:
             return ""
-        sh = shapes[k]
-        side = "outside the " if sh.inclusion else "inside the "
-        return side + sh.name if margin_m == 0.0 else f"within {margin_m:g} m of the edge of, or {side}{sh.name}"
+        why = ("outside the " if fence.shapes[k][2] else "inside the ") + fence.names[k]
+        return why if margin_m == 0.0 else f"within {margin_m:g} m of the edge of, or {why}"
 
     def _pairs(self, out: Output, ids: list[int], pos: np.ndarray, vel: np.ndarray, t: float,
                seen_pairs: set) -> None:
@@ -458,6 +461,6 @@ class SafetyMonitor:
             for key, ep in tr.active.items():
                 active.append({"kind": key[0], "uav_ids": _ids(key), "since": ep.started_s})
         return {"run_id": self.run_id, "t_sim_s": self.t_sim_s, "samples": self.samples, "epochs": self.epochs,
-                "active": active, "fence_shapes": {str(u): len(v) for u, v in sorted(self._fences.items())},
+                "active": active, "fence_shapes": {str(u): len(f.shapes) for u, f in sorted(self._fences.items())},
                 "event_counts": dict(self.counts), "actions": dict(self.actions_taken),
                 "estop_latched": self.estop_latched, "paused": self._paused, "stopped": self.stopped}
