@@ -180,12 +180,17 @@ def load_file(path: str | Path, params: "Params") -> tuple[dict[str, float], lis
 
 
 def save_file(path: str | Path, values: dict[str, float]) -> None:
-    """Write ``values`` (and the format), atomically (a crash leaves the old file or the new one)."""
+    """Write ``values`` (and the format), atomically."""
+    write_json_atomic(path, {FORMAT_KEY: FORMAT, **values}, sort_keys=True)
+
+
+def write_json_atomic(path: str | Path, data, **dumps_kw) -> None:
+    """``data`` as JSON at ``path`` (folders made), atomically: a crash leaves the old file or the new one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        f.write(json.dumps({FORMAT_KEY: FORMAT, **values}, indent=1, sort_keys=True) + "\n")
+        f.write(json.dumps(data, indent=1, **dumps_kw) + "\n")
         f.flush()
         os.fsync(f.fileno())  # on disk before it replaces the old file
     os.replace(tmp, path)

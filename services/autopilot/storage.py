@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 from services.autopilot import mission_link
 from services.autopilot.core import Autopilot
+from services.autopilot.params import write_json_atomic
 from services.common.plan import MissionItem
 
 VERSION = 1
 _FIELDS = tuple(f.name for f in dataclasses.fields(MissionItem))
-_INTS = {"seq", "frame", "command", "x", "y", "autocontinue", "current"}  # the other fields are floats
+_INTS = {f.name for f in dataclasses.fields(MissionItem) if f.type in (int, "int")}  # the others are floats
 
 
 def lists_of(ap: Autopilot) -> dict[str, list[MissionItem]]:
@@ -30,15 +30,8 @@ def lists_of(ap: Autopilot) -> dict[str, list[MissionItem]]:
 
 def save(path: str | Path, lists: dict[str, list[MissionItem]]) -> None:
     """Write the lists atomically (a crash leaves the old file or the new one)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"version": VERSION, **{name: [dataclasses.asdict(it) for it in items] for name, items in lists.items()}}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=1) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_json_atomic(path, {"version": VERSION, **{name: [dataclasses.asdict(it) for it in items]
+                                                    for name, items in lists.items()}})
 
 
 def load(path: str | Path, ap: Autopilot) -> tuple[dict[str, int], list[str]]:
@@ -71,14 +64,23 @@ def _load_list(ap: Autopilot, kind, raw) -> str:
     for seq, d in enumerate(raw):
         if not isinstance(d, dict) or set(d) != set(_FIELDS):
             return f"item {seq} is not a mission item with the fields {list(_FIELDS)}"
+        values = {}
         for name, v in d.items():
-            want = int if name in _INTS else (int, float)
-            if isinstance(v, bool) or not isinstance(v, want) or (name in _INTS and not -2**31 <= v < 2**31):
+            ok = not isinstance(v, bool) and isinstance(v, int if name in _INTS else (int, float))
+            if ok and name in _INTS:
+                ok = -2**31 <= v < 2**31
+            elif ok:
+                try:
+                    v = float(v)  # a huge JSON integer overflows
+                except OverflowError:
+                    ok = False
+            if not ok:
                 return f"item {seq}: {name} {v!r} is not {'an integer' if name in _INTS else 'a number'}"
-        item = MissionItem(**{k: (v if k in _INTS else float(v)) for k, v in d.items()})
+            values[name] = v
+        item = MissionItem(**values)
         try:
             bad = kind.check_item(ap, item, seq)
-        except (TypeError, ValueError, OverflowError) as exc:  # a check that did not expect such a value
+        except (TypeError, ValueError, OverflowError) as exc:  # a value no check expected
             return f"item {seq}: {exc}"
         if bad is not None:
             return bad[1]
@@ -86,8 +88,5 @@ def _load_list(ap: Autopilot, kind, raw) -> str:
     bad = kind.check_list(items) if items else None
     if bad is not None:
         return bad[1]
-    try:
-        kind.store(ap, items)
-    except ValueError as exc:
-        return str(exc)
+    kind.store(ap, items)  # (check_list is what an upload passes before the same store)
     return ""

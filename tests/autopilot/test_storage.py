@@ -119,7 +119,7 @@ def test_an_autopilot_restarted_with_its_storage_file_has_its_mission_fence_and_
 
 
 @pytest.mark.parametrize("field, value", [("x", "abc"), ("param1", None), ("x", 473978320.5), ("autocontinue", "yes"),
-                                          ("seq", True), ("z", [1]), ("x", 2**40)])
+                                          ("seq", True), ("z", [1]), ("x", 2**40), ("z", 10**400)])
 def test_a_stored_item_of_the_wrong_type_is_refused_with_its_field_never_a_crash(tmp_path, field, value):
     ap = Autopilot()
     ap.set_mission(mission())
