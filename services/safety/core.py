@@ -230,10 +230,11 @@ class SafetyMonitor:
         look.update(index[key[1]] for key in self._fence.active if key[1] in index)
         look.update(index[u] for u in self._fences if u in index)
         for k in sorted(look):
-            p = tuple(pos[k].tolist())
+            p, key = tuple(pos[k].tolist()), ("geofence", ids[k])
             why = self.fence_breach(ids[k], p)
-            clear = not self.fence_breach(ids[k], p, cfg.clear_margin_m)
-            self._edge(out, self._fence.update(("geofence", ids[k]), bool(why), clear, t, why), t)
+            # the margin test only matters for an open episode that is not breached now (hysteresis)
+            clear = bool(why) or key not in self._fence.active or not self.fence_breach(ids[k], p, cfg.clear_margin_m)
+            self._edge(out, self._fence.update(key, bool(why), clear, t, why), t)
         for e in self._fence.clear_missing({k for k in self._fence.active if k[1] in present}, t):
             self._edge(out, e, t)
 
