@@ -22,11 +22,14 @@ def setup_logging(level: str | None = None) -> None:
 
 
 def shutdown_event() -> threading.Event:
-    """An event set on SIGINT or SIGTERM (call from the main thread)."""
+    """An event set on SIGINT or SIGTERM (call from the main thread); its ``signum`` is the first signal's
+    number (0 before one). The handlers raise nothing: code checks the event at safe points."""
     stop = threading.Event()
+    stop.signum = 0
 
     def _handler(signum, _frame):
         logging.getLogger("skylane").info("signal %s: shutting down", signal.Signals(signum).name)
+        stop.signum = stop.signum or signum
         stop.set()
 
     signal.signal(signal.SIGINT, _handler)

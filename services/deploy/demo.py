@@ -16,7 +16,6 @@ import json
 import logging
 import os
 import secrets
-import signal
 import sys
 import threading
 import time
@@ -24,7 +23,7 @@ from pathlib import Path
 
 import httpx
 
-from services.common import procs
+from services.common import procs, runtime
 from services.common.scenario import ScenarioError, load_scenario
 from services.deploy.config import SERVICES, ConfigError
 from services.deploy.harness import local_stack
@@ -140,22 +139,6 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
     return (0 if ok else 1), result
 
 
-class _Signals:
-    """SIGINT and SIGTERM set ``stop`` (the first one's number is kept for the exit code). Nothing is raised
-    from the handler: an exception between starting a service and recording it would leave it behind
-    (each service runs in its own session, which no signal to this process reaches)."""
-
-    def __init__(self) -> None:
-        self.stop = threading.Event()
-        self.signum = 0
-        signal.signal(signal.SIGINT, self._handler)
-        signal.signal(signal.SIGTERM, self._handler)
-
-    def _handler(self, signum, _frame) -> None:
-        self.signum = self.signum or signum
-        self.stop.set()
-
-
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="skylane demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -166,12 +149,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--log-level", default="WARNING", help="log level of the services")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname).1s %(name)s: %(message)s")
-    signals = _Signals()
+    stop = runtime.shutdown_event()  # nothing raised from a handler: a service just started is never left behind
     try:
-        code, result = run_demo(args.scenario, Path(args.work_dir), args.timeout_s, args.log_level, signals.stop)
+        code, result = run_demo(args.scenario, Path(args.work_dir), args.timeout_s, args.log_level, stop)
     except (Interrupted, LaunchCancelled):
         print("skylane demo: interrupted; the stack is stopped", file=sys.stderr)
-        return 128 + signals.signum
+        return 128 + stop.signum
     except (ScenarioError, ConfigError, LaunchError, RuntimeError, httpx.HTTPError) as exc:
         print(f"skylane demo: {exc}", file=sys.stderr)
         return 2
