@@ -150,3 +150,11 @@ def test_scenario_file_by_path(tmp_path):
     with pytest.raises(ScenarioError) as err:
         load_scenario(bad)
     assert "cannot parse" in str(err.value)
+
+
+def test_a_scenario_from_json_text_that_is_no_json_or_nested_too_deep_is_a_scenario_error():
+    from services.common.scenario import ScenarioError, scenario_from_json
+    with pytest.raises(ScenarioError, match="not JSON: JSONDecodeError"):
+        scenario_from_json("{nope")
+    with pytest.raises(ScenarioError, match="not JSON: RecursionError"):
+        scenario_from_json('{"drones": ' + "[" * 100_000 + "]" * 100_000 + "}")

@@ -150,6 +150,16 @@ def _located(err: dict) -> tuple[str, str]:
     return (m.group(1), m.group(2)) if m else (loc, msg)
 
 
+def scenario_from_json(text: str) -> Scenario:
+    """A scenario from its JSON text (``Scenario.to_json``, e.g. RunAnnounce.scenario_json); ScenarioError for
+    text that is not JSON, or nested too deep to parse, as for a bad field."""
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
+        raise ScenarioError([("scenario", f"not JSON: {type(exc).__name__}: {exc}")]) from None
+    return parse_scenario(data)
+
+
 def parse_scenario(data: dict) -> Scenario:
     """Validate a scenario given as a dict; raises ScenarioError naming the fields at fault."""
     if not isinstance(data, dict):

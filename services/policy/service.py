@@ -13,7 +13,6 @@ Zenoh callbacks take the lock and call the fleet; (re)binding happens on the mai
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
@@ -25,7 +24,7 @@ import zenoh
 from services.common import keys
 from services.common.codec import Rejects, decode, DecodeError, encode
 from services.common.messages import CollisionEvent, EstopCommand, RunAnnounce
-from services.common.scenario import Scenario, ScenarioError, parse_scenario
+from services.common.scenario import Scenario, scenario_from_json
 from services.policy.fleet import ControllerError, Fleet
 
 log = logging.getLogger("skylane.policy")
@@ -113,9 +112,9 @@ class PolicyService:
             if ann.run_id == self.run_id:
                 return
             try:
-                scenario = parse_scenario(json.loads(ann.scenario_json))
+                scenario = scenario_from_json(ann.scenario_json)
                 self.bind(ann.run_id, scenario)
-            except (ValueError, RecursionError, ScenarioError, ControllerError) as exc:  # JSONDecodeError: a ValueError
+            except (ValueError, ControllerError) as exc:  # a ScenarioError is a ValueError
                 self.rejects.reject(keys.run_announce_key(), f"run {ann.run_id}: cannot fly: {exc}")
         elif ann.state == "stopped":
             if ann.run_id == self.run_id:

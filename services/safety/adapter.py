@@ -29,7 +29,7 @@ from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyMetrics, SafetyStatus, VehicleFence, WorldState)
-from services.common.scenario import ScenarioError, parse_scenario
+from services.common.scenario import scenario_from_json
 from services.safety import commands
 from services.safety.core import Action, Output, SafetyMonitor
 from services.safety.metrics import RunMetrics
@@ -288,10 +288,10 @@ class SafetyAdapter:
             return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()
         try:
-            scenario = parse_scenario(json.loads(ann.scenario_json)) if ann.scenario_json else None
+            scenario = scenario_from_json(ann.scenario_json) if ann.scenario_json else None
             if scenario is not None:
                 config = self.settings.monitor_config(scenario)
-        except (ValueError, RecursionError, ScenarioError) as exc:  # JSONDecodeError is a ValueError
+        except ValueError as exc:  # ScenarioError, or a bad monitor setting from it
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
         self._announce_json = ann.scenario_json
         self.counters["run_changes"] += 1
