@@ -69,18 +69,22 @@ def check_chunk(value: str, what: str) -> str:
     return value
 
 
+MAX_UAV_ID = 9999  # vehicle ids are 0..MAX_UAV_ID
+MAX_DRONES = 100  # vehicles in a run: scenarios, launch configs and the physics server take at most this many
+
+
 def check_uav_id(uav_id: int) -> int:
-    if not isinstance(uav_id, int) or isinstance(uav_id, bool) or uav_id < 0 or uav_id > 9999:
-        raise KeyError_(f"uav id {uav_id!r} must be an integer in [0, 9999]")
+    if not isinstance(uav_id, int) or isinstance(uav_id, bool) or uav_id < 0 or uav_id > MAX_UAV_ID:
+        raise KeyError_(f"uav id {uav_id!r} must be an integer in [0, {MAX_UAV_ID}]")
     return uav_id
 
 
 def parse_uav_id(text: str) -> int:
     """A vehicle id from a key chunk, only as ``uav_key`` writes it (``str(uav_id)``): ASCII digits without a
-    leading zero, in [0, 9999]; "01", "+1", " 1", "1_0", "-1" or non-ASCII digits name no vehicle."""
-    if not (isinstance(text, str) and text.isascii() and text.isdigit() and len(text) <= 4
-            and str(int(text)) == text):
-        raise KeyError_(f"uav id {text!r} is not an integer in [0, 9999] as str(id) writes it")
+    leading zero, in [0, MAX_UAV_ID]; "01", "+1", " 1", "1_0", "-1" or non-ASCII digits name no vehicle."""
+    if not (isinstance(text, str) and text.isascii() and text.isdigit() and str(int(text)) == text
+            and int(text) <= MAX_UAV_ID):
+        raise KeyError_(f"uav id {text!r} is not an integer in [0, {MAX_UAV_ID}] as str(id) writes it")
     return int(text)
 
 

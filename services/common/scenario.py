@@ -18,6 +18,8 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from services.common.keys import MAX_DRONES
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 
 Vec3 = tuple[float, float, float]
@@ -119,7 +121,7 @@ class Scenario(_Strict):
     safety: SafetySpec = SafetySpec()
     geofence_xy_m: float = Field(100.0, gt=0, le=10_000)
     ceiling_m: float = Field(120.0, gt=0, le=10_000)
-    drones: list[DroneSpec] = Field(min_length=1, max_length=100)
+    drones: list[DroneSpec] = Field(min_length=1, max_length=MAX_DRONES)
 
     @model_validator(mode="after")
     def _inside_geofence(self):

@@ -13,7 +13,7 @@ import logging
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from services.common.keys import DEFAULT_RUN, check_chunk
+from services.common.keys import DEFAULT_RUN, MAX_DRONES, check_chunk
 from services.common.scenario import MAX_SEED
 from services.common.zenoh_settings import DEFAULT_HUB, SettingsError, ZenohSettings
 
@@ -26,9 +26,6 @@ LOG_LEVELS = tuple(logging.getLevelNamesMapping())  # any case: the services upp
 
 class ConfigError(ValueError):
     """A bad launch configuration; the message names the field."""
-
-
-MAX_DRONES = 100  # as physics (PhysicsSettings) and scenarios allow
 
 
 @dataclass

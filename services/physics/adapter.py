@@ -108,8 +108,8 @@ class PhysicsSettings:
             hz = getattr(self, name)
             if hz <= 0 or self.rate_hz % hz:
                 raise ValueError(f"{name}: {hz} must divide rate_hz={self.rate_hz}")
-        if not 1 <= self.drones <= 100:
-            raise ValueError(f"drones: {self.drones} must be in [1, 100]")
+        if not 1 <= self.drones <= keys.MAX_DRONES:
+            raise ValueError(f"drones: {self.drones} must be in [1, {keys.MAX_DRONES}]")
         if not 1 <= self.realtime_batch <= 10:
             raise ValueError(f"realtime_batch: {self.realtime_batch} must be in [1, 10]")
         t = self.lockstep_timeout_s  # NaN never times out (a busy spin), inf overflows Condition.wait

@@ -128,8 +128,8 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
         except world_mod.WorldError as exc:
             raise SpecError(f"scenario.drones: {exc}") from None
     else:
-        if not isinstance(drones, list) or not 1 <= len(drones) <= 100:
-            raise SpecError("scenario.drones: must be a list of 1..100 drones")
+        if not isinstance(drones, list) or not 1 <= len(drones) <= keys.MAX_DRONES:
+            raise SpecError(f"scenario.drones: must be a list of 1..{keys.MAX_DRONES} drones")
         starts = []
         for i, d in enumerate(drones):
             s = d.get("start_enu_m") if isinstance(d, dict) else None

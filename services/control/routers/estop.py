@@ -8,13 +8,14 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, HTTPException, status
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.common import keys
 from services.control import core
 from services.control.bus import EstopTargetError
 from services.control.deps import AUTH_RESPONSES, Authorized, BusDep
 
 router = APIRouter(tags=["estop"])
 
-MAX_UAV_ID = 9999  # the largest vehicle id of the keyspace (services.common.keys.check_uav_id)
+MAX_UAV_ID = keys.MAX_UAV_ID
 
 
 class EstopRequest(BaseModel):
