@@ -215,17 +215,13 @@ class WorldDescription:
             where = _nonfinite(d, "world")
             if where is not None:
                 raise WorldError(f"{where}: not a finite number")
-            for name, lo, hi in (("origin_lat_deg", -90.0, 90.0), ("origin_lon_deg", -180.0, 180.0),
-                                 ("origin_alt_m", -500.0, 9000.0)):  # the ISA barometer model needs < 44 km
-                v = d.get(name, 0.0)
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-                    raise WorldError(f"world.{name}: {v!r} is not a number in [{lo:g}, {hi:g}]")
             for name, ref in (("origin_lat_deg", mav.WORLD_ORIGIN_LAT_DEG), ("origin_lon_deg", mav.WORLD_ORIGIN_LON_DEG),
                               ("origin_alt_m", mav.WORLD_ORIGIN_ALT_M)):
                 # the autopilots, the policy and the safety monitor place the world by this one reference
-                if abs(d.get(name, ref) - ref) > 1e-9:
-                    raise WorldError(f"world.{name}: {d[name]!r}: every service takes the world origin to be "
-                                     f"{ref} (services.common.mavlink.WORLD_ORIGIN_*); another origin is not supported")
+                v = d.get(name, ref)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or abs(v - ref) > 1e-9:
+                    raise WorldError(f"world.{name}: {v!r}: every service takes the world origin to be {ref} "
+                                     "(services.common.mavlink.WORLD_ORIGIN_*); another origin is not supported")
             d["buildings"] = [Building(b["name"], tuple(b["center_enu_m"]), tuple(b["size_m"])) for b in d["buildings"]]
             d["trees"] = [Tree(t["name"], tuple(t["center_enu_m"]), t["radius_m"], t["height_m"]) for t in d["trees"]]
             d["roads"] = [Road(r["name"], tuple(r["center_enu_m"]), r["length_m"], r["width_m"], r["yaw_rad"])
