@@ -710,13 +710,17 @@ class Autopilot:
         return Result.ACCEPTED, ""
 
     def set_mission(self, items) -> None:
-        """A new (uploaded or cleared) mission. A vehicle flying the old one holds until told to fly the
-        new one, or goes on landing if it was landing (PX4 instead goes on with the new mission)."""
+        """A new (uploaded or cleared) mission. A vehicle flying the old one goes on with the new one from
+        its first item, as PX4 does (the upload's item flagged current is applied after this). A new
+        mission it cannot fly (empty, or an item outside the geofence) makes it hold where it is, as PX4
+        loiters on an invalid mission; it says why."""
         self.mission.replace(items)
         if self.cmd.state is State.MISSION:
-            if self._mis_phase == "descend":
-                self._after(self.cmd.land(self.now_us, self._h))
+            why = self.mission_check()
+            if why is None:
+                self._mis_begin(self.mission.resume())
             else:
+                self.cmd.event(SEV_CRITICAL, f"new mission not flown: {why}; holding")
                 self._after(self.cmd.hold(self.now_us, self._h))
 
     def estop(self, behaviour: str):

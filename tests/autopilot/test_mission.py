@@ -199,15 +199,35 @@ def test_given_an_item_outside_the_geofence_or_no_mission_when_started_then_deni
     assert lp.ap.cmd.selected is not State.MISSION
 
 
-def test_given_a_new_mission_while_flying_one_then_the_vehicle_holds():
-    lp = converged()
+def _flying_to_item_1(lp):
     lp.ap.set_mission([mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0),
                        item_at(lp, 1, 30.0, 0.0, 5.0)])
     lp.ap.arm()
     lp.ap.start_mission()
     assert lp.run(20, lambda l: l.ap.mission.current == 1)
-    lp.ap.set_mission([item_at(lp, 0, -10.0, 0.0, 5.0)])
-    assert lp.ap.cmd.state is State.HOLD and lp.ap.mission.current == 0
+
+
+def test_given_a_new_mission_while_flying_one_then_the_vehicle_flies_the_new_one_from_its_start():
+    lp = converged()
+    _flying_to_item_1(lp)
+    lp.ap.set_mission([item_at(lp, 0, -10.0, 0.0, 5.0), item_at(lp, 1, -10.0, 10.0, 5.0)])
+    assert lp.ap.cmd.state is State.MISSION and lp.ap.mission.current == 0
+    assert lp.run(40, lambda l: l.ap.mission.current == 1)  # item 0 of the new mission reached
+    assert lp.run(40, lambda l: l.ap.mission.complete)
+    lp.run(5.0)
+    assert math.dist(lp.quad.pos[:2], (-10.0, 10.0)) < 0.6 and lp.ap.mission.reached[-2:] == [0, 1]
+
+
+@pytest.mark.parametrize("new", ["empty", "outside"])
+def test_given_a_new_mission_it_cannot_fly_while_flying_one_then_it_holds_and_says_why(new):
+    lp = converged()
+    _flying_to_item_1(lp)
+    lp.ap.cmd.events.clear()
+    lp.ap.set_mission([] if new == "empty" else [item_at(lp, 0, 0.0, 300.0, 5.0)])
+    assert lp.ap.cmd.state is State.HOLD
+    texts = [t for _, t in lp.ap.cmd.events]
+    assert any("new mission not flown" in t and ("no mission" if new == "empty" else "geofence") in t
+               for t in texts), texts
 
 
 # -- the MAVLink protocol ---------------------------------------------------------------------------
