@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import queue
 import threading
 import time
@@ -37,6 +38,7 @@ class ZenohMavClient:
         self._cond = threading.Condition()
         self.last: dict[str, object] = {}
         self.recent: deque = deque(maxlen=keep)
+        self.received = 0  # messages received so far (``mark``)
         self.counts: dict[str, int] = {}
         self._on_message = on_message
         self._taps: list[tuple[frozenset, queue.Queue]] = []
@@ -60,6 +62,7 @@ class ZenohMavClient:
                 self.last[t] = m
                 self.counts[t] = self.counts.get(t, 0) + 1
                 self.recent.append((now, m))
+            self.received += len(msgs)
             self._cond.notify_all()
 
     def send(self, msg) -> None:
@@ -84,18 +87,32 @@ class ZenohMavClient:
                 self._cond.wait(left)
             return True
 
-    def wait_message(self, msg_type: str, timeout_s: float = 10.0, where: Callable | None = None):
-        """Wait for the next message of ``msg_type`` (arriving after this call) matching ``where``."""
-        start = self.counts.get(msg_type, 0)
+    def mark(self) -> int:
+        """A point in the stream of received messages, for ``wait_message(since=...)``: take it before
+        sending a request so that an answer arriving before the wait is not missed."""
+        with self._cond:
+            return self.received
+
+    def wait_message(self, msg_type: str, timeout_s: float = 10.0, where: Callable | None = None,
+                     since: int | None = None):
+        """The first message of ``msg_type`` matching ``where`` received after ``since`` (a ``mark()``;
+        default: this call). Every message is looked at, not only the latest of its type; one that
+        is no longer among the ``keep`` most recent counts as missed."""
+        with self._cond:
+            seen = self.received if since is None else since
         found = []
 
         def ok(c):
-            if c.counts.get(msg_type, 0) <= start:
+            nonlocal seen
+            new = c.received - seen
+            if new <= 0:
                 return False
-            m = c.last[msg_type]
-            if where is None or where(m):
-                found.append(m)
-                return True
+            tail = list(itertools.islice(reversed(c.recent), min(new, len(c.recent))))[::-1]
+            seen = c.received
+            for _, m in tail:
+                if m.get_type() == msg_type and (where is None or where(m)):
+                    found.append(m)
+                    return True
             return False
 
         return found[0] if self.wait_for(ok, timeout_s) else None

@@ -33,8 +33,9 @@ def test_given_real_physics_when_flying_a_mission_then_returns_lands_disarms_and
                 time.sleep(0.1)
             armed = False
             while not armed and time.monotonic() < deadline:
+                mark = client.mark()
                 client.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-                ack = client.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == 400)
+                ack = client.wait_message("COMMAND_ACK", 1.0, where=lambda m: m.command == 400, since=mark)
                 armed = ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
                 time.sleep(0.2)
             assert armed

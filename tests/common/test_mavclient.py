@@ -60,3 +60,44 @@ def test_a_statustext_longer_than_50_bytes_goes_in_chunks_and_is_put_back_togeth
     # a lost middle chunk is marked, and a text never finished does not pile up
     lossy = gcs.parse(vehicle.statustext("y" * 120))
     assert asm.feed(lossy[0]) is None and asm.feed(lossy[2]) == "y" * 50 + "[...]" + "y" * 20
+
+
+def test_wait_message_sees_an_answer_that_came_before_the_wait_and_one_that_is_not_the_last_of_its_type():
+    ep = f"tcp/127.0.0.1:{procs.free_port()}"
+    vehicle = ZenohSettings(mode="peer", listen=[ep], connect=[]).open()
+    gcs = ZenohSettings(mode="peer", connect=[ep], connect_timeout_ms=-1).open()
+    try:
+        out = vehicle.declare_publisher(keys.uav_key(RUN, 0, "mavlink_out"))
+        ap = MavEndpoint(1, 1)
+        answered = threading.Event()
+
+        def on_in(sample):  # answers every COMMAND_LONG with its ACK, then an ACK of another command
+            for m in ap.parse(sample.payload.to_bytes()):
+                if m.get_type() == "COMMAND_LONG":
+                    out.put(ap.pack(mavlink.MAVLink_command_ack_message(m.command, 0, 0, 0, 255, 191))
+                            + ap.pack(mavlink.MAVLink_command_ack_message(m.command + 1, 0, 0, 0, 255, 191)))
+                    answered.set()
+        sub = vehicle.declare_subscriber(keys.uav_key(RUN, 0, "mavlink_in"), on_in)
+        client = ZenohMavClient(gcs, RUN, 0, system_id=255, component_id=191)
+        try:
+            seen = None
+            for _ in range(50):  # until the subscriber is matched: the first sends may go nowhere
+                mark = client.mark()
+                client.command_long(mavlink.MAV_CMD_NAV_LAND)
+                if answered.wait(0.2):
+                    # the answer may already be here: waiting from the mark still finds it, and the ACK
+                    # of MAV_CMD_NAV_LAND although a later ACK of another command came in the same sample
+                    seen = client.wait_message("COMMAND_ACK", 5.0, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND,
+                                               since=mark)
+                    break
+            assert seen is not None and seen.command == mavlink.MAV_CMD_NAV_LAND
+            client.wait_for(lambda c: c.counts.get("COMMAND_ACK", 0) >= 2, 5.0)
+            # without the mark, a wait started after the answer does not see it
+            assert client.wait_message("COMMAND_ACK", 0.3, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND) is None
+        finally:
+            client.close()
+            sub.undeclare()
+            out.undeclare()
+    finally:
+        gcs.close()
+        vehicle.close()

@@ -62,12 +62,15 @@ def test_real_autopilots_obey_the_monitors_land_command(tmp_path):
         clients = [ZenohMavClient(session, RUN, i) for i in range(2)]
 
         def arm_and_takeoff(c):
+            mark = c.mark()
             c.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-            ack = c.wait_message("COMMAND_ACK", 2.0, lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+            ack = c.wait_message("COMMAND_ACK", 2.0, lambda m: m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                 since=mark)
             if ack is None or ack.result != mavlink.MAV_RESULT_ACCEPTED:
                 return False
+            mark = c.mark()
             c.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, *([float("nan")] * 6), 10.0)
-            ack = c.wait_message("COMMAND_ACK", 2.0, lambda m: m.command == mavlink.MAV_CMD_NAV_TAKEOFF)
+            ack = c.wait_message("COMMAND_ACK", 2.0, lambda m: m.command == mavlink.MAV_CMD_NAV_TAKEOFF, since=mark)
             return ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
 
         for c in clients:
