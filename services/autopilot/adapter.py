@@ -27,7 +27,7 @@ from services.autopilot.core import Autopilot
 from services.autopilot.mavlink_iface import MavlinkInterface
 from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
-from services.common import codec, keys
+from services.common import codec, keys, messages
 from services.autopilot import fence, storage
 from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, VehicleFence
 
@@ -340,7 +340,7 @@ class AutopilotAdapter:
             res, reason = self.ap.estop(cmd.behaviour)
             out = self.iface.drain_events()
         log.warning("e-stop %s (%s): %s %s", cmd.request_id, cmd.reason, cmd.behaviour, res.name)
-        ack = EstopAck(run_id=self.run, request_id=cmd.request_id, source=f"autopilot-{vid}",
+        ack = EstopAck(run_id=self.run, request_id=cmd.request_id, source=messages.estop_autopilot_source(vid),
                        t_wall_s=time.time(), uav_id=vid)
         try:
             self._ack_pub.put(codec.encode(ack))

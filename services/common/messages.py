@@ -112,6 +112,22 @@ class EstopCommand(Message):
     reason: str = ""
 
 
+ESTOP_PHYSICS_SOURCE = "physics"  # EstopAck.source of the physics server
+
+
+def estop_autopilot_source(uav_id: int) -> str:
+    """EstopAck.source of vehicle ``uav_id``'s autopilot."""
+    return f"autopilot-{uav_id}"
+
+
+def estop_expected_sources(uav_ids, pause_physics: bool) -> set[str]:
+    """Who acknowledges an e-stop of ``uav_ids``: their autopilots, and physics if it pauses."""
+    out = {estop_autopilot_source(i) for i in uav_ids}
+    if pause_physics:
+        out.add(ESTOP_PHYSICS_SOURCE)
+    return out
+
+
 @dataclass
 class EstopAck(Message):
     """One service's acknowledgement of an e-stop (``source`` is e.g. autopilot-0 or physics)."""

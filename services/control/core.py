@@ -23,7 +23,7 @@ import time as _time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from services.common import keys
+from services.common import keys, messages
 from services.common.codec import encode
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyEvent, WorldState)
@@ -38,7 +38,7 @@ END_DURATION = "duration_elapsed"
 END_REQUEST = "stop_requested"
 END_SHUTDOWN = "control_shutdown"
 
-PHYSICS_SOURCE = "physics"
+PHYSICS_SOURCE = messages.ESTOP_PHYSICS_SOURCE
 ABORTED = "aborted"  # the policy's phase after an e-stop
 
 
@@ -54,8 +54,7 @@ class BadState(RuntimeError):
     pass
 
 
-def autopilot_source(uav_id: int) -> str:
-    return f"autopilot-{uav_id}"
+autopilot_source = messages.estop_autopilot_source
 
 
 def jsonable(value: Any) -> Any:
@@ -120,11 +119,7 @@ class EstopCollector:
             t_wall_s=self.command.t_wall_s)
 
 
-def expected_sources(uav_ids: list[int], pause_physics: bool) -> set[str]:
-    out = {autopilot_source(i) for i in uav_ids}
-    if pause_physics:
-        out.add(PHYSICS_SOURCE)
-    return out
+expected_sources = messages.estop_expected_sources
 
 
 def expected_from_liveliness(alive_keys: set[str], pause_physics: bool) -> set[str]:

@@ -20,7 +20,7 @@ import time
 import msgpack
 import zenoh
 
-from services.common import keys, runtime
+from services.common import keys, messages, runtime
 from services.common.codec import Rejects, decode, encode
 from services.common.messages import EstopAck, EstopCommand, PhysicsReply, PhysicsStatus, RunAnnounce
 from services.common.zenoh_settings import ZenohSettings
@@ -68,8 +68,8 @@ class _Acker:
         cmd = self._rejects.decode(EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
         if cmd is None:
             return
-        targeted = not cmd.uav_ids or self.uav_id in cmd.uav_ids or self.source == "physics"
-        if self.source == "physics" and not cmd.pause_physics:
+        targeted = not cmd.uav_ids or self.uav_id in cmd.uav_ids or self.source == messages.ESTOP_PHYSICS_SOURCE
+        if self.source == messages.ESTOP_PHYSICS_SOURCE and not cmd.pause_physics:
             targeted = False
         self._record.append((self.source, cmd))
         if not (self.enabled and targeted):
@@ -101,8 +101,8 @@ class StandIn:
         self._bound = threading.Condition()
         self._decl: list = []
         self._tokens: list = []
-        self.ackers = [_Acker(session, f"autopilot-{i}", i, self.rejects, self.estops) for i in range(drones)]
-        self.physics = _Acker(session, "physics", -1, self.rejects, self.estops) if physics else None
+        self.ackers = [_Acker(session, messages.estop_autopilot_source(i), i, self.rejects, self.estops) for i in range(drones)]
+        self.physics = _Acker(session, messages.ESTOP_PHYSICS_SOURCE, -1, self.rejects, self.estops) if physics else None
         for a in self.all_ackers():
             a.enabled = a.source not in (silent or set())
         if physics:

@@ -370,7 +370,7 @@ class PhysicsAdapter:
         log.warning("run %s: e-stop %s (%s): physics paused", run.spec.run_id, msg.request_id, msg.reason)
         with contextlib.suppress(Exception):  # the run may be ending concurrently
             run.ack_pub.put(codec.encode(messages.EstopAck(run_id=run.spec.run_id, request_id=msg.request_id,
-                                                       source="physics", t_wall_s=time.time())))
+                                                       source=messages.ESTOP_PHYSICS_SOURCE, t_wall_s=time.time())))
 
     def _on_query(self, verb: str, query: zenoh.Query) -> None:
         try:

@@ -25,7 +25,7 @@ from contextlib import suppress
 
 import zenoh
 
-from services.common import codec, keys
+from services.common import codec, keys, messages
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyMetrics, SafetyStatus, VehicleFence, WorldState)
@@ -330,7 +330,7 @@ class SafetyAdapter:
             cmd = EstopCommand(run_id=self.run, request_id=req, t_wall_s=time.time(), uav_ids=[],
                                behaviour=act.behaviour, pause_physics=act.pause_physics, reason=act.reason)
             log.warning("E-STOP %s (%s, pause_physics=%s): %s", req, act.behaviour, act.pause_physics, act.reason)
-            expected = {f"autopilot-{u}" for u in self._mavlink_in} | ({"physics"} if act.pause_physics else set())
+            expected = messages.estop_expected_sources(self._mavlink_in, act.pause_physics)
             self._estops_pending[req] = [0, time.monotonic(), codec.encode(cmd), expected]
             self._retry_commands(time.monotonic())
             return
