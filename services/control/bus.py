@@ -145,11 +145,7 @@ class ControlBus:
         with self._lock:
             self._closing = True
             active = self.book.active()
-            if active is not None and active.state == core.STARTING:
-                self.book.request_stop(active.run_id, core.END_SHUTDOWN)  # start_run stops it
-                self._settled.wait_for(lambda: active.state not in core.ACTIVE_STATES, self._start_bound_s())
-        active = self.book.active()
-        if active is not None and active.state == core.RUNNING:
+        if active is not None:  # running: stopped now; still starting: stopped by start_run, waited for
             self.stop_run(active.run_id, core.END_SHUTDOWN, timeout_s=SHUTDOWN_STOP_TIMEOUT_S)
         with self._lock:
             self._closed = True
