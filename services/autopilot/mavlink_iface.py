@@ -16,6 +16,7 @@ import logging
 import math
 
 from services.autopilot import fastmav
+from services.autopilot import mission as mis
 from services.autopilot.commander import Result, State
 from services.autopilot.control import Setpoint
 from services.autopilot.core import SIM_RESTART_US, Autopilot
@@ -460,9 +461,9 @@ class MavlinkInterface:
         if not est.origin_set:
             return Result.DENIED, "reposition: no position estimate"
         if frame is None or frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
-            d = est.origin_alt_m - p[6] if p[6] == p[6] else NAN
+            d = mis.local_down(p[6], False, est.origin_alt_m, ap.home[2])
         elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            d = ap.home[2] - p[6] if p[6] == p[6] else NAN
+            d = mis.local_down(p[6], True, est.origin_alt_m, ap.home[2])
         else:
             return Result.UNSUPPORTED, f"reposition: frame {frame} not supported (global frames)"
         lat, lon = p[4], p[5]
@@ -702,7 +703,7 @@ class MavlinkInterface:
             self._reject_sp("give lat and lon together", out)
             return
         if not tm & TM_Z:
-            d = est.origin_alt_m - m.alt if frame == mavlink.MAV_FRAME_GLOBAL_INT else ap.home[2] - m.alt
+            d = mis.local_down(m.alt, frame == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, est.origin_alt_m, ap.home[2])
         sp = setpoint_from_mavlink(m, (n, e, d))
         if sp is None:
             self._reject_sp("force setpoints (type_mask bit 512) are not supported", out)

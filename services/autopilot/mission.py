@@ -246,8 +246,11 @@ def local_target(item: MissionItem, origin_lat_deg: float, origin_lon_deg: float
                  home_z_m: float) -> tuple[float, float, float]:
     """The item's position in the vehicle's local NED frame (origin at the estimator's GPS origin)."""
     n, e = ned_from_gps(item.lat_deg, item.lon_deg, origin_lat_deg, origin_lon_deg)
-    if item.frame in RELATIVE_FRAMES:
-        d = home_z_m - item.z
-    else:
-        d = origin_alt_m - item.z
-    return (n, e, d)
+    return (n, e, local_down(item.z, item.frame in RELATIVE_FRAMES, origin_alt_m, home_z_m))
+
+
+def local_down(alt_m: float, above_home: bool, origin_alt_m: float, home_z_m: float) -> float:
+    """Local NED down (m) of an altitude: AMSL, or above home (``above_home``: the GLOBAL_RELATIVE_ALT
+    frames). The local frame's origin is the estimator's GPS origin at ``origin_alt_m`` AMSL; home is at
+    local down ``home_z_m``. NaN stays NaN (not given)."""
+    return (home_z_m if above_home else origin_alt_m) - alt_m
