@@ -125,7 +125,7 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise DecodeError(f"not msgpack: {exc}") from None
+        raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}") from None
     return _from_wire(cls, obj, cls.__name__)
 
 

@@ -155,11 +155,29 @@ def _compile_message(cls: type[Message]) -> Check:
     return check_message
 
 
+def _has_own_check(tp, seen: set | None = None) -> bool:
+    """Whether ``tp`` or a message type inside it has its own ``Message.check`` (value rules beyond the
+    field types, e.g. VehicleFence's shapes)."""
+    seen = set() if seen is None else seen
+    if tp in seen:
+        return False
+    seen.add(tp)
+    if isinstance(tp, type) and issubclass(tp, Message):
+        if tp.check is not Message.check:
+            return True
+        hints = typing.get_type_hints(tp)
+        return any(_has_own_check(hints[f.name], seen) for f in dataclasses.fields(tp))
+    return any(_has_own_check(a, seen) for a in typing.get_args(tp))
+
+
 @lru_cache(maxsize=None)
 def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, float | None]]:
-    """``fn(payload) -> (json bytes, t_sim_s or None)``; raises ``TranscodeError`` with the reason."""
+    """``fn(payload) -> (json bytes, t_sim_s or None)``; raises ``TranscodeError`` with the reason. A class
+    with value rules of its own (``check``) is also decoded by ``codec.decode`` for its verdict: those
+    messages are rare (announcements, fences), and the rules are then kept in one place."""
     check = _compile_message(cls)
     root = cls.__name__
+    own_check = _has_own_check(cls)
 
     def transcode(payload: bytes) -> tuple[bytes, float | None]:
         if len(payload) > codec.MAX_PAYLOAD_BYTES:
@@ -167,11 +185,16 @@ def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, flo
         try:
             obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several unrelated types
-            raise TranscodeError(f"not msgpack: {exc}") from None
+            raise TranscodeError(f"not msgpack: {type(exc).__name__}: {exc}") from None
         try:
             out = check(obj)
         except _Bad as bad:
             raise TranscodeError(f"{root}{bad.path}: {bad.reason}") from None
+        if own_check:
+            try:
+                codec.decode(cls, payload)
+            except codec.DecodeError as exc:
+                raise TranscodeError(str(exc)) from None
         return _dumps(out).encode(), out.get("t_sim_s")
 
     return transcode

@@ -120,7 +120,7 @@ def test_string_keyed_maps_round_trip_and_bad_ones_name_the_field():
     wire = msgpack.unpackb(codec.encode(st), raw=False)
     with pytest.raises(codec.DecodeError, match=r"PhysicsStatus.rejects_by_key\['k'\]: expected an integer"):
         codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": {"k": "two"}}))
-    with pytest.raises(codec.DecodeError, match="not msgpack: int is not allowed for map key"):
+    with pytest.raises(codec.DecodeError, match="not msgpack: ValueError: int is not allowed for map key"):
         codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": {3: 1}}))  # strict_map_key
     with pytest.raises(codec.DecodeError, match="PhysicsStatus.rejects_by_key: expected a map"):
         codec.decode(PhysicsStatus, msgpack.packb({**wire, "rejects_by_key": [1]}))

@@ -11,7 +11,8 @@ import msgpack
 import pytest
 
 from services.common import codec
-from services.common.messages import ALL_MESSAGES, Clock, SafetyEvent, WorldState
+from services.common.messages import (ALL_MESSAGES, Clock, FenceShape, RunAnnounce, SafetyEvent, VehicleFence,
+                                      WorldState)
 from services.recorder import channels, synthetic
 from services.recorder.transcode import TranscodeError, compile_transcoder
 
@@ -54,6 +55,11 @@ SAMPLES = {
     "WorldState": lambda: synthetic.world_state("r", 3),
     "Clock": lambda: synthetic.clock("r", 7),
     "SafetyEvent": lambda: synthetic.safety_event_nan("r"),
+    # classes with value rules of their own (Message.check), nested ones too
+    "VehicleFence": lambda: VehicleFence("r", 2, [
+        FenceShape("inclusion", 0, [(47.39, 8.54), (47.40, 8.54), (47.40, 8.55), (47.39, 8.55)]),
+        FenceShape("exclusion", 4, [(47.395, 8.545)], 12.5)], [7]),
+    "RunAnnounce": lambda: RunAnnounce("r", "running", '{"drones": 3}', 1.7e9),
 }
 
 
