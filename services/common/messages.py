@@ -298,13 +298,16 @@ class RecordedFile(Message):
     path: str
 
 
+RECORDER_STATES = ("recording", "idle", "failed")  # RecorderStatus.state
+
+
 @dataclass
 class RecorderStatus(Message):
     """The recorder's answer to ``@ctl/recorder/status``. ``channels``: per key, the counts ``received``,
     ``written``, ``rejected``, ``dropped`` (received = written + rejected + dropped) and, for MAVLink
     keys, ``seq_gaps`` (frames missing before the recorder); ``totals``: the same summed over keys."""
 
-    state: str  # "recording" | "idle"
+    state: str  # "recording" | "idle" | "failed" (the run's file could not be written: see errors)
     queue_depth: int
     queue_max: int
     run_id: str = ""  # the run being recorded ("" when idle)
@@ -314,12 +317,13 @@ class RecorderStatus(Message):
     dropped_total: int = 0
     late_total: int = 0
     errors: list[str] = field(default_factory=list)  # the last 5 writer errors
+    lost_total: int = 0  # messages of a run whose file had failed: received, not written
     closed_files: list[RecordedFile] = field(default_factory=list)  # the last 20
     subscribed_run: str = ""  # the run whose keys the recorder subscribes to
     rejected_announces: int = 0
 
     def check(self) -> str:
-        return "" if self.state in ("recording", "idle") else f"state {self.state!r} is not recording or idle"
+        return "" if self.state in RECORDER_STATES else f"state {self.state!r} is not one of {RECORDER_STATES}"
 
 
 @dataclass

@@ -22,8 +22,9 @@ def setup_logging(level: str | None = None) -> None:
 
 
 def shutdown_event() -> threading.Event:
-    """An event set on SIGINT or SIGTERM (call from the main thread); its ``signum`` is the first signal's
-    number (0 before one). The handlers raise nothing: code checks the event at safe points."""
+    """An event set on SIGINT, SIGTERM or SIGHUP (the terminal or ssh session closed; call from the main
+    thread); its ``signum`` is the first signal's number (0 before one). The handlers raise nothing:
+    code checks the event at safe points."""
     stop = threading.Event()
     stop.signum = 0
 
@@ -34,6 +35,7 @@ def shutdown_event() -> threading.Event:
 
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
+    signal.signal(signal.SIGHUP, _handler)
     return stop
 
 

@@ -18,7 +18,7 @@ from typing import Callable
 
 from services.common.messages import RecordedFile, RecorderStatus
 from services.recorder.channels import SeqTracker, spec_for_key
-from services.recorder.writer import TOTAL_FIELDS, McapRecording, count_table
+from services.recorder.writer import TOTAL_FIELDS, McapRecording, RecordingFailed, count_table
 
 log = logging.getLogger("skylane.recorder")
 
@@ -27,6 +27,7 @@ DEFAULT_QUEUE_MESSAGES = 200_000
 # (a context switch) per batch instead of one per message at the nominal 2 kHz of a 3-drone run.
 WAKE_BATCH = 256
 WRITER_PERIOD_S = 0.05
+FLUSH_PERIOD_S = 2.0  # the chunk in progress is written out this often: what a crash can lose
 
 
 class Sink:
@@ -77,7 +78,8 @@ OpenFn = Callable[[str, "str | None"], McapRecording]
 class Pipeline:
     """The queue and the writer thread. ``open_recording(run_id, scenario_json)`` makes a recording."""
 
-    def __init__(self, open_recording: OpenFn, max_messages: int = DEFAULT_QUEUE_MESSAGES):
+    def __init__(self, open_recording: OpenFn, max_messages: int = DEFAULT_QUEUE_MESSAGES,
+                 flush_period_s: float = FLUSH_PERIOD_S):
         if not isinstance(max_messages, int) or max_messages < 1:
             raise ValueError(f"queue_messages: {max_messages!r} must be an integer >= 1")
         self.max_messages = max_messages
@@ -89,6 +91,10 @@ class Pipeline:
         self._stopping = False
         self.dropped_total = 0
         self.late_total = 0  # messages of a run whose file was already closed
+        self.lost_total = 0  # messages of a run whose file had failed
+        self.flush_period_s = flush_period_s
+        self._flushed_at = time.monotonic()
+        self._dirty = False  # written since the last flush
         self.errors: list[str] = []
         self.closed_files: list[ClosedFile] = []
         self._current: McapRecording | None = None
@@ -122,7 +128,8 @@ class Pipeline:
         self._control(("stop",))
         self._thread.join(timeout_s)
         if self._thread.is_alive():
-            log.error("writer thread did not finish within %.0f s", timeout_s)
+            self._error(f"the writer thread did not finish within {timeout_s:g} s: the last file is left "
+                        "unfinished (.part)")
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait until the queue is empty (tests, benchmarks)."""
@@ -146,8 +153,9 @@ class Pipeline:
             gaps = sink.seq_gaps() if sink else {}
         table = count_table(dict(rec.counts) if rec else {}, received, dropped, gaps) if (rec or sink) else {}
         totals = {name: sum(row.get(name, 0) for row in table.values()) for name in TOTAL_FIELDS}
+        state = "idle" if rec is None else "failed" if rec.failed else "recording"
         return RecorderStatus(
-            state="recording" if rec is not None else "idle", queue_depth=depth, queue_max=self.max_messages,
+            state=state, queue_depth=depth, queue_max=self.max_messages, lost_total=self.lost_total,
             run_id=rec.run_id if rec else "", file=str(rec.part_path) if rec else "", totals=totals,
             channels=table, dropped_total=self.dropped_total, late_total=self.late_total,
             errors=list(self.errors[-5:]),
@@ -161,6 +169,8 @@ class Pipeline:
                     self._writer_waiting = True
                     self._cond.notify_all()  # wakes wait_idle
                     while not self._queue:  # woken by a full batch or a control item, else it looks
+                        if self._dirty and time.monotonic() - self._flushed_at >= self.flush_period_s:
+                            break  # a quiet run's last messages go out too
                         self._cond.wait(WRITER_PERIOD_S)
                 self._writer_waiting = False
                 batch, self._queue = self._queue, collections.deque()
@@ -172,11 +182,29 @@ class Pipeline:
                     return
                 try:
                     self._handle(item)
-                except Exception as exc:  # a disk error must not kill the recorder silently
-                    msg = f"{type(exc).__name__}: {exc}"
-                    if len(self.errors) < 1000:
-                        self.errors.append(msg)
-                    log.exception("writer error")
+                except RecordingFailed as exc:  # the run's file is given up; the recorder goes on
+                    self._error(f"recording failed: {exc}")
+                except Exception as exc:  # a bug must not kill the recorder silently
+                    self._error(f"{type(exc).__name__}: {exc}", exc_info=True)
+            self._maybe_flush()
+
+    def _error(self, msg: str, exc_info: bool = False) -> None:
+        with self._cond:
+            if len(self.errors) < 1000:
+                self.errors.append(msg)
+        log.error("%s", msg, exc_info=exc_info)
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if not self._dirty or now - self._flushed_at < self.flush_period_s:
+            return
+        self._flushed_at, self._dirty = now, False
+        rec = self._current
+        if rec is not None:
+            try:
+                rec.flush()
+            except RecordingFailed as exc:
+                self._error(f"recording failed: {exc}")
 
     def _handle(self, item: tuple) -> None:
         head = item[0]
@@ -185,7 +213,11 @@ class Pipeline:
             if sink is not self._current_sink or self._current is None:
                 self.late_total += 1
                 return
+            if self._current.failed:
+                self.lost_total += 1
+                return
             self._current.write(key, payload, t_ns)
+            self._dirty = True
         elif head == "open":
             self._close_current()
             sink, scenario_json = item[1], item[2]
@@ -208,7 +240,13 @@ class Pipeline:
             received = dict(sink.received) if sink else {}
             dropped = dict(sink.dropped) if sink else {}
             gaps = sink.seq_gaps() if sink else {}
-        path = rec.close(received, dropped, gaps)
+        try:
+            path = rec.close(received, dropped, gaps)
+        except RecordingFailed as exc:  # the .part is left as it is; the next run gets its own file
+            with self._cond:
+                self._current, self._current_sink = None, None
+            self._error(f"recording of run {rec.run_id} not finished: {exc}")
+            return
         counts = count_table(rec.counts, received, dropped, gaps)
         with self._cond:  # status shows "idle" only once the file is complete and listed
             self.closed_files.append(ClosedFile(rec.run_id, str(path), counts))

@@ -9,12 +9,19 @@ Layout of a file (``<run_id>.mcap``, written as ``<run_id>.mcap.part`` and renam
   ``expected``): nothing published is silently lost, and replay skips those channels;
 * metadata ``skylane`` (version, run_id, start time), ``scenario`` (``scenario_json``, when known)
   and, last, ``counts`` (totals, plus one JSON entry per topic: received/written/rejected/dropped);
-* log time = receive wall time (ns); publish time = sim time for messages with ``t_sim_s``,
-  else the log time.
+* log time = receive wall time (ns). Publish time: on the channels of message classes with a
+  ``t_sim_s`` field (channel metadata ``publish_time: t_sim_s``) the sim time, a message without a
+  valid one taking the channel's last sim time (0 at first), so one channel never mixes time bases;
+  on the others (``publish_time: log_time``) the log time.
+* the writer can be flushed (``flush``: the chunk in progress is finished and written): the pipeline
+  does it every few seconds, so a crash loses only what came since.
+* a write or close that fails (disk full, file gone) leaves the recording ``failed`` with the reason:
+  the ``.part`` file is kept as it is (readable up to its last whole chunk) and nothing more is written.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -62,6 +69,10 @@ class WriterSettings:
             raise ValueError(f"chunk_bytes: {self.chunk_bytes!r} must be an integer >= 1024")
 
 
+class RecordingFailed(RuntimeError):
+    """The file could not be written (the recording is ``failed``); ``str(err)`` is the reason."""
+
+
 @dataclass
 class ChannelCounts:
     written: int = 0
@@ -77,6 +88,8 @@ class _Channel:
     transcode: Callable[[bytes], tuple[bytes, float | None]] | None = None
     mavlink: bool = False
     sequence: int = 0
+    sim_publish: bool = False  # publish time = t_sim_s
+    last_publish_ns: int = 0
 
 
 def final_path_for(out_dir: Path, run_id: str) -> Path:
@@ -106,6 +119,7 @@ class McapRecording:
         self._schemas: dict[str, int] = {}
         self._scenario_written = False
         self.closed = False
+        self.failed = ""  # why the file could not be written (then nothing more is)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part_path, "wb")
         self._writer = Writer(self._file, chunk_size=self.settings.chunk_bytes,
@@ -124,9 +138,12 @@ class McapRecording:
     # -- metadata --------------------------------------------------------------------------------
     def set_scenario(self, scenario_json: str) -> bool:
         """Add the ``scenario`` metadata record once; returns False if it was already written."""
-        if self._scenario_written or not scenario_json:
+        if self._scenario_written or not scenario_json or self.failed:
             return False
-        self._writer.add_metadata("scenario", {"scenario_json": scenario_json})
+        try:
+            self._writer.add_metadata("scenario", {"scenario_json": scenario_json})
+        except (OSError, ValueError) as exc:
+            raise self._broken(exc) from exc
         self._scenario_written = True
         return True
 
@@ -142,9 +159,11 @@ class McapRecording:
         ch = self._channels.get(key)
         if ch is None:
             spec = channels.spec_for_key(key)
+            sim_publish = spec.kind == "json" and any(f.name == "t_sim_s" for f in dataclasses.fields(spec.cls))
             if spec.kind == "json":
                 cid = self._writer.register_channel(key, channels.JSON_ENCODING, self._schema_id(spec.cls),
-                                                    {"skylane_wire": "msgpack"})
+                                                    {"skylane_wire": "msgpack",
+                                                     "publish_time": "t_sim_s" if sim_publish else "log_time"})
             elif spec.kind == "mavlink":
                 cid = self._writer.register_channel(key, channels.MAVLINK_ENCODING, 0,
                                                     dict(channels.MAVLINK_CHANNEL_METADATA))
@@ -153,7 +172,7 @@ class McapRecording:
             counts = self.counts[key] = ChannelCounts()
             ch = self._channels[key] = _Channel(cid, spec, counts,
                                                 compile_transcoder(spec.cls) if spec.kind == "json" else None,
-                                                spec.kind == "mavlink")
+                                                spec.kind == "mavlink", sim_publish=sim_publish)
         return ch
 
     def _invalid_channel(self, key: str, spec: ChannelSpec) -> int:
@@ -168,8 +187,14 @@ class McapRecording:
     # -- messages --------------------------------------------------------------------------------
     def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
-        if self.closed:
-            raise RuntimeError(f"recording {self.path} is closed")
+        if self.closed or self.failed:
+            raise RuntimeError(f"recording {self.path} is {'closed' if self.closed else 'failed'}")
+        try:
+            return self._write(key, payload, log_time_ns)
+        except (OSError, ValueError) as exc:  # ValueError: the file was closed under us
+            raise self._broken(exc) from exc
+
+    def _write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         ch = self._channels.get(key) or self._channel(key)
         counts = ch.counts
         if ch.transcode is not None:  # typed msgpack channel -> JSON
@@ -177,9 +202,12 @@ class McapRecording:
                 data, t_sim_s = ch.transcode(payload)
             except TranscodeError as exc:
                 return self._reject(key, ch, payload, log_time_ns, str(exc))
-            publish_ns = log_time_ns
-            if type(t_sim_s) is float and 0.0 <= t_sim_s < MAX_SIM_TIME_S:
-                publish_ns = int(t_sim_s * 1e9)
+            if not ch.sim_publish:
+                publish_ns = log_time_ns
+            elif type(t_sim_s) is float and 0.0 <= t_sim_s < MAX_SIM_TIME_S:
+                publish_ns = ch.last_publish_ns = int(t_sim_s * 1e9)
+            else:
+                publish_ns = ch.last_publish_ns
             self._add(ch.id, log_time_ns, data, publish_ns, ch.sequence)
         else:
             if ch.mavlink and (len(payload) < channels.MAVLINK2_MIN_FRAME or payload[0] != channels.MAVLINK2_STX):
@@ -198,21 +226,46 @@ class McapRecording:
                                  counts.rejected - 1)
         return False
 
-    # -- close -----------------------------------------------------------------------------------
+    def _broken(self, exc: BaseException) -> RecordingFailed:
+        """The file cannot be written: keep the ``.part`` as it is, write nothing more."""
+        self.failed = f"{self.part_path}: {type(exc).__name__}: {exc}"
+        try:
+            self._file.close()
+        except Exception:  # the close flushes the same buffer that just failed
+            pass
+        return RecordingFailed(self.failed)
+
+    # -- flush and close ---------------------------------------------------------------------------
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand everything to the OS (no fsync): what a crash loses is
+        what came after. Raises ``RecordingFailed``."""
+        if self.closed or self.failed:
+            return
+        try:
+            self._writer.flush()
+        except (OSError, ValueError) as exc:
+            raise self._broken(exc) from exc
+
     def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None,
               seq_gaps: dict[str, int] | None = None) -> Path:
-        """Write the ``counts`` metadata, finish the MCAP (summary, footer) and rename ``.part`` away."""
+        """Write the ``counts`` metadata, finish the MCAP (summary, footer) and rename ``.part`` away.
+        Raises ``RecordingFailed`` (the ``.part`` is left) if the file cannot be written."""
         if self.closed:
             return self.path
+        if self.failed:
+            raise RecordingFailed(self.failed)
         table = count_table(self.counts, received or {}, dropped or {}, seq_gaps)
         record = {f"total_{name}": str(sum(row.get(name, 0) for row in table.values())) for name in TOTAL_FIELDS}
         record.update({key: json.dumps(row, separators=(",", ":")) for key, row in table.items()})
-        self._writer.add_metadata("counts", record)
-        self._writer.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        os.replace(self.part_path, self.path)
+        try:
+            self._writer.add_metadata("counts", record)
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.replace(self.part_path, self.path)
+        except (OSError, ValueError) as exc:
+            raise self._broken(exc) from exc
         self.closed = True
         return self.path
 

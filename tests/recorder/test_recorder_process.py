@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import threading
 import time
 
@@ -274,3 +275,24 @@ def test_recorder_with_a_tiny_queue_drops_counts_and_still_closes_a_valid_file(h
     assert row["received"] == n and row["written"] + row["dropped"] == n and row["rejected"] == 0
     assert row["dropped"] > 0  # a burst into a 1-slot queue
     assert len(msgs) == row["written"]
+
+
+def test_sighup_closes_the_recording_cleanly(hub, session, tmp_path):
+    """A closed terminal or ssh session (SIGHUP) ends the recorder as SIGINT does: the file is finished."""
+    s, watch = session
+    run = "hup1"
+    proc = _start_recorder(hub, tmp_path, run)
+    try:
+        assert watch.wait_for({RECORDER_TOKEN}, 30), "recorder never came up"
+        key = keys.run_key(run, "clock")
+        pub = _matched_publisher(s, key)
+        for i in range(20):
+            pub.put(codec.encode(synthetic.clock(run, i)))
+        _wait(lambda: _status(s).totals.get("written") == 20, what="recorder to write all")
+        proc.proc.send_signal(signal.SIGHUP)
+        rc = proc.proc.wait(30)
+    finally:
+        proc.stop()
+    assert rc == 0
+    msgs, meta = _messages(tmp_path / "out" / f"{run}.mcap")
+    assert len(msgs) == 20 and meta["counts"]["total_written"] == "20"

@@ -15,7 +15,7 @@ from services.common import codec, keys
 from services.common.messages import ALL_MESSAGES, Clock
 from services.recorder import channels, synthetic
 from services.recorder.pipeline import Pipeline, open_in_dir
-from services.recorder.writer import McapRecording, WriterSettings, final_path_for
+from services.recorder.writer import McapRecording, RecordingFailed, WriterSettings, final_path_for
 
 RUN = "r1"
 T0 = 1_700_000_000_000_000_000
@@ -84,6 +84,7 @@ def test_given_a_stream_when_recorded_then_reader_sees_channels_schemas_encoding
             obj = json.loads(m.data)
             assert codec.decode(cls, msgpack.packb(obj)) == codec.decode(cls, payload)
             assert m.publish_time == int(obj["t_sim_s"] * 1e9)
+            assert channel.metadata["publish_time"] == "t_sim_s"
     seqs = [m.sequence for _, c, m in msgs if c.topic == k["clock"]]
     assert seqs == list(range(50))
 
@@ -260,3 +261,96 @@ def test_pipeline_writer_is_woken_by_a_batch_sized_to_the_queue_and_by_stop(tmp_
     pipeline.stop(10.0)
     (closed,) = pipeline.closed_files
     assert closed.counts[key]["written"] == 3 and closed.counts[key]["dropped"] == 0
+
+
+def test_a_message_without_a_valid_sim_time_keeps_its_channel_on_sim_time(tmp_path):
+    rec = McapRecording(tmp_path / "p.mcap", RUN, T0)
+    key = keys.run_key(RUN, "clock")
+    for i, t_sim in enumerate((0.5, math.nan, 0.75)):
+        assert rec.write(key, codec.encode(Clock(RUN, t_sim, i, 1.7e9, 1.0, "lockstep", False)), T0 + i)
+    rec.close()
+    _, msgs, _ = _read(tmp_path / "p.mcap")
+    assert [m.publish_time for _, _, m in msgs] == [500_000_000, 500_000_000, 750_000_000]
+
+
+class _Breaks:
+    """A file that fails every write once ``broken`` (a full disk)."""
+
+    def __init__(self, f):
+        self._f, self.broken = f, False
+
+    def write(self, data):
+        if self.broken:
+            raise OSError(28, "No space left on device")
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def _breakable_open(tmp_path, breaks: dict):
+    opener = open_in_dir(tmp_path, lambda: T0, WriterSettings(chunk_bytes=1024))
+
+    def open_recording(run_id, scenario_json):
+        rec = opener(run_id, scenario_json)
+        if run_id in breaks:
+            rec._writer._Writer__stream = rec._file = breaks[run_id] = _Breaks(rec._file)
+        return rec
+    return open_recording
+
+
+def test_a_recording_whose_disk_fails_is_given_up_and_the_next_run_is_recorded(tmp_path):
+    breaks = {"a": None}
+    pipeline = Pipeline(_breakable_open(tmp_path, breaks))
+    key_a, key_b = keys.run_key("a", "clock"), keys.run_key("b", "clock")
+    s1 = pipeline.bind("a")
+    for i in range(20):
+        s1.offer(key_a, codec.encode(synthetic.clock("a", i)), T0 + i)
+    assert pipeline.wait_idle()
+    breaks["a"].broken = True
+    for i in range(20, 200):  # chunks of 1 KiB: the writes reach the failing file
+        s1.offer(key_a, codec.encode(synthetic.clock("a", i)), T0 + i)
+    assert pipeline.wait_idle()
+    st = pipeline.status()
+    assert st.state == "failed" and st.lost_total > 0 and any("No space left" in e for e in st.errors), st
+    s2 = pipeline.bind("b")
+    for i in range(7):
+        s2.offer(key_b, codec.encode(synthetic.clock("b", i)), T0 + i)
+    assert pipeline.wait_idle()
+    st = pipeline.status()
+    assert st.state == "recording" and st.run_id == "b" and st.totals["written"] == 7
+    pipeline.stop()
+    assert [c.run_id for c in pipeline.closed_files] == ["b"]
+    _, msgs, _ = _read(tmp_path / "b.mcap")
+    assert len(msgs) == 7
+    assert (tmp_path / "a.mcap.part").exists() and not (tmp_path / "a.mcap").exists()  # kept as it was
+    assert any("not finished" in e for e in pipeline.errors)
+
+
+def test_a_recording_whose_close_fails_raises_and_keeps_the_part_file(tmp_path):
+    rec = McapRecording(tmp_path / "c.mcap", RUN, T0)
+    assert rec.write(keys.run_key(RUN, "clock"), codec.encode(synthetic.clock(RUN, 1)), T0)
+    rec._writer._Writer__stream = rec._file = f = _Breaks(rec._file)
+    f.broken = True
+    with pytest.raises(RecordingFailed, match="No space left"):
+        rec.close()
+    assert rec.failed and not rec.closed and rec.part_path.exists() and not (tmp_path / "c.mcap").exists()
+    with pytest.raises(RuntimeError, match="failed"):
+        rec.write(keys.run_key(RUN, "clock"), codec.encode(synthetic.clock(RUN, 2)), T0 + 1)
+
+
+def test_the_writer_flushes_a_quiet_run_so_a_crash_loses_little(tmp_path):
+    from services.recorder import replay_core
+    pipeline = Pipeline(open_in_dir(tmp_path, lambda: T0), flush_period_s=0.1)
+    sink = pipeline.bind("q")
+    for i in range(30):  # far less than a chunk
+        sink.offer(keys.run_key("q", "clock"), codec.encode(synthetic.clock("q", i)), T0 + i)
+    part = tmp_path / "q.mcap.part"
+    deadline = time.monotonic() + 10
+    got = []
+    while time.monotonic() < deadline and len(got) < 30:
+        time.sleep(0.05)
+        with open(part, "rb") as f:
+            got = list(replay_core.iter_replay(f, replay_core.Transcoder(), replay_core.ReplayStats()))
+    assert len(got) == 30  # on disk, readable, although the file is not finished
+    pipeline.stop()
