@@ -120,12 +120,17 @@ class Commander:
             self._dl_lost = False
             self.event(5, "data link regained")
 
+    def data_link_lost(self, now_us: int) -> bool:
+        """A ground station was heard, and not for COM_DL_LOSS_T (no GCS ever: no link to lose)."""
+        return self.gcs_seen and now_us - self.last_gcs_us > self.p.COM_DL_LOSS_T * 1e6
+
     # -- requests --------------------------------------------------------------------------
-    def arm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:
+    def arm(self, now_us: int, health: Health, force: bool = False, why_not: str | None = None) -> tuple[Result, str]:
+        """Arm, unless an arming check fails (``why_not``: the navigator's own reason, e.g. the mission)."""
         if self.armed:
             return Result.ACCEPTED, "already armed"
         if not force:
-            why = self.prearm_failure(health)
+            why = self.prearm_failure(health, now_us) or why_not
             if why is not None:
                 return Result.TEMPORARILY_REJECTED, "arming denied: " + why
         self.armed_at_us = now_us
@@ -144,8 +149,9 @@ class Commander:
         self.event(6, "armed" + (" (forced)" if force else ""))
         return Result.ACCEPTED, ""
 
-    def prearm_failure(self, health: Health) -> str | None:
-        """The first arming check that fails (None: all pass; SYS_STATUS reports it as PREARM_CHECK)."""
+    def prearm_failure(self, health: Health, now_us: int | None = None) -> str | None:
+        """The first arming check that fails (None: all pass; SYS_STATUS reports it as PREARM_CHECK).
+        With ``now_us``, also the data link: lost, as PX4 (without RC) refuses to arm."""
         if not health.converged:
             return "estimator not converged"
         if not health.gps_ok:
@@ -156,6 +162,8 @@ class Commander:
             return "outside geofence"
         if not health.landed:
             return "not landed"
+        if now_us is not None and self.data_link_lost(now_us):
+            return "no connection to the ground control station"
         return None
 
     def disarm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:
@@ -200,8 +208,8 @@ class Commander:
     def rtl(self, now_us: int, health: Health) -> tuple[Result, str]:
         if not self.armed:
             return Result.DENIED, "return denied: not armed"
-        if health.landed and not self.ever_in_air:
-            return Result.DENIED, "return denied: on the ground"
+        if health.landed:  # also after a landing, before the auto-disarm: never take off again (PX4 neither)
+            return Result.DENIED, "return denied: landed"
         if not health.gps_ok:
             return Result.DENIED, "return denied: no position estimate"
         self._set(State.RTL)
@@ -250,24 +258,27 @@ class Commander:
         self.selected = State.TAKEOFF
 
     # -- failsafe actions ------------------------------------------------------------------
-    def _failsafe(self, action: int, reason: str, health: Health) -> None:
-        if action == ACT_NONE or not self.armed:
-            return
-        if health.landed and not self.ever_in_air:
-            return
+    def _failsafe(self, action: int, reason: str, health: Health) -> bool:
+        """Apply a failsafe action; False if it does not apply yet (disarmed, or on the ground: it applies
+        once the vehicle is in the air, so the caller must not latch it before)."""
+        if not self.armed or health.landed:  # on the ground (also after a landing): no mode change
+            return False
+        if action == ACT_NONE:
+            return True
         if action == ACT_WARN:  # PX4's GF_ACTION 1: a critical message, no mode change
             self.event(2, f"failsafe: {reason} (warning only)")
-            return
+            return True
         target = {ACT_HOLD: State.HOLD, ACT_LAND: State.LAND, ACT_RETURN: State.RTL}.get(action)
         if target is None:
-            return
+            return True
         if target is State.RTL and self.state is State.LAND:
-            return  # never climb away from a landing
+            return True  # never climb away from a landing
         if not health.gps_ok:
             target = State.LAND  # hold and return need a position
         self.failsafe = reason
         self.event(2, f"failsafe: {reason} -> {target.value}")
         self._set(target, again=target is State.HOLD)
+        return True
 
     def estop(self, behaviour: str, health: Health) -> tuple[Result, str]:
         """E-stop: 'hover' brakes to a hold at the current position, 'land' lands."""
@@ -308,26 +319,23 @@ class Commander:
                 self._disarm("auto-disarmed: no takeoff")
                 return
         # position loss (GPS gone): land, as PX4 does without a position estimate
+        # (each failsafe is latched once applied: on the ground it waits for the vehicle to be in the air)
         if not health.gps_ok:
             if not self._pos_lost:
-                self._pos_lost = True
-                self._failsafe(ACT_LAND, "position lost (no GPS)", health)
+                self._pos_lost = self._failsafe(ACT_LAND, "position lost (no GPS)", health)
         else:
             self._pos_lost = False
         # battery
         battery = health.battery
         if battery <= p.BAT_CRIT_THR and not self._bat_crit:
-            self._bat_crit = True
-            self._failsafe(ACT_LAND, "battery critical", health)
+            self._bat_crit = self._failsafe(ACT_LAND, "battery critical", health)
         elif battery <= p.BAT_LOW_THR and not self._bat_low:
-            self._bat_low = True
-            self._failsafe(ACT_RETURN, "battery low", health)
+            self._bat_low = self._failsafe(ACT_RETURN, "battery low", health)
         # geofence
         if not health.inside_geofence:
             if not self._gf_latched:
-                self._gf_latched = True
-                self._failsafe(GF_ACTIONS.get(int(p.GF_ACTION), ACT_HOLD), "geofence breach " + health.geofence_reason,
-                               health)
+                self._gf_latched = self._failsafe(GF_ACTIONS.get(int(p.GF_ACTION), ACT_HOLD),
+                                                  "geofence breach " + health.geofence_reason, health)
         else:
             self._gf_latched = False
         # offboard loss
@@ -336,9 +344,8 @@ class Commander:
             if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)
         # data link loss
-        if self.gcs_seen and not self._dl_lost and now_us - self.last_gcs_us > p.COM_DL_LOSS_T * 1e6:
-            self._dl_lost = True
-            self._failsafe(DLL_ACTIONS.get(int(p.NAV_DLL_ACT), ACT_RETURN), "data link lost", health)
+        if not self._dl_lost and self.data_link_lost(now_us):
+            self._dl_lost = self._failsafe(DLL_ACTIONS.get(int(p.NAV_DLL_ACT), ACT_RETURN), "data link lost", health)
 
 
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path

@@ -427,7 +427,7 @@ class Autopilot:
             else:
                 self.cmd.event(6, "mission finished")
             return
-        if item.param4 == item.param4:
+        if item.param4 == item.param4 and item.command in mis.YAW_COMMANDS:
             self._hold_yaw = math.radians(item.param4)
         if item.command == mis.CMD_RTL:
             self.mission.finish()
@@ -606,23 +606,20 @@ class Autopilot:
             self._enter(self.cmd.state)
         return res
 
+    def _mission_arming_failure(self) -> str | None:
+        """As PX4: no arming in mission mode with a mission it cannot fly."""
+        if self.cmd.selected is State.MISSION and (why := self.mission_check()) is not None:
+            return "mission: " + why
+        return None
+
     def arming_failure(self) -> str | None:
         """Why arming would be denied now (None: it would pass; SYS_STATUS reports it as PREARM_CHECK)."""
-        cmd = self.cmd
-        why = cmd.prearm_failure(self._h)
-        if why is None and cmd.selected is State.MISSION:
-            why = self.mission_check()  # as PX4: no arming in mission mode with a mission it cannot fly
-            if why is not None:
-                why = "mission: " + why
-        return why
+        return self.cmd.prearm_failure(self._h, self.now_us) or self._mission_arming_failure()
 
     def arm(self, force: bool = False):
         cmd = self.cmd
-        if not cmd.armed and not force:
-            why = self.arming_failure()
-            if why is not None:
-                return Result.TEMPORARILY_REJECTED, "arming denied: " + why
-        return self._after(cmd.arm(self.now_us, self._h, force))
+        why_not = None if force or cmd.armed else self._mission_arming_failure()
+        return self._after(cmd.arm(self.now_us, self._h, force, why_not))
 
     def disarm(self, force: bool = False):
         return self._after(self.cmd.disarm(self.now_us, self._h, force))

@@ -19,7 +19,9 @@ ground station uploads them. The navigator (``core.Autopilot`` in State.MISSION)
   MAVLink spec's meaning: a repeat count of 2 flies the items in between three times in all). The counts
   start again when the mission completes; a set-current onto a jump follows it without using a repeat;
   more than MAX_JUMPS_IN_A_ROW jumps with no item flown between end the mission (as PX4);
-* camera and gimbal items (``PAYLOAD_COMMANDS``): passed over, as PX4 on a vehicle without them.
+* camera, gimbal and region-of-interest items (``PAYLOAD_COMMANDS``, the ones QGroundControl and MAVSDK
+  put in missions): passed over, as PX4 on a vehicle without a camera or gimbal (a ROI does not turn
+  the vehicle here).
 
 Frames: GLOBAL (0) and GLOBAL_INT (5) with altitude AMSL, GLOBAL_RELATIVE_ALT (3) and
 GLOBAL_RELATIVE_ALT_INT (6) with altitude above home; the other items take any frame. Latitude and longitude
@@ -45,14 +47,17 @@ CMD_CHANGE_SPEED, CMD_DELAY = mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_N
 CMD_LOITER_UNLIM, CMD_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_UNLIM, mavlink.MAV_CMD_NAV_LOITER_TIME
 CMD_JUMP = mavlink.MAV_CMD_DO_JUMP
 HOLD_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM)  # fly there, then hold (param1 s; forever)
+# items whose param4 is a yaw (deg); NAV_DELAY's param4 is a time of day (MAVSDK sends -1 there)
+YAW_COMMANDS = frozenset((CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM, CMD_TAKEOFF, CMD_LAND))
 MAX_JUMP_REPEAT = 10_000
 MAX_JUMPS_IN_A_ROW = 10  # PX4's MAX_JUMP_ITERATION: jumps followed without an item flown between
 # camera and gimbal items (as QGroundControl and MAVSDK put in a survey): accepted and passed over, as PX4
 # does on a vehicle with no camera or gimbal (it forwards them to components that are not there)
 PAYLOAD_COMMANDS = frozenset(getattr(mavlink, "MAV_CMD_" + name) for name in (
     "DO_DIGICAM_CONTROL", "DO_MOUNT_CONTROL", "DO_SET_CAM_TRIGG_DIST", "DO_SET_CAM_TRIGG_INTERVAL",
-    "DO_GIMBAL_MANAGER_PITCHYAW", "IMAGE_START_CAPTURE", "IMAGE_STOP_CAPTURE", "VIDEO_START_CAPTURE",
-    "VIDEO_STOP_CAPTURE"))
+    "DO_GIMBAL_MANAGER_PITCHYAW", "DO_GIMBAL_MANAGER_CONFIGURE", "IMAGE_START_CAPTURE", "IMAGE_STOP_CAPTURE",
+    "VIDEO_START_CAPTURE", "VIDEO_STOP_CAPTURE", "DO_MOUNT_CONFIGURE", "SET_CAMERA_MODE", "SET_CAMERA_ZOOM",
+    "SET_CAMERA_FOCUS", "DO_SET_ROI_LOCATION", "DO_SET_ROI_NONE"))
 INSTANT_COMMANDS = frozenset((CMD_CHANGE_SPEED, *PAYLOAD_COMMANDS))  # done at once, in order
 SUPPORTED_COMMANDS = frozenset((CMD_WAYPOINT, CMD_RTL, CMD_LAND, CMD_TAKEOFF, CMD_DELAY, CMD_LOITER_UNLIM,
                                 CMD_LOITER_TIME, CMD_JUMP, *INSTANT_COMMANDS))

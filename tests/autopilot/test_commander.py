@@ -219,6 +219,37 @@ def test_given_on_ground_when_failsafes_fire_then_nothing_happens():
     assert c.state is State.IDLE
 
 
+def test_given_a_failsafe_on_the_ground_after_arming_then_it_applies_once_the_vehicle_is_in_the_air():
+    c, t = in_state(State.IDLE)
+    c.update(t + 1000, health(battery=0.14))  # on the ground: nothing yet, and not used up
+    assert c.state is State.IDLE
+    assert c.takeoff(t + 2000, health(battery=0.14), 5.0)[0] is Result.ACCEPTED
+    c.update(t + 3000, health(battery=0.14, landed=False))
+    assert c.state is State.RTL and "battery low" in c.failsafe
+
+
+def test_given_landed_after_a_flight_when_told_to_return_or_a_return_failsafe_then_it_stays_down():
+    c, t = in_state(State.LAND)
+    c.update(t + S, health(landed=True))  # touchdown; still armed until COM_DISARM_LAND
+    res, why = c.rtl(t + S + 1000, health(landed=True))
+    assert res is Result.DENIED and "landed" in why and c.state is State.LAND
+    c.gcs_heartbeat(t)
+    c.update(t + S + 2000, health(landed=True, battery=0.14))  # battery low and data link lost on the ground
+    c.update(t + 11 * S, health(landed=True, battery=0.14))
+    assert c.state in (State.LAND, State.DISARMED) and c.failsafe == ""
+
+
+def test_given_the_data_link_lost_before_arming_then_arming_is_refused_until_it_is_back():
+    c = Commander(Params())
+    t = 10 * S
+    c.gcs_heartbeat(t)
+    assert c.prearm_failure(health(), t + 5 * S) is None
+    res, why = c.arm(t + 11 * S, health())
+    assert res is Result.TEMPORARILY_REJECTED and "ground control station" in why and not c.armed
+    c.gcs_heartbeat(t + 12 * S)
+    assert c.arm(t + 12 * S, health())[0] is Result.ACCEPTED
+
+
 def test_given_landing_when_battery_low_then_never_climbs_back_to_return():
     c, t = in_state(State.LAND)
     c.update(t + 1000, health(landed=False, battery=0.1))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -440,8 +441,9 @@ def test_given_speed_delay_and_camera_items_then_speed_limits_the_leg_delay_hold
     items = [mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0),
              speed(1, 2.0),
              mis.MissionItem(seq=2, frame=mis.FRAME_MISSION, command=2000),  # IMAGE_START_CAPTURE: no camera
-             item_at(lp, 3, 25.0, 0.0, 5.0),
-             mis.MissionItem(seq=4, frame=mis.FRAME_MISSION, command=mis.CMD_DELAY, param1=3.0),
+             dataclasses.replace(item_at(lp, 3, 25.0, 0.0, 5.0), param4=90.0),  # heading east
+             # as MAVSDK sends it: param4 -1 is a time of day, not a heading
+             mis.MissionItem(seq=4, frame=mis.FRAME_MISSION, command=mis.CMD_DELAY, param1=3.0, param4=-1.0),
              speed(5, 8.0),
              item_at(lp, 6, 25.0, -25.0, 5.0)]
     for it in items:
@@ -449,13 +451,14 @@ def test_given_speed_delay_and_camera_items_then_speed_limits_the_leg_delay_hold
     lp.ap.set_mission(items)
     lp.ap.arm()
     assert lp.ap.start_mission()[0] is Result.ACCEPTED
-    vmax, reached_at = {}, {}
+    vmax, reached_at, yaw_at = {}, {}, {}
 
     def watch(l):
         c = l.ap.mission.current
         vmax[c] = max(vmax.get(c, 0.0), math.hypot(*l.quad.vel[:2]))
         for seq in l.ap.mission.reached:
             reached_at.setdefault(seq, l.t_us)
+            yaw_at.setdefault(seq, l.ap.est.yaw)
     lp.hooks.append(watch)
     assert lp.run(80, lambda l: l.ap.mission.complete)
     assert sorted(reached_at) == list(range(7))
@@ -463,6 +466,14 @@ def test_given_speed_delay_and_camera_items_then_speed_limits_the_leg_delay_hold
     assert 5.0 * 1.1 < vmax[6] <= 8.0 * 1.1  # then 8 m/s (faster than the 5 m/s cruise default)
     assert 3_000_000 <= reached_at[4] - reached_at[3] <= 3_100_000  # NAV_DELAY 3 s, at the waypoint
     assert reached_at[2] == reached_at[1]  # the camera item passed over at once
+    assert abs(math.degrees(yaw_at[4]) - 90.0) < 5.0  # the delay kept the heading
+
+
+def test_the_camera_gimbal_and_roi_items_qgc_and_mavsdk_put_in_missions_are_accepted():
+    for name in ("DO_GIMBAL_MANAGER_CONFIGURE", "DO_SET_ROI_LOCATION", "DO_SET_ROI_NONE", "DO_MOUNT_CONFIGURE",
+                 "SET_CAMERA_MODE", "SET_CAMERA_ZOOM", "SET_CAMERA_FOCUS"):
+        it = mis.MissionItem(seq=0, frame=mis.FRAME_MISSION, command=getattr(mavlink, "MAV_CMD_" + name))
+        assert mis.check_item(it, 0, 120.0) is None, name
 
 
 def test_given_bad_speed_or_delay_items_then_refused():
