@@ -636,6 +636,21 @@ class Autopilot:
     def hold(self):
         return self._after(self.cmd.hold(self.now_us, self._h))
 
+    def change_speed(self, speed_mps: float) -> tuple[Result, str]:
+        """MAV_CMD_DO_CHANGE_SPEED (ground speed): the horizontal speed of what is being flown (a mission's
+        next items too, a hold's reposition, a return), at most MPC_XY_VEL_MAX; -1 leaves it as it is."""
+        if speed_mps == -1.0:
+            return Result.ACCEPTED, ""
+        if not (math.isfinite(speed_mps) and speed_mps > 0.0):
+            return Result.DENIED, f"change speed: {speed_mps} m/s is not a speed (> 0, or -1: unchanged)"
+        if self.cmd.state not in (State.MISSION, State.HOLD, State.RTL):
+            return Result.DENIED, f"change speed: only in a mission, a hold or a return (now {self.cmd.state.value})"
+        v = min(speed_mps, self.p.MPC_XY_VEL_MAX)
+        self.ctl.pos_ctl.vel_max_xy = v
+        if self.cmd.state is State.MISSION:
+            self._mis_speed = v
+        return Result.ACCEPTED, ""
+
     def reposition(self, target_ned: tuple[float, float, float], yaw: float = NAN, speed_mps: float = NAN,
                    change_mode: bool = True) -> tuple[Result, str]:
         """MAV_CMD_DO_REPOSITION as PX4's navigator: fly to local NED ``target_ned`` and hold there

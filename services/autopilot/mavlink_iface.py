@@ -509,6 +509,10 @@ class MavlinkInterface:
             if p[0] == p[0] and (_whole(p[0]) is None or p[0] < -1):
                 return Result.DENIED, f"mission start item {p[0]} invalid"
             return ap.start_mission(int(p[0]) if p[0] == p[0] and p[0] >= 0 else None, arm=True)
+        if c == mavlink.MAV_CMD_DO_CHANGE_SPEED:  # param1 speed type, param2 m/s (-1 unchanged)
+            if p[0] not in (0.0, 1.0):  # 0 airspeed (no wind sensor: taken as ground speed), 1 ground speed
+                return Result.UNSUPPORTED, f"change speed: speed type {p[0]} not supported (0, 1: horizontal)"
+            return ap.change_speed(p[1])
         if c == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
             if _whole(p[0]) is None or p[0] < 0:
                 return Result.DENIED, f"mission item {p[0]} invalid"

@@ -113,6 +113,7 @@ class MissionLink:
     def _fail(self, partner: tuple[int, int], result: int, mission_type: int, out: list, why: str) -> None:
         """The upload (if any) ends unstored: counted, logged, acknowledged with ``result`` and the reason."""
         self.upload = None
+        self._done = None  # a resent last item is not answered ACCEPTED for an earlier upload
         self.counts["uploads_failed"] += 1
         log.info("%s upload failed: %s", _what(mission_type), why)
         self._ack(partner, result, mission_type, out, why)
@@ -132,6 +133,7 @@ class MissionLink:
     def on_count(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
         partner = self._partner(m)
+        self._done = None  # a new transfer: the last one's lost ACK is no longer asked for
         if mtype not in LISTS:
             if m.count == 0:
                 self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
@@ -273,12 +275,22 @@ class MissionLink:
 
     def on_clear_all(self, m, out: list) -> None:
         mtype = getattr(m, "mission_type", TYPE_MISSION)
-        if self.upload is not None and mtype in (self.upload.mission_type, TYPE_ALL):
+        partner = self._partner(m)
+        if mtype not in LISTS and mtype != TYPE_ALL:
+            self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out, f"mission type {mtype} not supported")
+            return
+        if self.upload is not None and mtype not in (self.upload.mission_type, TYPE_ALL):
+            self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,
+                      f"{_what(self.upload.mission_type)} upload in progress: clearing the {_what(mtype)} refused")
+            return
+        if self.upload is not None:  # clearing the list being uploaded ends that upload
             self.upload = None
+        if self._done is not None and mtype in (self._done[2], TYPE_ALL):
+            self._done = None
         for t, kind in LISTS.items():
             if mtype in (t, TYPE_ALL):
                 kind.store(self.ap, [])
-        self._ack(self._partner(m), mavlink.MAV_MISSION_ACCEPTED, mtype, out)
+        self._ack(partner, mavlink.MAV_MISSION_ACCEPTED, mtype, out)
 
     def on_set_current(self, m, out: list) -> None:
         res, why = self.ap.set_mission_current(m.seq)

@@ -374,6 +374,30 @@ def test_given_the_final_ack_lost_when_the_last_item_comes_again_then_acked_agai
     assert rig.send(mav_item(items[0])) == []  # not the last one: no transfer, ignored
 
 
+def test_a_last_item_sent_again_after_a_clear_or_a_failed_upload_is_not_answered_accepted(rig):
+    items = [item_at(rig, 0, 5.0, 0.0, 5.0), item_at(rig, 1, 5.0, 5.0, 5.0)]
+    upload(rig, items)
+    rig.send(mavlink.MAVLink_mission_clear_all_message(1, 1))
+    assert _types(rig.send(mav_item(items[1])), "MISSION_ACK") == [] and rig.ap.mission.items == ()
+    upload(rig, items)
+    far = item_at(rig, 1, 5.0, 5.0, 5000.0)  # above the ceiling: this upload of 2 items fails
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2))
+    rig.send(mav_item(items[0]))
+    assert [a.type for a in _types(rig.send(mav_item(far)), "MISSION_ACK")] != [mavlink.MAV_MISSION_ACCEPTED]
+    # the ground station did not get that error and sends the last item again: not ACCEPTED
+    assert [a.type for a in _types(rig.send(mav_item(far)), "MISSION_ACK")] != [mavlink.MAV_MISSION_ACCEPTED]
+
+
+def test_clear_all_of_an_unknown_list_or_during_another_lists_upload_is_refused(rig):
+    out = rig.send(mavlink.MAVLink_mission_clear_all_message(1, 1, 7))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_UNSUPPORTED]
+    upload(rig, [item_at(rig, 0, 5.0, 0.0, 5.0)])
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2, mavlink.MAV_MISSION_TYPE_RALLY))
+    out = rig.send(mavlink.MAVLink_mission_clear_all_message(1, 1, mavlink.MAV_MISSION_TYPE_MISSION))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ERROR]
+    assert len(rig.ap.mission.items) == 1 and rig.mi.missions.upload is not None  # both untouched
+
+
 def test_given_a_ground_station_without_mission_int_then_it_is_asked_with_mission_request(rig):
     rig.send(mavlink.MAVLink_mission_count_message(1, 1, 1))
     out = rig.send(mavlink.MAVLink_mission_ack_message(1, 1, mavlink.MAV_MISSION_UNSUPPORTED))

@@ -252,3 +252,24 @@ def test_a_heading_only_reposition_turns_where_the_vehicle_holds():
     assert lp.ap._hold_pos == (10.0, 0.0, -10.0)
     lp.run(5.0)
     assert abs(math.remainder(lp.ap.est.yaw - math.radians(45.0), 2 * math.pi)) < math.radians(5)
+
+
+def test_do_change_speed_sets_the_speed_of_a_reposition_in_progress_and_refuses_bad_values():
+    rig = _flying_rig()
+    cs = mavlink.MAV_CMD_DO_CHANGE_SPEED
+    e = rig.ap.est
+    lat, lon = mavdefs.gps_from_ned(40.0, 0.0, e.origin_lat_deg, e.origin_lon_deg)
+    ack, _ = _command_int(rig, mavlink.MAV_CMD_DO_REPOSITION, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                          int(round(lat * 1e7)), int(round(lon * 1e7)), 5.0, p1=-1.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert rig.command(cs, 1.0, 2.0, -1.0).result == mavlink.MAV_RESULT_ACCEPTED  # ground speed 2 m/s
+    speeds = []
+    rig.lp.hooks.append(lambda l: speeds.append(math.hypot(*l.quad.vel[:2])))
+    rig.run(6.0)
+    assert 1.5 < max(speeds[-500:]) < 2.0 + 0.4  # not the 5 m/s cruise speed
+    assert rig.command(cs, 1.0, -1.0).result == mavlink.MAV_RESULT_ACCEPTED  # -1: unchanged
+    assert rig.ap.ctl.pos_ctl.vel_max_xy == 2.0
+    for params, want in (((1.0, 0.0), mavlink.MAV_RESULT_DENIED), ((1.0, math.nan), mavlink.MAV_RESULT_DENIED),
+                         ((2.0, 1.0), mavlink.MAV_RESULT_UNSUPPORTED)):  # climb speed
+        assert rig.command(cs, *params).result == want, params
+    assert rig.ap.ctl.pos_ctl.vel_max_xy == 2.0
