@@ -30,6 +30,7 @@ SEV_CRITICAL = 2  # MAV_SEVERITY_CRITICAL
 LAND_OVER_DEST_M = 5.0  # a LAND this close (horizontally) to an RTL's destination lands on its ground
 MISSION_ITEMS_PER_STEP = 8  # items a mission may pass in one control step (zero-hold items, jumps)
 GEOFENCE_EVERY = 25  # geofence test every this many steps (10 Hz at 250 Hz)
+YAW_TO_WP_MIN_M = 2.0  # MIS_YAWMODE 1: the heading follows the waypoint's bearing until this close
 # enum members as module constants: ``State.X`` costs an enum lookup (~0.1 us) on the per-step path
 _DISARMED, _IDLE, _TAKEOFF, _HOLD = State.DISARMED, State.IDLE, State.TAKEOFF, State.HOLD
 _OFFBOARD, _LAND, _RTL, _MISSION = State.OFFBOARD, State.LAND, State.RTL, State.MISSION
@@ -134,6 +135,7 @@ class Autopilot:
         self._mis_target = (0.0, 0.0, 0.0)
         self._mis_wait_until_us = 0
         self._mis_speed = NAN  # set by DO_CHANGE_SPEED items
+        self._mis_yaw_to_wp = False  # the item flown gives no heading: face its waypoint (MIS_YAWMODE 1)
         self.mission.reset()
         self._fence: fence.LocalFence | None = None  # the shapes projected on the estimator's origin
         self.fence_changes += 1
@@ -429,6 +431,9 @@ class Autopilot:
             return
         if item.param4 == item.param4 and item.command in mis.YAW_COMMANDS:
             self._hold_yaw = math.radians(item.param4)
+        # no heading given: PX4's MIS_YAWMODE 1 turns the nose towards the waypoint while flying there
+        self._mis_yaw_to_wp = item.param4 != item.param4 and p.MIS_YAWMODE == 1.0 and item.command in (
+            mis.CMD_WAYPOINT, mis.CMD_LOITER_TIME, mis.CMD_LOITER_UNLIM, mis.CMD_LAND)
         if item.command == mis.CMD_RTL:
             self.mission.finish()
             self.cmd.mission_rtl()
@@ -488,7 +493,10 @@ class Autopilot:
             if phase == "fly":
                 cmd = item.command
                 r = item.param2 if cmd == mis.CMD_WAYPOINT and item.param2 > 0.0 else p.NAV_ACC_RAD
-                if math.hypot(pos[0] - t[0], pos[1] - t[1]) <= r and abs(pos[2] - t[2]) <= p.NAV_MC_ALT_RAD:
+                dxy = math.hypot(pos[0] - t[0], pos[1] - t[1])
+                if self._mis_yaw_to_wp and dxy > max(r, YAW_TO_WP_MIN_M):
+                    self._hold_yaw = math.atan2(t[1] - pos[1], t[0] - pos[0])
+                if dxy <= r and abs(pos[2] - t[2]) <= p.NAV_MC_ALT_RAD:
                     self._hold_pos = t
                     hold_s = math.inf if cmd == mis.CMD_LOITER_UNLIM else item.param1
                     if hold_s > 0.0:
@@ -501,7 +509,10 @@ class Autopilot:
                 return self._mission_next_sp(depth)
             return Setpoint(pos=t, yaw=self._hold_yaw)
         if phase == "approach":
-            if math.hypot(pos[0] - t[0], pos[1] - t[1]) <= p.NAV_ACC_RAD:
+            dxy = math.hypot(pos[0] - t[0], pos[1] - t[1])
+            if self._mis_yaw_to_wp and dxy > max(p.NAV_ACC_RAD, YAW_TO_WP_MIN_M):
+                self._hold_yaw = math.atan2(t[1] - pos[1], t[0] - pos[0])
+            if dxy <= p.NAV_ACC_RAD:
                 self._mis_phase = "descend"
                 self._hold_pos = (t[0], t[1], pos[2])
                 return self._land_sp()

@@ -25,7 +25,9 @@ ground station uploads them. The navigator (``core.Autopilot`` in State.MISSION)
 
 Frames: GLOBAL (0) and GLOBAL_INT (5) with altitude AMSL, GLOBAL_RELATIVE_ALT (3) and
 GLOBAL_RELATIVE_ALT_INT (6) with altitude above home; the other items take any frame. Latitude and longitude
-are stored in degrees * 1e7 (MISSION_ITEM_INT); yaw (param4) is kept as it is when NaN.
+are stored in degrees * 1e7 (MISSION_ITEM_INT). Yaw (param4, degrees) of waypoints, loiters, takeoffs and
+landings is the heading to hold there; when NaN, the vehicle faces its waypoint while flying there
+(MIS_YAWMODE 1, PX4's default; 0 keeps the heading it has).
 As PX4, a vehicle on the ground whose mission does not start with a takeoff first climbs straight up
 (to the first item's altitude, at least MIS_TAKEOFF_ALT). After the last item it holds there (mission
 complete); a LAND or RETURN_TO_LAUNCH item ends the mission.

@@ -55,6 +55,9 @@ _TABLE = (
     Param("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m", "above home: land descends at MPC_Z_VEL_MAX_DN"),
     Param("MPC_LAND_ALT2", 5.0, 0.0, 122.0, "m", "below it (above home): land descends at MPC_LAND_SPEED"),
     Param("MIS_TAKEOFF_ALT", 2.5, 0.5, 100.0, "m", "default takeoff altitude above home"),
+    Param("MIS_YAWMODE", 1.0, 0.0, 1.0, "enum", "heading in a mission when an item gives none (yaw NaN): 0 keep "
+          "it, 1 towards the waypoint (PX4's default; 2 and 3, towards or away from home, are refused)",
+          values=(0.0, 1.0)),
     Param("POS_ABS_MAX_M", 10_000.0, 100.0, 100_000.0, "m", "absolute local position beyond which a setpoint is absurd"),
     # --- attitude / rate control (mc_att_control, mc_rate_control) ---
     Param("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude error -> rate gain"),

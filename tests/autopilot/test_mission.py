@@ -493,6 +493,25 @@ def test_given_speed_delay_and_camera_items_then_speed_limits_the_leg_delay_hold
     assert abs(math.degrees(yaw_at[4]) - 90.0) < 5.0  # the delay kept the heading
 
 
+@pytest.mark.parametrize("yawmode", [1.0, 0.0])
+def test_waypoints_without_a_heading_are_flown_nose_first_as_px4_mis_yawmode_1(yawmode):
+    from services.autopilot.params import Params
+    lp = converged(params=Params(MIS_YAWMODE=yawmode))  # the vehicle starts facing north
+    lp.ap.set_mission([mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0),
+                       dataclasses.replace(item_at(lp, 1, 0.0, 25.0, 5.0), param4=math.nan),  # east
+                       dataclasses.replace(item_at(lp, 2, -20.0, 25.0, 5.0), param4=math.nan)])  # then south
+    lp.ap.arm()
+    lp.ap.start_mission()
+    yaws = {}
+    lp.hooks.append(lambda l: yaws.setdefault(l.ap.mission.current, []).append(math.degrees(l.ap.est.yaw)))
+    assert lp.run(60, lambda l: l.ap.mission.complete)
+    mid = {seq: v[len(v) // 2] for seq, v in yaws.items()}  # halfway along each leg
+    if yawmode == 1.0:
+        assert abs(mid[1] - 90.0) < 10.0 and abs(abs(mid[2]) - 180.0) < 10.0, mid
+    else:
+        assert abs(mid[1]) < 10.0 and abs(mid[2]) < 10.0, mid  # the heading it had
+
+
 def test_the_camera_gimbal_and_roi_items_qgc_and_mavsdk_put_in_missions_are_accepted():
     for name in ("DO_GIMBAL_MANAGER_CONFIGURE", "DO_SET_ROI_LOCATION", "DO_SET_ROI_NONE", "DO_MOUNT_CONFIGURE",
                  "SET_CAMERA_MODE", "SET_CAMERA_ZOOM", "SET_CAMERA_FOCUS"):
