@@ -16,10 +16,14 @@ from typing import Callable
 
 import uvicorn
 import zenoh
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 
 from services.common import runtime
 from services.common.zenoh_settings import SettingsError, ZenohSettings
+from services.control import core
 from services.control.bus import ControlBus
 from services.control.prom import ControlMetrics
 from services.control.routers import estop, health, runs, services
@@ -58,6 +62,12 @@ def create_app(settings: ControlSettings, zenoh_session_factory: Callable[[], ze
     app.state.bus = None
     for r in (runs.router, estop.router, services.router, health.router):
         app.include_router(r)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_body(request: Request, exc: RequestValidationError):
+        # FastAPI's own handler echoes each bad input, and a NaN or Infinity in a JSON body (which
+        # Starlette parses) cannot be rendered back: it would be a 500. Same 422, inputs made JSON-safe.
+        return JSONResponse(status_code=422, content={"detail": jsonable_encoder(core.jsonable(exc.errors()))})
     return app
 
 

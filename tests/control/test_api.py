@@ -93,6 +93,24 @@ def test_not_json_body_is_422_not_500(client):
     assert r.status_code == 422
 
 
+@pytest.mark.parametrize("path,body", [
+    ("/runs", b'{"scenario": NaN}'),
+    ("/estop", b'{"uav_ids": [NaN]}'),
+    ("/estop", b'{"reason": Infinity}'),
+    ("/estop", b'{"pause_physics": -Infinity}'),
+])
+def test_nan_or_infinity_in_a_body_is_422_not_500(client, path, body):
+    r = client.post(path, content=body, headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] and all(d["input"] is None for d in r.json()["detail"] if "input" in d
+                                      and not isinstance(d["input"], (dict, list))), r.json()
+
+
+def test_an_estop_of_more_vehicles_than_a_run_can_have_is_422(client):
+    r = client.post("/estop", json={"uav_ids": list(range(101))}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "uav_ids"], r.text
+
+
 def test_unknown_builtin_name_is_422_and_paths_are_not_loaded(client, tmp_path):
     for name in ("no-such", str(tmp_path / "x.yaml"), "../deploy/scenarios/dense"):
         r = client.post("/runs", json={"scenario": name}, headers=AUTH)

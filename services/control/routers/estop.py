@@ -23,7 +23,8 @@ class EstopRequest(BaseModel):
     behaviour: Literal["hover", "land"] | None = Field(
         None, description="brake to a hover or land; default: the scenario's safety.estop_behaviour")
     uav_ids: list[Annotated[int, Field(ge=0, le=MAX_UAV_ID)]] = Field(
-        default_factory=list, description=f"vehicles to stop (ids 0..{MAX_UAV_ID}); empty means every vehicle")
+        default_factory=list, max_length=keys.MAX_DRONES,
+        description=f"vehicles to stop (ids 0..{MAX_UAV_ID}, at most {keys.MAX_DRONES}); empty means every vehicle")
     pause_physics: bool = Field(True, description="also pause the physics (and expect its acknowledgement)")
     reason: str = Field("", max_length=500)
 
