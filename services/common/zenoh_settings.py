@@ -17,12 +17,30 @@ import zenoh
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\[\]:/]+):(\d{1,5})$")  # HOST:PORT, IPv6 in brackets
 MODES = ("client", "peer", "router")
 MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses values beyond an i64 with a raw error
 
 
 class SettingsError(ValueError):
     """A bad setting; the message names the field."""
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with a Zenoh endpoint (``tcp/HOST:PORT``, ``unixsock-stream/PATH``; a ``?`` or
+    ``#`` suffix of options is allowed), or None."""
+    if not _ENDPOINT.match(endpoint):
+        return "is not like tcp/HOST:PORT"
+    proto, _, address = endpoint.partition("/")
+    address = re.split(r"[?#]", address, maxsplit=1)[0]
+    if proto == "unixsock-stream":
+        return None if address else "has no socket path"
+    m = _HOST_PORT.match(address)
+    if m is None:
+        return "is not like tcp/HOST:PORT"
+    if not 0 <= int(m.group(2)) <= 65535:
+        return f"has port {m.group(2)}, not in 0..65535"
+    return None
 
 
 @dataclass
@@ -61,8 +79,9 @@ class ZenohSettings:
             if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
                 raise SettingsError(f"zenoh.{name}: must be a list of endpoint strings")
             for e in eps:
-                if not _ENDPOINT.match(e):
-                    raise SettingsError(f"zenoh.{name}: endpoint {e!r} is not like tcp/HOST:PORT")
+                why = endpoint_problem(e)
+                if why is not None:
+                    raise SettingsError(f"zenoh.{name}: endpoint {e!r} {why}")
         if self.mode == "client" and not self.connect:
             raise SettingsError("zenoh.connect: a client needs at least one endpoint to connect to")
         if self.mode == "router" and not self.listen:

@@ -23,6 +23,9 @@ def test_default_settings_are_a_client_of_the_local_hub_without_multicast():
     ({"gossip": "yes"}, "zenoh.gossip"),
     ({"conect": ["tcp/1.2.3.4:7447"]}, "zenoh.conect"),
     ({"connect_timeout_ms": -5}, "zenoh.connect_timeout_ms"),
+    ({"connect": ["tcp/localhost"]}, "zenoh.connect"),  # no port
+    ({"connect": ["tcp/127.0.0.1:abc"]}, "zenoh.connect"),
+    ({"mode": "router", "listen": ["tcp/127.0.0.1:99999"]}, "zenoh.listen"),
 ])
 def test_bad_settings_name_the_field(data, field):
     with pytest.raises(SettingsError, match=field.replace(".", r"\.")):
@@ -78,3 +81,9 @@ def test_launcher_default_is_gossiping_peers_through_the_hub():
     s = LaunchConfig().zenoh_settings()
     assert (s.mode, s.gossip, s.connect) == ("peer", True, ["tcp/127.0.0.1:7447"])
     assert s.multicast_scouting is False
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/0.0.0.0:0", "udp/host.example:14550",
+                                      "unixsock-stream//tmp/z.sock", "tcp/10.0.0.1:7447#iface=eth0", "ws/h:80"])
+def test_good_endpoints_pass(endpoint):
+    assert ZenohSettings(mode="peer", connect=[endpoint]).connect == [endpoint]

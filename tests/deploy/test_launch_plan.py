@@ -68,6 +68,8 @@ def test_multihost_vehicle_host_runs_only_its_autopilots_against_the_remote_rout
     ({"zenoh": {"connect": 5}}, "zenoh.connect"),
     ({"hub_listen": "tcp/127.0.0.1:7447"}, "hub_listen"),
     ({"hub_listen": ["127.0.0.1:7447"]}, "hub_listen"),
+    ({"hub_listen": ["tcp/localhost"]}, "hub_listen"),
+    ({"hub_listen": ["tcp/127.0.0.1:99999"]}, "hub_listen"),
     ({"udp": "false"}, "udp"),
     ({"udp_offboard_base": True}, "udp_offboard_base"),
     ({"log_level": "LOUD"}, "log_level"),
