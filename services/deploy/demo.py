@@ -114,6 +114,9 @@ def run_demo(scenario_name: str, work_dir: Path, timeout_s: float, log_level: st
                     last_line = line
                 if view.get("state") in FINAL_STATES:
                     break
+                dead = stack.check_children()
+                if dead is not None:  # physics, the hub, control...: the run cannot go on
+                    raise RuntimeError(f"{dead} died during the run; see {work_dir / 'logs' / (dead + '.log')}")
                 if stop.wait(1.0):  # the polling cadence of the status display, or a signal
                     print("demo: interrupted; stopping the run and the stack", flush=True)
                     http.post(f"/runs/{run_id}/stop", headers=auth)

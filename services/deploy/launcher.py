@@ -26,6 +26,8 @@ class ProcessSpec:
     argv: list[str]
     ready_key: str | None  # liveliness key that means "up"; None: no token to wait for
     env: dict = field(default_factory=dict)
+    ready_tcp: str | None = None  # also wait until this tcp/HOST:PORT accepts connections (an HTTP server)
+    essential: bool = True  # its death ends the stack (an autopilot's does not: the others fly on)
 
 
 def zenoh_args(settings: ZenohSettings) -> list[str]:
@@ -74,7 +76,7 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
                 if cfg.persist_params else []
             specs.append(ProcessSpec(f"autopilot-{i}", [
                 "autopilot", "--id", str(i), *run, *udp, *keep, *z, *common, *extra.get("autopilot", [])],
-                keys.liveliness_key("autopilot", str(i))))
+                keys.liveliness_key("autopilot", str(i)), essential=False))
     work = Path(cfg.work_dir)
     if "safety" in cfg.services:
         specs.append(ProcessSpec("safety", ["safety", *run, *z, *common, *extra.get("safety", [])],
@@ -90,8 +92,14 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
         specs.append(ProcessSpec("control", [
             "control", "--host", cfg.control_host, "--port", str(cfg.control_port),
             "--recordings-dir", str(work / "recordings"), *z, *common, *extra.get("control", [])],
-            keys.liveliness_wildcard("control")))
+            keys.liveliness_wildcard("control"), ready_tcp=_http_endpoint(cfg.control_host, cfg.control_port)))
     return specs
+
+
+def _http_endpoint(host: str, port: int) -> str:
+    """Where to probe a server bound to ``host``: a wildcard address is probed on loopback."""
+    probe = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+    return f"tcp/[{probe}]:{port}" if ":" in probe else f"tcp/{probe}:{port}"
 
 
 LOG_TAIL_LINES = 15  # of a service's log, in a LaunchError
@@ -121,6 +129,7 @@ class Launcher:
         self.session = None
         self.watch: procs.LivelinessWatch | None = None
         self.failed: dict[str, int] = {}
+        self.ended_by: str | None = None  # the essential service whose death ended supervise()
 
     def start(self) -> None:
         try:
@@ -156,6 +165,10 @@ class Launcher:
             raise LaunchError(f"{spec.name} not live after {self.ready_timeout_s:.0f} s "
                               f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}"
                               + self._log_tail(spec.name))
+        if spec.ready_tcp and not self._wait_tcp(spec, child):
+            raise LaunchError(f"{spec.name} does not accept connections on {spec.ready_tcp} "
+                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}"
+                              + self._log_tail(spec.name))
 
     def _log_tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
         """The last lines of a service's log, for an error that outlives a temporary work directory."""
@@ -176,14 +189,38 @@ class Launcher:
             self._check_cancel(spec.name)
         return False
 
+    def _wait_tcp(self, spec: ProcessSpec, child: procs.ServiceProcess) -> bool:
+        deadline = time.monotonic() + self.ready_timeout_s
+        while time.monotonic() < deadline:
+            if procs.wait_tcp(spec.ready_tcp, 0.25):
+                return child.alive()  # not another server on that port while ours failed to bind
+            if not child.alive():
+                return False
+            self._check_cancel(spec.name)
+        return False
+
+    def check_children(self) -> str | None:
+        """Log every child that died since the last look; the first essential one that did (else None)."""
+        essential = {s.name for s in self.specs if s.essential}
+        dead = None
+        for name, child in self.children.items():
+            if name not in self.failed and not child.alive():
+                self.failed[name] = child.proc.returncode
+                log.error("%s exited with code %s; see %s%s", name, child.proc.returncode,
+                          self.log_dir / f"{name}.log", self._log_tail(name, 5))
+                if name in essential and dead is None:
+                    dead = name
+        return dead
+
     def supervise(self, stop: threading.Event, until=None, poll_s: float = 0.2) -> None:
-        """Block until ``stop`` is set or ``until()`` returns true; log children that die."""
+        """Block until ``stop`` is set, ``until()`` returns true, or an essential service died
+        (``ended_by`` names it; an autopilot that dies is logged and the others go on)."""
         while not stop.is_set():
-            for name, child in self.children.items():
-                if name not in self.failed and not child.alive():
-                    self.failed[name] = child.proc.returncode
-                    log.error("%s exited with code %s; see %s", name, child.proc.returncode,
-                              self.log_dir / f"{name}.log")
+            dead = self.check_children()
+            if dead is not None:
+                self.ended_by = dead
+                log.error("%s is gone: stopping the stack", dead)
+                return
             if until is not None and until():
                 return
             stop.wait(poll_s)

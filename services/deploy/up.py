@@ -103,4 +103,7 @@ def main(argv: list[str]) -> int:
         launcher.supervise(stop)
     finally:
         launcher.stop()
+    if launcher.failed:  # a service died while the stack was up: a process manager should know
+        log.error("services that died: %s", ", ".join(f"{n} (exit {c})" for n, c in launcher.failed.items()))
+        return 1
     return 0

@@ -47,3 +47,34 @@ def test_a_cancelled_start_stops_what_it_started_without_waiting_out_the_ready_t
     signaller.join()
     assert time.monotonic() - t0 < 30
     assert list(launcher.children) == ["hub"] and not launcher.children["hub"].alive()
+
+
+def test_supervise_goes_on_without_a_dead_autopilot_and_ends_when_an_essential_service_dies(tmp_path):
+    from services.deploy.harness import local_stack
+    with local_stack(drones=2, services=("physics", "autopilots"), work_dir=tmp_path) as stack:
+        stop = threading.Event()
+        done = threading.Event()
+        t = threading.Thread(target=lambda: (stack.supervise(stop, poll_s=0.05), done.set()))
+        t.start()
+        try:
+            stack.children["autopilot-1"].kill()
+            deadline = time.monotonic() + 10
+            while "autopilot-1" not in stack.failed and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert "autopilot-1" in stack.failed and not done.is_set()  # the other vehicle flies on
+            stack.children["physics"].kill()
+            assert done.wait(10) and stack.ended_by == "physics"
+        finally:
+            stop.set()
+            t.join(10)
+
+
+def test_the_control_plane_is_ready_only_once_its_http_port_accepts_connections(tmp_path, monkeypatch):
+    import socket
+    from services.deploy.harness import local_stack
+    monkeypatch.setenv("SKYLANE_API_TOKEN", "t" * 32)
+    with local_stack(services=("control",), work_dir=tmp_path) as stack:
+        port = stack.cfg.control_port
+        assert [s.ready_tcp for s in stack.specs if s.name == "control"] == [f"tcp/127.0.0.1:{port}"]
+        with socket.create_connection(("127.0.0.1", port), timeout=1.0):  # at once: no retry
+            pass
