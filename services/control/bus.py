@@ -478,7 +478,7 @@ class ControlBus:
                        pause_physics: bool, unknown_run: str = keys.DEFAULT_RUN,
                        ) -> tuple[_EstopChannel, EstopCommand, set[str]]:
         with self._lock:
-            rec = self.book.get(run_id) if run_id is not None else self.book.latest()
+            rec = self.book.get(run_id) if run_id is not None else self.book.runs_get(unknown_run)
             if rec is not None:
                 target = rec.run_id
                 bad = [i for i in uav_ids if i not in rec.uav_ids]
@@ -486,7 +486,7 @@ class ControlBus:
                     raise EstopTargetError(f"uav_ids {bad} are not drones of run {target} (0..{len(rec.uav_ids) - 1})")
                 behaviour = behaviour or rec.scenario.safety.estop_behaviour
                 expected = core.expected_sources(uav_ids or rec.uav_ids, pause_physics)
-            else:  # no run known: the one physics simulates, acknowledged by whoever is alive
+            else:  # a run we did not start (the default one): acknowledged by whoever is alive
                 target = unknown_run
                 behaviour = behaviour or "hover"
                 expected = core.expected_from_liveliness(self._alive, pause_physics)
@@ -516,10 +516,15 @@ class ControlBus:
 
     async def estop(self, *, t_request_s: float, run_id: str | None = None, behaviour: str | None = None,
                     uav_ids: list[int] | None = None, reason: str = "", pause_physics: bool = True) -> core.EstopResult:
-        """Publish an e-stop and wait (without blocking the event loop) for every acknowledgement."""
+        """Publish an e-stop and wait (without blocking the event loop) for every acknowledgement. Without
+        ``run_id``: the running run, else the run physics says it simulates (after a start that failed,
+        or while one starts, that is still the run before, often the default one)."""
         unknown_run = keys.DEFAULT_RUN
-        if run_id is None and self.book.latest() is None:
-            unknown_run = await asyncio.to_thread(self._physics_run_id)
+        if run_id is None:
+            with self._lock:
+                rec = self.book.active()
+                running = rec.run_id if rec is not None and rec.state == core.RUNNING else None
+            unknown_run = running or await asyncio.to_thread(self._physics_run_id)
         channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics,
                                                      unknown_run)
         loop = asyncio.get_running_loop()

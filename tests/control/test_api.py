@@ -454,3 +454,15 @@ def test_estop_with_no_known_run_reaches_the_run_physics_simulates(client, stand
     body = client.post("/estop", headers=AUTH).json()
     assert body["run_id"] == "orphan-run" and body["complete"], body
     assert sorted(body["acked"]) == ["autopilot-0", "autopilot-1", "autopilot-2", "physics"]
+
+
+def test_estop_after_a_start_that_failed_reaches_the_run_physics_still_simulates(client, standin):
+    """Physics refused the start: it goes on with its run before, and the e-stop must reach that one."""
+    standin(current_run="default", start_reply={"ok": False, "error": "refused"})
+    wait_until(lambda: client.get("/services").json()["services"].get("autopilot") == ["0", "1", "2"],
+               what="the autopilots' tokens")
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 502, r.text
+    body = client.post("/estop", headers=AUTH).json()
+    assert body["run_id"] == "default" and body["complete"], body
+    assert sorted(body["acked"]) == ["autopilot-0", "autopilot-1", "autopilot-2", "physics"]
