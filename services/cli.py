@@ -42,7 +42,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skylane: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    from services.common.zenoh_settings import SessionCancelled
+    try:
+        return int(module.main(rest) or 0)
+    except SessionCancelled as exc:  # a signal while waiting for the Zenoh router: a clean stop
+        print(f"skylane {name}: {exc}; stopped", file=sys.stderr)
+        return 0
 
 
 if __name__ == "__main__":

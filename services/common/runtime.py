@@ -36,7 +36,12 @@ def shutdown_event() -> threading.Event:
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
     signal.signal(signal.SIGHUP, _handler)
+    global _SHUTDOWN
+    _SHUTDOWN = stop
     return stop
+
+
+_SHUTDOWN: threading.Event | None = None  # the process's shutdown_event(), once made
 
 
 @contextlib.contextmanager
@@ -52,9 +57,11 @@ def liveliness(session: zenoh.Session, service: str, instance: str | None = None
 
 
 @contextlib.contextmanager
-def session_scope(settings) -> Iterator[zenoh.Session]:
-    """Open a Zenoh session and always close it (a declared callback subscriber otherwise hangs exit)."""
-    session = settings.open()
+def session_scope(settings, cancel: threading.Event | None = None) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session and always close it (a declared callback subscriber otherwise hangs exit).
+    A signal while it waits for the router (``cancel``, default the process's ``shutdown_event``) raises
+    ``SessionCancelled``."""
+    session = settings.open(cancel if cancel is not None else _SHUTDOWN)
     try:
         yield session
     finally:

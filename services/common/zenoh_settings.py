@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,10 @@ MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses v
 
 class SettingsError(ValueError):
     """A bad setting; the message names the field."""
+
+
+class SessionCancelled(RuntimeError):
+    """``ZenohSettings.open`` was cancelled (a signal) before the session was open."""
 
 
 def endpoint_problem(endpoint: str) -> str | None:
@@ -154,9 +159,39 @@ class ZenohSettings:
             conf.insert_json5("connect/exit_on_failure", json.dumps(self.connect_timeout_ms >= 0))
         return conf
 
-    def open(self) -> zenoh.Session:
-        """Open a session; the caller closes it (``with settings.open() as s``)."""
-        return zenoh.open(self.to_config())
+    def open(self, cancel: threading.Event | None = None) -> zenoh.Session:
+        """Open a session; the caller closes it (``with settings.open() as s``). Zenoh's open blocks
+        while it waits for the router (forever with ``connect_timeout_ms`` -1): it runs on a helper
+        thread, so this thread still handles signals, and ``cancel`` set (a SIGINT/SIGTERM handler's
+        event) ends the wait with ``SessionCancelled`` (a session opened later is closed at once)."""
+        config = self.to_config()
+        box: dict = {}
+        lock = threading.Lock()
+
+        def work() -> None:
+            try:
+                session = zenoh.open(config)
+            except BaseException as exc:  # handed to the caller
+                box["error"] = exc
+                return
+            with lock:
+                if box.get("abandoned"):
+                    session.close()
+                else:
+                    box["session"] = session
+
+        opener = threading.Thread(target=work, name="zenoh-open", daemon=True)
+        opener.start()
+        while opener.is_alive():
+            opener.join(0.1)
+            if cancel is not None and cancel.is_set():
+                with lock:
+                    if "session" not in box and "error" not in box:
+                        box["abandoned"] = True
+                        raise SessionCancelled(f"cancelled while connecting to {', '.join(self.connect) or 'peers'}")
+        if "error" in box:
+            raise box["error"]
+        return box["session"]
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -94,10 +94,10 @@ def main(argv: list[str]) -> int:
     except (ControlSettingsError, SettingsError) as exc:
         log.error("bad settings: %s", exc)
         return 2
-    app = create_app(settings, zsettings.open)
+    stop = runtime.shutdown_event()
+    app = create_app(settings, lambda: zsettings.open(cancel=stop))  # a signal ends a wait for the router
     server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning",
                                            lifespan="on", ws="websockets-sansio"))
-    stop = runtime.shutdown_event()
     # uvicorn installs no signal handlers off the main thread: ours set `stop`, which stops it cleanly.
     thread = threading.Thread(target=server.run, name="uvicorn")
     thread.start()
@@ -106,6 +106,9 @@ def main(argv: list[str]) -> int:
         pass
     server.should_exit = True
     thread.join()
+    if not server.started and stop.is_set():
+        log.info("control plane stopped before it started")
+        return 0
     if not server.started:
         log.error("control plane did not start (port %d in use, or the Zenoh hub unreachable?)", settings.port)
         return 1

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.common import keys, procs, runtime
-from services.common.zenoh_settings import ZenohSettings
+from services.common.zenoh_settings import SessionCancelled, ZenohSettings
 from services.deploy.config import LaunchConfig
 
 log = logging.getLogger("skylane.launcher")
@@ -159,7 +159,10 @@ class Launcher:
                         raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
                                           + self._log_tail("hub"))
         if self.session is None:
-            self.session = self.cfg.zenoh_settings().open()
+            try:
+                self.session = self.cfg.zenoh_settings().open(cancel=self.cancel)
+            except SessionCancelled:
+                raise LaunchCancelled(f"start cancelled while connecting to Zenoh ({spec.name})") from None
             self.watch = procs.LivelinessWatch(self.session)
         if spec.ready_key and not self._wait_ready(spec, child):
             raise LaunchError(f"{spec.name} not live after {self.ready_timeout_s:.0f} s "

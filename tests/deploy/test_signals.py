@@ -102,3 +102,36 @@ def test_sigterm_stops_skylane_up_and_every_service_it_started(tmp_path):
     code, alive = _sigterm_once_live(["up", "--config", str(config)], work, ["hub", "physics"], tmp_path / "up.log")
     assert alive == [], f"left behind: {alive}"
     assert code == 0, (tmp_path / "up.log").read_text()
+
+
+def test_sigint_stops_skylane_up_that_waits_for_an_unreachable_router(tmp_path):
+    """A multi-host config whose router is down: Zenoh retries forever, yet Ctrl-C still stops everything."""
+    work = tmp_path / "up"
+    config = tmp_path / "up.json"
+    config.write_text(json.dumps({"hub_listen": [], "zenoh": {"connect": [f"tcp/127.0.0.1:{procs.free_port()}"]},
+                                  "services": ["autopilots"], "drones": 1, "udp": False, "work_dir": str(work),
+                                  "log_level": "INFO"}))
+    log = tmp_path / "up.log"
+    proc = _launch(["up", "--config", str(config)], log)
+    children: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 30
+        while not children and time.monotonic() < deadline:  # the autopilot started, both now wait for Zenoh
+            assert proc.poll() is None, log.read_text()
+            children = psutil.Process(proc.pid).children(recursive=True)
+            time.sleep(0.1)
+        assert children, "the autopilot never started"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=30)
+        _, alive = psutil.wait_procs(children, timeout=10)
+        assert [_describe(p) for p in alive if _running(p)] == [], log.read_text()
+        assert code == 0, log.read_text()
+        assert "cancelled while connecting" in log.read_text()
+    finally:
+        for p in [proc, *children]:
+            try:
+                p.kill()
+            except (ProcessLookupError, psutil.NoSuchProcess):
+                pass
+        proc.wait(timeout=10)
