@@ -392,6 +392,8 @@ class ControlBus:
                 sub.undeclare()
             except Exception:
                 pass
+        self._limiters.pop(run_id, None)  # a callback still running finds none and sends nothing
+        self._clock_limiters.pop(run_id, None)
 
     def _callback(self, run_id: str, key: str, cls, fn):
         def on_sample(sample: zenoh.Sample) -> None:
@@ -410,7 +412,8 @@ class ControlBus:
     def _on_world_state(self, run_id: str, ws: WorldState) -> None:
         with self._lock:
             reason = self.book.on_world_state(run_id, ws)
-            send = bool(self._listeners.get(run_id)) and self._limiters[run_id].accept(time.monotonic())
+            limiter = self._limiters.get(run_id)
+            send = bool(self._listeners.get(run_id)) and limiter is not None and limiter.accept(time.monotonic())
         if send:
             self._push(run_id, core.world_state_frame(ws))
         self._end_soon(run_id, reason)
@@ -420,8 +423,9 @@ class ControlBus:
             rec = self.book.runs_get(run_id)
             was_paused = rec.paused if rec else clock.paused
             reason = self.book.on_clock(run_id, clock)
-            send = bool(self._listeners.get(run_id)) and (
-                clock.paused != was_paused or self._clock_limiters[run_id].accept(time.monotonic()))
+            limiter = self._clock_limiters.get(run_id)
+            send = bool(self._listeners.get(run_id)) and limiter is not None and (
+                clock.paused != was_paused or limiter.accept(time.monotonic()))
         if send:  # 1 Hz, and at once when physics pauses or resumes
             self._push(run_id, core.event_frame("clock", clock))
         self._end_soon(run_id, reason)
@@ -452,7 +456,11 @@ class ControlBus:
 
         def unsubscribe() -> None:
             with self._lock:
-                self._listeners.get(run_id, set()).discard(listener)
+                listeners = self._listeners.get(run_id)
+                if listeners is not None:
+                    listeners.discard(listener)
+                    if not listeners:  # no state kept per finished run
+                        del self._listeners[run_id]
         return unsubscribe
 
     def _push(self, run_id: str, frame: dict) -> None:

@@ -386,6 +386,9 @@ def test_telemetry_websocket_streams_downsampled_world_state_and_events(client, 
     assert ev["kind"] == "conflict" and ev["uav_ids"] == [0, 1] and ev["t_cpa_s"] is None  # NaN -> null
     ws_pub.undeclare()
     ev_pub.undeclare()
+    bus = client.app.state.bus  # the stopped run, its socket closed: no per-run state is left behind
+    wait_until(lambda: run not in bus._listeners, what="the socket's listener removed")
+    assert run not in bus._limiters and run not in bus._clock_limiters and run not in bus._run_subs
 
 
 def test_recording_is_served_from_the_recordings_dir(client, standin, settings):
