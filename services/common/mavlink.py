@@ -78,6 +78,21 @@ def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
+_MAIN_NAMES = {PX4_MAIN_MANUAL: "MANUAL", PX4_MAIN_ALTCTL: "ALTCTL", PX4_MAIN_POSCTL: "POSCTL", PX4_MAIN_AUTO: "AUTO",
+               PX4_MAIN_ACRO: "ACRO", PX4_MAIN_OFFBOARD: "OFFBOARD", PX4_MAIN_STABILIZED: "STABILIZED"}
+_AUTO_NAMES = {PX4_SUB_AUTO_READY: "READY", PX4_SUB_AUTO_TAKEOFF: "TAKEOFF", PX4_SUB_AUTO_LOITER: "LOITER",
+               PX4_SUB_AUTO_MISSION: "MISSION", PX4_SUB_AUTO_RTL: "RTL", PX4_SUB_AUTO_LAND: "LAND"}
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """A PX4 custom mode as QGroundControl names it (AUTO.LOITER is "Hold"): e.g. ``AUTO.LOITER``."""
+    main, sub = px4_mode_parts(custom_mode)
+    name = _MAIN_NAMES.get(main, f"main mode {main}")
+    if main == PX4_MAIN_AUTO:
+        name += "." + _AUTO_NAMES.get(sub, str(sub))
+    return name
+
+
 STATUSTEXT_BYTES = 50  # of text in one STATUSTEXT
 STATUSTEXT_MAX_CHUNKS = 256  # chunk_seq is a uint8
 TEXTS_IN_PROGRESS = 16  # chunked texts a TextAssembler waits for at once

@@ -12,6 +12,7 @@ see ``services.common.mavlink``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from services.common import keys
@@ -30,6 +31,20 @@ class Message:
     def check(self) -> str | None:
         """Why this well-typed message is still invalid (``codec.decode`` rejects it), or None."""
         return None
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        """The same verdict as ``check`` on the message's plain form (the msgpack map with its fields
+        type-checked, NaN as None): the recorder's fast path. Classes with a ``check`` either define this
+        too or are decoded in full there."""
+        return None
+
+
+def sim_time_problem(t_s) -> str | None:
+    """Why ``t_s`` is not a sim time (a finite number >= 0; None stands for NaN in a plain form)."""
+    if t_s is None or not 0.0 <= t_s < math.inf:  # NaN fails the comparison
+        return f"t_sim_s {t_s} is not a time >= 0"
+    return None
 
 
 @dataclass
@@ -58,6 +73,19 @@ class WorldState(Message):
     wind_enu_mps: Vec3
     vehicles: list[VehicleState]
 
+    def check(self) -> str | None:
+        return self.check_plain({"t_sim_s": self.t_sim_s, "vehicles": [{"uav_id": v.uav_id} for v in self.vehicles]})
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        why = sim_time_problem(obj["t_sim_s"])
+        if why is not None:
+            return why
+        ids = [v["uav_id"] for v in obj["vehicles"]]
+        if len(set(ids)) != len(ids):
+            return f"a vehicle is listed twice (uav ids {sorted(ids)})"
+        return None
+
 
 @dataclass
 class Clock(Message):
@@ -81,6 +109,9 @@ class CollisionEvent(Message):
     uav_id: int
     other: str
     pos_enu_m: Vec3
+
+    def check(self) -> str | None:
+        return sim_time_problem(self.t_sim_s)
 
 
 @dataclass

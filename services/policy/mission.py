@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
-from services.common.mavlink import mavlink, ned_from_gps
+from services.common.mavlink import mavlink, ned_from_gps, px4_mode_name
 from services.common.scenario import DroneSpec
 from services.policy import link
 from services.policy.controller import VehicleObservation, VelocityCommand
@@ -260,6 +260,16 @@ class DroneMission:
         # best effort: bring it down where it is (no retries; the autopilot's failsafes cover the rest)
         return [link.land(self.uav_id)] if airborne else []
 
+    def _taken_over(self, hb) -> list:
+        """In the air, the autopilot left OFFBOARD for another mode: a safety monitor's hold, a failsafe's
+        return or landing, an operator. That mode is now in charge: no LAND of ours on top of it, no more
+        setpoints. The mission is aborted (not a success, not a failure of the vehicle)."""
+        self._streaming = False
+        self._cmd = None
+        self._set_step("aborted", f"taken over in flight: the autopilot is in {px4_mode_name(hb.custom_mode)} "
+                                  "(a safety hold, a failsafe or an operator); no more setpoints")
+        return []
+
     def _start_command(self, name: str, build: Callable[[int], object], command: int) -> list:
         self._cmd = _Command(name, build, command)
         return [self._cmd.send(self.t_s or 0.0)]
@@ -338,7 +348,7 @@ class DroneMission:
             if not link.is_armed(hb):
                 return self._fail("vehicle disarmed in flight")
             if not link.is_offboard(hb):
-                return self._fail(f"autopilot left OFFBOARD (custom_mode 0x{hb.custom_mode:08x})")
+                return self._taken_over(hb)
         if self.step == "prestream":
             if self._stream_t0 is not None and t - self._stream_t0 >= OFFBOARD_PRESTREAM_S and \
                     self.setpoints_sent >= OFFBOARD_PRESTREAM_MIN_SETPOINTS:

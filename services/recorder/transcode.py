@@ -177,7 +177,8 @@ def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, flo
     messages are rare (announcements, fences), and the rules are then kept in one place."""
     check = _compile_message(cls)
     root = cls.__name__
-    own_check = _has_own_check(cls)
+    plain_check = cls.check_plain if cls.check_plain.__func__ is not Message.check_plain.__func__ else None
+    own_check = plain_check is None and _has_own_check(cls)
 
     def transcode(payload: bytes) -> tuple[bytes, float | None]:
         if len(payload) > codec.MAX_PAYLOAD_BYTES:
@@ -190,7 +191,11 @@ def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, flo
             out = check(obj)
         except _Bad as bad:
             raise TranscodeError(f"{root}{bad.path}: {bad.reason}") from None
-        if own_check:
+        if plain_check is not None:
+            why = plain_check(out)
+            if why:
+                raise TranscodeError(f"{root}: {why}")
+        elif own_check:
             try:
                 codec.decode(cls, payload)
             except codec.DecodeError as exc:

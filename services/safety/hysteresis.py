@@ -51,6 +51,8 @@ class EpisodeTracker:
             if on:
                 ep.info = info
             return None
+        if now_s != now_s:  # a NaN time cannot time the clear hold (and must not stick in clear_since_s)
+            return None
         if ep.clear_since_s is None:
             ep.clear_since_s = now_s
         if now_s - ep.clear_since_s >= self.clear_hold_s:

@@ -10,7 +10,7 @@ from services.common.scenario import parse_scenario
 from services.policy import link, mission as M
 from services.policy.controller import VelocityCommand
 from services.policy.fleet import Fleet
-from tests.policy.fake_vehicle import AUTO_LAND, OFFBOARD, POSCTL, FakeVehicle, fly
+from tests.policy.fake_vehicle import AUTO_LAND, AUTO_LOITER, OFFBOARD, POSCTL, FakeVehicle, fly
 
 START = (10.0, -5.0, 0.0)
 ROUTE = [[10.0, -5.0, 10.0], [40.0, -5.0, 10.0], [40.0, 20.0, 10.0]]
@@ -259,12 +259,22 @@ def test_estop_aborts_and_stops_setpoints():
     assert len(vs[0].received("HEARTBEAT")) > hbs  # the GCS heartbeat went on meanwhile
 
 
-def test_leaving_offboard_in_flight_fails_and_stops_streaming():
+@pytest.mark.parametrize("mode, name", [(AUTO_LAND, "AUTO.LAND"), (AUTO_LOITER, "AUTO.LOITER")])
+def test_leaving_offboard_in_flight_aborts_stops_streaming_and_leaves_that_mode_in_charge(mode, name):
+    """A safety monitor's hold (AUTO.LOITER) or a failsafe's landing took over: the policy must not
+    land it on top (a hold that became a landing) nor stream on."""
     f, v = make_fleet(), FakeVehicle(0)
     fly(f, {0: v}, 60, until=lambda: phase(f) == "enroute")
-    v.mode = AUTO_LAND  # e.g. a failsafe or another operator
+    v.mode = mode
+    commands = len(v.received("COMMAND_LONG"))
     fly(f, {0: v}, 2.0, until=lambda: phase(f) != "enroute")
-    assert phase(f) == "failed" and "left OFFBOARD" in f.missions[0].detail
+    setpoints = len(v.received("SET_POSITION_TARGET_LOCAL_NED"))
+    fly(f, {0: v}, 2.0)
+    m = f.missions[0]
+    assert phase(f) == "aborted" and name in m.detail and not m.success, m.detail
+    assert len(v.received("COMMAND_LONG")) == commands  # no NAV_LAND on top
+    assert len(v.received("SET_POSITION_TARGET_LOCAL_NED")) == setpoints  # streaming stopped
+    assert v.mode == mode
 
 
 def test_emitted_frames_parse_with_ids_frame_and_type_mask():

@@ -11,7 +11,7 @@ import msgpack
 import pytest
 
 from services.common import codec
-from services.common.messages import (ALL_MESSAGES, Clock, FenceShape, RunAnnounce, SafetyEvent, VehicleFence,
+from services.common.messages import (ALL_MESSAGES, Clock, CollisionEvent, FenceShape, RunAnnounce, SafetyEvent, VehicleFence,
                                       WorldState)
 from services.recorder import channels, synthetic
 from services.recorder.transcode import TranscodeError, compile_transcoder
@@ -60,6 +60,7 @@ SAMPLES = {
         FenceShape("inclusion", 0, [(47.39, 8.54), (47.40, 8.54), (47.40, 8.55), (47.39, 8.55)]),
         FenceShape("exclusion", 4, [(47.395, 8.545)], 12.5)], [7]),
     "RunAnnounce": lambda: RunAnnounce("r", "running", '{"drones": 3}', 1.7e9),
+    "CollisionEvent": lambda: CollisionEvent("r", 1.5, 0, "building_3", (1.0, 2.0, 3.0)),
 }
 
 
@@ -107,3 +108,16 @@ def test_defaults_and_sim_time():
     data, _ = compile_transcoder(SafetyEvent)(msgpack.packb(minimal))
     obj = json.loads(data)
     assert obj["distance_m"] is None and obj["action"] == "none"  # dataclass defaults filled in
+
+
+def test_a_world_state_with_a_nan_time_or_a_vehicle_listed_twice_is_rejected_as_codec_does():
+    transcode = compile_transcoder(WorldState)
+    for mutate, reason in ((lambda w: w.update(t_sim_s=math.nan), "t_sim_s"),
+                           (lambda w: w["vehicles"][2].update(uav_id=0), "listed twice")):
+        wire = msgpack.unpackb(codec.encode(synthetic.world_state("r", 3)))
+        mutate(wire)
+        payload = msgpack.packb(wire)
+        with pytest.raises(codec.DecodeError, match=reason):
+            codec.decode(WorldState, payload)
+        with pytest.raises(TranscodeError, match=reason):
+            transcode(payload)

@@ -251,3 +251,25 @@ def test_with_a_physics_pause_the_estop_latch_waits_for_the_resume():
     m.clock(True, 2.0)
     m.clock(False, 3.0)
     assert not m.estop_latched
+
+
+def test_a_nan_time_does_not_keep_an_episode_open_forever():
+    from services.safety.hysteresis import EpisodeTracker
+    tr = EpisodeTracker(clear_hold_s=1.0)
+    assert tr.update("k", True, False, 0.0).started
+    assert tr.update("k", False, True, math.nan) is None  # a clear sample whose time is NaN
+    assert tr.update("k", False, True, 1.0) is None
+    edge = tr.update("k", False, True, 2.0)
+    assert edge is not None and not edge.started and "k" not in tr.active
+
+
+def test_a_world_state_with_a_nan_time_or_a_vehicle_twice_is_rejected_at_decode():
+    from services.common import codec
+    from services.common.messages import CollisionEvent, WorldState
+    from services.recorder import synthetic
+    ws = synthetic.world_state("r", 3)
+    ws.vehicles[1].uav_id = 0
+    with pytest.raises(codec.DecodeError, match="listed twice"):
+        codec.decode(WorldState, codec.encode(ws))
+    with pytest.raises(codec.DecodeError, match="t_sim_s"):
+        codec.decode(CollisionEvent, codec.encode(CollisionEvent("r", math.nan, 0, "ground", (0.0, 0.0, 0.0))))
