@@ -382,6 +382,10 @@ class SafetyAdapter:
         key = (uav, msg.command)
         if key not in self._pending:
             return
+        # every client's ACKs come on the vehicle's mavlink_out: the policy sends the same commands
+        if getattr(msg, "target_system", 0) not in (0, commands.SAFETY_SYSTEM_ID) or \
+                getattr(msg, "target_component", 0) not in (0, commands.SAFETY_COMPONENT_ID):
+            return
         if msg.result in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
             self.counters["commands_acked"] += 1
         else:

@@ -73,3 +73,21 @@ def test_the_estop_is_sent_again_until_acknowledged_and_never_after_a_resume(mon
         a._retry_commands(clock[0])
     assert len(estops(s)) == 2  # not a single send after the resume (each would pause physics again)
     assert a.counters["estops_unacked"] == 0
+
+
+def test_an_ack_addressed_to_another_client_does_not_settle_the_monitors_command(monkeypatch):
+    from services.common.mavlink import mavlink
+    from services.safety import commands
+    clock = [1000.0]
+    monkeypatch.setattr(safety_adapter.time, "monotonic", lambda: clock[0])
+    a = SafetyAdapter(RecordingSession(), SafetySettings(run="r1"))
+    a._ensure_vehicle(0)
+    a._handle(Output(actions=[Action("hold", [0], "conflict", "", False)]))
+    (key,) = list(a._pending)
+    cmd = key[1]
+    # the policy's own command of the same id, refused: its ACK goes to 255/190, on the same key
+    a._command_ack(0, mavlink.MAVLink_command_ack_message(cmd, mavlink.MAV_RESULT_DENIED, 0, 0, 255, 190))
+    assert key in a._pending and a.counters["commands_failed"] == 0
+    a._command_ack(0, mavlink.MAVLink_command_ack_message(cmd, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
+                                                          commands.SAFETY_SYSTEM_ID, commands.SAFETY_COMPONENT_ID))
+    assert key not in a._pending and a.counters["commands_acked"] == 1
