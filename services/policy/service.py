@@ -118,9 +118,11 @@ class PolicyService:
                 self.rejects.reject(keys.run_announce_key(), f"run {ann.run_id}: cannot fly: {exc}")
         elif ann.state == "stopped":
             if ann.run_id == self.run_id:
+                fleet = self.fleet  # the control plane stops a run once every drone finished: that is no failure
+                ok = fleet is not None and fleet.finished and fleet.all_succeeded
                 self.unbind("run stopped")
                 if all(r != ann.run_id for r, _ in self.runs_finished):  # not already finished
-                    self.runs_finished.append((ann.run_id, False))
+                    self.runs_finished.append((ann.run_id, ok))
 
     def query_current_run(self) -> None:
         """Pick up a run the control plane announced before this process started (if any)."""

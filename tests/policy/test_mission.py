@@ -397,3 +397,25 @@ def test_a_run_announcement_nested_too_deep_is_rejected_not_a_crash_of_the_servi
         svc.handle_announce(RunAnnounce(run_id="r9", state="running", scenario_json=deep, t_wall_s=0.0))
         assert svc.run_id is None and svc.rejects.total == 1
         svc.close()
+
+
+def test_a_stop_announced_after_every_drone_succeeded_records_the_run_as_a_success():
+    """The control plane stops a run once every drone is done; that "stopped" may reach the policy before its
+    own check of the fleet: the run was still a success (``--exit-when-done`` exits 0)."""
+    from services.common.messages import RunAnnounce
+    from services.common.zenoh_settings import ZenohSettings
+    from services.policy.service import PolicyService
+
+    scenario = parse_scenario({"name": "one", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 5, 5]]}]})
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        svc = PolicyService(session)
+        try:
+            svc.handle_announce(RunAnnounce(run_id="r1", state="running", scenario_json=scenario.to_json(),
+                                            t_wall_s=0.0))
+            m = svc.fleet.missions[0]
+            m.step, m.waypoint_index = "done", m.waypoint_count  # flown to the end
+            assert svc.fleet.finished and svc.fleet.all_succeeded
+            svc.handle_announce(RunAnnounce(run_id="r1", state="stopped", scenario_json="", t_wall_s=1.0))
+            assert svc.run_id is None and svc.runs_finished == [("r1", True)]
+        finally:
+            svc.close()
