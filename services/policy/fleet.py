@@ -45,6 +45,7 @@ class Fleet:
             i: DroneMission(i, d, scenario.duration_s, self._command_for, self.controller.waypoint_count(i))
             for i, d in enumerate(scenario.drones)}
         self.stats = Stats()
+        self._next_silence_check_s = -1.0  # fleet sim time of the next check_silent round
 
     @property
     def uav_ids(self) -> list[int]:
@@ -74,6 +75,12 @@ class Fleet:
         obs = mission.observation()
         if obs is not None:
             self.observations[uav_id] = obs
+        t = mission.t_s
+        if t is not None and t >= self._next_silence_check_s:  # once a second of sim time
+            self._next_silence_check_s = t + 1.0
+            for other in self.missions.values():
+                if other is not mission:
+                    other.check_silent(t)
         return self._pack(uav_id, out), len(msgs)
 
     def on_collision(self, ev: CollisionEvent) -> tuple[int, bytes] | None:

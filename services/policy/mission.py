@@ -55,6 +55,9 @@ LAND_SPEED_ASSUMED_MPS = 0.5
 #: is farther than this from the scenario's start_enu_m is not flown: its local-NED waypoints would
 #: be offset by the difference (e.g. physics spawned it somewhere else).
 START_MISMATCH_M = 5.0
+#: A vehicle whose telemetry is this much older (sim time) than the newest of the fleet has lost its link
+#: (its autopilot died, or the network): its mission fails instead of waiting in its step for ever.
+LINK_LOST_S = 10.0
 
 IDLE, ARMING, TAKEOFF, ENROUTE, LANDING, DONE, FAILED, ABORTED = (
     "idle", "arming", "takeoff", "enroute", "landing", "done", "failed", "aborted")
@@ -136,6 +139,7 @@ class DroneMission:
         self._last_hb_sent_t: float | None = None
         self._land_seen_heartbeat = False
         self._land_seen_landed_state = False
+        self._first_fleet_t_s: float | None = None  # fleet time when check_silent first saw no telemetry
 
     # ------------------------------------------------------------------ public view
     @property
@@ -259,6 +263,27 @@ class DroneMission:
         self._set_step("failed", why)
         # best effort: bring it down where it is (no retries; the autopilot's failsafes cover the rest)
         return [link.land(self.uav_id)] if airborne else []
+
+    def check_silent(self, fleet_t_s: float) -> bool:
+        """Called with the newest telemetry time of the fleet (sim time): a vehicle heard from for
+        ``LINK_LOST_S`` less than the others (or never, past its ``duration_s``) has lost its link; its
+        mission fails, with no command (it would not arrive). True if it failed now."""
+        if self.finished:
+            return False
+        if self.t_s is None:
+            if self._first_fleet_t_s is None:
+                self._first_fleet_t_s = fleet_t_s
+            if fleet_t_s - self._first_fleet_t_s <= self.duration_s:
+                return False
+            why = f"no telemetry from the vehicle in duration_s={self.duration_s:g} (the others flew)"
+        elif fleet_t_s - self.t_s > LINK_LOST_S:
+            why = f"link lost: no telemetry for {fleet_t_s - self.t_s:.0f} s of sim time while the others flew"
+        else:
+            return False
+        self._streaming = False
+        self._cmd = None
+        self._set_step("failed", why)
+        return True
 
     def _taken_over(self, hb) -> list:
         """In the air, the autopilot left OFFBOARD for another mode: a safety monitor's hold, a failsafe's

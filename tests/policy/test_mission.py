@@ -419,3 +419,28 @@ def test_a_stop_announced_after_every_drone_succeeded_records_the_run_as_a_succe
             assert svc.run_id is None and svc.runs_finished == [("r1", True)]
         finally:
             svc.close()
+
+
+def _two_drones() -> Fleet:
+    d = {"waypoints_enu_m": ROUTE, "speed_mps": 5.0}
+    return Fleet("r1", parse_scenario({"name": "t2", "duration_s": 120.0, "drones": [
+        {**d, "start_enu_m": list(START)}, {**d, "start_enu_m": [START[0] + 20.0, START[1], 0.0],
+                                            "waypoints_enu_m": [[w[0] + 20.0, w[1], w[2]] for w in ROUTE]}]}))
+
+
+def test_a_vehicle_that_goes_silent_fails_with_link_lost_while_the_others_fly_on():
+    f = _two_drones()
+    vs = {i: FakeVehicle(i) for i in f.missions}
+    fly(f, vs, 60, until=lambda: all(m.step == "enroute" for m in f.missions.values()))
+    vs.pop(1)  # its autopilot dies
+    fly(f, vs, M.LINK_LOST_S + 3.0, until=lambda: f.missions[1].finished)
+    m = f.missions[1]
+    assert m.step == "failed" and "link lost" in m.detail
+    assert f.missions[0].step in ("enroute", "land", "done")  # the others go on
+
+
+def test_a_vehicle_never_heard_from_fails_after_duration_s():
+    f = _two_drones()
+    vs = {0: FakeVehicle(0)}  # vehicles 1.. never answer
+    fly(f, vs, f.scenario.duration_s + 5.0, until=lambda: f.missions[1].finished)
+    assert f.missions[1].step == "failed" and "no telemetry" in f.missions[1].detail
