@@ -230,10 +230,12 @@ class DroneMission:
         return east - self.pos_ned_m[1], north - self.pos_ned_m[0]
 
     def on_collision(self, other: str) -> list:
-        """A CollisionEvent for this vehicle. Ground contact is expected on the ground and while landing."""
+        """A CollisionEvent for this vehicle. Physics reports ground contact only at a crash speed (2 m/s;
+        a landing is not one), so it counts once the vehicle may have left the ground: in the climb, en
+        route and while landing (a hard landing), as the run metrics count it."""
         if self.finished:
             return []
-        if other == "ground" and self.step not in ("enroute",):
+        if other == "ground" and self.step not in ("climb", "enroute", "land"):
             return []
         self.collided = True
         return self._fail(f"collision with {other}")

@@ -220,11 +220,16 @@ def test_mission_fails_when_it_exceeds_the_scenario_duration():
     assert phase(f) == "failed" and "duration_s=10" in f.missions[0].detail
 
 
-def test_collision_fails_the_mission_but_ground_contact_on_the_ground_does_not():
+def test_collision_fails_the_mission_but_ground_contact_before_the_climb_does_not():
     f, v = make_fleet(), FakeVehicle(0)
-    fly(f, {0: v}, 60, until=lambda: phase(f) == "takeoff")
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "arming")
     f.on_collision(CollisionEvent("r1", 0.0, 0, "ground", START))
-    assert phase(f) == "takeoff"
+    assert phase(f) == "arming"
+    fly(f, {0: v}, 60, until=lambda: phase(f) == "takeoff")
+    # physics reports ground contact only at a crash speed: in the climb it is a crash (a drop)
+    f.on_collision(CollisionEvent("r1", 0.0, 0, "ground", START))
+    assert phase(f) == "failed" and f.missions[0].detail == "collision with ground" and not f.missions[0].success
+    f, v = make_fleet(), FakeVehicle(0)
     fly(f, {0: v}, 60, until=lambda: phase(f) == "enroute")
     _, out = f.on_collision(CollisionEvent("r1", 0.0, 0, "building_3", START))
     assert phase(f) == "failed" and f.missions[0].detail == "collision with building_3"
