@@ -132,6 +132,7 @@ class SafetyAdapter:
             if len(self._ws_backlog) >= WS_BACKLOG:
                 self._ws_backlog.popleft()
                 self.counters["world_states_dropped"] += 1
+                self.metrics.samples_dropped += 1
             self._ws_backlog.append((str(sample.key_expr), sample.payload.to_bytes()))
         self._wake.set()
 

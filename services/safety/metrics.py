@@ -77,6 +77,9 @@ class RunSummary:
     sim_time_s: float
     safety_events: dict[str, int]
     per_drone: list[DroneSummary] = field(default_factory=list)
+    # WorldStates received but never looked at (the monitor's backlog overflowed at a high RTF): the
+    # compliance and the minimum distance are over ``samples`` only
+    samples_dropped: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,7 +96,9 @@ def format_summary(d: dict) -> str:
         return "-" if v is None else fmt.format(v)
 
     lines = [
-        f"run {d['run_id']}: {d['drones']} drones, {d['samples']} samples, {d['sim_time_s']:.1f} s sim",
+        f"run {d['run_id']}: {d['drones']} drones, {d['samples']} samples"
+        + (f" ({d['samples_dropped']} more dropped unseen)" if d.get("samples_dropped") else "")
+        + f", {d['sim_time_s']:.1f} s sim",
         f"  mission success {d['mission_success']} ({d['successes']}/{d['drones']}), "
         f"mission time {f(d['mission_time_s'], '{:.1f} s')}",
         f"  separation compliance {f(d['separation_compliance'], '{:.1%}')} of {d['counted_samples']} samples "
@@ -141,6 +146,7 @@ class RunMetrics:
         self.ground_crash_speed_mps = ground_crash_speed_mps
         self._drones: dict[int, _Drone] = {}
         self.samples = 0
+        self.samples_dropped = 0  # counted by the adapter (its backlog), reported in the summary
         self.counted = 0
         self.compliant = 0
         self.min_d = math.inf
@@ -280,4 +286,4 @@ class RunMetrics:
             successes=successes, success_rate=successes / len(per) if per else None, mission_success=all_ok,
             mission_time_s=max(p.mission_time_s for p in per) if all_ok else None,
             sim_time_s=(self.t_last - t0) if self.t_last is not None else 0.0,
-            safety_events=dict(self.safety_events), per_drone=per)
+            safety_events=dict(self.safety_events), per_drone=per, samples_dropped=self.samples_dropped)

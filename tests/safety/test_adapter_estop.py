@@ -91,3 +91,18 @@ def test_an_ack_addressed_to_another_client_does_not_settle_the_monitors_command
     a._command_ack(0, mavlink.MAVLink_command_ack_message(cmd, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
                                                           commands.SAFETY_SYSTEM_ID, commands.SAFETY_COMPONENT_ID))
     assert key not in a._pending and a.counters["commands_acked"] == 1
+
+
+def test_world_states_dropped_from_a_full_backlog_are_reported_in_the_run_summary():
+    from types import SimpleNamespace
+    from services.recorder import synthetic
+    a = SafetyAdapter(RecordingSession(), SafetySettings(run="r1"))
+    payload = codec.encode(synthetic.world_state("r1", 1))
+    sample = SimpleNamespace(key_expr=keys.run_key("r1", "world_state"),
+                             payload=SimpleNamespace(to_bytes=lambda: payload))
+    for _ in range(safety_adapter.WS_BACKLOG + 5):
+        a._on_world_state(sample)  # nobody drains: a main loop far behind
+    a._drain()
+    s = a.metrics.summary()
+    assert s.samples_dropped == 5 and s.samples >= 1
+    assert "5 more dropped unseen" in s.format_table()
