@@ -505,10 +505,11 @@ class MavlinkInterface:
                 return Result.UNSUPPORTED, "only PX4 custom modes are supported"
             return self._set_mode(int(p[1]), int(p[2]))
         if c == mavlink.MAV_CMD_MISSION_START:
-            # as PX4: param1 the first item (-1 or NaN: the current one); switches to AUTO.MISSION and arms
-            if p[0] == p[0] and (_whole(p[0]) is None or p[0] < -1):
+            # as PX4's commander: param1 the first item (-1: the current one; NaN is refused, PX4_ISFINITE);
+            # switches to AUTO.MISSION and arms
+            if _whole(p[0]) is None or p[0] < -1:
                 return Result.DENIED, f"mission start item {p[0]} invalid"
-            return ap.start_mission(int(p[0]) if p[0] == p[0] and p[0] >= 0 else None, arm=True)
+            return ap.start_mission(int(p[0]) if p[0] >= 0 else None, arm=True)
         if c == mavlink.MAV_CMD_DO_CHANGE_SPEED:  # param1 speed type, param2 m/s (-1 unchanged)
             if p[0] not in (0.0, 1.0):  # 0 airspeed (no wind sensor: taken as ground speed), 1 ground speed
                 return Result.UNSUPPORTED, f"change speed: speed type {p[0]} not supported (0, 1: horizontal)"

@@ -463,6 +463,7 @@ NAN, INF = float("nan"), float("inf")
     (mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, (INF,)),
     (mavlink.MAV_CMD_MISSION_START, (INF,)),
     (mavlink.MAV_CMD_MISSION_START, (1.5,)),
+    (mavlink.MAV_CMD_MISSION_START, (NAN,)),  # PX4's commander refuses it too (PX4_ISFINITE)
     (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (INF, 1000)),
     (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (30, INF)),
 ])
