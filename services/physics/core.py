@@ -34,6 +34,9 @@ from .sensors import NoiseParams, SensorSuite, specific_force_enu
 
 GROUND_NAME = "ground"
 GROUND_CRASH_SPEED_MPS = 2.0  # touching the ground faster than this is a collision (a landing is not)
+# Bullet's solver stops a falling body a step before its contact is within CONTACT_DISTANCE_M, so the
+# crash speed is the fastest of the last few steps, not the one just before the contact counts
+IMPACT_WINDOW_STEPS = 4
 WAKE_HZ = 50  # how often the downwash between vehicles is recomputed (pairs: O(N^2) in Python)
 CONTACT_DEBOUNCE_S = 0.2  # a pair must be apart this long before a new contact start is reported
 CONTACT_DISTANCE_M = 1e-3
@@ -94,6 +97,7 @@ class Drone:
     quat: tuple = (0.0, 0.0, 0.0, 1.0)  # pybullet x y z w, FLU -> ENU
     vel: tuple = (0.0, 0.0, 0.0)
     prev_vel: tuple = (0.0, 0.0, 0.0)
+    recent_speeds: tuple = (0.0,) * IMPACT_WINDOW_STEPS  # speed (m/s) at the ends of the last steps
     ang_vel_world: tuple = (0.0, 0.0, 0.0)
     rot: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     grounded: bool = True
@@ -303,7 +307,8 @@ class PhysicsCore:
         """After ``advance``: vehicle ``uav_id``'s new state and its sensor readings of this step."""
         d = self.drones[uav_id]
         cid = self.cid
-        d.prev_vel = d.vel
+        d.prev_vel = v = d.vel
+        d.recent_speeds = (math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), *d.recent_speeds[:-1])
         d.pos, d.quat = pb.getBasePositionAndOrientation(d.body, physicsClientId=cid)
         d.vel, d.ang_vel_world = pb.getBaseVelocity(d.body, physicsClientId=cid)
         d.rot = rot_from_xyzw(d.quat)
@@ -344,10 +349,8 @@ class PhysicsCore:
             active[pair] = k
             if last is not None and k - last <= self._debounce_steps:
                 continue  # an ongoing contact
-            if pair[1] == ground:
-                pv = d.prev_vel
-                if math.sqrt(pv[0] ** 2 + pv[1] ** 2 + pv[2] ** 2) < GROUND_CRASH_SPEED_MPS:
-                    continue  # a landing or resting, not a crash
+            if pair[1] == ground and max(d.recent_speeds) < GROUND_CRASH_SPEED_MPS:
+                continue  # a landing or resting, not a crash
             d.collided = True
             events.append(Contact(d.uav_id, self.names.get(pair[1], f"body_{pair[1]}"), d.pos))
         if len(active) > 64 * (len(self.drones) + 1):

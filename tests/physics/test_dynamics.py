@@ -155,6 +155,21 @@ def test_crash_into_ground_is_a_collision(city):
         assert [(e.uav_id, e.other) for e in events] == [(0, "ground")]
 
 
+def test_every_drop_faster_than_the_crash_speed_is_a_ground_collision_wherever_the_impact_falls_in_a_step(city):
+    """Bullet stops a falling body a step before its contact counts (within 1 mm): the speed just before
+    that contact is already the speed after the impact. 30% of such drops went unreported."""
+    missed = []
+    for i in range(24):
+        h = 0.5 + 0.29 * i  # impact speeds 3.1-12 m/s, at every phase within a 4 ms step
+        with _core(city, [(-1.0, 5.0, h)]) as c:
+            events = []
+            for _ in range(600):
+                events += c.step()
+            if [(e.uav_id, e.other) for e in events] != [(0, "ground")]:
+                missed.append(round(h, 2))
+    assert missed == []
+
+
 def test_proximity_rays_see_a_building(city):
     b = city.buildings[3]
     x, y, _ = b.center_enu_m
