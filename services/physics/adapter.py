@@ -16,7 +16,7 @@ the same bytes are re-sent once to a live vehicle that has not answered after ha
 so an autopilot should answer a repeated ``time_usec`` again with the same reply (without
 integrating it twice). Only the first reply carrying the pending ``time_usec`` counts.
 Real time: steps on absolute wall deadlines, holding each vehicle's latest command; the replies
-wait in a FIFO that the main thread drains before each step. With ``realtime_batch`` K > 1 the
+wait in a ring buffer that the main thread drains before each step. With ``realtime_batch`` K > 1 the
 sensor put of a vehicle comes every K steps and carries the frames of all K (the autopilot answers
 them in one put; the last reply counts).
 
@@ -55,7 +55,7 @@ RTF_WINDOW_S = 1.0
 REALTIME_MAX_LAG_S = 0.25  # further behind than this, real time re-bases its deadlines
 CTL_REPLY_TIMEOUT_S = 20.0
 SUMMARY_EVERY_S = 10.0  # an INFO line with step, sim time, RTF and live vehicles
-ACT_FIFO_PER_VEHICLE = 256  # real-time actuator FIFO capacity per vehicle (~1 s of replies at 250 Hz)
+ACT_FIFO_PER_VEHICLE = 256  # real-time actuator ring capacity per vehicle (~1 s of replies at 250 Hz)
 MAX_LOCKSTEP_TIMEOUT_S = 3600.0
 VERBS = ("pause", "resume", "status", "start", "stop")
 _packer = msgpack.Packer(use_bin_type=True)
@@ -254,7 +254,9 @@ class PhysicsAdapter:
             if spec.clock == "realtime" and self.s.realtime_drain:
                 # real time reads the commands only when it steps: the main thread drains them from a
                 # FIFO right before each step, instead of a Python callback thread waking per reply
-                run.act_fifo = s.declare_subscriber(wild, zenoh.handlers.FifoChannel(ACT_FIFO_PER_VEHICLE * n))
+                # a ring, not a FIFO: a full FIFO blocks Zenoh's delivering thread (queries too, e.g. the
+                # resume of a paused run); a full ring drops its oldest commands, and real time holds the latest
+                run.act_fifo = s.declare_subscriber(wild, zenoh.handlers.RingChannel(ACT_FIFO_PER_VEHICLE * n))
                 run.decl.append(run.act_fifo)
             else:
                 run.decl.append(s.declare_subscriber(wild, lambda smp, r=run: self._on_any_actuator(r, smp)))
@@ -387,8 +389,11 @@ class PhysicsAdapter:
                 with self._cv:
                     self.paused = verb == "pause"
                     if self._run is not None and not self.paused:
-                        self._run.rt_base_wall = time.monotonic()
+                        now = time.monotonic()
+                        self._run.rt_base_wall = now
                         self._run.rt_base_step = self._run.core.step_count
+                        for lk in self._run.links:  # nobody answered a paused physics: the timeouts start now
+                            lk.since_wall = now
                     self._cv.notify_all()
                 log.info("%s requested", verb)
                 self._reply(query, messages.PhysicsReply(ok=True, paused=self.paused))

@@ -12,7 +12,7 @@ from services.common import codec, keys, messages, procs
 from services.common.mavlink import mavlink
 from services.common.zenoh_settings import ZenohSettings
 from services.physics.adapter import IDLE_CLOCK_S
-from services.physics import world as world_mod
+from services.physics import hil, world as world_mod
 
 from .fake_autopilot import FakeAutopilots
 
@@ -281,3 +281,30 @@ def test_vehicle_lost_by_timeout_comes_back_when_it_answers_again(stack):
         assert st["step"] > step + 50 and all(v["alive"] for v in st["vehicles"])
     finally:
         ap.close()
+
+
+def test_realtime_pause_survives_a_flood_of_commands_and_resumes_with_every_vehicle_alive(tmp_path):
+    """Paused, nothing drains the actuator commands: a FIFO that filled blocked Zenoh's delivering thread
+    (no status, no resume ever again); and a pause longer than the lost timeout declared every vehicle
+    lost on resume (motors cut for a round trip)."""
+    s = Stack(tmp_path, "--drones", "1", "--clock", "realtime", "--world", "deploy/worlds/default.sdf")
+    states = Collect(s.session, keys.uav_key("default", 0, "state"), messages.VehicleState)
+    ap = FakeAutopilots(s.session, "default", [0])
+    try:
+        assert states.wait(lambda xs: len(xs) > 5 and xs[-1].alive)
+        assert s.query("pause")["paused"] is True
+        flood = s.session.declare_publisher(keys.uav_key("default", 0, "sim_actuator"))
+        pk = hil.HilPacker(1, 1)
+        for i in range(3000):  # a publisher not paced by the sensor frames (a foreign or buggy one)
+            flood.put(hil.pack_actuator(pk, i, (0.5,) * 4))
+        time.sleep(1.0)  # longer than the 0.5 s lost timeout
+        assert s.query("status")["state"] == "paused"
+        n = len(states.items)
+        assert s.query("resume")["paused"] is False
+        assert states.wait(lambda xs: len(xs) > n + 10)
+        assert all(v.alive for v in states.items[n:]), [v.alive for v in states.items[n:]]
+        flood.undeclare()
+    finally:
+        ap.close()
+        states.close()
+        assert s.close() == [0, 0], s.log()
