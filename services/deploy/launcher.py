@@ -61,9 +61,12 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
         specs.append(ProcessSpec("hub", hub_argv, keys.liveliness_key("hub", "main")))
     run = ["--run", cfg.run]
     if "physics" in cfg.services:
+        # lockstep: the first step waits for every vehicle's autopilot (the launcher starts them one by
+        # one, here or on other hosts), so that a run is the same for a seed whenever each one came up
+        wait = ["--wait-for", str(cfg.drones)] if cfg.clock == "lockstep" else []
         specs.append(ProcessSpec("physics", [
             "physics", "--drones", str(cfg.drones), "--world", world_file, "--clock", cfg.clock,
-            "--seed", str(cfg.seed), "--realtime-batch", str(cfg.realtime_batch), *run, *z, *common,
+            "--seed", str(cfg.seed), "--realtime-batch", str(cfg.realtime_batch), *wait, *run, *z, *common,
             *extra.get("physics", [])],
             keys.liveliness_key("physics", "main")))
     if "autopilots" in cfg.services:

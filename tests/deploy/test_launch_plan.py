@@ -30,7 +30,10 @@ def test_default_plan_starts_hub_first_then_physics_and_one_autopilot_per_drone(
     phys = specs[1].argv
     assert phys[phys.index("--realtime-batch") + 1] == "1"
     phys = plan(LaunchConfig(drones=3, realtime_batch=2), "w.sdf")[1].argv
-    assert phys[phys.index("--realtime-batch") + 1] == "2"
+    assert phys[phys.index("--realtime-batch") + 1] == "2" and "--wait-for" not in phys
+    # lockstep: the first step waits for every vehicle (started one by one), so a seed gives one run
+    phys = plan(LaunchConfig(drones=3, clock="lockstep"), "w.sdf")[1].argv
+    assert phys[phys.index("--wait-for") + 1] == "3"
 
 
 def test_each_autopilot_keeps_its_parameters_in_the_work_dir_unless_told_not_to():
