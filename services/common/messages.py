@@ -311,7 +311,7 @@ class PhysicsStatus(Message):
     step: int = 0
     rtf: float = 0.0
     vehicles: list[VehicleLinkStatus] = field(default_factory=list)
-    collisions: int = 0
+    collisions: int = 0  # contacts of the run (a vehicle-vehicle contact once, though each vehicle gets an event)
     rejects_by_key: dict[str, int] = field(default_factory=dict)
     error: str = ""
 

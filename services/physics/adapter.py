@@ -749,7 +749,10 @@ class PhysicsAdapter:
         """Collision events and (at the telemetry rate) telemetry of the step just taken."""
         core = run.core
         for e in events:
-            run.collisions += 1
+            # a vehicle-vehicle contact is two events (one per vehicle, as the safety metrics expect), one collision
+            o = e.other
+            if not (o.startswith("uav_") and o[4:].isdigit() and int(o[4:]) < e.uav_id):
+                run.collisions += 1
             log.warning("run %s: t=%.3f s vehicle %d collided with %s at %s", run.spec.run_id, core.t_sim_s,
                         e.uav_id, e.other, tuple(round(c, 2) for c in e.pos_enu_m))
             run.collision_pub.put(codec.encode(messages.CollisionEvent(
@@ -782,9 +785,13 @@ class PhysicsAdapter:
                      self.rejects.total, 1e6 * (proc - proc0) / n)
 
     @staticmethod
-    def _rtf(run: Run) -> float:
+    def _rtf(run: Run, now: float | None = None) -> float:
+        """Sim seconds per wall second over the last RTF_WINDOW_S; 0 when nothing stepped for twice
+        that (a lockstep run waiting for its vehicles must not show the last rate it had)."""
         h = run.rtf_hist
         if len(h) < 2 or h[-1][0] <= h[0][0]:
+            return 0.0
+        if (time.monotonic() if now is None else now) - h[-1][0] > 2 * RTF_WINDOW_S:
             return 0.0
         return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
 

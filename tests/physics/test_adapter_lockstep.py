@@ -275,3 +275,18 @@ def test_a_state_gone_bad_is_logged_once_and_its_frames_still_go_out(phys, caplo
         [f"run t: vehicle 0's state is not finite at t=0.000 s (pos {d.pos})"]
     kinds = [m.get_type() for m in MavEndpoint(0, 0).parse(frames[1])]
     assert kinds[:3] == ["HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"]
+
+
+def test_the_rtf_falls_to_zero_when_nothing_steps_any_more(phys):
+    a, run = phys
+    run.rtf_hist.extend([(100.0, 0.0), (101.0, 10.0)])  # 10x over the last second
+    assert a._rtf(run, now=101.1) == pytest.approx(10.0)
+    assert a._rtf(run, now=104.0) == 0.0  # stalled (every vehicle lost): not the last rate it had
+
+
+def test_a_vehicle_vehicle_contact_counts_once_in_the_run_though_each_vehicle_gets_its_event(phys):
+    from services.physics.core import Contact
+    a, run = phys
+    a._after_step(run, [Contact(0, "uav_1", (0.0, 0.0, 5.0)), Contact(1, "uav_0", (0.0, 0.0, 5.0)),
+                        Contact(0, "building_3", (1.0, 0.0, 5.0))])
+    assert run.collisions == 2
