@@ -32,7 +32,9 @@ class State(enum.Enum):
 
 
 class Result(enum.IntEnum):
-    """Values match MAV_RESULT."""
+    """Values match MAV_RESULT. As PX4's commander: a request the vehicle's state refuses now (not armed,
+    no position estimate, no setpoint stream, in the air) is TEMPORARILY_REJECTED, one that can never
+    work as given (a parameter out of range, a mission that cannot be flown) DENIED."""
 
     ACCEPTED = 0
     TEMPORARILY_REJECTED = 1
@@ -170,7 +172,7 @@ class Commander:
         if not self.armed:
             return Result.ACCEPTED, "already disarmed"
         if not health.landed and not force:
-            return Result.DENIED, "disarm denied: in air (force with 21196)"
+            return Result.TEMPORARILY_REJECTED, "disarm denied: in air (force with 21196)"
         self._disarm("disarmed")
         return Result.ACCEPTED, ""
 
@@ -186,9 +188,9 @@ class Commander:
             if not 0.5 <= alt_above_home_m <= self.p.GF_MAX_ALT_M:
                 return Result.DENIED, f"takeoff altitude {alt_above_home_m:.1f} m out of range"
         if not self.armed:
-            return Result.DENIED, "takeoff denied: not armed"
+            return Result.TEMPORARILY_REJECTED, "takeoff denied: not armed"
         if not health.gps_ok:
-            return Result.DENIED, "takeoff denied: no position estimate"
+            return Result.TEMPORARILY_REJECTED, "takeoff denied: no position estimate"
         self.takeoff_alt_m = alt_above_home_m if alt_above_home_m is not None else self.p.MIS_TAKEOFF_ALT
         self.failsafe = ""
         self._set(State.TAKEOFF)
@@ -201,17 +203,17 @@ class Commander:
 
     def land(self, now_us: int, health: Health) -> tuple[Result, str]:
         if not self.armed:
-            return Result.DENIED, "land denied: not armed"
+            return Result.TEMPORARILY_REJECTED, "land denied: not armed"
         self._set(State.LAND)
         return Result.ACCEPTED, ""
 
     def rtl(self, now_us: int, health: Health) -> tuple[Result, str]:
         if not self.armed:
-            return Result.DENIED, "return denied: not armed"
+            return Result.TEMPORARILY_REJECTED, "return denied: not armed"
         if health.landed:  # also after a landing, before the auto-disarm: never take off again (PX4 neither)
-            return Result.DENIED, "return denied: landed"
+            return Result.TEMPORARILY_REJECTED, "return denied: landed"
         if not health.gps_ok:
-            return Result.DENIED, "return denied: no position estimate"
+            return Result.TEMPORARILY_REJECTED, "return denied: no position estimate"
         self._set(State.RTL)
         return Result.ACCEPTED, ""
 
@@ -220,14 +222,14 @@ class Commander:
             self.selected = State.HOLD
             return Result.ACCEPTED, ""
         if not health.gps_ok and not health.landed:
-            return Result.DENIED, "hold denied: no position estimate"
+            return Result.TEMPORARILY_REJECTED, "hold denied: no position estimate"
         self.failsafe = ""
         self._set(State.IDLE if health.landed and not self.ever_in_air else State.HOLD)
         return Result.ACCEPTED, ""
 
     def offboard(self, now_us: int, health: Health) -> tuple[Result, str]:
         if not self.offboard_ready(now_us):
-            return Result.DENIED, "offboard denied: no setpoint stream (send setpoints first)"
+            return Result.TEMPORARILY_REJECTED, "offboard denied: no setpoint stream (send setpoints first)"
         return self._select_or_enter(State.OFFBOARD, health)
 
     def mission(self, now_us: int, health: Health, why_not: str | None) -> tuple[Result, str]:
@@ -243,7 +245,7 @@ class Commander:
             self.selected = state
             return Result.ACCEPTED, ""
         if not health.gps_ok:
-            return Result.DENIED, f"{state.value} denied: no position estimate"
+            return Result.TEMPORARILY_REJECTED, f"{state.value} denied: no position estimate"
         self.failsafe = ""
         self._set(state)
         return Result.ACCEPTED, ""

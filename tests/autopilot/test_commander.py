@@ -47,26 +47,27 @@ def in_state(state: State, params: Params | None = None) -> tuple[Commander, int
 
 
 # (start state, request) -> (result, resulting state); in-air states are asked with landed=False
+TEMP = Result.TEMPORARILY_REJECTED  # as PX4's commander: refused by the vehicle's state now (MAVSDK retries it)
 TABLE = {
     (State.DISARMED, "arm"): (Result.ACCEPTED, State.IDLE),
     (State.DISARMED, "disarm"): (Result.ACCEPTED, State.DISARMED),
-    (State.DISARMED, "takeoff"): (Result.DENIED, State.DISARMED),
-    (State.DISARMED, "land"): (Result.DENIED, State.DISARMED),
-    (State.DISARMED, "rtl"): (Result.DENIED, State.DISARMED),
+    (State.DISARMED, "takeoff"): (TEMP, State.DISARMED),
+    (State.DISARMED, "land"): (TEMP, State.DISARMED),
+    (State.DISARMED, "rtl"): (TEMP, State.DISARMED),
     (State.DISARMED, "hold"): (Result.ACCEPTED, State.DISARMED),
     (State.DISARMED, "offboard"): (Result.ACCEPTED, State.DISARMED),  # selected; arming enters it
     (State.IDLE, "arm"): (Result.ACCEPTED, State.IDLE),
     (State.IDLE, "disarm"): (Result.ACCEPTED, State.DISARMED),
     (State.IDLE, "takeoff"): (Result.ACCEPTED, State.TAKEOFF),
     (State.IDLE, "land"): (Result.ACCEPTED, State.LAND),
-    (State.IDLE, "rtl"): (Result.DENIED, State.IDLE),
+    (State.IDLE, "rtl"): (TEMP, State.IDLE),
     (State.IDLE, "hold"): (Result.ACCEPTED, State.IDLE),
     (State.IDLE, "offboard"): (Result.ACCEPTED, State.OFFBOARD),
 }
 for s in (State.TAKEOFF, State.HOLD, State.OFFBOARD, State.LAND, State.RTL):
     TABLE.update({
         (s, "arm"): (Result.ACCEPTED, s),
-        (s, "disarm"): (Result.DENIED, s),  # in air: only forced
+        (s, "disarm"): (TEMP, s),  # in air: only forced
         (s, "takeoff"): (Result.ACCEPTED, State.TAKEOFF),
         (s, "land"): (Result.ACCEPTED, State.LAND),
         (s, "rtl"): (Result.ACCEPTED, State.RTL),
@@ -120,9 +121,9 @@ def test_given_offboard_selected_and_stream_when_armed_then_enters_offboard():
 
 def test_given_no_setpoint_stream_when_offboard_requested_then_denied():
     c, t = in_state(State.HOLD)
-    assert c.offboard(t, health(landed=False))[0] is Result.DENIED
+    assert c.offboard(t, health(landed=False))[0] is Result.TEMPORARILY_REJECTED
     c.offboard_setpoint(t - 1_100_000)  # older than COM_OF_LOSS_T (1.0 s): the stream is not on
-    assert c.offboard(t, health(landed=False))[0] is Result.DENIED
+    assert c.offboard(t, health(landed=False))[0] is Result.TEMPORARILY_REJECTED
     c.offboard_setpoint(t - 900_000)  # as PX4's commander: one setpoint within COM_OF_LOSS_T starts it
     assert c.offboard(t, health(landed=False))[0] is Result.ACCEPTED
 
@@ -232,7 +233,7 @@ def test_given_landed_after_a_flight_when_told_to_return_or_a_return_failsafe_th
     c, t = in_state(State.LAND)
     c.update(t + S, health(landed=True))  # touchdown; still armed until COM_DISARM_LAND
     res, why = c.rtl(t + S + 1000, health(landed=True))
-    assert res is Result.DENIED and "landed" in why and c.state is State.LAND
+    assert res is Result.TEMPORARILY_REJECTED and "landed" in why and c.state is State.LAND
     c.gcs_heartbeat(t)
     c.update(t + S + 2000, health(landed=True, battery=0.14))  # battery low and data link lost on the ground
     c.update(t + 11 * S, health(landed=True, battery=0.14))
@@ -286,7 +287,7 @@ def test_given_no_position_estimate_in_air_when_position_mode_requested_then_den
     fn = {"takeoff": lambda: c.takeoff(t, h, 5.0), "rtl": lambda: c.rtl(t, h), "hold": lambda: c.hold(t, h),
           "offboard": lambda: c.offboard(t, h)}[request_]
     res, reason = fn()
-    assert res is Result.DENIED and "position" in reason and c.state is State.LAND
+    assert res is Result.TEMPORARILY_REJECTED and "position" in reason and c.state is State.LAND
 
 
 def test_given_no_position_when_failsafe_or_estop_hover_then_land_instead():

@@ -150,7 +150,7 @@ def test_given_not_converged_when_arm_then_temporarily_rejected_and_force_magic_
 def test_given_flying_when_disarm_then_denied_and_force_accepted(rig):
     rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     rig.ap.land.landed = False  # as if airborne
-    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0).result == mavlink.MAV_RESULT_DENIED
+    assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0).result == mavlink.MAV_RESULT_ACCEPTED
 
 
@@ -169,9 +169,11 @@ def test_given_armed_when_takeoff_with_amsl_altitude_then_climbs_to_it(rig):
     assert rig.ap.cmd.takeoff_alt_m == pytest.approx(rig.ap.p.MIS_TAKEOFF_ALT)
 
 
-def test_given_disarmed_when_takeoff_land_rtl_then_denied(rig):
+def test_given_disarmed_when_takeoff_land_rtl_then_temporarily_rejected_as_px4(rig):
+    nan = float("nan")  # takeoff at the default altitude (0 m would be refused as out of range: DENIED)
     for cmd in (mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH):
-        assert rig.command(cmd).result == mavlink.MAV_RESULT_DENIED
+        assert rig.command(cmd, 0, 0, 0, nan, nan, nan, nan).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert rig.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, 5000.0).result == mavlink.MAV_RESULT_DENIED
 
 
 def test_given_unknown_command_when_received_then_unsupported(rig):
@@ -185,7 +187,7 @@ def _offboard_mode_cmd(rig):
 
 def test_given_no_setpoint_stream_when_offboard_requested_then_denied(rig):
     rig.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-    assert _offboard_mode_cmd(rig).result == mavlink.MAV_RESULT_DENIED
+    assert _offboard_mode_cmd(rig).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     assert rig.ap.cmd.state is State.IDLE
 
 

@@ -70,12 +70,13 @@ def test_the_monitor_holds_a_vehicle_whose_autopilot_only_warns_inside_an_upload
             assert c.arm()
             z0 = ww.last.vehicles[0].pos_enu_m[2]
             ack, why = c.command_until_accepted(20, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 5.0)
-            assert ack is not None, why
+            assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED, why
             assert ww.wait(lambda ws: ws.vehicles[0].pos_enu_m[2] - z0 > 4.0, 60), "never climbed"
             th.start()
             ack, why = c.command_until_accepted(10, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                                 PX4_MAIN_OFFBOARD)
-            assert ack is not None, why
+            # (the first setpoints may not be there yet: TEMPORARILY_REJECTED, as PX4, and asked again)
+            assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED, why
             x0 = ww.last.vehicles[0].pos_enu_m[0]
             vel[1] = 3.0  # NED: east
             ev = events.get(timeout=60)
