@@ -1,5 +1,6 @@
 """ZenohMavClient's exchanges over real Zenoh sessions: answers meant for another ground station are not ours."""
 
+import contextlib
 import threading
 
 from services.common import keys, procs
@@ -10,29 +11,27 @@ from services.common.zenoh_settings import ZenohSettings
 RUN = "mavclient-test"
 
 
-def test_given_acks_for_another_station_first_then_the_client_takes_only_its_own_with_the_reason():
+@contextlib.contextmanager
+def vehicle_and_client(answer):
+    """A stand-in vehicle on its own Zenoh session that answers each COMMAND_LONG with ``answer(ap, m)``
+    (MAVLink bytes), and a ZenohMavClient (255, 191) on another session; yields (client, answered)."""
     ep = f"tcp/127.0.0.1:{procs.free_port()}"
     vehicle = ZenohSettings(mode="peer", listen=[ep], connect=[]).open()
     gcs = ZenohSettings(mode="peer", connect=[ep], connect_timeout_ms=-1).open()
     try:
         out = vehicle.declare_publisher(keys.uav_key(RUN, 0, "mavlink_out"))
         ap = MavEndpoint(1, 1)
-        got = threading.Event()
+        answered = threading.Event()
 
-        def on_in(sample):  # a vehicle that answers a UDP client (245, 190) first, then the Zenoh one
+        def on_in(sample):
             for m in ap.parse(sample.payload.to_bytes()):
                 if m.get_type() == "COMMAND_LONG":
-                    got.set()
-                    out.put(ap.pack(mavlink.MAVLink_command_ack_message(m.command, 4, 0, 0, 245, 190))
-                            + ap.pack(mavlink.MAVLink_statustext_message(4, b"not ready"))
-                            + ap.pack(mavlink.MAVLink_command_ack_message(m.command, 1, 0, 0, 255, 191)))
+                    out.put(answer(ap, m))
+                    answered.set()
         sub = vehicle.declare_subscriber(keys.uav_key(RUN, 0, "mavlink_in"), on_in)
         client = ZenohMavClient(gcs, RUN, 0, system_id=255, component_id=191)
         try:
-            ack, why = client.command(mavlink.MAV_CMD_MISSION_START, 0.0)
-            assert got.is_set()
-            assert ack is not None and ack.result == 1 and (ack.target_system, ack.target_component) == (255, 191)
-            assert why == "not ready"
+            yield client, answered
         finally:
             client.close()
             sub.undeclare()
@@ -40,6 +39,18 @@ def test_given_acks_for_another_station_first_then_the_client_takes_only_its_own
     finally:
         gcs.close()
         vehicle.close()
+
+
+def test_given_acks_for_another_station_first_then_the_client_takes_only_its_own_with_the_reason():
+    def answer(ap, m):  # a vehicle that answers a UDP client (245, 190) first, then the Zenoh one
+        return (ap.pack(mavlink.MAVLink_command_ack_message(m.command, 4, 0, 0, 245, 190))
+                + ap.pack(mavlink.MAVLink_statustext_message(4, b"not ready"))
+                + ap.pack(mavlink.MAVLink_command_ack_message(m.command, 1, 0, 0, 255, 191)))
+    with vehicle_and_client(answer) as (client, answered):
+        ack, why = client.command(mavlink.MAV_CMD_MISSION_START, 0.0)
+        assert answered.is_set()
+        assert ack is not None and ack.result == 1 and (ack.target_system, ack.target_component) == (255, 191)
+        assert why == "not ready"
 
 
 def test_a_statustext_longer_than_50_bytes_goes_in_chunks_and_is_put_back_together():
@@ -63,41 +74,21 @@ def test_a_statustext_longer_than_50_bytes_goes_in_chunks_and_is_put_back_togeth
 
 
 def test_wait_message_sees_an_answer_that_came_before_the_wait_and_one_that_is_not_the_last_of_its_type():
-    ep = f"tcp/127.0.0.1:{procs.free_port()}"
-    vehicle = ZenohSettings(mode="peer", listen=[ep], connect=[]).open()
-    gcs = ZenohSettings(mode="peer", connect=[ep], connect_timeout_ms=-1).open()
-    try:
-        out = vehicle.declare_publisher(keys.uav_key(RUN, 0, "mavlink_out"))
-        ap = MavEndpoint(1, 1)
-        answered = threading.Event()
-
-        def on_in(sample):  # answers every COMMAND_LONG with its ACK, then an ACK of another command
-            for m in ap.parse(sample.payload.to_bytes()):
-                if m.get_type() == "COMMAND_LONG":
-                    out.put(ap.pack(mavlink.MAVLink_command_ack_message(m.command, 0, 0, 0, 255, 191))
-                            + ap.pack(mavlink.MAVLink_command_ack_message(m.command + 1, 0, 0, 0, 255, 191)))
-                    answered.set()
-        sub = vehicle.declare_subscriber(keys.uav_key(RUN, 0, "mavlink_in"), on_in)
-        client = ZenohMavClient(gcs, RUN, 0, system_id=255, component_id=191)
-        try:
-            seen = None
-            for _ in range(50):  # until the subscriber is matched: the first sends may go nowhere
-                mark = client.mark()
-                client.command_long(mavlink.MAV_CMD_NAV_LAND)
-                if answered.wait(0.2):
-                    # the answer may already be here: waiting from the mark still finds it, and the ACK
-                    # of MAV_CMD_NAV_LAND although a later ACK of another command came in the same sample
-                    seen = client.wait_message("COMMAND_ACK", 5.0, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND,
-                                               since=mark)
-                    break
-            assert seen is not None and seen.command == mavlink.MAV_CMD_NAV_LAND
-            client.wait_for(lambda c: c.counts.get("COMMAND_ACK", 0) >= 2, 5.0)
-            # without the mark, a wait started after the answer does not see it
-            assert client.wait_message("COMMAND_ACK", 0.3, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND) is None
-        finally:
-            client.close()
-            sub.undeclare()
-            out.undeclare()
-    finally:
-        gcs.close()
-        vehicle.close()
+    def answer(ap, m):  # its ACK, then an ACK of another command in the same sample
+        return (ap.pack(mavlink.MAVLink_command_ack_message(m.command, 0, 0, 0, 255, 191))
+                + ap.pack(mavlink.MAVLink_command_ack_message(m.command + 1, 0, 0, 0, 255, 191)))
+    with vehicle_and_client(answer) as (client, answered):
+        seen = None
+        for _ in range(50):  # until the subscriber is matched: the first sends may go nowhere
+            mark = client.mark()
+            client.command_long(mavlink.MAV_CMD_NAV_LAND)
+            if answered.wait(0.2):
+                # the answer may already be here: waiting from the mark still finds it, and the ACK
+                # of MAV_CMD_NAV_LAND although a later ACK of another command came in the same sample
+                seen = client.wait_message("COMMAND_ACK", 5.0, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND,
+                                           since=mark)
+                break
+        assert seen is not None and seen.command == mavlink.MAV_CMD_NAV_LAND
+        client.wait_for(lambda c: c.counts.get("COMMAND_ACK", 0) >= 2, 5.0)
+        # without the mark, a wait started after the answer does not see it
+        assert client.wait_message("COMMAND_ACK", 0.3, lambda m: m.command == mavlink.MAV_CMD_NAV_LAND) is None
