@@ -464,6 +464,14 @@ class Autopilot:
             pc.vel_max_up = p.MPC_TKO_SPEED
 
     def _mis_next(self) -> None:
+        """The item flown is done: on to the next one. An item with autocontinue 0 is reported reached and
+        held, as PX4 does, until the mission is moved on from outside (MISSION_SET_CURRENT, MISSION_START)."""
+        item = self._mis_item
+        if item is not None and not item.autocontinue:
+            self.mission.report_reached()
+            self._mis_item = None  # reported once; the hold is the "wait" below, which never ends by itself
+            self._mis_wait(math.inf)
+            return
         self._mis_begin(self.mission.advance())
 
     def _mis_wait(self, seconds: float) -> None:

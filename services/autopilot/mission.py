@@ -237,6 +237,10 @@ class Mission:
         self.current += 1
         return self.item()
 
+    def report_reached(self) -> None:
+        """The current item is reached but the mission does not go on by itself (autocontinue 0)."""
+        self._reached()
+
     def finish(self) -> None:
         """The current item ends the mission (a landing, a return): report it; the rest is not flown."""
         self._reached()

@@ -777,3 +777,21 @@ def test_given_a_zero_hold_waypoint_jumped_to_thousands_of_times_then_passed_ove
     assert 2000 // (MISSION_ITEMS_PER_STEP * 5) > 1  # (the test is meaningful: more steps than one are needed)
     assert lp.run(30.0, lambda l: l.ap.mission.current == 2), "the jumps never ran out"
     assert lp.ap.cmd.state is State.MISSION
+
+
+def test_an_item_with_autocontinue_0_is_reported_reached_and_held_until_the_mission_is_moved_on():
+    lp = converged()
+    lp.ap.set_mission([mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0),
+                       dataclasses.replace(item_at(lp, 1, 10.0, 0.0, 5.0), autocontinue=0),  # PX4: stop there
+                       item_at(lp, 2, 10.0, 10.0, 5.0)])
+    lp.ap.arm()
+    lp.ap.start_mission()
+    assert lp.run(40, lambda l: 1 in l.ap.mission.reached)
+    lp.run(10.0)
+    m = lp.ap.mission
+    assert m.current == 1 and not m.complete and m.reached.count(1) == 1 and 2 not in m.reached
+    assert math.dist(lp.quad.pos[:2], (10.0, 0.0)) < 0.6 and lp.ap.cmd.state is State.MISSION
+    assert lp.ap.set_mission_current(2)[0] is Result.ACCEPTED  # the operator moves it on
+    assert lp.run(30, lambda l: l.ap.mission.complete)
+    lp.run(3.0)
+    assert math.dist(lp.quad.pos[:2], (10.0, 10.0)) < 0.6
