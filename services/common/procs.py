@@ -58,12 +58,20 @@ class ServiceProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self, grace_s: float = 10.0) -> int:
-        """SIGINT, wait up to ``grace_s``, then SIGKILL. Returns the exit code."""
+    def stop(self, grace_s: float = 10.0, force=None) -> int:
+        """SIGINT, wait up to ``grace_s`` (or until ``force()`` is true, e.g. a second Ctrl-C), then
+        SIGKILL. Returns the exit code."""
         if self.proc.poll() is None:
             try:
                 self.proc.send_signal(signal.SIGINT)
-                self.proc.wait(timeout=grace_s)
+                deadline = time.monotonic() + grace_s
+                while True:
+                    try:
+                        self.proc.wait(timeout=min(0.1, max(0.0, deadline - time.monotonic())))
+                        break
+                    except subprocess.TimeoutExpired:
+                        if time.monotonic() >= deadline or (force is not None and force()):
+                            raise
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=5)

@@ -23,13 +23,16 @@ def setup_logging(level: str | None = None) -> None:
 
 def shutdown_event() -> threading.Event:
     """An event set on SIGINT, SIGTERM or SIGHUP (the terminal or ssh session closed; call from the main
-    thread); its ``signum`` is the first signal's number (0 before one). The handlers raise nothing:
-    code checks the event at safe points."""
+    thread); its ``signum`` is the first signal's number (0 before one), ``count`` the signals so far.
+    The handlers raise nothing: code checks the event at safe points."""
     stop = threading.Event()
     stop.signum = 0
+    stop.count = 0  # signals so far: a second one asks a launcher to stop its children at once
 
     def _handler(signum, _frame):
-        logging.getLogger("skylane").info("signal %s: shutting down", signal.Signals(signum).name)
+        stop.count += 1
+        logging.getLogger("skylane").info("signal %s: %s", signal.Signals(signum).name,
+                                          "shutting down" if stop.count == 1 else "again: stopping at once")
         stop.signum = stop.signum or signum
         stop.set()
 

@@ -243,9 +243,10 @@ class Launcher:
             except Exception:
                 pass
             self.session = None
+        force = lambda: getattr(self.cancel, "count", 0) >= 2  # noqa: E731  (a second Ctrl-C: kill, do not wait)
         for name in reversed(list(self.children)):
             try:
-                codes[name] = self.children[name].stop()
+                codes[name] = self.children[name].stop(force=force)
             except BaseException:  # interrupted (a signal handler raised): leave no child behind
                 for child in self.children.values():
                     child.kill()

@@ -78,3 +78,26 @@ def test_the_control_plane_is_ready_only_once_its_http_port_accepts_connections(
         assert [s.ready_tcp for s in stack.specs if s.name == "control"] == [f"tcp/127.0.0.1:{port}"]
         with socket.create_connection(("127.0.0.1", port), timeout=1.0):  # at once: no retry
             pass
+
+
+def test_a_second_signal_kills_a_child_that_does_not_stop_instead_of_waiting_out_its_grace(tmp_path):
+    import subprocess
+    import sys
+
+    class Stubborn(procs.ServiceProcess):  # a service that ignores SIGINT
+        def __init__(self):
+            self.name, self._log_file = "stubborn", None
+            self.proc = subprocess.Popen([sys.executable, "-c", "import signal, time; "
+                                          "signal.signal(signal.SIGINT, signal.SIG_IGN); print('ready', flush=True); "
+                                          "time.sleep(120)"], stdout=subprocess.PIPE)
+            assert self.proc.stdout.readline().strip() == b"ready"
+
+    cancel = threading.Event()
+    cancel.count = 2  # Ctrl-C, then Ctrl-C again while stopping
+    cfg = LaunchConfig(hub_listen=[], services=[], work_dir=str(tmp_path), control_port=procs.free_port(),
+                       zenoh={"mode": "peer", "connect": [], "listen": []})
+    launcher = Launcher(cfg, [], tmp_path / "logs", cancel=cancel)
+    launcher.children["stubborn"] = child = Stubborn()
+    t0 = time.monotonic()
+    codes = launcher.stop()
+    assert time.monotonic() - t0 < 3 and codes["stubborn"] == -9 and not child.alive()
