@@ -135,6 +135,9 @@ class Commander:
             why = self.prearm_failure(health, now_us) or why_not
             if why is not None:
                 return Result.TEMPORARILY_REJECTED, "arming denied: " + why
+        if self.data_link_lost(now_us):  # the last GCS left before this flight: it does not supervise it
+            self.gcs_seen = False
+            self.event(4, "no ground station link: data-link failsafe off until one is heard")
         self.armed_at_us = now_us
         self.ever_in_air = False
         self.landed_since_us = now_us
@@ -153,7 +156,9 @@ class Commander:
 
     def prearm_failure(self, health: Health, now_us: int | None = None) -> str | None:
         """The first arming check that fails (None: all pass; SYS_STATUS reports it as PREARM_CHECK).
-        With ``now_us``, also the data link: lost, as PX4 (without RC) refuses to arm."""
+        A data link already lost does not refuse arming (PX4 without RC refuses it): the flight then has
+        no data-link failsafe until a ground station is heard again (see ``arm``), since one-shot MAVLink
+        tools (``skylane mission start``, scripts) send no HEARTBEAT."""
         if not health.converged:
             return "estimator not converged"
         if not health.gps_ok:
@@ -164,8 +169,6 @@ class Commander:
             return "outside geofence"
         if not health.landed:
             return "not landed"
-        if now_us is not None and self.data_link_lost(now_us):
-            return "no connection to the ground control station"
         return None
 
     def disarm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:

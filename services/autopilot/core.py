@@ -744,9 +744,13 @@ class Autopilot:
         """A new (uploaded or cleared) mission. A vehicle flying the old one goes on with the new one from
         its first item, as PX4 does (the upload's item flagged current is applied after this). A new
         mission it cannot fly (empty, or an item outside the geofence) makes it hold where it is, as PX4
-        loiters on an invalid mission; it says why."""
+        loiters on an invalid mission; it says why. A vehicle landing (a LAND item), or landed by one and
+        not yet disarmed, goes on landing: an upload never makes it take off again."""
         self.mission.replace(items)
         if self.cmd.state is State.MISSION:
+            if self._mis_phase == "descend":  # landing, or landed and about to disarm: it goes on landing
+                self._after(self.cmd.land(self.now_us, self._h))
+                return
             why = self.mission_check()
             if why is None:
                 self._mis_begin(self.mission.resume())

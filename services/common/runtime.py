@@ -38,7 +38,8 @@ def shutdown_event() -> threading.Event:
 
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
-    signal.signal(signal.SIGHUP, _handler)
+    if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:  # under nohup it stays ignored
+        signal.signal(signal.SIGHUP, _handler)
     global _SHUTDOWN
     _SHUTDOWN = stop
     return stop
@@ -64,7 +65,9 @@ def session_scope(settings, cancel: threading.Event | None = None) -> Iterator[z
     """Open a Zenoh session and always close it (a declared callback subscriber otherwise hangs exit).
     A signal while it waits for the router (``cancel``, default the process's ``shutdown_event``) raises
     ``SessionCancelled``."""
-    session = settings.open(cancel if cancel is not None else _SHUTDOWN)
+    if cancel is None and _SHUTDOWN is not None and not _SHUTDOWN.is_set():
+        cancel = _SHUTDOWN  # (one already set is stale here, e.g. in a process that runs several mains)
+    session = settings.open(cancel)
     try:
         yield session
     finally:

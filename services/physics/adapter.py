@@ -198,6 +198,9 @@ class PhysicsAdapter:
         self._every_gps = settings.rate_hz // settings.gps_hz
         self._last_idle_clock = 0.0
         self._last_summary = time.monotonic()
+        # lockstep --wait-for holds the first run only (the vehicles coming up one by one at launch): a run
+        # started later steps with the vehicles that are live, or an autopilot that died would stall it for ever
+        self._wait_for_left = settings.wait_for
         self._summary_mark = (0, time.process_time())  # steps, process CPU
 
     # -- declarations ----------------------------------------------------------------------------
@@ -577,17 +580,24 @@ class PhysicsAdapter:
             for i in uavs:
                 run.sensor_pubs[i].put(run.pending[i])
 
+    def _waiting(self, run: Run) -> bool:
+        """Lockstep (caller holds ``_cv``): no step yet, for want of live vehicles (none, or fewer than
+        --wait-for in the first run). Marks the run started otherwise."""
+        live = sum(lk.alive for lk in run.links)
+        if live == 0 or (not run.started and live < min(self._wait_for_left, len(run.links))):
+            return True
+        run.started = True
+        self._wait_for_left = 0
+        return False
+
     def _lockstep_once(self, run: Run, stop: threading.Event) -> None:
         """The main thread's share of lockstep: start (or re-enter) the pending step, then watch it:
         time out silent vehicles, re-send, and step when a claim is left to it."""
         core, links = run.core, run.links
         with self._cv:
-            live = sum(lk.alive for lk in links)
-            waiting = live == 0 or (not run.started and live < min(self.s.wait_for, len(links)))
+            waiting = self._waiting(run)
             if waiting:
                 self._cv.wait(IDLE_CLOCK_S)
-            else:
-                run.started = True
         if waiting:
             # no step without live vehicles; but offer the pending step's frames at the idle rate, so an
             # autopilot that was lost by a timeout (its token still there) or that has just rebound to
@@ -784,14 +794,15 @@ class PhysicsAdapter:
                      self._rtf(run), [i for i, lk in enumerate(run.links) if lk.alive], run.collisions,
                      self.rejects.total, 1e6 * (proc - proc0) / n)
 
-    @staticmethod
-    def _rtf(run: Run, now: float | None = None) -> float:
-        """Sim seconds per wall second over the last RTF_WINDOW_S; 0 when nothing stepped for twice
-        that (a lockstep run waiting for its vehicles must not show the last rate it had)."""
+    def _rtf(self, run: Run, now: float | None = None) -> float:
+        """Sim seconds per wall second over the last RTF_WINDOW_S; 0 when no telemetry step was recorded
+        for twice that (or three telemetry periods: a slow run that steps must not read 0), so that a
+        lockstep run waiting for its vehicles does not show the last rate it had."""
         h = run.rtf_hist
         if len(h) < 2 or h[-1][0] <= h[0][0]:
             return 0.0
-        if (time.monotonic() if now is None else now) - h[-1][0] > 2 * RTF_WINDOW_S:
+        stale_s = max(2 * RTF_WINDOW_S, 3.0 / self.s.telemetry_hz)
+        if (time.monotonic() if now is None else now) - h[-1][0] > stale_s:
             return 0.0
         return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
 

@@ -29,7 +29,7 @@ def parser() -> argparse.ArgumentParser:
                    help="wall seconds a live vehicle may take to answer before it is declared lost")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--wait-for", type=int, default=d.wait_for,
-                   help="lockstep: do not start stepping before this many autopilots are live")
+                   help="lockstep: the first run does not start stepping before this many autopilots are live")
     p.add_argument("--gusts", action="store_true", help="seeded wind gusts on top of the steady wind")
     p.add_argument("--idle", action="store_true", help="start with no run (wait for @ctl/physics/start)")
     p.add_argument("--express", action="store_true",

@@ -143,7 +143,7 @@ class McapRecording:
         try:
             self._writer.add_metadata("scenario", {"scenario_json": scenario_json})
         except (OSError, ValueError) as exc:
-            raise self._broken(exc) from exc
+            raise self._broken(exc) if self._io_error(exc) else exc
         self._scenario_written = True
         return True
 
@@ -191,8 +191,8 @@ class McapRecording:
             raise RuntimeError(f"recording {self.path} is {'closed' if self.closed else 'failed'}")
         try:
             return self._write(key, payload, log_time_ns)
-        except (OSError, ValueError) as exc:  # ValueError: the file was closed under us
-            raise self._broken(exc) from exc
+        except (OSError, ValueError) as exc:
+            raise self._broken(exc) if self._io_error(exc) else exc
 
     def _write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         ch = self._channels.get(key) or self._channel(key)
@@ -226,6 +226,10 @@ class McapRecording:
                                  counts.rejected - 1)
         return False
 
+    def _io_error(self, exc: BaseException) -> bool:
+        """An error of the file (disk full, a write to the file closed under us), not of a message."""
+        return isinstance(exc, OSError) or self._file.closed
+
     def _broken(self, exc: BaseException) -> RecordingFailed:
         """The file cannot be written: keep the ``.part`` as it is, write nothing more."""
         self.failed = f"{self.part_path}: {type(exc).__name__}: {exc}"
@@ -244,7 +248,7 @@ class McapRecording:
         try:
             self._writer.flush()
         except (OSError, ValueError) as exc:
-            raise self._broken(exc) from exc
+            raise self._broken(exc) if self._io_error(exc) else exc
 
     def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None,
               seq_gaps: dict[str, int] | None = None) -> Path:
@@ -265,7 +269,7 @@ class McapRecording:
             self._file.close()
             os.replace(self.part_path, self.path)
         except (OSError, ValueError) as exc:
-            raise self._broken(exc) from exc
+            raise self._broken(exc) if self._io_error(exc) else exc
         self.closed = True
         return self.path
 

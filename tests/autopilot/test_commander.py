@@ -240,15 +240,34 @@ def test_given_landed_after_a_flight_when_told_to_return_or_a_return_failsafe_th
     assert c.state in (State.LAND, State.DISARMED) and c.failsafe == ""
 
 
-def test_given_the_data_link_lost_before_arming_then_arming_is_refused_until_it_is_back():
+def test_given_the_data_link_lost_before_arming_then_the_flight_has_no_data_link_failsafe_until_a_gcs_is_heard():
+    """The GCS left before this flight (e.g. a run's policy ended, then `skylane mission start`, which sends no
+    HEARTBEAT, arms): arming is allowed, and that old link cannot trip a failsafe right after takeoff."""
     c = Commander(Params())
     t = 10 * S
     c.gcs_heartbeat(t)
-    assert c.prearm_failure(health(), t + 5 * S) is None
-    res, why = c.arm(t + 11 * S, health())
-    assert res is Result.TEMPORARILY_REJECTED and "ground control station" in why and not c.armed
-    c.gcs_heartbeat(t + 12 * S)
-    assert c.arm(t + 12 * S, health())[0] is Result.ACCEPTED
+    assert c.arm(t + 11 * S, health())[0] is Result.ACCEPTED
+    assert any("data-link failsafe off" in e[1] for e in c.events)
+    assert c.takeoff(t + 11 * S, health(), 5.0)[0] is Result.ACCEPTED
+    c.update(t + 12 * S, health(landed=False))
+    c.takeoff_done()
+    c.update(t + 30 * S, health(landed=False))
+    assert c.state is State.HOLD  # no data-link failsafe
+    c.gcs_heartbeat(t + 31 * S)  # a ground station again: it supervises the flight from now on
+    c.update(t + 42 * S, health(landed=False))
+    assert c.state is State.RTL and "data link" in c.failsafe
+
+
+def test_given_the_link_lost_after_arming_on_the_ground_then_the_failsafe_applies_once_in_the_air():
+    c = Commander(Params(COM_DISARM_PRFLT=0.0))  # no auto-disarm for want of a takeoff
+    t = 10 * S
+    c.gcs_heartbeat(t)
+    assert c.arm(t, health())[0] is Result.ACCEPTED
+    c.update(t + 11 * S, health())  # on the ground, link lost: nothing yet, and not used up
+    assert c.state is State.IDLE
+    assert c.takeoff(t + 11 * S, health(), 5.0)[0] is Result.ACCEPTED
+    c.update(t + 12 * S, health(landed=False))
+    assert c.state is State.RTL and "data link" in c.failsafe
 
 
 def test_given_landing_when_battery_low_then_never_climbs_back_to_return():

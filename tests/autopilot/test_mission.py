@@ -219,6 +219,21 @@ def test_given_a_new_mission_while_flying_one_then_the_vehicle_flies_the_new_one
     assert math.dist(lp.quad.pos[:2], (-10.0, 10.0)) < 0.6 and lp.ap.mission.reached[-2:] == [0, 1]
 
 
+@pytest.mark.parametrize("new", ["another", "empty"])
+def test_given_landed_by_a_land_item_and_still_armed_a_new_mission_never_takes_it_off_again(new):
+    lp = converged()
+    lp.ap.set_mission([mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=4.0),
+                       mis.MissionItem(seq=1, frame=REL, command=mis.CMD_LAND)])
+    lp.ap.arm()
+    lp.ap.start_mission()
+    assert lp.run(40, lambda l: l.ap.land.landed and l.ap.mission.complete)
+    assert lp.ap.cmd.armed  # before COM_DISARM_LAND
+    lp.ap.set_mission([] if new == "empty" else [mis.MissionItem(seq=0, frame=REL, command=mis.CMD_TAKEOFF, z=5.0),
+                                                 item_at(lp, 1, 10.0, 0.0, 5.0)])
+    lp.run(10.0)
+    assert -lp.quad.pos[2] < 0.3 and not lp.ap.cmd.armed  # stayed down and disarmed
+
+
 @pytest.mark.parametrize("new", ["empty", "outside"])
 def test_given_a_new_mission_it_cannot_fly_while_flying_one_then_it_holds_and_says_why(new):
     lp = converged()

@@ -290,3 +290,25 @@ def test_a_vehicle_vehicle_contact_counts_once_in_the_run_though_each_vehicle_ge
     a._after_step(run, [Contact(0, "uav_1", (0.0, 0.0, 5.0)), Contact(1, "uav_0", (0.0, 0.0, 5.0)),
                         Contact(0, "building_3", (1.0, 0.0, 5.0))])
     assert run.collisions == 2
+
+
+def test_wait_for_holds_the_first_run_only_so_a_dead_autopilot_cannot_stall_later_runs():
+    session = ZenohSettings(mode="peer", connect=[], listen=[]).open()
+    a = adapter.PhysicsAdapter(session, adapter.PhysicsSettings(drones=2, wait_for=2), w.generate())
+    try:
+        first = a._begin_run(runspec.default_spec("t1", w.generate(), 2, "lockstep", 0))
+        with a._cv:
+            first.links[0].alive = True
+            assert a._waiting(first)  # the second autopilot is not up yet
+            first.links[1].alive = True
+            assert not a._waiting(first) and first.started
+        a._end_run(first)
+        second = a._begin_run(runspec.default_spec("t2", w.generate(), 2, "lockstep", 0))
+        with a._cv:
+            second.links[0].alive = True  # autopilot 1 died meanwhile
+            assert not a._waiting(second)
+            second.links[0].alive = False
+            assert a._waiting(second)  # nobody live: no step
+    finally:
+        a.close()
+        session.close()
