@@ -74,17 +74,19 @@ class WorldState(Message):
     vehicles: list[VehicleState]
 
     def check(self) -> str | None:
-        return self.check_plain({"t_sim_s": self.t_sim_s, "vehicles": [{"uav_id": v.uav_id} for v in self.vehicles]})
+        return _world_state_problem(self.t_sim_s, [v.uav_id for v in self.vehicles])
 
     @classmethod
     def check_plain(cls, obj: dict) -> str | None:
-        why = sim_time_problem(obj["t_sim_s"])
-        if why is not None:
-            return why
-        ids = [v["uav_id"] for v in obj["vehicles"]]
-        if len(set(ids)) != len(ids):
-            return f"a vehicle is listed twice (uav ids {sorted(ids)})"
-        return None
+        return _world_state_problem(obj["t_sim_s"], [v["uav_id"] for v in obj["vehicles"]])
+
+
+def _world_state_problem(t_sim_s, uav_ids: list[int]) -> str | None:
+    """WorldState's rules, on the message or its plain form: a sim time, and each vehicle once."""
+    why = sim_time_problem(t_sim_s)
+    if why is None and len(set(uav_ids)) != len(uav_ids):
+        why = f"a vehicle is listed twice (uav ids {sorted(uav_ids)})"
+    return why
 
 
 @dataclass
