@@ -352,7 +352,7 @@ class Commander:
             if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)
         # data link loss
-        if not self._dl_lost and not landed and self.gcs_seen and now_us - self.last_gcs_us > p.COM_DL_LOSS_T * 1e6:
+        if not self._dl_lost and not landed and self.data_link_lost(now_us):
             self._dl_lost = self._failsafe(DLL_ACTIONS.get(int(p.NAV_DLL_ACT), ACT_RETURN), "data link lost", health)
 
 
