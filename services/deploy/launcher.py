@@ -167,14 +167,16 @@ class Launcher:
             except SessionCancelled:
                 raise LaunchCancelled(f"start cancelled while connecting to Zenoh ({spec.name})") from None
             self.watch = procs.LivelinessWatch(self.session)
-        if spec.ready_key and not self._wait_ready(spec, child):
-            raise LaunchError(f"{spec.name} not live after {self.ready_timeout_s:.0f} s "
-                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}"
-                              + self._log_tail(spec.name))
-        if spec.ready_tcp and not self._wait_tcp(spec, child):
-            raise LaunchError(f"{spec.name} does not accept connections on {spec.ready_tcp} "
-                              f"(exit code {child.proc.poll()}); see {self.log_dir / (spec.name + '.log')}"
-                              + self._log_tail(spec.name))
+        waits = []
+        if spec.ready_key:
+            waits.append((lambda: self.watch.wait_for({spec.ready_key}, timeout_s=0.25),
+                          f"not live after {self.ready_timeout_s:.0f} s"))
+        if spec.ready_tcp:
+            waits.append((lambda: procs.wait_tcp(spec.ready_tcp, 0.25), f"does not accept connections on {spec.ready_tcp}"))
+        for ready, failure in waits:
+            if not self._wait_until(spec, child, ready):
+                raise LaunchError(f"{spec.name} {failure} (exit code {child.proc.poll()}); "
+                                  f"see {self.log_dir / (spec.name + '.log')}" + self._log_tail(spec.name))
 
     def _log_tail(self, name: str, lines: int = LOG_TAIL_LINES) -> str:
         """The last lines of a service's log, for an error that outlives a temporary work directory."""
@@ -185,21 +187,13 @@ class Launcher:
         tail = text.splitlines()[-lines:]
         return "; its log ends:\n" + "\n".join("  | " + ln for ln in tail) if tail else "; its log is empty"
 
-    def _wait_ready(self, spec: ProcessSpec, child: procs.ServiceProcess) -> bool:
+    def _wait_until(self, spec: ProcessSpec, child: procs.ServiceProcess, ready) -> bool:
+        """Poll ``ready()`` (it waits up to 0.25 s) until true, the child dies, the start is cancelled, or
+        the ready timeout; true only with the child still alive (not another process that answered)."""
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
-            if self.watch.wait_for({spec.ready_key}, timeout_s=0.25):
-                return True
-            if not child.alive():
-                return False
-            self._check_cancel(spec.name)
-        return False
-
-    def _wait_tcp(self, spec: ProcessSpec, child: procs.ServiceProcess) -> bool:
-        deadline = time.monotonic() + self.ready_timeout_s
-        while time.monotonic() < deadline:
-            if procs.wait_tcp(spec.ready_tcp, 0.25):
-                return child.alive()  # not another server on that port while ours failed to bind
+            if ready():
+                return child.alive()
             if not child.alive():
                 return False
             self._check_cancel(spec.name)
