@@ -37,6 +37,7 @@ GROUND_CRASH_SPEED_MPS = 2.0  # touching the ground faster than this is a collis
 # Bullet's solver stops a falling body a step before its contact is within CONTACT_DISTANCE_M, so the
 # crash speed is the fastest of the last few steps, not the one just before the contact counts
 IMPACT_WINDOW_STEPS = 4
+_CRASH_SPEED_SQ = GROUND_CRASH_SPEED_MPS ** 2
 WAKE_HZ = 50  # how often the downwash between vehicles is recomputed (pairs: O(N^2) in Python)
 CONTACT_DEBOUNCE_S = 0.2  # a pair must be apart this long before a new contact start is reported
 CONTACT_DISTANCE_M = 1e-3
@@ -97,7 +98,7 @@ class Drone:
     quat: tuple = (0.0, 0.0, 0.0, 1.0)  # pybullet x y z w, FLU -> ENU
     vel: tuple = (0.0, 0.0, 0.0)
     prev_vel: tuple = (0.0, 0.0, 0.0)
-    recent_speeds: tuple = (0.0,) * IMPACT_WINDOW_STEPS  # speed (m/s) at the ends of the last steps
+    fast_step: int = -(1 << 30)  # the last step that ended at GROUND_CRASH_SPEED_MPS or faster
     ang_vel_world: tuple = (0.0, 0.0, 0.0)
     rot: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     grounded: bool = True
@@ -308,7 +309,8 @@ class PhysicsCore:
         d = self.drones[uav_id]
         cid = self.cid
         d.prev_vel = v = d.vel
-        d.recent_speeds = (math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), *d.recent_speeds[:-1])
+        if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] >= _CRASH_SPEED_SQ:
+            d.fast_step = self.step_count
         d.pos, d.quat = pb.getBasePositionAndOrientation(d.body, physicsClientId=cid)
         d.vel, d.ang_vel_world = pb.getBaseVelocity(d.body, physicsClientId=cid)
         d.rot = rot_from_xyzw(d.quat)
@@ -349,7 +351,7 @@ class PhysicsCore:
             active[pair] = k
             if last is not None and k - last <= self._debounce_steps:
                 continue  # an ongoing contact
-            if pair[1] == ground and max(d.recent_speeds) < GROUND_CRASH_SPEED_MPS:
+            if pair[1] == ground and k - d.fast_step >= IMPACT_WINDOW_STEPS:
                 continue  # a landing or resting, not a crash
             d.collided = True
             events.append(Contact(d.uav_id, self.names.get(pair[1], f"body_{pair[1]}"), d.pos))
