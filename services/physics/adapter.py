@@ -760,8 +760,7 @@ class PhysicsAdapter:
         core = run.core
         for e in events:
             # a vehicle-vehicle contact is two events (one per vehicle, as the safety metrics expect), one collision
-            o = e.other
-            if not (o.startswith("uav_") and o[4:].isdigit() and int(o[4:]) < e.uav_id):
+            if e.other_uav is None or e.other_uav > e.uav_id:
                 run.collisions += 1
             log.warning("run %s: t=%.3f s vehicle %d collided with %s at %s", run.spec.run_id, core.t_sim_s,
                         e.uav_id, e.other, tuple(round(c, 2) for c in e.pos_enu_m))

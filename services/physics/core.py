@@ -133,6 +133,7 @@ class Contact:
     uav_id: int
     other: str
     pos_enu_m: tuple
+    other_uav: int | None = None  # ``other`` is this vehicle (a vehicle-vehicle contact)
 
 
 @contextlib.contextmanager
@@ -354,7 +355,9 @@ class PhysicsCore:
             if pair[1] == ground and k - d.fast_step >= IMPACT_WINDOW_STEPS:
                 continue  # a landing or resting, not a crash
             d.collided = True
-            events.append(Contact(d.uav_id, self.names.get(pair[1], f"body_{pair[1]}"), d.pos))
+            o = by_body.get(pair[1])
+            events.append(Contact(d.uav_id, self.names.get(pair[1], f"body_{pair[1]}"), d.pos,
+                                  o.uav_id if o is not None else None))
         if len(active) > 64 * (len(self.drones) + 1):
             for pair in [p for p, last in active.items() if k - last > self._debounce_steps]:
                 del active[pair]

@@ -287,7 +287,7 @@ def test_the_rtf_falls_to_zero_when_nothing_steps_any_more(phys):
 def test_a_vehicle_vehicle_contact_counts_once_in_the_run_though_each_vehicle_gets_its_event(phys):
     from services.physics.core import Contact
     a, run = phys
-    a._after_step(run, [Contact(0, "uav_1", (0.0, 0.0, 5.0)), Contact(1, "uav_0", (0.0, 0.0, 5.0)),
+    a._after_step(run, [Contact(0, "uav_1", (0.0, 0.0, 5.0), 1), Contact(1, "uav_0", (0.0, 0.0, 5.0), 0),
                         Contact(0, "building_3", (1.0, 0.0, 5.0))])
     assert run.collisions == 2
 
