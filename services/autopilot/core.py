@@ -432,8 +432,8 @@ class Autopilot:
         if item.param4 == item.param4 and item.command in mis.YAW_COMMANDS:
             self._hold_yaw = math.radians(item.param4)
         # no heading given: PX4's MIS_YAWMODE 1 turns the nose towards the waypoint while flying there
-        self._mis_yaw_to_wp = item.param4 != item.param4 and p.MIS_YAWMODE == 1.0 and item.command in (
-            mis.CMD_WAYPOINT, mis.CMD_LOITER_TIME, mis.CMD_LOITER_UNLIM, mis.CMD_LAND)
+        self._mis_yaw_to_wp = item.param4 != item.param4 and p.MIS_YAWMODE == 1.0 and \
+            item.command in mis.FACE_WP_COMMANDS
         if item.command == mis.CMD_RTL:
             self.mission.finish()
             self.cmd.mission_rtl()
@@ -501,9 +501,7 @@ class Autopilot:
             if phase == "fly":
                 cmd = item.command
                 r = item.param2 if cmd == mis.CMD_WAYPOINT and item.param2 > 0.0 else p.NAV_ACC_RAD
-                dxy = math.hypot(pos[0] - t[0], pos[1] - t[1])
-                if self._mis_yaw_to_wp and dxy > max(r, YAW_TO_WP_MIN_M):
-                    self._hold_yaw = math.atan2(t[1] - pos[1], t[0] - pos[0])
+                dxy = self._fly_towards(t, r)
                 if dxy <= r and abs(pos[2] - t[2]) <= p.NAV_MC_ALT_RAD:
                     self._hold_pos = t
                     hold_s = math.inf if cmd == mis.CMD_LOITER_UNLIM else item.param1
@@ -517,10 +515,7 @@ class Autopilot:
                 return self._mission_next_sp(depth)
             return Setpoint(pos=t, yaw=self._hold_yaw)
         if phase == "approach":
-            dxy = math.hypot(pos[0] - t[0], pos[1] - t[1])
-            if self._mis_yaw_to_wp and dxy > max(p.NAV_ACC_RAD, YAW_TO_WP_MIN_M):
-                self._hold_yaw = math.atan2(t[1] - pos[1], t[0] - pos[0])
-            if dxy <= p.NAV_ACC_RAD:
+            if self._fly_towards(t, p.NAV_ACC_RAD) <= p.NAV_ACC_RAD:
                 self._mis_phase = "descend"
                 self._hold_pos = (t[0], t[1], pos[2])
                 return self._land_sp()
@@ -532,6 +527,15 @@ class Autopilot:
                 self.cmd.event(6, "mission finished: landed")
             return self._land_sp()
         return self._hold_setpoint()  # done: hold where it ended
+
+    def _fly_towards(self, t, radius_m: float) -> float:
+        """Horizontal distance (m) to the mission target ``t``; an item without a heading faces it while
+        farther than its acceptance radius (and YAW_TO_WP_MIN_M: no spin right above it)."""
+        pos = self.est.pos
+        dxy = math.hypot(pos[0] - t[0], pos[1] - t[1])
+        if self._mis_yaw_to_wp and dxy > max(radius_m, YAW_TO_WP_MIN_M):
+            self._hold_yaw = math.atan2(t[1] - pos[1], t[0] - pos[0])
+        return dxy
 
     def _mission_next_sp(self, depth: int) -> Setpoint:
         if depth + 1 >= MISSION_ITEMS_PER_STEP:

@@ -51,6 +51,7 @@ CMD_JUMP = mavlink.MAV_CMD_DO_JUMP
 HOLD_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM)  # fly there, then hold (param1 s; forever)
 # items whose param4 is a yaw (deg); NAV_DELAY's param4 is a time of day (MAVSDK sends -1 there)
 YAW_COMMANDS = frozenset((CMD_WAYPOINT, CMD_LOITER_TIME, CMD_LOITER_UNLIM, CMD_TAKEOFF, CMD_LAND))
+FACE_WP_COMMANDS = frozenset((*HOLD_COMMANDS, CMD_LAND))  # no heading given: flown nose first (MIS_YAWMODE 1)
 MAX_JUMP_REPEAT = 10_000
 MAX_JUMPS_IN_A_ROW = 10  # PX4's MAX_JUMP_ITERATION: jumps followed without an item flown between
 # camera and gimbal items (as QGroundControl and MAVSDK put in a survey): accepted and passed over, as PX4
