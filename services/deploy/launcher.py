@@ -132,7 +132,8 @@ class Launcher:
         self.session = None
         self.watch: procs.LivelinessWatch | None = None
         self.failed: dict[str, int] = {}
-        self.ended_by: str | None = None  # the essential service whose death ended supervise()
+        self.ended_by: str | None = None
+        self._essential = {s.name for s in specs if s.essential}  # the essential service whose death ended supervise()
 
     def start(self) -> None:
         try:
@@ -154,13 +155,10 @@ class Launcher:
         child = procs.ServiceProcess(spec.name, spec.argv, log_dir=self.log_dir, env=spec.env)
         self.children[spec.name] = child
         if spec.name == "hub":
-            deadline = time.monotonic() + self.ready_timeout_s
             for ep in self.cfg.hub_listen:
-                while not procs.wait_tcp(ep, 0.25):
-                    self._check_cancel(spec.name)
-                    if time.monotonic() > deadline or not child.alive():
-                        raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
-                                          + self._log_tail("hub"))
+                if not self._wait_until(spec, child, lambda ep=ep: procs.wait_tcp(ep, 0.25)):
+                    raise LaunchError(f"hub did not listen on {ep}; see {self.log_dir / 'hub.log'}"
+                                      + self._log_tail("hub"))
         if self.session is None:
             try:
                 self.session = self.cfg.zenoh_settings().open(cancel=self.cancel)
@@ -201,7 +199,7 @@ class Launcher:
 
     def check_children(self) -> str | None:
         """Log every child that died since the last look; the first essential one that did (else None)."""
-        essential = {s.name for s in self.specs if s.essential}
+        essential = self._essential
         dead = None
         for name, child in self.children.items():
             if name not in self.failed and not child.alive():
