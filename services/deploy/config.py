@@ -15,7 +15,7 @@ from pathlib import Path
 
 from services.common.keys import DEFAULT_RUN, MAX_DRONES, check_chunk
 from services.common.scenario import MAX_SEED
-from services.common.zenoh_settings import DEFAULT_HUB, SettingsError, ZenohSettings
+from services.common.zenoh_settings import DEFAULT_HUB, ZenohSettings, endpoint_problem
 
 #: Services as gossiping peers: they find each other through the hub, then talk directly (one hop
 #: instead of two; the lockstep exchange is latency-bound). Measured in bench/zenoh_lockstep_ceiling.py.
@@ -79,11 +79,10 @@ class LaunchConfig:
 
         if not isinstance(self.hub_listen, list) or not all(isinstance(e, str) for e in self.hub_listen):
             raise ConfigError("hub_listen: must be a list of endpoint strings")
-        try:
-            if self.hub_listen:
-                ZenohSettings(mode="router", connect=[], listen=list(self.hub_listen))
-        except SettingsError as exc:
-            raise ConfigError(f"hub_listen: {str(exc).split(': ', 1)[-1]}") from None
+        for e in self.hub_listen:
+            why = endpoint_problem(e)
+            if why is not None:
+                raise ConfigError(f"hub_listen: endpoint {e!r} {why}")
         if not isinstance(self.zenoh, dict):
             raise ConfigError("zenoh: must be an object of Zenoh settings")
         try:
