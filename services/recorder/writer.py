@@ -21,6 +21,7 @@ Layout of a file (``<run_id>.mcap``, written as ``<run_id>.mcap.part`` and renam
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -140,10 +141,8 @@ class McapRecording:
         """Add the ``scenario`` metadata record once; returns False if it was already written."""
         if self._scenario_written or not scenario_json or self.failed:
             return False
-        try:
+        with self._file_errors():
             self._writer.add_metadata("scenario", {"scenario_json": scenario_json})
-        except (OSError, ValueError) as exc:
-            raise self._broken(exc) if self._io_error(exc) else exc
         self._scenario_written = True
         return True
 
@@ -189,10 +188,12 @@ class McapRecording:
         """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
         if self.closed or self.failed:
             raise RuntimeError(f"recording {self.path} is {'closed' if self.closed else 'failed'}")
-        try:
+        try:  # (the per-message path: a try costs nothing, a context manager ~1 us)
             return self._write(key, payload, log_time_ns)
         except (OSError, ValueError) as exc:
-            raise self._broken(exc) if self._io_error(exc) else exc
+            if isinstance(exc, OSError) or self._file.closed:
+                raise self._broken(exc) from exc
+            raise
 
     def _write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         ch = self._channels.get(key) or self._channel(key)
@@ -226,9 +227,16 @@ class McapRecording:
                                  counts.rejected - 1)
         return False
 
-    def _io_error(self, exc: BaseException) -> bool:
-        """An error of the file (disk full, a write to the file closed under us), not of a message."""
-        return isinstance(exc, OSError) or self._file.closed
+    @contextlib.contextmanager
+    def _file_errors(self):
+        """An error of the file (disk full, a write to the file closed under us), not of a message,
+        gives the recording up: ``RecordingFailed``."""
+        try:
+            yield
+        except (OSError, ValueError) as exc:
+            if isinstance(exc, OSError) or self._file.closed:
+                raise self._broken(exc) from exc
+            raise
 
     def _broken(self, exc: BaseException) -> RecordingFailed:
         """The file cannot be written: keep the ``.part`` as it is, write nothing more."""
@@ -245,10 +253,8 @@ class McapRecording:
         what came after. Raises ``RecordingFailed``."""
         if self.closed or self.failed:
             return
-        try:
+        with self._file_errors():
             self._writer.flush()
-        except (OSError, ValueError) as exc:
-            raise self._broken(exc) if self._io_error(exc) else exc
 
     def close(self, received: dict[str, int] | None = None, dropped: dict[str, int] | None = None,
               seq_gaps: dict[str, int] | None = None) -> Path:
@@ -261,15 +267,13 @@ class McapRecording:
         table = count_table(self.counts, received or {}, dropped or {}, seq_gaps)
         record = {f"total_{name}": str(sum(row.get(name, 0) for row in table.values())) for name in TOTAL_FIELDS}
         record.update({key: json.dumps(row, separators=(",", ":")) for key, row in table.items()})
-        try:
+        with self._file_errors():
             self._writer.add_metadata("counts", record)
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
             os.replace(self.part_path, self.path)
-        except (OSError, ValueError) as exc:
-            raise self._broken(exc) if self._io_error(exc) else exc
         self.closed = True
         return self.path
 
