@@ -245,9 +245,7 @@ class DroneMission:
         mission (done, failed, aborted) keeps its outcome and reason."""
         if self.finished:
             return []
-        self._streaming = False
-        self._cmd = None
-        self._set_step("aborted", f"e-stop: {reason}" if reason else "e-stop")
+        self._end("aborted", f"e-stop: {reason}" if reason else "e-stop")
         return []
 
     # ------------------------------------------------------------------ internals
@@ -258,11 +256,15 @@ class DroneMission:
         self._step_t0 = self.t_s if self.t_s is not None else 0.0
         self._step_timeout_s = math.inf
 
-    def _fail(self, why: str) -> list:
-        airborne = self.step in ("climb", "enroute", "land")
+    def _end(self, step: str, why: str) -> None:
+        """The mission ends (failed or aborted): no more setpoints, no command in flight."""
         self._streaming = False
         self._cmd = None
-        self._set_step("failed", why)
+        self._set_step(step, why)
+
+    def _fail(self, why: str) -> list:
+        airborne = self.step in ("climb", "enroute", "land")
+        self._end("failed", why)
         # best effort: bring it down where it is (no retries; the autopilot's failsafes cover the rest)
         return [link.land(self.uav_id)] if airborne else []
 
@@ -282,19 +284,15 @@ class DroneMission:
             why = f"link lost: no telemetry for {fleet_t_s - self.t_s:.0f} s of sim time while the others flew"
         else:
             return False
-        self._streaming = False
-        self._cmd = None
-        self._set_step("failed", why)
+        self._end("failed", why)
         return True
 
     def _taken_over(self, hb) -> list:
         """In the air, the autopilot left OFFBOARD for another mode: a safety monitor's hold, a failsafe's
         return or landing, an operator. That mode is now in charge: no LAND of ours on top of it, no more
         setpoints. The mission is aborted (not a success, not a failure of the vehicle)."""
-        self._streaming = False
-        self._cmd = None
-        self._set_step("aborted", f"taken over in flight: the autopilot is in {px4_mode_name(hb.custom_mode)} "
-                                  "(a safety hold, a failsafe or an operator); no more setpoints")
+        self._end("aborted", f"taken over in flight: the autopilot is in {px4_mode_name(hb.custom_mode)} "
+                             "(a safety hold, a failsafe or an operator); no more setpoints")
         return []
 
     def _start_command(self, name: str, build: Callable[[int], object], command: int) -> list:
