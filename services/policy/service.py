@@ -121,8 +121,14 @@ class PolicyService:
                 fleet = self.fleet  # the control plane stops a run once every drone finished: that is no failure
                 ok = fleet is not None and fleet.finished and fleet.all_succeeded
                 self.unbind("run stopped")
-                if all(r != ann.run_id for r, _ in self.runs_finished):  # not already finished
-                    self.runs_finished.append((ann.run_id, ok))
+                self._record_finished(ann.run_id, ok)
+
+    def _record_finished(self, run_id: str, ok: bool) -> bool:
+        """Note how ``run_id`` ended, once (its first outcome stays); True if it was new."""
+        if any(r == run_id for r, _ in self.runs_finished):
+            return False
+        self.runs_finished.append((run_id, ok))
+        return True
 
     def query_current_run(self) -> None:
         """Pick up a run the control plane announced before this process started (if any)."""
@@ -225,8 +231,7 @@ class PolicyService:
             fleet = self.fleet
             if fleet is not None and fleet.finished:
                 ok = fleet.all_succeeded
-                if not self.runs_finished or self.runs_finished[-1][0] != fleet.run_id:
-                    self.runs_finished.append((fleet.run_id, ok))
+                if self._record_finished(fleet.run_id, ok):
                     log.info("run %s: every drone finished (%s)", fleet.run_id,
                              "all succeeded" if ok else "not all succeeded")
                     if exit_when_done and not fleet.safe_to_leave:
