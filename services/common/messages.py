@@ -115,6 +115,10 @@ class CollisionEvent(Message):
     def check(self) -> str | None:
         return sim_time_problem(self.t_sim_s)
 
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return sim_time_problem(obj["t_sim_s"])
+
 
 @dataclass
 class SafetyEvent(Message):
