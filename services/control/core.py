@@ -18,6 +18,7 @@ return the end reason the first time one of these holds, and the adapter then st
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -193,6 +194,11 @@ class RunRecord:
     end_signalled: str | None = None  # the end reason already returned to the adapter
     stop_requested: str | None = None  # the reason of a stop asked for while starting (honoured once started)
 
+    @functools.cached_property
+    def scenario_json(self) -> str:
+        """The scenario as the announcements carry it, serialised once (it can be megabytes)."""
+        return self.scenario.to_json()
+
     @property
     def uav_ids(self) -> list[int]:
         return list(range(len(self.scenario.drones)))
@@ -270,7 +276,7 @@ class RunBook:
         if rec is None or rec.state == FAILED:
             return None
         state = "running" if rec.state in (RUNNING, STOPPING) else ("stopped" if rec.state == STOPPED else "starting")
-        return RunAnnounce(run_id=rec.run_id, state=state, scenario_json=rec.scenario.to_json(), t_wall_s=t_wall_s)
+        return RunAnnounce(run_id=rec.run_id, state=state, scenario_json=rec.scenario_json, t_wall_s=t_wall_s)
 
     # lifecycle
     def allocate_id(self, t_wall_s: float) -> str:
@@ -298,7 +304,7 @@ class RunBook:
         rec = self._expect(run_id, STARTING)
         rec.state = RUNNING
         rec.t_started_wall_s = t_wall_s
-        return RunAnnounce(run_id=run_id, state="running", scenario_json=rec.scenario.to_json(), t_wall_s=t_wall_s)
+        return RunAnnounce(run_id=run_id, state="running", scenario_json=rec.scenario_json, t_wall_s=t_wall_s)
 
     def start_failed(self, run_id: str, error: str, t_wall_s: float) -> None:
         rec = self._expect(run_id, STARTING)
@@ -330,7 +336,7 @@ class RunBook:
         rec.frozen_summary = rec.summary()
         if self.active_id == run_id:
             self.active_id = None
-        return RunAnnounce(run_id=run_id, state="stopped", scenario_json=rec.scenario.to_json(), t_wall_s=t_wall_s)
+        return RunAnnounce(run_id=run_id, state="stopped", scenario_json=rec.scenario_json, t_wall_s=t_wall_s)
 
     # inputs while running; each returns an end reason the first time the run should end
     def on_clock(self, run_id: str, clock: Clock) -> str | None:
