@@ -16,7 +16,7 @@ from pathlib import Path
 from services.autopilot import mission_link
 from services.autopilot.core import Autopilot
 from services.autopilot.params import write_json_atomic
-from services.common.plan import MissionItem
+from services.common.plan import MissionItem, PlanError, json_int, json_number
 
 VERSION = 1
 _FIELDS = tuple(f.name for f in dataclasses.fields(MissionItem))
@@ -66,17 +66,14 @@ def _load_list(ap: Autopilot, kind, raw) -> str:
             return f"item {seq} is not a mission item with the fields {list(_FIELDS)}"
         values = {}
         for name, v in d.items():
-            ok = not isinstance(v, bool) and isinstance(v, int if name in _INTS else (int, float))
-            if ok and name in _INTS:
-                ok = -2**31 <= v < 2**31
-            elif ok:
-                try:
-                    v = float(v)  # a huge JSON integer overflows
-                except OverflowError:
-                    ok = False
-            if not ok:
-                return f"item {seq}: {name} {v!r} is not {'an integer' if name in _INTS else 'a number'}"
-            values[name] = v
+            try:
+                if v is None:  # (json_number reads null as NaN, as QGC writes it; this file never has one)
+                    raise PlanError(f"{name} {v!r} is not a number")
+                values[name] = json_int(v, name) if name in _INTS else json_number(v, name)
+            except PlanError as exc:
+                return f"item {seq}: {exc}"
+            if name in _INTS and not -2**31 <= v < 2**31:
+                return f"item {seq}: {name} {v!r} is not an int32"
         item = MissionItem(**values)
         try:
             bad = kind.check_item(ap, item, seq)

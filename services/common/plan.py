@@ -92,7 +92,8 @@ def _e7(deg: float, limit: float, where: str) -> int:
     return int(round(deg * 1e7))
 
 
-def _num(v, where: str) -> float:
+def json_number(v, where: str) -> float:
+    """A JSON number as a float (null: NaN, as QGC writes it); PlanError naming ``where`` otherwise."""
     if v is None:
         return math.nan
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -103,7 +104,8 @@ def _num(v, where: str) -> float:
         raise PlanError(f"{where}: an integer too large for a number") from None
 
 
-def _int(v, where: str) -> int:
+def json_int(v, where: str) -> int:
+    """A JSON integer (not a bool); PlanError naming ``where`` otherwise."""
     if isinstance(v, bool) or not isinstance(v, int):
         raise PlanError(f"{where}: {v!r} is not an integer")
     return v
@@ -129,9 +131,9 @@ def from_qgc_plan(doc: dict) -> list[MissionItem]:
         params = it.get("params")
         if not isinstance(params, list) or len(params) != 7:
             raise PlanError(f"{where}.params: must be a list of 7 values")
-        p = [_num(v, f"{where}.params.{k}") for k, v in enumerate(params)]
-        out.append(MissionItem(seq=i, frame=_int(it.get("frame"), f"{where}.frame"),
-                               command=_int(it.get("command"), f"{where}.command"),
+        p = [json_number(v, f"{where}.params.{k}") for k, v in enumerate(params)]
+        out.append(MissionItem(seq=i, frame=json_int(it.get("frame"), f"{where}.frame"),
+                               command=json_int(it.get("command"), f"{where}.command"),
                                param1=p[0], param2=p[1], param3=p[2], param4=p[3],
                                x=_e7(p[4], 90.0, f"{where}.params.4 (latitude)"),
                                y=_e7(p[5], 180.0, f"{where}.params.5 (longitude)"),
@@ -143,7 +145,7 @@ def _coord(v, where: str) -> float:
     """A coordinate or altitude that must be there: a number (``null`` is refused, not "here")."""
     if v is None:
         raise PlanError(f"{where}: null where a number is needed")
-    x = _num(v, where)
+    x = json_number(v, where)
     if not math.isfinite(x):
         raise PlanError(f"{where}: {v!r} is not a finite number")
     return x
