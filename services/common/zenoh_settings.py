@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import re
 import threading
 from dataclasses import asdict, dataclass, field
@@ -21,6 +23,23 @@ _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
 _HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\[\]:/]+):(\d{1,5})$")  # HOST:PORT, IPv6 in brackets
 MODES = ("client", "peer", "router")
 MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses values beyond an i64 with a raw error
+
+#: Zenoh's thread pools (tokio runtimes), chosen per process by the ZENOH_RUNTIME environment variable, which
+#: Zenoh reads once, when the process opens its first session. "compact" (the default): the rx, net and accept
+#: pools handed over to the app pool's one worker thread, tx kept on its own, so a message costs fewer hand-offs
+#: between Zenoh's threads (two in all instead of six). "zenoh": Zenoh's own defaults (rx 2 workers; tx, net, acc,
+#: app 1 each). Measured side by side (`skylane bench rtf --drones 3 --zenoh-mode peer peer-zenohrt --repeat 4`,
+#: 2026-12-15): lockstep 6.48x mean against 5.20x. Handing tx over too ("single", one thread) measured 7.25x,
+#: but a router (the hub) then lost a third of a burst sent with CongestionControl.BLOCK (its receiving task
+#: blocks on a full queue that only the tx task, on that same thread, can drain), and any process risks the same
+#: wait between its delivering thread and a blocked put: not offered.
+RUNTIMES = {"compact": "(rx: (handover: app), net: (handover: app), acc: (handover: app))",
+            "zenoh": None}
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME_MARK_ENV = "SKYLANE_ZENOH_RUNTIME"  # the value choose_runtime set (so children know it is not the user's)
+log = logging.getLogger("skylane.zenoh")
+_runtime_lock = threading.Lock()
+_runtime_in_use: str | None = None  # what this process's first session chose (Zenoh keeps it for the process)
 
 
 class SettingsError(ValueError):
@@ -63,6 +82,8 @@ class ZenohSettings:
         bench/zenoh_lockstep_ceiling.py and slightly faster for 3 vehicles, but a stack of 30
         peers with it never came up (one autopilot's liveliness token was never seen), so
         nothing uses it by default.
+    runtime: Zenoh's thread pools in this process (see RUNTIMES): "compact" (the default) or "zenoh".
+        The first session a process opens decides; a ZENOH_RUNTIME set in the environment wins over both.
     """
 
     mode: str = "client"
@@ -72,6 +93,7 @@ class ZenohSettings:
     gossip: bool = False
     connect_timeout_ms: int = 10_000
     low_latency: bool = False
+    runtime: str = "compact"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -97,6 +119,8 @@ class ZenohSettings:
         for name in ("multicast_scouting", "gossip", "low_latency"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"zenoh.{name}: must be true or false")
+        if not isinstance(self.runtime, str) or self.runtime not in RUNTIMES:
+            raise SettingsError(f"zenoh.runtime: {self.runtime!r} is not one of {tuple(RUNTIMES)}")
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -130,6 +154,8 @@ class ZenohSettings:
         g.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help=f"endpoint to connect to (repeatable; default {DEFAULT_HUB})")
         g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
+        g.add_argument("--zenoh-runtime", choices=tuple(RUNTIMES),
+                       help="Zenoh's thread pools in this process (default compact: rx, net, accept on one thread, tx on another)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ZenohSettings":
@@ -141,6 +167,8 @@ class ZenohSettings:
             data["connect"] = list(args.connect)
         if getattr(args, "listen", None):
             data["listen"] = list(args.listen)
+        if getattr(args, "zenoh_runtime", None):
+            data["runtime"] = args.zenoh_runtime
         return cls(**data)
 
     # -- use ----------------------------------------------------------------------------------
@@ -165,6 +193,7 @@ class ZenohSettings:
         thread, so this thread still handles signals, and ``cancel`` set (a SIGINT/SIGTERM handler's
         event) ends the wait with ``SessionCancelled`` (a session opened later is closed at once)."""
         config = self.to_config()
+        choose_runtime(self.runtime)
         box: dict = {}
         lock = threading.Lock()
 
@@ -195,3 +224,30 @@ class ZenohSettings:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def choose_runtime(runtime: str) -> str:
+    """Set ZENOH_RUNTIME for ``runtime`` before this process's first ``zenoh.open`` (Zenoh reads it then, once);
+    returns what the process uses. A ZENOH_RUNTIME the user set (not empty: Zenoh panics on an empty one) wins.
+    One this module set in a parent process (marked by RUNTIME_MARK_ENV, inherited with it) does not count as
+    the user's, so each process of a stack chooses by its own settings."""
+    global _runtime_in_use
+    with _runtime_lock:
+        if _runtime_in_use is not None:
+            if _runtime_in_use not in (runtime, "environment"):
+                log.warning("zenoh.runtime %r ignored: this process's Zenoh runtime is already %r",
+                            runtime, _runtime_in_use)
+            return _runtime_in_use
+        current = os.environ.get(RUNTIME_ENV, "")
+        if current.strip() and current != os.environ.get(RUNTIME_MARK_ENV):
+            log.info("zenoh.runtime: %s=%r from the environment wins over %r", RUNTIME_ENV, current, runtime)
+            _runtime_in_use = "environment"
+            return _runtime_in_use
+        want = RUNTIMES[runtime]
+        if want is None:
+            os.environ.pop(RUNTIME_ENV, None)
+            os.environ.pop(RUNTIME_MARK_ENV, None)
+        else:
+            os.environ[RUNTIME_ENV] = os.environ[RUNTIME_MARK_ENV] = want
+        _runtime_in_use = runtime
+        return runtime

@@ -36,6 +36,8 @@ def zenoh_args(settings: ZenohSettings) -> list[str]:
         out += ["--connect", e]
     for e in settings.listen:
         out += ["--listen", e]
+    if settings.runtime != ZenohSettings.runtime:
+        out += ["--zenoh-runtime", settings.runtime]
     return out
 
 
@@ -57,7 +59,8 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
     specs: list[ProcessSpec] = []
     if cfg.hub_listen:
         hub_argv = ["hub", *sum((["--listen", e] for e in cfg.hub_listen), []), *common,
-                    *(["--low-latency"] if cfg.zenoh_settings().low_latency else [])]
+                    *(["--low-latency"] if cfg.zenoh_settings().low_latency else []),
+                    "--zenoh-runtime", cfg.zenoh_settings().runtime]
         specs.append(ProcessSpec("hub", hub_argv, keys.liveliness_key("hub", "main")))
     run = ["--run", cfg.run]
     if "physics" in cfg.services:

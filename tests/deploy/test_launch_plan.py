@@ -1,11 +1,13 @@
 """Launch configs: every shipped config is valid, bad ones name the field, plans are what they say."""
 
+import argparse
 import json
 from pathlib import Path
 
 import pytest
 
 from services.common import keys
+from services.common.zenoh_settings import ZenohSettings
 from services.deploy import launcher, up
 from services.deploy.config import ConfigError, LaunchConfig
 from services.deploy.launcher import plan
@@ -152,3 +154,20 @@ def test_skylane_up_config_file_errors_name_the_field(tmp_path, capsys):
     f.write_text(json.dumps({"zenoh": "peer"}))
     assert up.main(["--config", str(f)]) == 2
     assert "zenoh: must be an object" in capsys.readouterr().err
+
+
+def test_zenoh_runtime_reaches_the_hub_and_every_service():
+    """zenoh.runtime: the hub gets it as a flag, the services in their Zenoh settings (flags or the file)."""
+    specs = plan(LaunchConfig(drones=2), "w.sdf")
+    hub = specs[0].argv
+    assert hub[hub.index("--zenoh-runtime") + 1] == "compact"
+    assert "--zenoh-runtime" not in specs[1].argv  # the default needs no flag
+    specs = plan(LaunchConfig(drones=2, zenoh={"runtime": "zenoh"}), "w.sdf")
+    hub, ap = specs[0].argv, specs[2].argv
+    assert hub[hub.index("--zenoh-runtime") + 1] == "zenoh"
+    assert ap[ap.index("--zenoh-runtime") + 1] == "zenoh"
+    p = argparse.ArgumentParser()
+    ZenohSettings.add_arguments(p)
+    assert ZenohSettings.from_args(p.parse_args(ap[ap.index("--mode"):ap.index("--zenoh-runtime") + 2])).runtime == "zenoh"
+    with pytest.raises(ConfigError, match=r"zenoh\.runtime"):
+        LaunchConfig.from_dict({"drones": 2, "zenoh": {"runtime": "many"}})
