@@ -2,7 +2,9 @@
 
 The same services run on one machine or across many by changing these settings only
 (``mode``, ``connect``, ``listen``), from a JSON/JSON5 file or the command line.
-Embedded default: every service is a ``client`` of the hub on ``tcp/127.0.0.1:7447``.
+Embedded default: a ``client`` of the hub on ``tcp/127.0.0.1:7447`` (the launcher runs its services as
+gossiping peers of that hub instead: services/deploy/config.PEER_MODE). ``runtime`` picks Zenoh's thread
+pools for the process (RUNTIMES).
 """
 
 from __future__ import annotations
