@@ -36,6 +36,8 @@ def free_udp_port() -> int:
 class ServiceProcess:
     """One service as a child process: ``skylane <argv...>`` run by this interpreter."""
 
+    _interrupted_at: float | None = None  # when ``interrupt`` sent SIGINT
+
     def __init__(self, name: str, argv: list[str], log_dir: Path | None = None, env: dict | None = None):
         self.name = name
         self.argv = [sys.executable, "-m", "services.cli", *argv]
@@ -58,13 +60,19 @@ class ServiceProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def interrupt(self) -> None:
+        """SIGINT once (a second one means "now" to our services); ``stop`` then only waits for it."""
+        if self._interrupted_at is None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            self._interrupted_at = time.monotonic()
+
     def stop(self, grace_s: float = 10.0, force=None) -> int:
-        """SIGINT, wait up to ``grace_s`` (or until ``force()`` is true, e.g. a second Ctrl-C), then
-        SIGKILL. Returns the exit code."""
+        """SIGINT (unless ``interrupt`` sent it), wait up to ``grace_s`` from that signal (or until ``force()``
+        is true, e.g. a second Ctrl-C), then SIGKILL. Returns the exit code."""
         if self.proc.poll() is None:
             try:
-                self.proc.send_signal(signal.SIGINT)
-                deadline = time.monotonic() + grace_s
+                self.interrupt()
+                deadline = (self._interrupted_at or time.monotonic()) + grace_s
                 while True:
                     try:
                         self.proc.wait(timeout=min(0.1, max(0.0, deadline - time.monotonic())))

@@ -226,8 +226,22 @@ class Launcher:
                 return
             stop.wait(poll_s)
 
+    def stop_tiers(self) -> list[list[str]]:
+        """The children in reverse start order, each consecutive run of autopilots one tier: the autopilots
+        depend on nothing that stops after them and nothing on each other, so they stop together (30 of
+        them one after another took 30 waits); every other service keeps its turn (the control plane ends
+        its run through physics before physics goes, the hub goes last)."""
+        tiers: list[list[str]] = []
+        for name in reversed(list(self.children)):
+            if name.startswith("autopilot-") and tiers and tiers[-1][0].startswith("autopilot-"):
+                tiers[-1].append(name)
+            else:
+                tiers.append([name])
+        return tiers
+
     def stop(self) -> dict[str, int]:
-        """SIGINT every child in reverse start order (then kill); returns exit codes."""
+        """SIGINT the children tier by tier (``stop_tiers``; all of a tier at once, then kill what is
+        left after the grace period); returns exit codes."""
         codes = {}
         if self.watch is not None:
             self.watch.close()
@@ -239,14 +253,17 @@ class Launcher:
                 pass
             self.session = None
         force = lambda: getattr(self.cancel, "count", 0) >= 2  # noqa: E731  (a second Ctrl-C: kill, do not wait)
-        for name in reversed(list(self.children)):
+        for tier in self.stop_tiers():
             try:
-                codes[name] = self.children[name].stop(force=force)
+                for name in tier:
+                    self.children[name].interrupt()
+                for name in tier:
+                    codes[name] = self.children[name].stop(force=force)
+                    log.info("%s stopped (exit %s)", name, codes[name])
             except BaseException:  # interrupted (a signal handler raised): leave no child behind
                 for child in self.children.values():
                     child.kill()
                 raise
-            log.info("%s stopped (exit %s)", name, codes[name])
         return codes
 
 

@@ -124,6 +124,9 @@ def test_a_plan_with_two_processes_of_one_name_is_refused_and_the_first_is_stopp
             self.name = name
             started.append(name)
 
+        def interrupt(self):
+            pass
+
         def stop(self, grace_s=10.0, force=None):
             stopped.append(self.name)
             return 0

@@ -101,3 +101,41 @@ def test_a_second_signal_kills_a_child_that_does_not_stop_instead_of_waiting_out
     t0 = time.monotonic()
     codes = launcher.stop()
     assert time.monotonic() - t0 < 3 and codes["stubborn"] == -9 and not child.alive()
+
+
+def test_autopilots_stop_together_and_every_other_service_in_its_turn(tmp_path):
+    """Each child notes when SIGINT came and when it exits (0.3 s later): the autopilots all get theirs
+    before any of them is gone; the control plane is gone before the next service is signalled (it ends
+    its run through physics), physics only after every autopilot, the hub last."""
+    import subprocess
+    import sys
+    events = tmp_path / "events"
+
+    class Noting(procs.ServiceProcess):
+        def __init__(self, name):
+            self.name, self._log_file = name, None
+            code = ("import signal, sys, time, os\n"
+                    "def on(*_):\n"
+                    f"    open({str(events)!r}, 'a').write('int {name}\\n'); time.sleep(0.3)\n"
+                    f"    open({str(events)!r}, 'a').write('exit {name}\\n'); os._exit(0)\n"
+                    "signal.signal(signal.SIGINT, on); print('ready', flush=True)\n"
+                    "while True: time.sleep(1)\n")
+            self.proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+            assert self.proc.stdout.readline().strip() == b"ready"
+
+    cfg = LaunchConfig(hub_listen=[], services=[], work_dir=str(tmp_path), control_port=procs.free_port(),
+                       zenoh={"mode": "peer", "connect": [], "listen": []})
+    launcher = Launcher(cfg, [], tmp_path / "logs")
+    names = ["hub", "physics", "autopilot-0", "autopilot-1", "autopilot-2", "autopilot-3", "safety", "control"]
+    for n in names:
+        launcher.children[n] = Noting(n)
+    assert launcher.stop_tiers() == [["control"], ["safety"], ["autopilot-3", "autopilot-2", "autopilot-1",
+                                                                 "autopilot-0"], ["physics"], ["hub"]]
+    codes = launcher.stop()
+    assert codes == {n: 0 for n in names}
+    log = events.read_text().split("\n")[:-1]
+    at = {line: k for k, line in enumerate(log)}
+    aps = [n for n in names if n.startswith("autopilot-")]
+    assert max(at[f"int {a}"] for a in aps) < min(at[f"exit {a}"] for a in aps), log
+    assert at["exit control"] < at["int safety"] < at["exit safety"] < min(at[f"int {a}"] for a in aps), log
+    assert max(at[f"exit {a}"] for a in aps) < at["int physics"] < at["exit physics"] < at["int hub"], log
