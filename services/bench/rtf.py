@@ -45,8 +45,9 @@ ZENOH_MODES = {
     # 5.21/5.36/5.19x alternating, 2026-12-14), but with 30 vehicles the stack never came up in 3 tries (an
     # autopilot's liveliness token never seen by the launcher), so it is not the launcher's default
     "peer-lowlatency": {**PEER_MODE, "low_latency": True},
-    # Zenoh's own thread pools (rx 2 workers, tx, net, acc, app) in every process instead of the default
-    # zenoh.runtime "compact" (rx, net, acc on the app thread, tx on its own): what the compact runtime gives
+    # Zenoh's own thread pools (rx 2 workers, tx, net, acc, app) in every service instead of the default
+    # zenoh.runtime "compact" (rx, net, acc on the app thread, tx on its own): what the compact runtime gives.
+    # The hub keeps Zenoh's pools in both; this process keeps the runtime of the first mode measured
     "peer-zenohrt": {**PEER_MODE, "runtime": "zenoh"},
     "client-zenohrt": {"mode": "client", "runtime": "zenoh"},
 }

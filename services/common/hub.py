@@ -10,7 +10,7 @@ import argparse
 import logging
 
 from services.common import runtime
-from services.common.zenoh_settings import DEFAULT_HUB, RUNTIMES, ZenohSettings
+from services.common.zenoh_settings import DEFAULT_HUB, ZenohSettings
 
 log = logging.getLogger("skylane.hub")
 
@@ -21,13 +21,11 @@ def main(argv: list[str]) -> int:
                    help=f"endpoint to listen on (repeatable; default {DEFAULT_HUB})")
     p.add_argument("--low-latency", action="store_true",
                    help="Zenoh low-latency transport (every session must use it too)")
-    p.add_argument("--zenoh-runtime", choices=tuple(RUNTIMES), default="compact",
-                   help="Zenoh's thread pools (compact: two threads; zenoh: Zenoh's defaults)")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     runtime.setup_logging(args.log_level)
     settings = ZenohSettings(mode="router", connect=[], listen=args.listen or [DEFAULT_HUB], gossip=True,
-                             low_latency=args.low_latency, runtime=args.zenoh_runtime)
+                             low_latency=args.low_latency)  # runtime auto: Zenoh's own pools for a router
     stop = runtime.shutdown_event()
     with runtime.session_scope(settings) as session, runtime.liveliness(session, "hub", "main"):
         log.info("hub up, listening on %s", ", ".join(settings.listen))

@@ -27,16 +27,25 @@ MODES = ("client", "peer", "router")
 MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses values beyond an i64 with a raw error
 
 #: Zenoh's thread pools (tokio runtimes), chosen per process by the ZENOH_RUNTIME environment variable, which
-#: Zenoh reads once, when the process opens its first session. "compact" (the default): the rx, net and accept
+#: Zenoh reads once, when the process opens its first session. "compact" (the default of clients and peers): the rx, net and accept
 #: pools handed over to the app pool's one worker thread, tx kept on its own, so a message costs fewer hand-offs
 #: between Zenoh's threads (two in all instead of six). "zenoh": Zenoh's own defaults (rx 2 workers; tx, net, acc,
 #: app 1 each). Measured side by side (`skylane bench rtf --drones 3 --zenoh-mode peer peer-zenohrt --repeat 4`,
 #: 2026-12-15): lockstep 6.48x mean against 5.20x. Handing tx over too ("single", one thread) measured 7.25x,
 #: but a router (the hub) then lost a third of a burst sent with CongestionControl.BLOCK (its receiving task
 #: blocks on a full queue that only the tx task, on that same thread, can drain), and any process risks the same
-#: wait between its delivering thread and a blocked put: not offered.
+#: wait between its delivering thread and a blocked put: not offered. A router (the hub) keeps Zenoh's pools
+#: ("auto" gives it "zenoh"; "compact" is refused there): its receiving tasks forward with CongestionControl.BLOCK,
+#: and with one receiving thread a single slow receiver stalled every other link (a review's repro: a 50 ms
+#: subscriber of 200 kB BLOCK puts left an unrelated 100 Hz ping at 570/683 received, 2.1 s p50, against 686/686
+#: and under 1 ms with Zenoh's pools). The price of "compact" in a client or peer: one receiving thread serves all
+#: of the process's links, so a subscriber whose Python callback cannot keep up stalls the process's other
+#: links too, not only its own (the same repro between peers: the ping at 388-456/685, 1.8-2.0 s p50, against
+#: 684-685 and 0.4 ms). Our services' callbacks decode and hand over; a deployment with slow callbacks
+#: chooses "zenoh".
 RUNTIMES = {"compact": "(rx: (handover: app), net: (handover: app), acc: (handover: app))",
             "zenoh": None}
+RUNTIME_CHOICES = ("auto", *RUNTIMES)
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME_MARK_ENV = "SKYLANE_ZENOH_RUNTIME"  # the value choose_runtime set (so children know it is not the user's)
 log = logging.getLogger("skylane.zenoh")
@@ -84,8 +93,9 @@ class ZenohSettings:
         bench/zenoh_lockstep_ceiling.py and slightly faster for 3 vehicles, but a stack of 30
         peers with it never came up (one autopilot's liveliness token was never seen), so
         nothing uses it by default.
-    runtime: Zenoh's thread pools in this process (see RUNTIMES): "compact" (the default) or "zenoh".
-        The first session a process opens decides; a ZENOH_RUNTIME set in the environment wins over both.
+    runtime: Zenoh's thread pools in this process (see RUNTIMES): "auto" (the default: "compact" for a client
+        or a peer, "zenoh" for a router), "compact" or "zenoh". The first session a process opens decides; a
+        ZENOH_RUNTIME set in the environment wins over all of them.
     """
 
     mode: str = "client"
@@ -95,7 +105,7 @@ class ZenohSettings:
     gossip: bool = False
     connect_timeout_ms: int = 10_000
     low_latency: bool = False
-    runtime: str = "compact"
+    runtime: str = "auto"
 
     def __post_init__(self) -> None:
         self.validate()
@@ -121,8 +131,11 @@ class ZenohSettings:
         for name in ("multicast_scouting", "gossip", "low_latency"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"zenoh.{name}: must be true or false")
-        if not isinstance(self.runtime, str) or self.runtime not in RUNTIMES:
-            raise SettingsError(f"zenoh.runtime: {self.runtime!r} is not one of {tuple(RUNTIMES)}")
+        if not isinstance(self.runtime, str) or self.runtime not in RUNTIME_CHOICES:
+            raise SettingsError(f"zenoh.runtime: {self.runtime!r} is not one of {RUNTIME_CHOICES}")
+        if self.mode == "router" and self.runtime == "compact":
+            raise SettingsError("zenoh.runtime: 'compact' is not for a router (one receiving thread: a slow "
+                                "receiver stalls every link); use 'zenoh' or 'auto'")
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -156,8 +169,9 @@ class ZenohSettings:
         g.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help=f"endpoint to connect to (repeatable; default {DEFAULT_HUB})")
         g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
-        g.add_argument("--zenoh-runtime", choices=tuple(RUNTIMES),
-                       help="Zenoh's thread pools in this process (default compact: rx, net, accept on one thread, tx on another)")
+        g.add_argument("--zenoh-runtime", choices=RUNTIME_CHOICES,
+                       help="Zenoh's thread pools in this process (default auto: compact, i.e. rx, net and accept on "
+                            "one thread and tx on another, for a client or peer; Zenoh's own for a router)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ZenohSettings":
@@ -195,7 +209,7 @@ class ZenohSettings:
         thread, so this thread still handles signals, and ``cancel`` set (a SIGINT/SIGTERM handler's
         event) ends the wait with ``SessionCancelled`` (a session opened later is closed at once)."""
         config = self.to_config()
-        choose_runtime(self.runtime)
+        choose_runtime(self.effective_runtime)
         box: dict = {}
         lock = threading.Lock()
 
@@ -223,6 +237,13 @@ class ZenohSettings:
         if "error" in box:
             raise box["error"]
         return box["session"]
+
+    @property
+    def effective_runtime(self) -> str:
+        """``runtime`` with "auto" resolved: "zenoh" for a router, "compact" otherwise."""
+        if self.runtime != "auto":
+            return self.runtime
+        return "zenoh" if self.mode == "router" else "compact"
 
     def to_dict(self) -> dict:
         return asdict(self)

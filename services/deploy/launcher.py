@@ -59,8 +59,7 @@ def plan(cfg: LaunchConfig, world_file: str, extra: dict[str, list[str]] | None 
     specs: list[ProcessSpec] = []
     if cfg.hub_listen:
         hub_argv = ["hub", *sum((["--listen", e] for e in cfg.hub_listen), []), *common,
-                    *(["--low-latency"] if cfg.zenoh_settings().low_latency else []),
-                    "--zenoh-runtime", cfg.zenoh_settings().runtime]
+                    *(["--low-latency"] if cfg.zenoh_settings().low_latency else [])]
         specs.append(ProcessSpec("hub", hub_argv, keys.liveliness_key("hub", "main")))
     run = ["--run", cfg.run]
     if "physics" in cfg.services:

@@ -21,7 +21,8 @@ import json, os, socket, sys, threading
 from services.common.zenoh_settings import ZenohSettings
 s = socket.socket(); s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]; s.close()
 ep = f"tcp/127.0.0.1:{port}"
-a = ZenohSettings(mode="peer", connect=[], listen=[ep], runtime=sys.argv[1]).open()
+mode = sys.argv[2] if len(sys.argv) > 2 else "peer"
+a = ZenohSettings(mode=mode, connect=[], listen=[ep], runtime=sys.argv[1]).open()
 b = ZenohSettings(mode="peer", connect=[ep], runtime=sys.argv[1]).open()
 got = threading.Event()
 sub = a.declare_subscriber("probe/x", lambda smp: got.set())
@@ -36,10 +37,12 @@ sub.undeclare(); b.close(); a.close()
 """
 
 
-def probe(runtime: str, env: dict[str, str | None]) -> dict:
+def probe(runtime: str, env: dict[str, str | None], mode: str = "peer") -> dict:
+    """The first session opened is ``mode`` (it decides the process's runtime), the second a peer."""
     e = {k: v for k, v in os.environ.items() if k not in (RUNTIME_ENV, RUNTIME_MARK_ENV)}
     e.update({k: v for k, v in env.items() if v is not None})
-    out = subprocess.run([sys.executable, "-c", PROBE, runtime], env=e, capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", PROBE, runtime, mode], env=e, capture_output=True, text=True,
+                         timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -47,14 +50,23 @@ def probe(runtime: str, env: dict[str, str | None]) -> dict:
 pytestmark = pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="thread names come from /proc")
 
 
-def test_compact_runtime_is_two_zenoh_threads():
-    r = probe("compact", {})
+@pytest.mark.parametrize("runtime", ["compact", "auto"])
+def test_compact_runtime_is_two_zenoh_threads(runtime):
+    r = probe(runtime, {})
     assert r["delivered"]
     assert r["pools"] == ["app", "tx"], r  # rx, net, acc handed over to app; tx on its own
 
 
 def test_zenoh_runtime_keeps_zenohs_own_pools():
     r = probe("zenoh", {})
+    assert r["delivered"]
+    assert {"app", "rx", "tx"} <= set(r["pools"]), r
+
+
+def test_a_router_on_auto_keeps_zenohs_own_pools():
+    """A router forwards with blocking congestion control: one receiving thread would let a slow receiver
+    stall every link of the hub."""
+    r = probe("auto", {}, mode="router")
     assert r["delivered"]
     assert {"app", "rx", "tx"} <= set(r["pools"]), r
 
@@ -83,5 +95,7 @@ def test_a_runtime_inherited_from_a_skylane_parent_is_not_the_users():
 def test_bad_runtime_fails_naming_the_field():
     with pytest.raises(SettingsError, match=r"zenoh\.runtime"):
         ZenohSettings.from_dict({"runtime": "fast"})
+    with pytest.raises(SettingsError, match=r"zenoh\.runtime: 'compact' is not for a router"):
+        ZenohSettings(mode="router", connect=[], listen=["tcp/127.0.0.1:7447"], runtime="compact")
     with pytest.raises(SettingsError, match=r"zenoh\.runtime"):
         ZenohSettings.from_dict({"runtime": 1})

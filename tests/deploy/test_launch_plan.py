@@ -159,18 +159,19 @@ def test_skylane_up_config_file_errors_name_the_field(tmp_path, capsys):
     assert "zenoh: must be an object" in capsys.readouterr().err
 
 
-def test_zenoh_runtime_reaches_the_hub_and_every_service():
-    """zenoh.runtime: the hub gets it as a flag, the services in their Zenoh settings (flags or the file)."""
+def test_zenoh_runtime_reaches_every_service_and_the_hub_keeps_zenohs_pools():
+    """zenoh.runtime: the services get it in their Zenoh settings (flags or the file); the hub, a router, is
+    always 'auto' (Zenoh's own pools) whatever the services use."""
     specs = plan(LaunchConfig(drones=2), "w.sdf")
-    hub = specs[0].argv
-    assert hub[hub.index("--zenoh-runtime") + 1] == "compact"
-    assert "--zenoh-runtime" not in specs[1].argv  # the default needs no flag
+    assert all("--zenoh-runtime" not in s.argv for s in specs)  # auto needs no flag
     specs = plan(LaunchConfig(drones=2, zenoh={"runtime": "zenoh"}), "w.sdf")
     hub, ap = specs[0].argv, specs[2].argv
-    assert hub[hub.index("--zenoh-runtime") + 1] == "zenoh"
+    assert "--zenoh-runtime" not in hub
     assert ap[ap.index("--zenoh-runtime") + 1] == "zenoh"
     p = argparse.ArgumentParser()
     ZenohSettings.add_arguments(p)
     assert ZenohSettings.from_args(p.parse_args(ap[ap.index("--mode"):ap.index("--zenoh-runtime") + 2])).runtime == "zenoh"
+    specs = plan(LaunchConfig(drones=2, zenoh={"runtime": "compact"}), "w.sdf")
+    assert "--zenoh-runtime" not in specs[0].argv and "compact" in specs[2].argv
     with pytest.raises(ConfigError, match=r"zenoh\.runtime"):
         LaunchConfig.from_dict({"drones": 2, "zenoh": {"runtime": "many"}})
