@@ -6,6 +6,7 @@ Every module named here has ``main(argv: list[str]) -> int``.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,8 +33,26 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _die_with_parent() -> None:
+    """A service started by a Skylane launcher (services.common.procs.ServiceProcess sets SKYLANE_PARENT_PID)
+    gets SIGTERM, a clean stop, when that launcher dies, however it died: a SIGKILLed launcher or test run
+    left its hub and services running. Linux only (PR_SET_PDEATHSIG); the variable is not passed on."""
+    parent = os.environ.pop("SKYLANE_PARENT_PID", None)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != parent:  # it died before the prctl: nobody would signal us
+        sys.exit(f"skylane: the launcher (pid {parent}) is gone")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    _die_with_parent()
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0

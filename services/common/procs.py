@@ -33,6 +33,9 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+PARENT_PID_ENV = "SKYLANE_PARENT_PID"  # read (and removed) by services/cli.py in the child
+
+
 class ServiceProcess:
     """One service as a child process: ``skylane <argv...>`` run by this interpreter."""
 
@@ -50,6 +53,12 @@ class ServiceProcess:
         full_env = dict(os.environ)
         full_env.update(env or {})
         full_env.setdefault("PYTHONUNBUFFERED", "1")
+        full_env.pop(PARENT_PID_ENV, None)
+        if threading.current_thread() is threading.main_thread():
+            # the child dies with this process (services/cli.py: PR_SET_PDEATHSIG), even when this one is
+            # SIGKILLed and cannot stop it. Linux sends that signal when the forking *thread* ends: only
+            # the main thread's children ask for it
+            full_env[PARENT_PID_ENV] = str(os.getpid())
         self.proc = subprocess.Popen(self.argv, stdout=stdout, stderr=subprocess.STDOUT if stdout else None,
                                      env=full_env, start_new_session=True)
 
