@@ -43,8 +43,14 @@ def _die_with_parent() -> None:
     import ctypes
     import signal
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
+        refused = ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError) as exc:
+        print(f"skylane: cannot ask to stop with the launcher ({exc}); a killed launcher leaves this process",
+              file=sys.stderr)
+        return
+    if refused:
+        print(f"skylane: prctl(PR_SET_PDEATHSIG) refused ({os.strerror(ctypes.get_errno())}); a killed launcher "
+              "leaves this process", file=sys.stderr)
         return
     if str(os.getppid()) != parent:  # it died before the prctl: nobody would signal us
         sys.exit(f"skylane: the launcher (pid {parent}) is gone")

@@ -83,11 +83,13 @@ class ServiceProcess:
                 self.interrupt()
                 deadline = (self._interrupted_at or time.monotonic()) + grace_s
                 while True:
+                    if force is not None and force():  # before any wait: a forced tier is killed at once
+                        raise subprocess.TimeoutExpired(self.proc.args, 0)
                     try:
                         self.proc.wait(timeout=min(0.1, max(0.0, deadline - time.monotonic())))
                         break
                     except subprocess.TimeoutExpired:
-                        if time.monotonic() >= deadline or (force is not None and force()):
+                        if time.monotonic() >= deadline:
                             raise
             except subprocess.TimeoutExpired:
                 self.proc.kill()

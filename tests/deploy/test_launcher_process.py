@@ -97,10 +97,21 @@ def test_a_second_signal_kills_a_child_that_does_not_stop_instead_of_waiting_out
     cfg = LaunchConfig(hub_listen=[], services=[], work_dir=str(tmp_path), control_port=procs.free_port(),
                        zenoh={"mode": "peer", "connect": [], "listen": []})
     launcher = Launcher(cfg, [], tmp_path / "logs", cancel=cancel)
-    launcher.children["stubborn"] = child = Stubborn()
-    t0 = time.monotonic()
-    codes = launcher.stop()
-    assert time.monotonic() - t0 < 3 and codes["stubborn"] == -9 and not child.alive()
+    try:
+        launcher.children["stubborn"] = child = Stubborn()
+        t0 = time.monotonic()
+        codes = launcher.stop()
+        assert time.monotonic() - t0 < 3 and codes["stubborn"] == -9 and not child.alive()
+        # a tier of stubborn autopilots is killed at once: each used to cost a 0.1 s wait first (25: >= 2.5 s)
+        launcher.children.clear()
+        for i in range(25):
+            launcher.children[f"autopilot-{i}"] = Stubborn()
+        t0 = time.monotonic()
+        codes = launcher.stop()
+        assert time.monotonic() - t0 < 2.0 and set(codes.values()) == {-9}
+    finally:
+        for c in launcher.children.values():
+            c.kill()
 
 
 def test_autopilots_stop_together_and_every_other_service_in_its_turn(tmp_path):
@@ -127,11 +138,15 @@ def test_autopilots_stop_together_and_every_other_service_in_its_turn(tmp_path):
                        zenoh={"mode": "peer", "connect": [], "listen": []})
     launcher = Launcher(cfg, [], tmp_path / "logs")
     names = ["hub", "physics", "autopilot-0", "autopilot-1", "autopilot-2", "autopilot-3", "safety", "control"]
-    for n in names:
-        launcher.children[n] = Noting(n)
-    assert launcher.stop_tiers() == [["control"], ["safety"], ["autopilot-3", "autopilot-2", "autopilot-1",
-                                                                 "autopilot-0"], ["physics"], ["hub"]]
-    codes = launcher.stop()
+    try:
+        for n in names:
+            launcher.children[n] = Noting(n)
+        assert launcher.stop_tiers() == [["control"], ["safety"], ["autopilot-3", "autopilot-2", "autopilot-1",
+                                                                     "autopilot-0"], ["physics"], ["hub"]]
+        codes = launcher.stop()
+    finally:  # these children loop until signalled: never leave one behind when an assertion fails first
+        for child in launcher.children.values():
+            child.kill()
     assert codes == {n: 0 for n in names}
     log = events.read_text().split("\n")[:-1]
     at = {line: k for k, line in enumerate(log)}
