@@ -153,6 +153,7 @@ class Run:
     pending: dict = field(default_factory=dict)  # uav id -> cached sensor payload of the pending step
     started: bool = False  # the --wait-for condition has been met once
     rtf_hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    last_step_wall: float = 0.0  # monotonic time of the last step (a slow run steps between telemetry steps)
     rt_base_wall: float = 0.0
     rt_base_step: int = 0
     nudge_wall: float = 0.0  # last offer of the pending step while no vehicle is live
@@ -758,6 +759,7 @@ class PhysicsAdapter:
     def _after_step(self, run: Run, events) -> None:
         """Collision events and (at the telemetry rate) telemetry of the step just taken."""
         core = run.core
+        run.last_step_wall = time.monotonic()
         for e in events:
             # a vehicle-vehicle contact is two events (one per vehicle, as the safety metrics expect), one collision
             if e.other_uav is None or e.other_uav > e.uav_id:
@@ -794,16 +796,20 @@ class PhysicsAdapter:
                      self.rejects.total, 1e6 * (proc - proc0) / n)
 
     def _rtf(self, run: Run, now: float | None = None) -> float:
-        """Sim seconds per wall second over the last RTF_WINDOW_S; 0 when no telemetry step was recorded
-        for twice that (or three telemetry periods: a slow run that steps must not read 0), so that a
-        lockstep run waiting for its vehicles does not show the last rate it had."""
+        """Sim seconds per wall second over the last RTF_WINDOW_S of telemetry steps. With no telemetry step
+        for twice that (or three telemetry periods): 0 if nothing stepped for twice RTF_WINDOW_S either (a
+        lockstep run waiting for its vehicles must not show the last rate it had), else the run is only slow
+        (telemetry steps seconds apart, e.g. 0.005x): the rate since the oldest sample, up to now."""
         h = run.rtf_hist
         if len(h) < 2 or h[-1][0] <= h[0][0]:
             return 0.0
+        now = time.monotonic() if now is None else now
         stale_s = max(2 * RTF_WINDOW_S, 3.0 / self.s.telemetry_hz)
-        if (time.monotonic() if now is None else now) - h[-1][0] > stale_s:
+        if now - h[-1][0] <= stale_s:
+            return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
+        if now - run.last_step_wall > 2 * RTF_WINDOW_S:
             return 0.0
-        return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
+        return max(0.0, (run.core.t_sim_s - h[0][1]) / (now - h[0][0]))
 
     def _publish_clock(self, run: Run) -> None:
         core = run.core

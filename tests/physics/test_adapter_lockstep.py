@@ -284,6 +284,16 @@ def test_the_rtf_falls_to_zero_when_nothing_steps_any_more(phys):
     assert a._rtf(run, now=104.0) == 0.0  # stalled (every vehicle lost): not the last rate it had
 
 
+def test_a_slow_run_that_still_steps_reads_its_rate_not_zero(phys):
+    """0.005x: a telemetry step (every 20 ms of sim) only every 4 s of wall time, a physics step every 0.8 s."""
+    a, run = phys
+    run.rtf_hist.extend([(100.0, 0.0), (104.0, 0.02)])
+    run.core.step_count = 6  # 24 ms of sim: the steps after the last telemetry step
+    run.last_step_wall = 107.4
+    assert a._rtf(run, now=108.0) == pytest.approx(0.024 / 8.0)
+    assert a._rtf(run, now=109.5) == 0.0  # and once it stops stepping, it is stalled
+
+
 def test_a_vehicle_vehicle_contact_counts_once_in_the_run_though_each_vehicle_gets_its_event(phys):
     from services.physics.core import Contact
     a, run = phys
