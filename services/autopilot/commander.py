@@ -323,25 +323,23 @@ class Commander:
                     and now_us - self.armed_at_us >= p.COM_DISARM_PRFLT * 1e6):
                 self._disarm("auto-disarmed: no takeoff")
                 return
-        # Each failsafe is latched once applied. On the ground none applies (_failsafe: no mode change
-        # there): it is not latched, and applies once the vehicle is in the air. Not even looked at on the
-        # ground: this runs every control step.
+        # Each failsafe is latched once applied. On the ground none applies (_failsafe returns False, no mode
+        # change there): it is not latched, and applies once the vehicle is in the air.
         # position loss (GPS gone): land, as PX4 does without a position estimate
         if not health.gps_ok:
-            if not self._pos_lost and not landed:
+            if not self._pos_lost:
                 self._pos_lost = self._failsafe(ACT_LAND, "position lost (no GPS)", health)
         else:
             self._pos_lost = False
         # battery
-        if not landed:
-            battery = health.battery
-            if battery <= p.BAT_CRIT_THR and not self._bat_crit:
-                self._bat_crit = self._failsafe(ACT_LAND, "battery critical", health)
-            elif battery <= p.BAT_LOW_THR and not self._bat_low:
-                self._bat_low = self._failsafe(ACT_RETURN, "battery low", health)
+        battery = health.battery
+        if battery <= p.BAT_CRIT_THR and not self._bat_crit:
+            self._bat_crit = self._failsafe(ACT_LAND, "battery critical", health)
+        elif battery <= p.BAT_LOW_THR and not self._bat_low:
+            self._bat_low = self._failsafe(ACT_RETURN, "battery low", health)
         # geofence
         if not health.inside_geofence:
-            if not self._gf_latched and not landed:
+            if not self._gf_latched:
                 self._gf_latched = self._failsafe(GF_ACTIONS.get(int(p.GF_ACTION), ACT_HOLD),
                                                   "geofence breach " + health.geofence_reason, health)
         else:
@@ -352,7 +350,7 @@ class Commander:
             if self.state is _OFFBOARD:  # action none / on ground: still leave offboard
                 self._set(State.HOLD if self.ever_in_air else State.IDLE)
         # data link loss
-        if not self._dl_lost and not landed and self.data_link_lost(now_us):
+        if not self._dl_lost and self.data_link_lost(now_us):
             self._dl_lost = self._failsafe(DLL_ACTIONS.get(int(p.NAV_DLL_ACT), ACT_RETURN), "data link lost", health)
 
 
