@@ -153,7 +153,7 @@ class Run:
     pending: dict = field(default_factory=dict)  # uav id -> cached sensor payload of the pending step
     started: bool = False  # the --wait-for condition has been met once
     rtf_hist: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
-    last_step_wall: float = 0.0  # monotonic time of the last step (a slow run steps between telemetry steps)
+    last_step_wall: float = 0.0  # lockstep: monotonic time the pending step was opened (a slow run steps between telemetry steps)
     rt_base_wall: float = 0.0
     rt_base_step: int = 0
     nudge_wall: float = 0.0  # last offer of the pending step while no vehicle is live
@@ -689,6 +689,7 @@ class PhysicsAdapter:
         """The step at ``t_usec`` becomes the pending one, with ``pending`` its cached payloads by vehicle
         (``_advance`` fills it as it puts them, under ``_sim_lock``, which ``_put_pending`` takes)."""
         now = time.monotonic()
+        run.last_step_wall = now
         with self._cv:
             run.pending = pending
             run.awaiting_usec = t_usec
@@ -759,7 +760,6 @@ class PhysicsAdapter:
     def _after_step(self, run: Run, events) -> None:
         """Collision events and (at the telemetry rate) telemetry of the step just taken."""
         core = run.core
-        run.last_step_wall = time.monotonic()
         for e in events:
             # a vehicle-vehicle contact is two events (one per vehicle, as the safety metrics expect), one collision
             if e.other_uav is None or e.other_uav > e.uav_id:
@@ -807,7 +807,7 @@ class PhysicsAdapter:
         stale_s = max(2 * RTF_WINDOW_S, 3.0 / self.s.telemetry_hz)
         if now - h[-1][0] <= stale_s:
             return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0])
-        if now - run.last_step_wall > 2 * RTF_WINDOW_S:
+        if now - run.last_step_wall > 2 * RTF_WINDOW_S:  # (real time: never set, a stale rate is 0)
             return 0.0
         return max(0.0, (run.core.t_sim_s - h[0][1]) / (now - h[0][0]))
 
