@@ -191,9 +191,7 @@ class McapRecording:
         try:  # (the per-message path: a try costs nothing, a context manager ~1 us)
             return self._write(key, payload, log_time_ns)
         except (OSError, ValueError) as exc:
-            if isinstance(exc, OSError) or self._file.closed:
-                raise self._broken(exc) from exc
-            raise
+            self._raise_file_error(exc)
 
     def _write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         ch = self._channels.get(key) or self._channel(key)
@@ -234,9 +232,14 @@ class McapRecording:
         try:
             yield
         except (OSError, ValueError) as exc:
-            if isinstance(exc, OSError) or self._file.closed:
-                raise self._broken(exc) from exc
-            raise
+            self._raise_file_error(exc)
+
+    def _raise_file_error(self, exc: OSError | ValueError) -> None:
+        """Raise ``RecordingFailed`` for an error of the file (an OSError, or a ValueError of the file closed
+        under us), else ``exc`` itself (a bad message)."""
+        if isinstance(exc, OSError) or self._file.closed:
+            raise self._broken(exc) from exc
+        raise exc
 
     def _broken(self, exc: BaseException) -> RecordingFailed:
         """The file cannot be written: keep the ``.part`` as it is, write nothing more."""
