@@ -134,8 +134,8 @@ class Launcher:
         self.session = None
         self.watch: procs.LivelinessWatch | None = None
         self.failed: dict[str, int] = {}
-        self.ended_by: str | None = None
-        self._essential = {s.name for s in specs if s.essential}  # the essential service whose death ended supervise()
+        self.ended_by: str | None = None  # the essential service whose death ended supervise()
+        self._essential = {s.name for s in specs if s.essential}
 
     def start(self) -> None:
         try:
