@@ -29,7 +29,7 @@ from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
 from services.common import codec, keys, messages
 from services.autopilot import fence, storage
-from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, VehicleFence
+from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, SetpointTrace, VehicleFence
 
 log = logging.getLogger("skylane.autopilot")
 
@@ -57,6 +57,7 @@ class AutopilotSettings:
     ceiling_m: float = 120.0
     params_file: str | None = None  # parameters set over MAVLink are saved here (main.py loads it at start)
     storage_file: str | None = None  # mission, geofence and rally points are saved here (storage.py; PX4's dataman)
+    trace_setpoints: bool = False  # put a SetpointTrace (monotonic apply time) for every applied offboard setpoint
 
     def __post_init__(self) -> None:
         keys.check_uav_id(self.vehicle_id)
@@ -132,7 +133,7 @@ class AutopilotAdapter:
         self._threads: list[threading.Thread] = []
         self.links: list[_UdpLink] = []
         self.run = None
-        self._act_pub = self._out_pub = self._ack_pub = self._fence_pub = None
+        self._act_pub = self._out_pub = self._ack_pub = self._fence_pub = self._trace_pub = None
         self._fence_sent = None  # the last VehicleFence put (housekeeping puts it again every period)
         self._fence_lock = threading.Lock()
         self._fence_seen = -1  # Autopilot.fence_changes when VehicleFence was last built
@@ -173,8 +174,9 @@ class AutopilotAdapter:
         self._fence_pub = s.declare_publisher(keys.uav_key(run, vid, "fence"))
         self._fence_sent = None
         self._fence_seen = -1  # the next client frame or sim payload puts the fence on the new keys
+        self._trace_pub = s.declare_publisher(keys.uav_key(run, vid, "setpoint_trace")) if self.s.trace_setpoints else None
         self._run_decl = [
-            self._act_pub, self._out_pub, self._ack_pub, self._fence_pub,
+            self._act_pub, self._out_pub, self._ack_pub, self._fence_pub, *([self._trace_pub] if self._trace_pub else []),
             s.declare_subscriber(keys.uav_key(run, vid, "sim_sensor"), self._on_sensor),
             s.declare_subscriber(keys.uav_key(run, vid, "mavlink_in"), self._on_mavlink_in),
             s.declare_subscriber(keys.run_key(run, "safety_estop"), self._on_estop),
@@ -265,10 +267,16 @@ class AutopilotAdapter:
         self._client_frames(sample.payload.to_bytes(), str(sample.key_expr), None)
 
     def _client_frames(self, data: bytes, where: str, origin: "_UdpLink | None") -> None:
+        trace = None
         with self.lock:
             iface = self.iface
             bad0 = iface.counts["bad_frames"]
+            sp0 = iface.counts["setpoints"]
             out = iface.handle_mavlink(data)
+            if self._trace_pub is not None and iface.counts["setpoints"] != sp0:  # applied: stamp it now
+                trace = SetpointTrace(run_id=self.run, uav_id=self.s.vehicle_id, t_applied_mono_ns=time.monotonic_ns(),
+                                      setpoints_applied=iface.counts["setpoints"],
+                                      vel_ned_mps=tuple(self.ap.offboard_sp.vel))
             bad = iface.counts["bad_frames"] - bad0
             save = None
             if iface.params_set:
@@ -292,6 +300,13 @@ class AutopilotAdapter:
             self._save_storage(*store)
         if out:
             self._broadcast(out, origin)
+        if trace is not None:  # after the echo: the trace costs the client's round trip nothing
+            pub = self._trace_pub
+            if pub is not None:
+                try:
+                    pub.put(codec.encode(trace))
+                except Exception as exc:  # rebinding or closing
+                    log.debug("setpoint trace put failed: %s", exc)
         if fence_changed:
             self._publish_fence()
 

@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage-file", metavar="PATH",
                    help="keep the mission, geofence and rally points here (JSON), loaded at start, as PX4's "
                         "dataman file")
+    p.add_argument("--trace-setpoints", action="store_true",
+                   help="put the monotonic-clock time of every applied offboard setpoint on "
+                        "uav/<id>/trace/setpoint (skylane bench latency: one-way send -> applied)")
     ZenohSettings.add_arguments(p)
     p.add_argument("--log-level", default="INFO")
     return p
@@ -49,7 +52,7 @@ def main(argv: list[str]) -> int:
             vehicle_id=args.id, run=args.run, udp=args.udp, udp_offboard_port=args.udp_offboard_port,
             udp_local_port=args.udp_local_port, udp_gcs_port=args.udp_gcs_port or None,
             geofence_xy_m=args.geofence_xy_m, ceiling_m=args.ceiling_m, params_file=args.params_file,
-            storage_file=args.storage_file)
+            storage_file=args.storage_file, trace_setpoints=args.trace_setpoints)
         params = Params()
         kept: dict[str, float] = {}
         if args.params_file and Path(args.params_file).exists():

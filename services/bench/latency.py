@@ -2,8 +2,16 @@
 
 The client sends SET_POSITION_TARGET_LOCAL_NED (velocity) with a unique value at a fixed rate;
 the autopilot applies it on receipt and echoes the active setpoint as POSITION_TARGET_LOCAL_NED.
-Each sample is the round trip, client send -> echo received: an upper bound on send -> applied.
-Over Zenoh (client -> hub -> autopilot) and over UDP (PX4 SITL's offboard port).
+Two numbers per sample:
+
+* send -> applied, one way: the autopilot runs with --trace-setpoints and puts the CLOCK_MONOTONIC time
+  at which its commander took each setpoint (SetpointTrace, after the echo); the client, on the same
+  host, subtracts its own monotonic send stamp (taken before packing). This is what the target names.
+* the round trip, client send -> echo received: an upper bound on send -> applied that needs no
+  shared clock (the client's parsing of the echo is in it).
+
+Over Zenoh (the bench's session is a peer of the stack, as every service: direct to the autopilot after
+discovery through the hub) and over UDP (PX4 SITL's offboard port).
 """
 
 from __future__ import annotations
@@ -15,11 +23,15 @@ import threading
 import time
 
 from services.bench.common import percentile, write_json
+from services.common import codec, keys
+from services.common.messages import SetpointTrace
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
 from services.deploy.harness import local_stack
 from services.deploy.resources import table
 
+TRACE_WAIT_S = 0.05  # how long a sample waits for its SetpointTrace after the echo
+log = logging.getLogger("skylane.bench.latency")
 VELOCITY_ONLY = 0b0000_1101_1100_0111  # PX4 type_mask: ignore position, acceleration, yaw, yaw rate
 
 
@@ -30,22 +42,32 @@ def _setpoint(target_system: int, k: int):
         0, 0, 0, vx, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _run(send, samples: int, rate_hz: float, echoes: dict, cond: threading.Condition, timeout_s: float) -> list[float]:
-    rtts = []
+def _run(send, samples: int, rate_hz: float, echoes: dict, traces: dict, cond: threading.Condition,
+         timeout_s: float) -> tuple[list[float], list[float]]:
+    """``samples`` setpoints at ``rate_hz``: (round trips, one-way send -> applied), in ms."""
+    rtts, one_way = [], []
     period = 1.0 / rate_hz
     next_t = time.perf_counter()
     for k in range(samples):
-        t0 = time.perf_counter()  # before packing and sending: all of the client's share is in the sample
+        with cond:
+            echoes.clear()
+            traces.clear()
+        t0_ns = time.monotonic_ns()  # before packing and sending: all of the client's share is in the sample
+        t0 = time.perf_counter()
         vx = send(k)
         with cond:
             ok = cond.wait_for(lambda: vx in echoes, timeout_s)
-            t1 = echoes.pop(vx, None) if ok else None
-            echoes.clear()
+            t1 = echoes.get(vx) if ok else None
+            # the trace follows the echo from the same callback; a short wait for it
+            got = ok and cond.wait_for(lambda: vx in traces, TRACE_WAIT_S)
+            t_applied_ns = traces.get(vx) if got else None
         if t1 is not None:
             rtts.append((t1 - t0) * 1e3)
+        if t_applied_ns is not None:
+            one_way.append((t_applied_ns - t0_ns) * 1e-6)
         next_t += period
         time.sleep(max(0.0, next_t - time.perf_counter()))
-    return rtts
+    return rtts, one_way
 
 
 def main(argv: list[str]) -> int:
@@ -60,10 +82,27 @@ def main(argv: list[str]) -> int:
     from pymavlink import mavutil
 
     results = {}
-    with local_stack(drones=1, clock="realtime", udp=args.transport != "zenoh") as stack:
+    with local_stack(drones=1, clock="realtime", udp=args.transport != "zenoh",
+                     extra={"autopilot": ["--trace-setpoints"]}) as stack:
         run = stack.cfg.run
         echoes: dict[float, float] = {}
+        traces: dict[float, int] = {}
+        bad_traces = [0]
         cond = threading.Condition()
+
+        def on_trace(sample):
+            try:
+                msg = codec.decode(SetpointTrace, sample.payload.to_bytes())
+            except codec.DecodeError as exc:
+                with cond:
+                    bad_traces[0] += 1
+                log.warning("bad SetpointTrace: %s", exc)
+                return
+            with cond:
+                traces[round(msg.vel_ned_mps[0], 6)] = msg.t_applied_mono_ns
+                cond.notify_all()
+
+        trace_sub = stack.session.declare_subscriber(keys.uav_key(run, 0, "setpoint_trace"), on_trace)
 
         def on_msg(m, t):
             if m.get_type() == "POSITION_TARGET_LOCAL_NED":
@@ -80,8 +119,8 @@ def main(argv: list[str]) -> int:
                     vx, msg = _setpoint(1, k)
                     client.send(msg)
                     return round(vx, 6)
-                _run(send_z, 20, args.rate_hz, echoes, cond, 1.0)  # warm-up
-                results["zenoh"] = _run(send_z, args.samples, args.rate_hz, echoes, cond, 1.0)
+                _run(send_z, 20, args.rate_hz, echoes, traces, cond, 1.0)  # warm-up
+                results["zenoh"] = _run(send_z, args.samples, args.rate_hz, echoes, traces, cond, 1.0)
             # the UDP samples are UDP echoes only: the autopilot echoes on every link, so the Zenoh client
             # (and its parsing of all telemetry) goes away first
             client.close()
@@ -108,23 +147,33 @@ def main(argv: list[str]) -> int:
                     conn.mav.send(msg)
                     return round(vx, 6)
                 try:
-                    _run(send_u, 20, args.rate_hz, echoes, cond, 1.0)
-                    results["udp"] = _run(send_u, args.samples, args.rate_hz, echoes, cond, 1.0)
+                    _run(send_u, 20, args.rate_hz, echoes, traces, cond, 1.0)
+                    results["udp"] = _run(send_u, args.samples, args.rate_hz, echoes, traces, cond, 1.0)
                 finally:
                     stop.set()
                     th.join(2)
                     conn.close()
         finally:
             client.close()  # (again: closing twice is harmless)
-    rows, out = [], {"bench": "latency", "samples": args.samples, "rate_hz": args.rate_hz, "results": {}}
-    for name, rtts in results.items():
+            trace_sub.undeclare()
+    rows, out = [], {"bench": "latency", "samples": args.samples, "rate_hz": args.rate_hz, "results": {},
+                     "bad_traces": bad_traces[0]}
+    for name, (rtts, one_way) in results.items():
         stats = {"received": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),
-                 "mean_ms": sum(rtts) / len(rtts) if rtts else float("nan"), "max_ms": max(rtts, default=float("nan"))}
+                 "mean_ms": sum(rtts) / len(rtts) if rtts else float("nan"), "max_ms": max(rtts, default=float("nan")),
+                 "applied": len(one_way), "one_way_p50_ms": percentile(one_way, 50),
+                 "one_way_p99_ms": percentile(one_way, 99),
+                 "one_way_mean_ms": sum(one_way) / len(one_way) if one_way else float("nan"),
+                 "one_way_max_ms": max(one_way, default=float("nan"))}
         out["results"][name] = stats
-        rows.append([name, f"{stats['received']}/{args.samples}", f"{stats['p50_ms']:.3f}", f"{stats['p99_ms']:.3f}",
+        rows.append([name, f"{stats['applied']}/{args.samples}", f"{stats['one_way_p50_ms']:.3f}",
+                     f"{stats['one_way_p99_ms']:.3f}", f"{stats['one_way_max_ms']:.3f}",
+                     f"{stats['received']}/{args.samples}", f"{stats['p50_ms']:.3f}", f"{stats['p99_ms']:.3f}",
                      f"{stats['mean_ms']:.3f}", f"{stats['max_ms']:.3f}"])
-    print(table(rows, ["transport", "received", "p50 ms", "p99 ms", "mean ms", "max ms"]))
-    print(f"Round trip client send -> POSITION_TARGET_LOCAL_NED echo, {args.rate_hz:g} Hz commands "
-          "(the paper: 2.1 ms mean over ROS 2 DDS at 50 Hz; target p99 <= 1 ms).")
+    print(table(rows, ["transport", "applied", "p50 ms", "p99 ms", "max ms",
+                       "echoed", "RTT p50", "RTT p99", "RTT mean", "RTT max"]))
+    print(f"send -> applied (one way, the autopilot's monotonic apply stamp) and round trip client send -> "
+          f"POSITION_TARGET_LOCAL_NED echo, {args.rate_hz:g} Hz commands (the paper: 2.1 ms mean over ROS 2 DDS "
+          "at 50 Hz; target p99 <= 1 ms).")
     write_json(args.json, out)
     return 0

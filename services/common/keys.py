@@ -7,6 +7,8 @@ Layout (version chunk ``@v1``; ``@`` chunks are never matched by ``*`` or ``**``
     skylane/@v1/<run>/uav/<id>/mavlink/out     autopilot -> clients   MAVLink 2 telemetry (HEARTBEAT, ATTITUDE, ...)
     skylane/@v1/<run>/uav/<id>/mavlink/in      clients -> autopilot   MAVLink 2 commands (COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED, ...)
     skylane/@v1/<run>/uav/<id>/state           physics -> all         msgpack VehicleState (ground truth, telemetry rate)
+    skylane/@v1/<run>/uav/<id>/fence           autopilot -> all       msgpack VehicleFence (the uploaded geofence it applies)
+    skylane/@v1/<run>/uav/<id>/trace/setpoint  autopilot -> bench     msgpack SetpointTrace (only with --trace-setpoints)
     skylane/@v1/<run>/world/state              physics -> all         msgpack WorldState (every vehicle, telemetry rate)
     skylane/@v1/<run>/world/collision          physics -> all         msgpack CollisionEvent
     skylane/@v1/<run>/clock                    physics -> all         msgpack Clock
@@ -43,6 +45,7 @@ UAV_CHANNELS = {
     "mavlink_in": "mavlink/in",
     "state": "state",
     "fence": "fence",
+    "setpoint_trace": "trace/setpoint",
 }
 # Run-wide channels: name -> path below <run>/
 RUN_CHANNELS = {

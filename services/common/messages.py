@@ -273,6 +273,31 @@ class VehicleFence(Message):
         return None
 
 
+@dataclass
+class SetpointTrace(Message):
+    """When an autopilot applied a client's offboard setpoint (``skylane autopilot --trace-setpoints``, for
+    ``skylane bench latency``): ``t_applied_mono_ns`` is this host's CLOCK_MONOTONIC (``time.monotonic_ns``)
+    right after the commander took it, so a client on the same host gets the one-way latency send -> applied
+    from its own send stamp. ``vel_ned_mps`` is the applied velocity setpoint (NaN where not set), which
+    identifies the sample; ``setpoints_applied`` counts them since the autopilot started."""
+
+    run_id: str
+    uav_id: int
+    t_applied_mono_ns: int
+    setpoints_applied: int
+    vel_ned_mps: Vec3
+
+    def check(self) -> str | None:
+        try:
+            keys.check_chunk(self.run_id, "run_id")
+            keys.check_uav_id(self.uav_id)
+        except keys.KeyError_ as exc:
+            return str(exc)
+        if self.t_applied_mono_ns < 0 or self.setpoints_applied < 0:
+            return "t_applied_mono_ns and setpoints_applied must be >= 0"
+        return None
+
+
 #: Every msgpack wire message, by name (recorder schemas, replay, docs).
 
 
@@ -385,6 +410,6 @@ class SafetyStatus(Message):
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
-                MissionProgress, SafetyMetrics, FenceShape, VehicleFence, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
+                MissionProgress, SafetyMetrics, FenceShape, VehicleFence, SetpointTrace, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
                 RecorderStatus, SafetyStatus)
 }

@@ -33,7 +33,7 @@ class LaunchConfig:
     """What `skylane up` starts on this host.
 
     hub_listen: endpoints of the embedded hub to start here ([] = none; connect to a remote one).
-    zenoh: the services' Zenoh settings (by default clients of the local hub).
+    zenoh: the services' Zenoh settings (by default gossiping peers: discovery through the local hub, then direct).
     drones: number of vehicles; autopilot_ids: which of them run here (None = all).
     realtime_batch: real time only: physics sends each vehicle its sensor frames every this many
         steps, all of them in one message (2 holds 35 vehicles on 2 cores; commands change every 2 steps).

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from services.common import codec, keys
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
-                                      SafetyEvent, SafetyMetrics, VehicleFence, VehicleState,
+                                      SafetyEvent, SafetyMetrics, SetpointTrace, VehicleFence, VehicleState,
                                       WorldState)
 
 MAVLINK = "mavlink2"
@@ -31,6 +31,7 @@ CHANNEL_TYPES: dict[tuple[str, str], type[Message] | str] = {
     ("uav", "mavlink_in"): MAVLINK,
     ("uav", "state"): VehicleState,
     ("uav", "fence"): VehicleFence,
+    ("uav", "setpoint_trace"): SetpointTrace,
     ("run", "world_state"): WorldState,
     ("run", "world_collision"): CollisionEvent,
     ("run", "clock"): Clock,
