@@ -74,6 +74,7 @@ def check_chunk(value: str, what: str) -> str:
 
 MAX_UAV_ID = 9999  # vehicle ids are 0..MAX_UAV_ID
 MAX_DRONES = 100  # vehicles in a run: scenarios, launch configs and the physics server take at most this many
+MAX_SEED = 2**64 - 1  # seeds are integers in [0, MAX_SEED]: msgpack's largest, as they travel in the start query
 
 
 def check_uav_id(uav_id: int) -> int:

@@ -18,14 +18,13 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from services.common.keys import MAX_DRONES
+from services.common.keys import MAX_DRONES, MAX_SEED
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 
 Vec3 = tuple[float, float, float]
 
 MAX_WAYPOINTS = 1000  # per drone; the whole scenario must also fit in one RunAnnounce (codec.MAX_PAYLOAD_BYTES)
-MAX_SEED = 2**64 - 1  # msgpack's largest integer: the seed travels to physics in the start query
 
 
 class ScenarioError(ValueError):

@@ -108,6 +108,8 @@ class PhysicsSettings:
             hz = getattr(self, name)
             if hz <= 0 or self.rate_hz % hz:
                 raise ValueError(f"{name}: {hz} must divide rate_hz={self.rate_hz}")
+        if not 0 <= self.seed <= keys.MAX_SEED:
+            raise ValueError(f"seed: {self.seed} is not in [0, {keys.MAX_SEED}]")
         if not 1 <= self.drones <= keys.MAX_DRONES:
             raise ValueError(f"drones: {self.drones} must be in [1, {keys.MAX_DRONES}]")
         if not 1 <= self.realtime_batch <= 10:

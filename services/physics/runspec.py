@@ -78,6 +78,8 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
     seed = sc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise SpecError(f"scenario.seed: expected an integer, got {seed!r}")
+    if not 0 <= seed <= keys.MAX_SEED:  # as the scenario's own rule (before, -5 gave seed 5's sensor noise)
+        raise SpecError(f"scenario.seed: {seed} is not in [0, {keys.MAX_SEED}]")
     clock = sc.get("clock", "lockstep")
     if clock not in CLOCKS:
         raise SpecError(f"scenario.clock: {clock!r} is not one of {CLOCKS}")

@@ -100,7 +100,9 @@ class SensorSuite:
     def __init__(self, seed: int, uav_id: int, noise: NoiseParams = NoiseParams(),
                  origin_alt_m: float = mav.WORLD_ORIGIN_ALT_M, origin_lat_deg: float = mav.WORLD_ORIGIN_LAT_DEG,
                  origin_lon_deg: float = mav.WORLD_ORIGIN_LON_DEG):
-        base = [abs(int(seed)), int(uav_id)]
+        if seed < 0 or uav_id < 0:  # numpy refuses negative seed words; say which
+            raise ValueError(f"sensor seed {seed} and vehicle id {uav_id} must be >= 0")
+        base = [int(seed), int(uav_id)]
         self._imu = GaussStream(base + [1])
         self._mag = GaussStream(base + [2])
         self._baro = GaussStream(base + [3])

@@ -24,6 +24,7 @@ def test_default_settings_are_valid():
     ("realtime_batch", True),
     ("wait_for", 1.5),
     ("seed", "7"),
+    ("seed", -1),
     ("gusts", "no"),
     ("realtime_drain", 1),
 ])

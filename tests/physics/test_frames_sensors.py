@@ -139,3 +139,10 @@ def test_gps_is_geodetic_from_the_worlds_own_origin():
     with PhysicsCore(world, [(1.0, 2.0, 0.0)], CoreConfig(noise=sensors.NoiseParams.zero())) as core:
         d = core.drones[0]
         assert d.gps[:2] == pytest.approx(mav.gps_from_ned(d.pos[1], d.pos[0], 52.0, 13.0), abs=1e-9)
+
+
+@pytest.mark.parametrize("seed, uav", [(-3, 1), (3, -1)])
+def test_a_negative_sensor_seed_is_refused(seed, uav):
+    """abs(seed) made seeds -3 and 3 the same noise; the run spec refuses negative seeds, and so does this."""
+    with pytest.raises(ValueError, match="must be >= 0"):
+        sensors.SensorSuite(seed, uav)

@@ -38,6 +38,8 @@ def test_control_plane_scenario_is_accepted():
     ({"run_id": "a", "scenario": {"world": {"spacing_m": 22}}}, "spacing_m"),
     ({"run_id": "a", "scenario": {"drones": [{"start_enu_m": [1, 2]}]}}, "scenario.drones.0.start_enu_m"),
     ({"run_id": "a", "scenario": {"wind_mps": "x"}}, "scenario.wind_mps"),
+    ({"run_id": "a", "scenario": {"seed": -5}}, "scenario.seed"),  # was taken as seed 5 for the sensor noise
+    ({"run_id": "a", "scenario": {"seed": 2**64}}, "scenario.seed"),
     ({"run_id": "a", "scenario": {"world": {"file": "/nonexistent.sdf"}}}, "scenario.world.file"),
 ])
 def test_bad_start_names_the_field(payload, field):
