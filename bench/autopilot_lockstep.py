@@ -20,7 +20,6 @@ import json
 import os
 import queue
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -86,13 +85,8 @@ class TimedAutopilot(ServiceProcess):
     """``ServiceProcess`` running ``child_autopilot`` instead of ``skylane autopilot``."""
 
     def __init__(self, argv: list[str], log_dir: Path, out_file: Path):
-        self.name = "autopilot"
-        self.argv = [sys.executable, str(Path(__file__).resolve()), "--child-autopilot", *argv]
-        log_dir.mkdir(parents=True, exist_ok=True)
-        self._log_file = open(log_dir / "autopilot.log", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{CP_ENV: str(out_file)})
-        self.proc = subprocess.Popen(self.argv, stdout=self._log_file, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True)
+        super().__init__("autopilot", argv, log_dir=log_dir, env={CP_ENV: str(out_file)},
+                         program=[sys.executable, str(Path(__file__).resolve()), "--child-autopilot"])
 
 
 def _us(xs: list[int], p: float | None = None) -> float:

@@ -41,9 +41,12 @@ class ServiceProcess:
 
     _interrupted_at: float | None = None  # when ``interrupt`` sent SIGINT
 
-    def __init__(self, name: str, argv: list[str], log_dir: Path | None = None, env: dict | None = None):
+    def __init__(self, name: str, argv: list[str], log_dir: Path | None = None, env: dict | None = None,
+                 program: list[str] | None = None):
+        """``program``: what runs ``argv`` instead of ``python -m services.cli`` (a bench's own wrapper
+        around the CLI); it gets the same environment, log file and parent-death signal."""
         self.name = name
-        self.argv = [sys.executable, "-m", "services.cli", *argv]
+        self.argv = [*(program or [sys.executable, "-m", "services.cli"]), *argv]
         self._log_file = None
         stdout = None
         if log_dir is not None:
