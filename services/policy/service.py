@@ -111,6 +111,11 @@ class PolicyService:
         if ann.state in BIND_STATES:
             if ann.run_id == self.run_id:
                 return
+            if any(r == ann.run_id for r, _ in self.runs_finished):
+                # a late announce of a run already over (e.g. the startup query's reply overtaking the stop
+                # announce): run ids are never reused, so it must not be flown again
+                log.info("run %s: ignoring a %r announce, the run is already over", ann.run_id, ann.state)
+                return
             try:
                 scenario = scenario_from_json(ann.scenario_json)
                 self.bind(ann.run_id, scenario)

@@ -58,9 +58,10 @@ class SafetyAdapter:
         self._estops_pending: dict[str, list] = {}  # request id -> [attempts, next_send_s, payload, expected acks]
         self.counters = {"world_states": 0, "world_states_dropped": 0, "events": 0, "estops": 0,
                          "commands_sent": 0, "commands_acked": 0, "commands_failed": 0, "heartbeats": 0,
-                         "run_changes": 0, "estops_unacked": 0}
+                         "run_changes": 0, "estops_unacked": 0, "other_run_dropped": 0}
         self.estop_acks: dict[str, list[str]] = {}
         self._announce_json: str | None = None
+        self._runs_stopped: set[str] = set()  # run ids announced stopped: never bound (or reset) again
         self._bind(settings.run, settings.monitor_config())
         self._announce_sub = session.declare_subscriber(keys.run_announce_key(), self._on_announce)
         self._status_q = session.declare_queryable(keys.ctl_key("safety", "status"), self._on_status)
@@ -202,21 +203,24 @@ class SafetyAdapter:
             now = time.monotonic()
             if kind == "announce":
                 self._announce(key, payload)
-            elif kind == "collision":
-                ev = self.rejects.decode(CollisionEvent, key, payload)
+                continue
+            if not self._of_this_run(key):
+                continue  # queued before a run change: it belongs to the previous run
+            if kind == "collision":
+                ev = self._decode_run(CollisionEvent, key, payload)
                 if ev is not None:
                     self.metrics.add_collision(ev)
                     self._handle(self.monitor.collision(ev))
             elif kind == "clock":
-                clk = self.rejects.decode(Clock, key, payload)
+                clk = self._decode_run(Clock, key, payload)
                 if clk is not None:
-                    self.monitor.clock(clk.paused, now)
+                    self._handle(self.monitor.clock(clk.paused, now))
             elif kind == "progress":
-                mp = self.rejects.decode(MissionProgress, key, payload)
+                mp = self._decode_run(MissionProgress, key, payload)
                 if mp is not None:
                     self.metrics.add_progress(mp)
             elif kind == "estop_ack":
-                ack = self.rejects.decode(EstopAck, key, payload)
+                ack = self._decode_run(EstopAck, key, payload)
                 if ack is not None and ack.request_id in self.estop_acks:
                     self.estop_acks[ack.request_id].append(ack.source)
             elif kind == "mavlink":
@@ -226,6 +230,8 @@ class SafetyAdapter:
         with self._slot_lock:
             backlog, self._ws_backlog = self._ws_backlog, deque()
         for key, payload in backlog:
+            if not self._of_this_run(key):
+                continue
             ws = self.rejects.decode(WorldState, key, payload)
             if ws is not None:
                 try:
@@ -239,6 +245,28 @@ class SafetyAdapter:
                     self._ensure_vehicle(v.uav_id)
                 self.metrics.add_world_state(ws)
                 self._handle(self.monitor.world_state(ws, time.monotonic()))
+
+    def _of_this_run(self, key: str) -> bool:
+        """False (counted) for a message whose key is of another run than the one bound now: it was queued
+        before a run change and must not reach the new run's monitor and metrics."""
+        try:
+            run = keys.parse_key(key).run
+        except keys.KeyError_ as exc:
+            self.rejects.reject(key, str(exc))
+            return False
+        if run == self.run:
+            return True
+        self.counters["other_run_dropped"] += 1
+        log.debug("dropped a message of run %s queued before the change to run %s (%s)", run, self.run, key)
+        return False
+
+    def _decode_run(self, cls, key: str, payload: bytes):
+        """``cls`` decoded from ``payload``, or None (rejected) if malformed or it names another run."""
+        msg = self.rejects.decode(cls, key, payload)
+        if msg is not None and msg.run_id != self.run:
+            self.rejects.reject(key, f"{cls.__name__} of run {msg.run_id!r} on a key of run {self.run!r}")
+            return None
+        return msg
 
     def _mavlink(self, key: str, frames: bytes, now: float) -> None:
         try:
@@ -281,11 +309,17 @@ class SafetyAdapter:
         if ann is None or not self.settings.follow_announce:
             return
         if ann.state == "stopped":
+            self._runs_stopped.add(ann.run_id)
             if ann.run_id == self.run and not self.monitor.stopped:
                 log.info("run %s stopped: staleness checks off", ann.run_id)
                 self.monitor.run_stopped()
             return  # another run's stop (e.g. a late-start answer) is not a run to watch
-        if ann.run_id == self.run and ann.scenario_json == self._announce_json and not self.monitor.stopped:
+        if ann.run_id in self._runs_stopped:
+            # a late announce of a run already over (e.g. the startup query's reply overtaking the stop announce):
+            # run ids are never reused, and resetting would wipe the stopped run's metrics
+            log.info("run %s: ignoring a %r announce, the run is already stopped", ann.run_id, ann.state)
+            return
+        if ann.run_id == self.run and ann.scenario_json == self._announce_json:
             return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()
         try:

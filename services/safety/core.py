@@ -20,7 +20,8 @@ Kinds, keys and rules:
   ``ground_crash_speed_mps`` is a landing and ignored (default 0: the physics server already drops
   landings). Ends ``collision_quiet_s`` (sim) after the last contact report.
 * ``stale`` (vehicle): ``stale.py``; no action (SafetySpec has none), clock = monotonic seconds;
-  off while paused and once the run is stopped (``run_stopped``, RunAnnounce state "stopped").
+  frozen while paused and once the run is stopped (``run_stopped``, RunAnnounce state "stopped"): no
+  episode starts or ends then, and the time paused does not count.
 
 Geometry hysteresis runs on simulation time (``WorldState.t_sim_s``); a sim clock that jumps back
 (physics restarted) starts a new epoch: geometry episodes are dropped silently.
@@ -29,7 +30,8 @@ Actions (``SafetySpec.on_<kind>``): ``hold``/``land`` command each vehicle of th
 pair), once per vehicle while any episode that caused it is active, never downgraded (land beats
 hold); ``estop`` stops every vehicle once, latched until the simulation is resumed after a pause
 (Clock.paused true -> false) or the run changes; with ``estop_pause_physics`` off (nothing to resume),
-until every episode that asked for it has ended. While e-stopped, hold/land are not sent.
+until every episode that asked for it has ended. While e-stopped, hold/land are not sent; when the latch
+clears, those of the episodes still open are sent then (once each).
 """
 
 from __future__ import annotations
@@ -197,6 +199,7 @@ class SafetyMonitor:
         self.samples = 0
         self.epochs = 0
         self.counts: dict[str, int] = {k: 0 for k in KINDS}
+        self.nonfinite_velocity = 0  # vehicle entries with a finite position but a NaN/inf velocity
         self.actions_taken: dict[str, int] = {k: 0 for k in ACTIONS if k != "none"}
 
     # -- inputs ---------------------------------------------------------------------------------
@@ -216,12 +219,18 @@ class SafetyMonitor:
         else:
             pos = np.array([v.pos_enu_m for v in ws.vehicles], dtype=float)
             vel = np.array([v.vel_enu_mps for v in ws.vehicles], dtype=float)
-        ok = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        # a vehicle without a finite position cannot be checked and is left out; one with a finite position
+        # but a non-finite velocity is still checked for distance and geofence, and predicted as standing still
+        ok = np.isfinite(pos).all(axis=1)
         if not ok.all():
             pos, vel = pos[ok], vel[ok]
         ids = [v.uav_id for v, good in zip(ws.vehicles, ok.tolist()) if good]
         self.stale.saw_world(ids, now_s, t)
-        self._speed.update(zip(ids, np.sqrt((vel * vel).sum(axis=1)).tolist()))
+        self._speed.update(zip(ids, np.sqrt((vel * vel).sum(axis=1)).tolist()))  # NaN speed: unknown
+        bad_vel = ~np.isfinite(vel).all(axis=1)
+        if bad_vel.any():
+            self.nonfinite_velocity += int(bad_vel.sum())
+            vel = np.where(bad_vel[:, None], 0.0, vel)
         present = set(ids)
 
         # geofence: every vehicle, but only those near/over a limit or with an open episode in Python
@@ -328,13 +337,19 @@ class SafetyMonitor:
     def heartbeat(self, uav_id: int, now_s: float) -> None:
         self.stale.saw_heartbeat(uav_id, now_s, self.t_sim_s if self.samples else math.nan)
 
-    def clock(self, paused: bool, now_s: float) -> None:
+    def clock(self, paused: bool, now_s: float) -> Output:
+        """The Clock's pause flag. On a resume that ends an e-stop, the hold/land actions its latch held back."""
+        out = Output()
         if self._paused and not paused:
+            was_latched = self.estop_latched
             self.estop_latched = False  # resumed after the e-stop pause: the monitor may stop again
             self._estop_causes.clear()
+            if was_latched:
+                out.actions += self._held_back_actions()
         self._paused = paused
         if not self.stopped:
             self.stale.set_paused(paused, now_s)
+        return out
 
     def run_stopped(self) -> None:
         """The control plane stopped the run: its vehicles falling silent is expected, not stale."""
@@ -344,14 +359,15 @@ class SafetyMonitor:
     def tick(self, now_s: float) -> Output:
         """Periodic (e.g. 10 Hz, monotonic ``now_s``): staleness and collision ends."""
         out = Output()
-        seen = set()
-        for uav in sorted(self.stale.known()):
-            key = ("stale", uav)
-            seen.add(key)
+        # paused, or the run stopped: stale episodes stay as they are (a silent vehicle is not fresh again,
+        # and is not counted a second time after the resume)
+        if not self.stale.paused:
             t_sim = self.t_sim_s if self.samples else math.nan
-            why = self.stale.reasons(uav, now_s, t_sim_s=t_sim)
-            clear = not self.stale.reasons(uav, now_s, self.config.stale_timeout_s / 2, t_sim)
-            self._edge(out, self._stale_ep.update(key, bool(why), clear, now_s, "; ".join(why)), self.t_sim_s)
+            for uav in sorted(self.stale.known()):
+                why = self.stale.reasons(uav, now_s, t_sim_s=t_sim)
+                clear = not self.stale.reasons(uav, now_s, self.config.stale_timeout_s / 2, t_sim)
+                edge = self._stale_ep.update(("stale", uav), bool(why), clear, now_s, "; ".join(why))
+                self._edge(out, edge, self.t_sim_s)
         out.extend(self._collision_ends(self.t_sim_s))
         return out
 
@@ -381,12 +397,14 @@ class SafetyMonitor:
         info = edge.episode.info
         uav_ids = _ids(key)
         if not edge.started:
-            self._release(key)
+            unlatched = self._release(key)
             out.events.append(SafetyEvent(
                 run_id=self.run_id, t_sim_s=t_sim, kind=kind, uav_ids=uav_ids, severity="info", phase="end",
                 detail=f"{self._subject(key)}: {kind} cleared after {t_sim - edge.episode.started_s:.1f} s"
                        if kind != "stale" else f"{self._subject(key)}: fresh again",
                 distance_m=info.get("min_distance_m", math.nan) if isinstance(info, dict) else math.nan))
+            if unlatched:
+                out.actions += self._held_back_actions()
             return
         self.counts[kind] += 1
         detail, dist, t_cpa = self._describe(kind, key, info)
@@ -441,12 +459,30 @@ class SafetyMonitor:
         self.actions_taken[want] += len(targets)
         return want, [Action(want, targets, f"{kind}: {detail}")]
 
-    def _release(self, key: tuple) -> None:
+    def _held_back_actions(self) -> list[Action]:
+        """The e-stop latch has just cleared: the hold/land actions of the episodes still open, which the latch
+        held back (their start edges have passed, so nothing else would send them). Sent once each, as a start
+        edge would. Open episodes that ask for an e-stop do not stop again: the e-stop they asked for is what
+        was just ended."""
+        actions = []
+        for tracker in (self._conflict, self._los, self._fence, self._collision):
+            for key, ep in list(tracker.active.items()):
+                kind = key[0]
+                if self.config.action_for(kind) not in _LEVEL:
+                    continue
+                detail = self._describe(kind, key, ep.info)[0]
+                actions += self._act(kind, key, f"{detail} (held back while e-stopped)")[1]
+        return actions
+
+    def _release(self, key: tuple) -> bool:
+        """Forget what the ended episode ``key`` caused; True if that ended the e-stop latch."""
+        unlatched = False
         if key in self._estop_causes:
             self._estop_causes.discard(key)
             if not self._estop_causes and self.estop_latched and not self.config.estop_pause_physics:
                 # no pause (and so no resume) to wait for: the e-stop is over with what caused it
                 self.estop_latched = False
+                unlatched = True
         for uav in _ids(key):
             entry = self._commanded.get(uav)
             if entry is None:
@@ -454,6 +490,7 @@ class SafetyMonitor:
             entry[1].discard(key)
             if not entry[1]:
                 del self._commanded[uav]
+        return unlatched
 
     def snapshot(self) -> dict:
         """Status for the control plane: active episodes, counts, actions, e-stop latch."""
@@ -464,4 +501,5 @@ class SafetyMonitor:
         return {"run_id": self.run_id, "t_sim_s": self.t_sim_s, "samples": self.samples, "epochs": self.epochs,
                 "active": active, "fence_shapes": {str(u): len(f.shapes) for u, f in sorted(self._fences.items())},
                 "event_counts": dict(self.counts), "actions": dict(self.actions_taken),
+                "nonfinite_velocity": self.nonfinite_velocity,
                 "estop_latched": self.estop_latched, "paused": self._paused, "stopped": self.stopped}

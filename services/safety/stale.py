@@ -7,8 +7,10 @@ A vehicle is stale when, for more than ``timeout_s``:
 The HEARTBEAT rules need the timeout to have passed in wall time AND in simulation time (when
 the caller gives sim times): a lockstep autopilot sends its 1 Hz HEARTBEAT in *sim* time, so in a
 run slower than real time its wall interval grows (1/RTF) without the autopilot being dead.
-While the simulation is paused (Clock.paused, e.g. after an e-stop) nothing goes stale: the
-clock of each source restarts when it resumes.
+While the simulation is paused (Clock.paused, e.g. after an e-stop) time stands still for
+staleness: nothing goes stale and nothing becomes fresh (the caller keeps its episodes as they
+are). On resume each source is as old as it was when the pause began (one heard during the
+pause starts a fresh timeout): a vehicle silent before the pause is still stale after it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class StaleTracker:
     heartbeat_sim_s: dict[int, float] = field(default_factory=dict)  # sim time at that HEARTBEAT
     first_seen_sim_s: dict[int, float] = field(default_factory=dict)
     paused: bool = False
+    paused_at_s: float = math.nan  # when the current pause began
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
@@ -44,10 +47,13 @@ class StaleTracker:
         self.heartbeat_sim_s[uav_id] = t_sim_s
 
     def set_paused(self, paused: bool, now_s: float) -> None:
-        if self.paused and not paused:  # resume: every source gets a fresh timeout
+        if paused and not self.paused:
+            self.paused_at_s = now_s
+        elif self.paused and not paused:  # resume: the time paused does not count
+            since = self.paused_at_s if math.isfinite(self.paused_at_s) else now_s
             for d in (self.world_seen_s, self.first_seen_s, self.heartbeat_s):
                 for k in d:
-                    d[k] = now_s
+                    d[k] = now_s - max(0.0, since - d[k])
         self.paused = paused
 
     def known(self) -> set[int]:
@@ -55,7 +61,8 @@ class StaleTracker:
 
     def reasons(self, uav_id: int, now_s: float, timeout_s: float | None = None,
                 t_sim_s: float = math.nan) -> list[str]:
-        """Why ``uav_id`` is stale at ``now_s`` (empty list: fresh). ``timeout_s`` overrides (hysteresis)."""
+        """Why ``uav_id`` is stale at ``now_s`` (empty list: fresh). ``timeout_s`` overrides (hysteresis).
+        While paused, always empty: the caller must not take that as fresh (see the module docstring)."""
         if self.paused:
             return []
         t = self.timeout_s if timeout_s is None else timeout_s

@@ -426,6 +426,29 @@ def test_a_stop_announced_after_every_drone_succeeded_records_the_run_as_a_succe
             svc.close()
 
 
+
+def test_a_late_announce_of_a_stopped_run_does_not_fly_it_again():
+    """The reply to the startup query may reach the policy after the stop announce: "running" of a run that
+    is over must not bind a new fleet (run ids are never reused); a new run is still flown."""
+    from services.common.messages import RunAnnounce
+    from services.common.zenoh_settings import ZenohSettings
+    from services.policy.service import PolicyService
+
+    js = scenario().to_json()
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        svc = PolicyService(session)
+        try:
+            svc.handle_announce(RunAnnounce(run_id="r1", state="running", scenario_json=js, t_wall_s=0.0))
+            svc.handle_announce(RunAnnounce(run_id="r1", state="stopped", scenario_json=js, t_wall_s=1.0))
+            for state in ("running", "starting"):
+                svc.handle_announce(RunAnnounce(run_id="r1", state=state, scenario_json=js, t_wall_s=0.5))
+                assert svc.run_id is None and svc.fleet is None
+            assert svc.runs_finished == [("r1", False)]
+            svc.handle_announce(RunAnnounce(run_id="r2", state="starting", scenario_json=js, t_wall_s=2.0))
+            assert svc.run_id == "r2" and svc.fleet.missions[0].step == "wait_link"
+        finally:
+            svc.close()
+
 def _two_drones() -> Fleet:
     d = {"waypoints_enu_m": ROUTE, "speed_mps": 5.0}
     return Fleet("r1", parse_scenario({"name": "t2", "duration_s": 120.0, "drones": [

@@ -273,3 +273,89 @@ def test_a_world_state_with_a_nan_time_or_a_vehicle_twice_is_rejected_at_decode(
         codec.decode(WorldState, codec.encode(ws))
     with pytest.raises(codec.DecodeError, match="t_sim_s"):
         codec.decode(CollisionEvent, codec.encode(CollisionEvent("r", math.nan, 0, "ground", (0.0, 0.0, 0.0))))
+
+
+def test_a_vehicle_with_a_nan_velocity_is_still_checked_and_predicted_standing_still():
+    """Only the velocity is broken: the position is still checked for separation and the geofence (the metrics
+    see the vehicle too), the conflict prediction takes it as standing still, and it is counted."""
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_loss_of_separation="land", on_geofence="hold"), "r1")
+    nan = (math.nan, 0, 0)
+    out = m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (1, 0, 10), nan)]), 0.0)
+    assert sorted(kinds(out.events)) == [("conflict", "start"), ("loss_of_separation", "start")]
+    assert [(a.kind, a.uav_ids) for a in out.actions] == [("land", [0, 1])]
+    # 30 m ahead of uav 0 flying at it at 5 m/s: inside 5 m in 5 s if uav 2 stands still (with NaN: no conflict)
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False), "r1")
+    out = m.world_state(world(0.0, [(0, (0, 0, 10), (5, 0, 0)), (2, (30, 0, 10), (math.inf, 0, 0))]), 0.0)
+    (ev,) = out.events
+    assert (ev.kind, ev.uav_ids) == ("conflict", [0, 2]) and ev.t_cpa_s == pytest.approx(6.0)
+    # outside the 100 m box with a NaN velocity: a geofence breach, held
+    out = m.world_state(world(0.1, [(0, (0, 0, 10), (0, 0, 0)), (2, (150, 0, 10), nan)]), 0.1)
+    assert ("geofence", "start") in kinds(out.events) and [(a.kind, a.uav_ids) for a in out.actions] == [("hold", [2])]
+    assert m.snapshot()["nonfinite_velocity"] == 2 and m.stale.known() == {0, 2}
+    # its speed is unknown (not the zero used for the prediction): touching the ground is a crash, not a landing
+    hit = m.collision(CollisionEvent(run_id="r1", t_sim_s=0.1, uav_id=2, other="ground", pos_enu_m=(150, 0, 0)))
+    assert kinds(hit.events) == [("collision", "start")]
+
+
+def test_holds_held_back_by_the_estop_are_sent_when_the_resume_clears_the_latch():
+    """A geofence breach that starts while e-stopped gets no hold then (its start edge passes); the resume must
+    send it, once, as long as the episode is open."""
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_geofence="hold", on_collision="estop"), "r1")
+    inside, outside = (0, (0, 0, 10), (0, 0, 0)), (1, (150, 0, 10), (0, 0, 0))
+    m.world_state(world(0.0, [inside, (1, (50, 0, 10), (0, 0, 0))]), 0.0)
+    out = m.collision(CollisionEvent(run_id="r1", t_sim_s=0.1, uav_id=0, other="tree_1", pos_enu_m=(0, 0, 10)))
+    assert [a.kind for a in out.actions] == ["estop"]
+    m.clock(True, 0.2)  # physics paused by the e-stop
+    out = m.world_state(world(0.2, [inside, outside]), 0.2)
+    assert [(e.kind, e.action) for e in out.events] == [("geofence", "none")] and out.actions == []
+    out = m.clock(False, 0.3)  # the operator resumes
+    assert not m.estop_latched
+    assert [(a.kind, a.uav_ids) for a in out.actions] == [("hold", [1])]  # not another e-stop for the collision
+    later = [a for k in range(1, 200) for a in m.world_state(world(0.2 + k * 0.02, [inside, outside]), 1 + k).actions]
+    assert later == [] and m.actions_taken == {"hold": 1, "land": 0, "estop": 1}
+    assert m.clock(True, 9.0).actions == [] and m.clock(False, 9.5).actions == []  # a plain pause: nothing again
+
+
+def test_without_a_physics_pause_the_end_of_the_latch_sends_the_held_back_land():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, on_collision="estop", on_geofence="land",
+                                    estop_pause_physics=False, collision_quiet_s=0.5), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0))]), 0.0)
+    m.collision(CollisionEvent(run_id="r1", t_sim_s=0.0, uav_id=0, other="building_3", pos_enu_m=(0, 0, 10)))
+    actions = []
+    for k in range(1, 12):  # uav 0 is pushed out of the fence while e-stopped; the collision ends at 0.6 s
+        out = m.world_state(world(k * 0.1, [(0, (150, 0, 10), (0, 0, 0))]), k * 0.1)
+        actions += [(a.kind, a.uav_ids, round(k * 0.1, 1)) for a in out.actions]
+    assert not m.estop_latched and actions == [("land", [0], 0.6)]
+
+
+def test_a_stale_vehicle_stays_one_stale_episode_across_a_pause_and_the_run_stop():
+    """Paused (or stopped) is not fresh: no "fresh again" at the pause, no second start after the resume."""
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, stale_timeout_s=1.0), "r1")
+    uav0, uav1 = (0, (0, 0, 10), (0, 0, 0)), (1, (50, 0, 10), (0, 0, 0))
+    m.world_state(world(0.0, [uav0, uav1]), 0.0)
+    events = []
+    for k in range(1, 30):  # uav 1 falls silent
+        m.world_state(world(k * 0.1, [uav0]), k * 0.1)
+        events += m.tick(k * 0.1).events
+    assert [(e.kind, e.phase, e.uav_ids) for e in events] == [("stale", "start", [1])]
+    m.clock(True, 3.0)
+    assert m.tick(3.05).events == [] and m.tick(60.0).events == []
+    m.clock(False, 60.0)
+    for k in range(1, 40):  # uav 0 flies on, uav 1 is still silent
+        m.world_state(world(3.0 + k * 0.1, [uav0]), 60.0 + k * 0.1)
+        events += m.tick(60.0 + k * 0.1).events
+    assert len(events) == 1 and m.counts["stale"] == 1
+    assert [a["uav_ids"] for a in m.snapshot()["active"]] == [[1]]
+    m.run_stopped()
+    assert m.tick(70.0).events == [] and [a["uav_ids"] for a in m.snapshot()["active"]] == [[1]]
+
+
+def test_after_a_resume_a_vehicle_heard_just_before_the_pause_is_fresh_and_one_heard_during_it_too():
+    m = SafetyMonitor(MonitorConfig(require_heartbeat=False, stale_timeout_s=1.0), "r1")
+    m.world_state(world(0.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (50, 0, 10), (0, 0, 0))]), 0.0)
+    m.clock(True, 0.2)
+    m.world_state(world(0.02, [(1, (50, 0, 10), (0, 0, 0))]), 50.0)  # a sample during the pause
+    m.clock(False, 100.0)
+    assert m.tick(100.7).events == []
+    assert [e.uav_ids for e in m.tick(100.9).events] == [[0]]  # 0.2 s before the pause + 0.9 s after it
+    assert [e.uav_ids for e in m.tick(101.1).events] == [[1]]  # heard during the pause: a full timeout
