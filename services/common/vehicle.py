@@ -33,6 +33,13 @@ DRAG_QUAD_Z = 0.15
 DRAG_LIN_XY = 0.25
 DRAG_LIN_Z = 0.30
 COLLISION_RADIUS_M = 0.35  # sphere used for collision and the pybullet body
+# Where a vehicle may start (services.common.scenario and services.physics.runspec apply these): on the
+# ground, as physics puts the collision sphere on the ground under the start (z = 0 in the generated
+# world; the tolerance only absorbs rounding), and two starts at least 0.7 m (two spheres touching)
+# plus 0.3 m apart, which keeps the rotor tips (ARM_M + ROTOR_RADIUS_M, 0.38 m out) of two grounded
+# vehicles apart.
+START_Z_TOLERANCE_M = 0.01
+MIN_START_SEPARATION_M = 2 * COLLISION_RADIUS_M + 0.3
 BATTERY_CAPACITY_WH = 80.0
 HOVER_THROTTLE = MASS_KG * GRAVITY_MPS2 / (4 * MAX_THRUST_N)
 

@@ -52,6 +52,10 @@ class StartError(RuntimeError):
         self.detail = detail
 
 
+class StopError(StartError):
+    """Physics did not confirm a stop (the run is stopped here all the same): ``status`` is 502 or 504."""
+
+
 class EstopTargetError(ValueError):
     pass
 
@@ -90,7 +94,7 @@ class _EstopChannel:
         with self._lock:
             self._pending[cmd.request_id] = (collector, wake)
         self.pub.put(encode(cmd))
-        if collector.complete:  # nobody to wait for
+        if not expected or collector.complete:  # nobody to wait for
             wake()
         return collector
 
@@ -242,12 +246,14 @@ class ControlBus:
 
     # -- runs -------------------------------------------------------------------------------------
     def _start_bound_s(self) -> float:
-        """How long a start (and the stop that may follow it) can take."""
-        return self._settings.start_timeout_s + max(1.0, self._settings.stop_timeout_s) + 2.0
+        """How long a start (and the e-stop and stop that may follow it) can take."""
+        return (self._settings.start_timeout_s + self._settings.estop_timeout_s
+                + max(1.0, self._settings.stop_timeout_s) + 2.0)
 
     def start_run(self, scenario: Scenario) -> dict:
-        """Start a run (raises core.RunBusy or StartError); returns its view. A stop requested
-        while it was starting stops it as soon as physics started it (the view is then stopped)."""
+        """Start a run (raises core.RunBusy or StartError); returns its view. An e-stop requested
+        while it was starting is published to it as soon as physics started it, before this returns;
+        a stop requested while it was starting then stops it (the view is then stopped)."""
         with self._lock:
             if self._closing:
                 raise StartError(503, "the control plane is shutting down")
@@ -275,6 +281,7 @@ class ControlBus:
                 ann = self.book.started(run_id, time.time())
                 self._announce(ann)
                 self._metrics.runs_started.inc()
+                estops = self.book.take_estops(run_id)
                 view = rec.view()
                 stop_reason = rec.stop_requested
         if err:
@@ -284,6 +291,10 @@ class ControlBus:
             raise StartError(status, err)
         self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.RUNNING})
         log.info("run %s started (%s, %d drones)", run_id, scenario.name, len(scenario.drones))
+        for pending in estops:  # e-stopped while starting: now physics runs it, e-stop it too
+            self._estop_started(run_id, pending)
+        if estops:
+            view = self.run_view(run_id)
         if stop_reason is not None:  # stopped while starting: now physics runs it, stop it
             log.info("run %s: stop requested while starting (%s)", run_id, stop_reason)
             return self.stop_run(run_id, stop_reason,
@@ -293,6 +304,8 @@ class ControlBus:
     def _fail_start(self, run_id: str, err: str) -> None:
         """With the lock held."""
         self.book.start_failed(run_id, err, time.time())
+        if self.book.take_estops(run_id):  # it never ran: nothing of it to stop
+            log.info("run %s: the e-stops kept for it are dropped (it did not start)", run_id)
         self._close_run_subs(run_id)
         self._metrics.runs_failed.inc()
         self._settled.notify_all()
@@ -312,30 +325,45 @@ class ControlBus:
             rec.paused = False
             return rec.view()
 
-    def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None) -> dict:
+    def stop_run(self, run_id: str, reason: str = core.END_REQUEST, timeout_s: float | None = None,
+                 confirmed: bool = False) -> dict:
         """Stop a running run (idempotent); raises core.UnknownRun; returns its view. A run still
         starting is stopped as soon as its start completes: this waits for that, then returns the
         view (stopped, or failed if it did not start; still starting, with ``stop_requested``, only
-        if the start outlived its bound)."""
+        if the start outlived its bound). If physics refused or did not answer the stop, the run is
+        stopped here all the same (its slot is freed, the view has the error); with ``confirmed``
+        this call (the one that stopped it or waited for that) then raises StopError."""
         with self._lock:
             rec = self.book.get(run_id)
             if not self.book.request_stop(run_id, reason):
-                if rec.state == core.STARTING:
-                    self._settled.wait_for(lambda: rec.state not in core.ACTIVE_STATES, self._start_bound_s())
-                return rec.view()
-        _, err = self._query_physics("stop", {"run_id": run_id}, timeout_s or self._settings.stop_timeout_s)
+                if rec.state != core.STARTING:
+                    return rec.view()
+                self._settled.wait_for(lambda: rec.state not in core.ACTIVE_STATES, self._start_bound_s())
+                view = rec.view()
+                if confirmed and rec.state == core.STOPPED and rec.stop_status is not None:
+                    raise StopError(rec.stop_status, self._unconfirmed(run_id, rec.error))
+                return view
+        reply, err = self._query_physics("stop", {"run_id": run_id}, timeout_s or self._settings.stop_timeout_s)
         if err:
             log.warning("run %s: %s", run_id, err)
         with self._lock:
             self._close_run_subs(run_id)
             ann = self.book.finished(run_id, time.time(), error=err)
+            if err:
+                rec.stop_status = 502 if reply is not None else 504
             self._settled.notify_all()
             self._announce(ann)
             self._metrics.runs_finished.labels(reason).inc()
             view = rec.view()
         self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.STOPPED, "end_reason": reason})
         log.info("run %s stopped (%s)", run_id, reason)
+        if confirmed and err:
+            raise StopError(rec.stop_status, self._unconfirmed(run_id, err))
         return view
+
+    @staticmethod
+    def _unconfirmed(run_id: str, err: str) -> str:
+        return f"run {run_id} is stopped here (no run is active now), but physics did not confirm the stop: {err}"
 
     def run_view(self, run_id: str, with_metrics: bool = True) -> dict:
         with self._lock:
@@ -482,9 +510,24 @@ class ControlBus:
         except keys.KeyError_:
             return keys.DEFAULT_RUN
 
+    def _keep_estop(self, run_id: str, pending: core.PendingEstop) -> str | None:
+        """Keep an e-stop for a run still starting (with the lock held); its id if kept."""
+        if self.book.keep_estop(run_id, pending):
+            log.warning("run %s is starting: it will be e-stopped as soon as it has started", run_id)
+            return run_id
+        rec = self.book.get(run_id)
+        if rec.state == core.STARTING:
+            log.warning("run %s is starting, but uav_ids %s are not its drones: it will not be e-stopped",
+                        run_id, list(pending.uav_ids))
+        return None
+
     def _prepare_estop(self, run_id: str | None, behaviour: str | None, uav_ids: list[int], reason: str,
                        pause_physics: bool, unknown_run: str = keys.DEFAULT_RUN,
-                       ) -> tuple[_EstopChannel, EstopCommand, set[str]]:
+                       keep: core.PendingEstop | None = None,
+                       ) -> tuple[_EstopChannel, EstopCommand, set[str], str | None]:
+        """The channel, command and expected sources of an e-stop; with ``keep``, a ``run_id`` still
+        starting also keeps it for when it has started (the last item: that run's id, else None)."""
+        kept = None
         with self._lock:
             rec = self.book.get(run_id) if run_id is not None else self.book.runs_get(unknown_run)
             if rec is not None:
@@ -492,6 +535,8 @@ class ControlBus:
                 bad = [i for i in uav_ids if i not in rec.uav_ids]
                 if bad:
                     raise EstopTargetError(f"uav_ids {bad} are not drones of run {target} (0..{len(rec.uav_ids) - 1})")
+                if keep is not None and run_id is not None and rec.state == core.STARTING:
+                    kept = self._keep_estop(run_id, keep)
                 behaviour = behaviour or rec.scenario.safety.estop_behaviour
                 expected = core.expected_sources(uav_ids or rec.uav_ids, pause_physics)
             else:  # a run we did not start (the default one): acknowledged by whoever is alive
@@ -506,19 +551,21 @@ class ControlBus:
                 channel = self._estop[target] = _EstopChannel(self._session, target, self._decode)
         cmd = EstopCommand(run_id=target, request_id=uuid.uuid4().hex[:16], t_wall_s=time.time(),
                            uav_ids=list(uav_ids), behaviour=behaviour, pause_physics=pause_physics, reason=reason)
-        return channel, cmd, expected
+        return channel, cmd, expected, kept
 
-    def _finish_estop(self, channel: _EstopChannel, collector: core.EstopCollector) -> core.EstopResult:
+    def _finish_estop(self, channel: _EstopChannel, collector: core.EstopCollector,
+                      pending_run_id: str | None = None) -> core.EstopResult:
         channel.done(collector.command.request_id)
         result = collector.result()
+        result.pending_run_id = pending_run_id
         with self._lock:
             self.book.record_estop(result)
         self._metrics.estops.labels("complete" if result.complete else "incomplete").inc()
         if result.latency_ms is not None:
             self._metrics.estop_latency.observe(result.latency_ms / 1e3)
         level = logging.INFO if result.complete else logging.WARNING
-        log.log(level, "e-stop %s on run %s: acked %s, missing %s, %s ms", result.request_id, result.run_id,
-                result.acked, result.missing, result.latency_ms)
+        log.log(level, "e-stop %s on run %s: acked %s, missing %s, %s ms%s", result.request_id, result.run_id,
+                result.acked, result.missing, result.latency_ms, f" ({result.detail})" if result.detail else "")
         self._push(result.run_id, {"type": "estop", **core.jsonable(result)})
         return result
 
@@ -526,15 +573,22 @@ class ControlBus:
                     uav_ids: list[int] | None = None, reason: str = "", pause_physics: bool = True) -> core.EstopResult:
         """Publish an e-stop and wait (without blocking the event loop) for every acknowledgement. Without
         ``run_id``: the running run, else the run physics says it simulates (after a start that failed,
-        or while one starts, that is still the run before, often the default one)."""
+        or while one starts, that is still the run before, often the default one). A run still starting
+        (the active one, or ``run_id``) also gets the same e-stop once physics has started it
+        (``pending_run_id`` of the result)."""
+        uav_ids = list(uav_ids or [])
+        keep = core.PendingEstop(behaviour, tuple(uav_ids), pause_physics, reason, t_request_s)
         unknown_run = keys.DEFAULT_RUN
+        pending_run = None
         if run_id is None:
             with self._lock:
                 rec = self.book.active()
                 running = rec.run_id if rec is not None and rec.state == core.RUNNING else None
+                if rec is not None and rec.state == core.STARTING:  # kept before physics is asked, so a
+                    pending_run = self._keep_estop(rec.run_id, keep)  # start completing meanwhile sends it
             unknown_run = running or await asyncio.to_thread(self._physics_run_id)
-        channel, cmd, expected = self._prepare_estop(run_id, behaviour, list(uav_ids or []), reason, pause_physics,
-                                                     unknown_run)
+        channel, cmd, expected, kept = self._prepare_estop(run_id, behaviour, uav_ids, reason, pause_physics,
+                                                           unknown_run, keep=keep)
         loop = asyncio.get_running_loop()
         done = asyncio.Event()
         collector = channel.send(cmd, expected, t_request_s, lambda: loop.call_soon_threadsafe(done.set))
@@ -542,6 +596,22 @@ class ControlBus:
             await asyncio.wait_for(done.wait(), timeout=self._settings.estop_timeout_s)
         except asyncio.TimeoutError:
             pass
+        return self._finish_estop(channel, collector, pending_run or kept)
+
+    def _estop_started(self, run_id: str, pending: core.PendingEstop) -> core.EstopResult | None:
+        """Publish an e-stop kept while ``run_id`` was starting and wait for its acknowledgements (the
+        thread blocks; start_run calls it once physics has started the run). Its latency counts from the
+        original request."""
+        try:
+            channel, cmd, expected, _ = self._prepare_estop(run_id, pending.behaviour, list(pending.uav_ids),
+                                                            pending.reason, pending.pause_physics)
+        except Exception:  # the ids were checked when it was kept; a Zenoh declaration may still fail
+            log.exception("run %s: the e-stop kept while it was starting could not be sent", run_id)
+            return None
+        done = threading.Event()
+        collector = channel.send(cmd, expected, pending.t_request_s, done.set)
+        done.wait(self._settings.estop_timeout_s)
+        log.warning("run %s: e-stopped as it started (e-stop requested while it was starting)", run_id)
         return self._finish_estop(channel, collector)
 
 

@@ -7,7 +7,8 @@ Run lifecycle (one run is active at a time; the services serve one run)::
                   \\--start_failed()--> failed
 
 A stop requested while the run is starting is kept (``stop_requested``): the adapter stops the run
-as soon as physics has started it (or the start fails).
+as soon as physics has started it (or the start fails). So is an e-stop (``estops_pending``): the
+adapter publishes it to the run as soon as physics has started it.
 
 A running run ends when every drone's MissionProgress is done or failed (an e-stop's "aborted"
 holds the run, paused, for the operator to stop), when
@@ -81,9 +82,22 @@ class EstopResult:
     acked: list[str]  # every source that acknowledged, in arrival order (expected or not)
     missing: list[str]  # expected sources that did not acknowledge in time
     ack_latency_ms: dict[str, float]  # per source, from the request to its acknowledgement
-    latency_ms: float | None  # request -> last expected acknowledgement; None if any is missing
-    complete: bool
+    latency_ms: float | None  # request -> last expected acknowledgement; None if any is missing (or none expected)
+    complete: bool  # every expected source acknowledged, and at least one was expected
     t_wall_s: float
+    detail: str = ""  # why it is not complete when nobody was expected to acknowledge
+    pending_run_id: str | None = None  # a run still starting that gets the same e-stop once started
+
+
+@dataclass(frozen=True)
+class PendingEstop:
+    """An e-stop asked for while its run was starting: published to the run once physics started it."""
+
+    behaviour: str | None
+    uav_ids: tuple[int, ...]
+    pause_physics: bool
+    reason: str
+    t_request_s: float  # the request's time (perf_counter): the latency is measured from it
 
 
 class EstopCollector:
@@ -97,7 +111,8 @@ class EstopCollector:
 
     @property
     def complete(self) -> bool:
-        return self.expected <= self._ack_t.keys()
+        """Every expected source acknowledged; never with none expected (then nobody was stopped)."""
+        return bool(self.expected) and self.expected <= self._ack_t.keys()
 
     def add(self, ack: EstopAck, t_now_s: float) -> bool:
         """Record an acknowledgement; returns True once every expected source has acked.
@@ -112,12 +127,15 @@ class EstopCollector:
     def result(self) -> EstopResult:
         lat = {s: round((t - self.t_sent_s) * 1e3, 3) for s, t in self._ack_t.items()}
         missing = sorted(self.expected - self._ack_t.keys())
-        last = max((lat[s] for s in self.expected), default=0.0) if not missing else None
+        complete = self.complete
+        last = max(lat[s] for s in self.expected) if complete else None
+        detail = "" if self.expected else ("nobody was expected to acknowledge (no live autopilot or physics "
+                                           "for this run): no vehicle is known to have stopped")
         return EstopResult(
             run_id=self.command.run_id, request_id=self.command.request_id, behaviour=self.command.behaviour,
             expected=sorted(self.expected), acked=sorted(self._ack_t, key=self._ack_t.__getitem__),
-            missing=missing, ack_latency_ms=lat, latency_ms=last, complete=not missing,
-            t_wall_s=self.command.t_wall_s)
+            missing=missing, ack_latency_ms=lat, latency_ms=last, complete=complete,
+            t_wall_s=self.command.t_wall_s, detail=detail)
 
 
 expected_sources = messages.estop_expected_sources
@@ -193,6 +211,8 @@ class RunRecord:
     frozen_summary: dict | None = None
     end_signalled: str | None = None  # the end reason already returned to the adapter
     stop_requested: str | None = None  # the reason of a stop asked for while starting (honoured once started)
+    estops_pending: list[PendingEstop] = field(default_factory=list)  # e-stops asked for while starting
+    stop_status: int | None = None  # physics did not confirm the stop: 502 (refused) or 504 (no answer)
 
     @functools.cached_property
     def scenario_json(self) -> str:
@@ -226,6 +246,7 @@ class RunRecord:
             "rtf": self.rtf,
             "paused": self.paused,
             "stop_requested": self.stop_requested,
+            "estops_pending": len(self.estops_pending),
             "progress": {str(i): {"phase": p.phase, "waypoint_index": p.waypoint_index,
                                   "waypoint_count": p.waypoint_count, "success": p.success}
                          for i, p in sorted(self.progress.items())},
@@ -326,6 +347,21 @@ class RunBook:
         rec.state = STOPPING
         rec.end_reason = reason
         return True
+
+    def keep_estop(self, run_id: str, pending: PendingEstop) -> bool:
+        """Keep an e-stop for a run still starting (True), to publish once it has started; False for
+        a run in any other state, or ``uav_ids`` that are not its drones."""
+        rec = self.get(run_id)
+        if rec.state != STARTING or any(i not in rec.uav_ids for i in pending.uav_ids):
+            return False
+        rec.estops_pending.append(pending)
+        return True
+
+    def take_estops(self, run_id: str) -> list[PendingEstop]:
+        """The e-stops kept while the run was starting (each returned once)."""
+        rec = self.get(run_id)
+        out, rec.estops_pending = rec.estops_pending, []
+        return out
 
     def finished(self, run_id: str, t_wall_s: float, error: str = "") -> RunAnnounce:
         rec = self._expect(run_id, STOPPING)

@@ -101,16 +101,19 @@ def main(argv: list[str]) -> int:
     # uvicorn installs no signal handlers off the main thread: ours set `stop`, which stops it cleanly.
     thread = threading.Thread(target=server.run, name="uvicorn")
     thread.start()
-    log.info("control plane on http://%s:%d (docs at /docs)", settings.host, settings.port)
-    while thread.is_alive() and not stop.wait(0.2):
-        pass
+    announced = False
+    while thread.is_alive() and not stop.wait(0.05 if not announced else 0.2):
+        if server.started and not announced:  # bound and serving: only now say so
+            log.info("control plane on http://%s:%d (docs at /docs)", settings.host, settings.port)
+            announced = True
     server.should_exit = True
     thread.join()
     if not server.started and stop.is_set():
         log.info("control plane stopped before it started")
         return 0
     if not server.started:
-        log.error("control plane did not start (port %d in use, or the Zenoh hub unreachable?)", settings.port)
+        log.error("control plane did not start (cannot bind %s:%d, port in use, or the Zenoh hub unreachable?)",
+                  settings.host, settings.port)
         return 1
     log.info("control plane stopped")
     return 0

@@ -5,7 +5,10 @@ Built by the entry point only (which also reads SKYLANE_API_TOKEN); everything e
 
 from __future__ import annotations
 
+import ipaddress
 import math
+import re
+import socket
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
@@ -33,11 +36,32 @@ class ControlSettings(BaseModel):
     physics_service: str = Field("physics", pattern=r"^[A-Za-z0-9_-]{1,64}$",
                                  description="service name of the physics queryables (@ctl/<name>/<verb>)")
 
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        """An IP address, or a name that resolves (else the server fails later, blaming the port)."""
+        try:
+            ipaddress.ip_address(v)
+            return v
+        except ValueError:
+            pass
+        if re.fullmatch(r"[0-9.]+", v):  # 999.1.1.1: no resolver should be asked to make an address of it
+            raise ValueError(f"{v!r} is not a valid IP address")
+        try:
+            socket.getaddrinfo(v, None)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise ValueError(f"{v!r} is neither an IP address nor a name that resolves ({exc})") from None
+        return v
+
     @field_validator("token")
     @classmethod
     def _token(cls, v: SecretStr) -> SecretStr:
-        if len(v.get_secret_value()) < 8:
+        token = v.get_secret_value()
+        if len(token) < 8:
             raise ValueError("must be at least 8 characters")
+        if not all("!" <= c <= "~" for c in token):  # the secret itself is never echoed
+            raise ValueError("must be printable ASCII without spaces, tabs or newlines "
+                             "(an HTTP client cannot send any other in an Authorization header)")
         return v
 
     @field_validator("start_timeout_s", "stop_timeout_s", "estop_timeout_s", "telemetry_hz")

@@ -4,7 +4,9 @@
 ``services.common.scenario``) or the minimal form ``{"world": {...generator params... | "file": PATH},
 "drones": [{"start_enu_m": [x, y, z]}, ...], "clock": "lockstep"|"realtime", "wind_mps": float,
 "seed": int}`` and raises ``SpecError`` naming the field at fault. ``wind_mps`` overrides the
-world's wind unless the world is randomized (then the randomized wind is used).
+world's wind unless the world is randomized (then the randomized wind is used). Given starts must
+be on the ground, inside the geofence, clear of every building, tree and pedestrian footprint, and
+``MIN_START_SEPARATION_M`` apart (the scenario's rules, plus the obstacles only physics knows).
 """
 
 from __future__ import annotations
@@ -12,11 +14,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from services.common import keys
+from services.common import keys, vehicle
 
 from . import world as world_mod
 
 CLOCKS = ("lockstep", "realtime")
+START_Z_TOLERANCE_M = vehicle.START_Z_TOLERANCE_M  # the scenario's start rules (services.common.vehicle)
+MIN_START_SEPARATION_M = vehicle.MIN_START_SEPARATION_M
 
 
 class SpecError(ValueError):
@@ -55,6 +59,40 @@ def _num(v, where: str) -> float:
     return float(v)
 
 
+def _seed(v, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise SpecError(f"{where}: expected an integer, got {v!r}")
+    if not 0 <= v <= keys.MAX_SEED:  # as the scenario's own rule (before, -5 gave seed 5's noise or world)
+        raise SpecError(f"{where}: {v} is not in [0, {keys.MAX_SEED}]")
+    return v
+
+
+def _check_starts(world: world_mod.WorldDescription, starts: list[tuple[float, float, float]]) -> None:
+    """A vehicle starts on the ground, inside the geofence, its collision sphere clear of every
+    obstacle footprint, and not too close to another vehicle."""
+    r = vehicle.COLLISION_RADIUS_M
+    for i, s in enumerate(starts):
+        where = f"scenario.drones.{i}.start_enu_m"
+        if abs(s[2]) > START_Z_TOLERANCE_M:
+            raise SpecError(f"{where}: a drone starts on the ground: z must be 0 (within {START_Z_TOLERANCE_M:g} m), "
+                            f"got {s[2]:g}")
+        if abs(s[0]) > world.geofence_xy_m or abs(s[1]) > world.geofence_xy_m:
+            raise SpecError(f"{where}: {list(s)} is outside the {world.geofence_xy_m:g} m geofence")
+        boxes = [(b.name, world_mod._box_distance(s[0], s[1], b.center_enu_m, b.size_m))
+                 for b in (*world.buildings, *world.pedestrians)]
+        trees = [(t.name, math.hypot(s[0] - t.center_enu_m[0], s[1] - t.center_enu_m[1]) - t.radius_m)
+                 for t in world.trees]
+        for name, dist in boxes + trees:
+            if dist <= r:
+                raise SpecError(f"{where}: {list(s)} is inside or touching {name} (the vehicle, a {r:g} m sphere, "
+                                f"needs {r:g} m of clearance; it has {max(dist, 0.0):.2f} m)")
+        for j, o in enumerate(starts[:i]):
+            gap = math.dist(s, o)
+            if gap < MIN_START_SEPARATION_M:
+                raise SpecError(f"{where}: {gap:.2f} m from the start of drone {j}; starts must be at least "
+                                f"{MIN_START_SEPARATION_M:g} m apart")
+
+
 def _world_error(exc: world_mod.WorldError) -> SpecError:
     """A generator error ("world.<param>: ...") as the scenario field at fault."""
     msg = str(exc)
@@ -75,11 +113,7 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
     sc = payload.get("scenario", {})
     if not isinstance(sc, dict):
         raise SpecError("scenario: must be a map")
-    seed = sc.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise SpecError(f"scenario.seed: expected an integer, got {seed!r}")
-    if not 0 <= seed <= keys.MAX_SEED:  # as the scenario's own rule (before, -5 gave seed 5's sensor noise)
-        raise SpecError(f"scenario.seed: {seed} is not in [0, {keys.MAX_SEED}]")
+    seed = _seed(sc.get("seed", 0), "scenario.seed")
     clock = sc.get("clock", "lockstep")
     if clock not in CLOCKS:
         raise SpecError(f"scenario.clock: {clock!r} is not one of {CLOCKS}")
@@ -87,6 +121,8 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
     if not isinstance(wspec, dict):
         raise SpecError("scenario.world: must be a map")
     if "file" in wspec:
+        if not isinstance(wspec["file"], str) or not wspec["file"]:
+            raise SpecError(f"scenario.world.file: expected the path of a world file, got {wspec['file']!r}")
         try:
             world = world_mod.load(wspec["file"])
         except world_mod.WorldError as exc:
@@ -97,7 +133,7 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
             if k not in _WORLD_KEYS:
                 raise SpecError(f"scenario.world.{k}: unknown world parameter (known: {sorted(_WORLD_KEYS)} or 'file')")
             if v is not None:
-                params[_WORLD_KEYS[k]] = v
+                params[_WORLD_KEYS[k]] = _seed(v, "scenario.world.seed") if k == "seed" else v
         params.setdefault("seed", seed)
         rand = sc.get("randomization") or {}
         if not isinstance(rand, dict):
@@ -138,6 +174,7 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
             if not isinstance(s, (list, tuple)) or len(s) != 3:
                 raise SpecError(f"scenario.drones.{i}.start_enu_m: expected [x, y, z]")
             starts.append(tuple(_num(c, f"scenario.drones.{i}.start_enu_m") for c in s))
+        _check_starts(world, starts)
     gusts = sc.get("gusts", False)
     if not isinstance(gusts, bool):
         raise SpecError(f"scenario.gusts: expected a boolean, got {gusts!r}")

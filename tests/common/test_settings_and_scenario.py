@@ -87,3 +87,85 @@ def test_launcher_default_is_gossiping_peers_through_the_hub():
                                       "unixsock-stream//tmp/z.sock", "tcp/10.0.0.1:7447#iface=eth0", "ws/h:80"])
 def test_good_endpoints_pass(endpoint):
     assert ZenohSettings(mode="peer", connect=[endpoint]).connect == [endpoint]
+
+
+def _fields(err: ScenarioError) -> list[str]:
+    return [loc for loc, _ in err.errors]
+
+
+@pytest.mark.parametrize("starts, field", [
+    ([[0, 0, -50]], "drones.0.start_enu_m"),  # under the ground
+    ([[0, 0, 100]], "drones.0.start_enu_m"),  # in the air
+    ([[0, 0, 0], [0, 0, 0]], "drones.1.start_enu_m"),  # on the other one
+    ([[0, 0, 0], [10, 0, 0], [10.5, 0.5, 0]], "drones.2.start_enu_m"),  # 0.7 m: the collision spheres touch
+    ([[0, 0, 0], [150, 0, 0]], "drones.1.start_enu_m"),  # outside the geofence
+])
+def test_a_start_the_vehicle_cannot_stand_on_is_refused_naming_the_drone(starts, field):
+    data = _scenario(drones=[{"start_enu_m": s, "waypoints_enu_m": [[s[0], s[1], 10]]} for s in starts])
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data)
+    assert _fields(err.value) == [field], err.value
+
+
+def test_starts_the_minimum_apart_and_on_the_ground_within_rounding_are_valid():
+    from services.common.scenario import MIN_START_SEPARATION_M, START_Z_TOLERANCE_M
+    from services.common.vehicle import COLLISION_RADIUS_M
+    assert MIN_START_SEPARATION_M > 2 * COLLISION_RADIUS_M  # spheres on the ground do not touch
+    sep = MIN_START_SEPARATION_M
+    starts = [[0, 0, 0], [sep, 0, 0], [2 * sep, 0, START_Z_TOLERANCE_M / 2]]
+    sc = parse_scenario(_scenario(drones=[{"start_enu_m": s, "waypoints_enu_m": [[0, 0, 10]]} for s in starts]))
+    assert [d.start_enu_m for d in sc.drones] == [tuple(s) for s in starts]
+
+
+@pytest.mark.parametrize("over", [
+    {"world": {"rows": 20, "cols": 20}},  # 340 m from the centre in the 100 m geofence
+    {"world": {"rows": 20, "cols": 20, "spacing_m": 200}},
+    {"world": {"rows": 4, "cols": 5, "randomize": True}, "geofence_xy_m": 10,
+     "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 5]]}]},
+])
+def test_a_world_reaching_outside_the_geofence_is_refused_naming_the_world(over):
+    """It passed, and physics refused the start (the client got a 502)."""
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_scenario(**over))
+    assert _fields(err.value) == ["world"] and "geofence_xy_m" in str(err.value)
+
+
+@pytest.mark.parametrize("randomize", [False, True])
+def test_the_world_fits_the_geofence_exactly_when_physics_generates_it(randomize):
+    """The scenario's rule is physics' own: a scenario is valid iff its world generates."""
+    from services.physics import runspec
+    from services.physics import world as w
+
+    drone = {"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 5]]}
+    for rows, cols, spacing, fence in [(1, 1, 35, 7.5), (1, 1, 35, 7.4), (4, 5, 35, 77.5), (4, 5, 35, 77.4),
+                                       (5, 4, 35, 77.5), (5, 4, 35, 77.0), (3, 2, 200, 207.5), (3, 2, 200, 207),
+                                       (20, 1, 35, 340), (20, 1, 35, 339.9), (2, 2, 40, 27.5), (2, 2, 40, 27)]:
+        data = _scenario(world={"rows": rows, "cols": cols, "spacing_m": spacing, "randomize": randomize},
+                         geofence_xy_m=fence, drones=[drone])
+        try:
+            sc = parse_scenario(data)
+        except ScenarioError as err:
+            assert _fields(err) == ["world"], err
+            sc = None
+        try:
+            w.generate(w.WorldParams(rows=rows, cols=cols, spacing_m=spacing, randomize=randomize,
+                                     geofence_xy_m=fence))
+            generated = True
+        except w.WorldError:
+            generated = False
+        assert (sc is not None) == generated, (rows, cols, spacing, fence)
+        if sc is not None:  # and physics takes the world of the scenario (the start may sit in a building)
+            try:
+                runspec.spec_from_start({"run_id": "r", "scenario": sc.model_dump(mode="json")})
+            except runspec.SpecError as err:
+                assert str(err).startswith("scenario.drones.0.start_enu_m") and "building_" in str(err), err
+
+
+def test_the_policy_controller_is_refused_until_it_exists():
+    """It was accepted with any checkpoint, answered 201, and the policy service could not fly it."""
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_scenario(controller="policy", policy_checkpoint="/some/model.pt"))
+    assert _fields(err.value) == ["controller"] and "not available" in str(err.value)
+    assert "scripted" in str(err.value)
+    assert parse_scenario(_scenario(controller="scripted")).controller == "scripted"
+

@@ -15,8 +15,8 @@ import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
 from services.common import codec, keys
-from services.common.messages import (Clock, EstopAck, MissionProgress, RunAnnounce, SafetyEvent, VehicleState,
-                                      WorldState)
+from services.common.messages import (Clock, EstopAck, MissionProgress, PhysicsReply, RunAnnounce, SafetyEvent,
+                                      VehicleState, WorldState)
 from services.common.scenario import MAX_WAYPOINTS, load_scenario
 from services.control.routers.estop import MAX_UAV_ID
 
@@ -151,8 +151,8 @@ def test_estop_uav_ids_outside_the_id_range_are_422_even_with_no_run(client):
 def test_a_scenario_too_big_for_its_announcement_is_422_before_physics_is_asked(client, standin):
     s = standin()
     wp = [12.345678901234567, 45.678901234567891, 15.123456789012345]  # 100 x 1000 of them: ~6 MB of JSON
-    big = {"name": "big", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [wp] * MAX_WAYPOINTS}
-                                     for _ in range(100)]}
+    big = {"name": "big", "drones": [{"start_enu_m": [i % 10 * 5, i // 10 * 5, 0], "waypoints_enu_m": [wp] * MAX_WAYPOINTS}
+                                     for i in range(100)]}  # starts 5 m apart: valid but for its size
     r = client.post("/runs", json={"scenario": big}, headers=AUTH)
     assert r.status_code == 422, r.text[:300]
     detail = r.json()["detail"][0]
@@ -283,6 +283,53 @@ def test_estop_reports_who_did_not_acknowledge(client, standin, settings):
     r = client.post(f"/runs/{run}/estop", json={"uav_ids": [0, 1], "pause_physics": False}, headers=AUTH)
     body = r.json()
     assert body["complete"] and body["expected"] == ["autopilot-0", "autopilot-1"]
+
+
+def _metric_values(client) -> dict:
+    fams = text_string_to_metric_families(client.get("/metrics").text)
+    return {(s.name, tuple(sorted(s.labels.items()))): s.value for f in fams for s in f.samples}
+
+
+def test_an_estop_with_nobody_to_acknowledge_is_not_complete(client):
+    """No live autopilot or physics: it was answered complete with a latency of 0 ms."""
+    r = client.post("/estop", headers=AUTH)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["run_id"] == keys.DEFAULT_RUN and body["expected"] == []
+    assert body["complete"] is False and body["latency_ms"] is None
+    assert "nobody was expected" in body["detail"] and body["pending_run_id"] is None
+    value = _metric_values(client)
+    assert value[("skylane_control_estops_total", (("outcome", "incomplete"),))] == 1
+    assert value.get(("skylane_control_estops_total", (("outcome", "complete"),)), 0) == 0
+    assert value[("skylane_control_estop_latency_seconds_count", ())] == 0
+
+
+@pytest.mark.parametrize("answer,status", [("refuse", 502), ("silent", 504)])
+def test_a_stop_physics_does_not_confirm_is_a_502_or_504_and_frees_the_slot(client, zsession, answer, status):
+    """It was a 200 "stopped" (with an error field): clients could not tell physics still simulated."""
+    def on_stop(q):
+        if answer == "refuse":
+            q.reply(keys.ctl_key("physics", "stop"), codec.encode(PhysicsReply(ok=False, error="busy, still simulating")))
+
+    decl = [zsession.declare_queryable(keys.ctl_key("physics", "start"),
+                                       lambda q: q.reply(q.key_expr, codec.encode(PhysicsReply(ok=True))))]
+    if answer == "refuse":  # "silent": no stop queryable, nobody answers
+        decl.append(zsession.declare_queryable(keys.ctl_key("physics", "stop"), on_stop))
+    try:
+        run = _start(client)
+        r = client.post(f"/runs/{run}/stop", headers=AUTH)
+        assert r.status_code == status, r.text
+        detail = r.json()["detail"]
+        assert run in detail and "did not confirm" in detail
+        assert ("busy, still simulating" if answer == "refuse" else "did not answer") in detail
+        # the bookkeeping is done all the same: stopped here, the slot free for the next run
+        view = client.get(f"/runs/{run}").json()
+        assert view["state"] == "stopped" and view["end_reason"] == "stop_requested" and view["error"]
+        assert client.get("/runs").json()["active"] is None
+        _start(client)
+    finally:
+        for d in decl:
+            d.undeclare()
 
 
 def test_estop_ignores_malformed_acks_and_counts_them(client, standin, zsession):

@@ -94,6 +94,20 @@ def test_a_stop_requested_while_starting_is_kept_for_when_the_run_has_started():
     assert book.request_stop(rec.run_id, rec.stop_requested) is True and rec.end_reason == core.END_REQUEST
 
 
+def test_an_estop_requested_while_starting_is_kept_for_when_the_run_has_started():
+    book = core.RunBook()
+    rec = book.begin(_scenario(drones=3), T0)
+    first = core.PendingEstop("land", (1,), True, "operator", t_request_s=5.0)
+    second = core.PendingEstop(None, (), False, "", t_request_s=6.0)
+    assert book.keep_estop(rec.run_id, first) and book.keep_estop(rec.run_id, second)
+    assert not book.keep_estop(rec.run_id, core.PendingEstop(None, (7,), True, "", 7.0))  # not one of its drones
+    assert rec.view()["estops_pending"] == 2
+    book.started(rec.run_id, T0 + 1)
+    assert not book.keep_estop(rec.run_id, first)  # running: e-stopped directly, nothing kept
+    assert book.take_estops(rec.run_id) == [first, second]  # in order, each once
+    assert book.take_estops(rec.run_id) == [] and rec.view()["estops_pending"] == 0
+
+
 def test_announce_bytes_is_the_encoded_size_of_the_scenario_announcement():
     for sc in (_scenario(1), _scenario(5)):  # the scenario JSON, the longest run id and a few bytes of framing
         assert len(sc.to_json()) + 64 < core.announce_bytes(sc) < len(sc.to_json()) + 200
@@ -199,6 +213,17 @@ def test_estop_ignores_other_requests_runs_and_duplicates_and_reports_missing():
     r = c.result()
     assert not r.complete and r.missing == ["physics"] and r.latency_ms is None
     assert r.acked == ["autopilot-0", "safety"] and r.ack_latency_ms["autopilot-0"] == pytest.approx(2.0)
+
+
+def test_an_estop_nobody_was_expected_to_acknowledge_is_not_complete():
+    """It was complete with a latency of 0 ms: an e-stop that stopped nobody reported as a success."""
+    c = core.EstopCollector(_cmd(), set(), t_sent_s=0.0)
+    assert c.complete is False
+    assert c.add(_ack("autopilot-3"), 0.001) is False  # an unexpected ack does not make it complete
+    r = c.result()
+    assert r.complete is False and r.latency_ms is None and r.expected == [] and r.missing == []
+    assert "nobody was expected" in r.detail
+    assert core.EstopCollector(_cmd(), {"physics"}, 0.0).result().detail == ""
 
 
 def test_estop_without_physics_pause_does_not_wait_for_physics():

@@ -36,6 +36,7 @@ def test_control_process_serves_and_exits_cleanly_on_sigint(hub, tmp_path):
             watch.close()
     log = (tmp_path / "control.log").read_text()
     assert "control plane stopped" in log and "Traceback" not in log
+    assert f"control plane on http://127.0.0.1:{port}" in log  # once it served
 
 
 @pytest.mark.parametrize("args,env,field", [
@@ -44,6 +45,13 @@ def test_control_process_serves_and_exits_cleanly_on_sigint(hub, tmp_path):
     (["--port", "70000"], {"SKYLANE_API_TOKEN": TOKEN}, "control.port"),
     (["--estop-timeout", "0"], {"SKYLANE_API_TOKEN": TOKEN}, "control.estop_timeout_s"),
     (["--connect", "nonsense"], {"SKYLANE_API_TOKEN": TOKEN}, "zenoh.connect"),
+    # a token no HTTP client can send (every POST was a 401)
+    ([], {"SKYLANE_API_TOKEN": TOKEN + "\n"}, "control.token"),
+    (["--token", "secret token 123"], {}, "control.token"),
+    (["--token", "t\u00f6kenvalue123"], {}, "control.token"),
+    # a host that cannot be bound (it served, then failed blaming the port or the hub)
+    (["--host", "999.1.1.1"], {"SKYLANE_API_TOKEN": TOKEN}, "control.host"),
+    (["--host", "no-such-host.invalid"], {"SKYLANE_API_TOKEN": TOKEN}, "control.host"),
 ])
 def test_bad_settings_fail_at_start_naming_the_field(monkeypatch, caplog, args, env, field):
     from services.control.main import main  # the entry point itself, in-process: it fails before any I/O
@@ -53,3 +61,19 @@ def test_bad_settings_fail_at_start_naming_the_field(monkeypatch, caplog, args, 
         monkeypatch.setenv(k, v)
     assert main(args) == 2
     assert field in caplog.text
+    assert TOKEN not in caplog.text  # the secret is never echoed
+
+
+def test_a_host_it_cannot_bind_fails_without_claiming_to_serve(hub, tmp_path):
+    """192.0.2.1 (TEST-NET-1) is a valid address but not this machine's: the bind fails after the settings
+    were accepted. It used to log "control plane on http://..." first."""
+    proc = ServiceProcess("control", ["control", "--host", "192.0.2.1", "--port", str(free_port()), "--connect", hub,
+                                      "--recordings-dir", str(tmp_path)],
+                          log_dir=tmp_path, env={"SKYLANE_API_TOKEN": TOKEN})
+    try:
+        assert proc.proc.wait(timeout=60) == 1
+    finally:
+        proc.stop()
+    log = (tmp_path / "control.log").read_text()
+    assert "control plane did not start" in log and "192.0.2.1" in log
+    assert "control plane on" not in log

@@ -14,8 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from services.common import codec, keys
-from services.common.messages import PhysicsReply, RunAnnounce
+from services.common import codec, keys, messages
+from services.common.messages import EstopAck, EstopCommand, PhysicsReply, RunAnnounce
 from services.common.scenario import load_scenario
 from services.common.zenoh_settings import ZenohSettings
 from services.control import core
@@ -99,6 +99,71 @@ def test_a_stop_while_the_run_starts_stops_it_as_soon_as_physics_started_it(clie
         wait_until(lambda: [(a.run_id, a.state) for a in announces][-1:] == [(run, "stopped")], what="announce")
     finally:
         sub.undeclare()
+
+
+class RunResponders:
+    """Physics and the autopilots of one run: record its e-stop commands and acknowledge them."""
+
+    def __init__(self, session, run_id: str, drones: int = 3):
+        self.commands: list[EstopCommand] = []
+        self._ack = session.declare_publisher(keys.run_key(run_id, "safety_estop_ack"))
+        self._sub = session.declare_subscriber(keys.run_key(run_id, "safety_estop"), self._on_estop)
+        self._drones = drones
+
+    def _on_estop(self, sample) -> None:
+        cmd = codec.decode(EstopCommand, sample.payload.to_bytes())
+        self.commands.append(cmd)
+        sources = [messages.estop_autopilot_source(i) for i in (cmd.uav_ids or range(self._drones))]
+        for source in sources + ([messages.ESTOP_PHYSICS_SOURCE] if cmd.pause_physics else []):
+            self._ack.put(codec.encode(EstopAck(run_id=cmd.run_id, request_id=cmd.request_id, source=source,
+                                                t_wall_s=0.0)))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._ack.undeclare()
+
+
+@pytest.mark.parametrize("path", ["/estop", "/runs/{run}/estop"])
+def test_an_estop_while_the_run_starts_estops_it_as_soon_as_physics_started_it(client, physics, zsession, path):
+    """It went only to the run physics still simulated (the default one): the new run came up un-stopped."""
+    res: dict = {}
+    start = _post_in_thread(client, "/runs", res, "start", json={"scenario": "dense"})
+    run = wait_until(lambda: client.get("/runs").json()["active"], what="the run starting")
+    responders = RunResponders(zsession, run)
+    try:
+        body = {"behaviour": "land", "uav_ids": [1, 2], "pause_physics": True, "reason": "operator"}
+        r = client.post(path.format(run=run), json=body, headers=AUTH)
+        assert r.status_code == 200, r.text
+        assert r.json()["pending_run_id"] == run  # the answer says the starting run will be e-stopped
+        if path == "/estop":  # sent, as before, to what physics simulates now (nobody: the default run)
+            assert r.json()["run_id"] == keys.DEFAULT_RUN and r.json()["complete"] is False
+        assert client.get(f"/runs/{run}").json()["estops_pending"] == 1
+        before = len(responders.commands)  # a /runs/{run}/estop also went out on the run's key at once
+        physics.release()
+        start.join(20)
+        assert res["start"].status_code == 201, res["start"].text
+        # published before the start answered, the same e-stop, and recorded like any e-stop
+        cmds = responders.commands[before:]
+        assert [(c.run_id, c.behaviour, c.uav_ids, c.pause_physics, c.reason) for c in cmds] == [
+            (run, "land", [1, 2], True, "operator")]
+        started = res["start"].json()
+        assert started["state"] == "running" and started["estops_pending"] == 0
+        assert [(e["request_id"], e["complete"]) for e in started["estops"]][-1:] == [(cmds[0].request_id, True)]
+        assert client.get(f"/runs/{run}").json()["estops"][-1]["request_id"] == cmds[0].request_id
+    finally:
+        responders.close()
+
+
+def test_an_estop_kept_for_a_start_that_fails_is_dropped(client, physics):
+    res: dict = {}
+    start = _post_in_thread(client, "/runs", res, "start", json={"scenario": "dense"})
+    run = wait_until(lambda: client.get("/runs").json()["active"], what="the run starting")
+    assert client.post("/estop", headers=AUTH).json()["pending_run_id"] == run
+    physics.release(ok=False, error="world failed to load")
+    start.join(20)
+    view = client.get(f"/runs/{run}").json()
+    assert res["start"].status_code == 502 and view["state"] == "failed"
+    assert view["estops_pending"] == 0 and view["estops"] == []
 
 
 def test_closing_while_a_run_starts_stops_that_run_and_leaves_none_active(hub, physics, tmp_path):

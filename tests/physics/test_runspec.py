@@ -4,16 +4,17 @@ import math
 
 import pytest
 
+from services.common import keys
 from services.common.scenario import load_scenario, builtin_names
 from services.physics import runspec, world as w
 
 
 def test_minimal_start():
     spec = runspec.spec_from_start({"run_id": "r1", "scenario": {
-        "world": {"rows": 3, "cols": 3, "spacing_m": 40.0}, "drones": [{"start_enu_m": [1, 2, 0]}],
-        "clock": "realtime", "wind_mps": 1.5, "seed": 9}})
+        "world": {"rows": 3, "cols": 3, "spacing_m": 40.0}, "drones": [{"start_enu_m": [20, 2, 0]}],
+        "clock": "realtime", "wind_mps": 1.5, "seed": 9}})  # x = 20: the street between two building columns
     assert spec.run_id == "r1" and spec.clock == "realtime" and spec.seed == 9
-    assert len(spec.world.buildings) == 9 and spec.starts == [(1.0, 2.0, 0.0)]
+    assert len(spec.world.buildings) == 9 and spec.starts == [(20.0, 2.0, 0.0)]
     assert spec.wind_enu_mps == (1.5, 0.0, 0.0) and spec.world.seed == 9
 
 
@@ -41,6 +42,12 @@ def test_control_plane_scenario_is_accepted():
     ({"run_id": "a", "scenario": {"seed": -5}}, "scenario.seed"),  # was taken as seed 5 for the sensor noise
     ({"run_id": "a", "scenario": {"seed": 2**64}}, "scenario.seed"),
     ({"run_id": "a", "scenario": {"world": {"file": "/nonexistent.sdf"}}}, "scenario.world.file"),
+    ({"run_id": "a", "scenario": {"world": {"file": 5}}}, "scenario.world.file"),  # was a bare TypeError
+    ({"run_id": "a", "scenario": {"world": {"file": None}}}, "scenario.world.file"),
+    ({"run_id": "a", "scenario": {"world": {"seed": -1}}}, "scenario.world.seed"),  # was the world of seed 1
+    ({"run_id": "a", "scenario": {"world": {"seed": 2**64}}}, "scenario.world.seed"),
+    ({"run_id": "a", "scenario": {"world": {"seed": 1.5}}}, "scenario.world.seed"),
+    ({"run_id": "a", "scenario": {"world": {"seed": True}}}, "scenario.world.seed"),
 ])
 def test_bad_start_names_the_field(payload, field):
     with pytest.raises(runspec.SpecError, match=field.replace(".", r"\.")):
@@ -66,3 +73,53 @@ def test_the_wind_of_a_world_file_run_must_be_in_range(tmp_path):
     path = w.write(w.generate(), tmp_path / "c.sdf")
     with pytest.raises(runspec.SpecError, match=r"^scenario\.wind_mps: "):
         runspec.spec_from_start({"run_id": "x", "scenario": {"world": {"file": str(path)}, "wind_mps": 1e300}})
+
+
+def test_the_world_seed_limits_themselves_are_valid():
+    for seed in (0, keys.MAX_SEED):
+        spec = runspec.spec_from_start({"run_id": "r", "scenario": {"world": {"seed": seed}}})
+        assert spec.world.seed == seed
+
+
+# Default world: buildings 15 m wide at x in {-70, -35, 0, 35, 70}, y in {-52.5, -17.5, 17.5, 52.5};
+# (0, 0) is on the street y = 0.
+@pytest.mark.parametrize("starts, drone, why", [
+    ([[0, -52.5, 0]], 0, "inside or touching building_2"),  # the centre of a building
+    ([[0, -52.5 + 7.5 + 0.3, 0]], 0, "inside or touching building_2"),  # 0.3 m from its wall: the sphere touches
+    ([[0, 0, -50]], 0, "on the ground"),
+    ([[0, 0, 100]], 0, "on the ground"),
+    ([[0, 0, 0], [0, 0, 0]], 1, "from the start of drone 0"),
+    ([[0, 0, 0], [0.5, 0, 0]], 1, "from the start of drone 0"),
+    ([[0, 0, 0], [150, 0, 0]], 1, "outside the 100 m geofence"),
+])
+def test_a_start_the_vehicle_cannot_stand_on_is_refused_naming_the_drone(starts, drone, why):
+    """Each was accepted: physics spawned the body in the building, under the ground, on the other one."""
+    payload = {"run_id": "r", "scenario": {"drones": [{"start_enu_m": s} for s in starts]}}
+    with pytest.raises(runspec.SpecError, match=rf"^scenario\.drones\.{drone}\.start_enu_m: .*{why}"):
+        runspec.spec_from_start(payload)
+
+
+def test_a_start_on_a_tree_is_refused_and_one_clear_of_everything_is_accepted():
+    world = w.generate(w.WorldParams())
+    tree = world.trees[0]
+    x, y = tree.center_enu_m[0] + tree.radius_m + 0.2, tree.center_enu_m[1]  # 0.2 m from its trunk
+    with pytest.raises(runspec.SpecError, match=rf"^scenario\.drones\.0\.start_enu_m: .*{tree.name}"):
+        runspec.spec_from_start({"run_id": "r", "scenario": {"drones": [{"start_enu_m": [x, y, 0]}]}})
+    sep = runspec.MIN_START_SEPARATION_M
+    ok = [[0, 0, 0], [sep, 0, 0], [2 * sep, 0, 0.005]]  # the minimum apart; z within the rounding tolerance
+    spec = runspec.spec_from_start({"run_id": "r", "scenario": {"drones": [{"start_enu_m": s} for s in ok]}})
+    assert spec.starts == [tuple(float(c) for c in s) for s in ok]
+
+
+def test_the_start_rules_are_the_scenarios():
+    from services.common import scenario, vehicle
+    assert runspec.MIN_START_SEPARATION_M == scenario.MIN_START_SEPARATION_M > 2 * vehicle.COLLISION_RADIUS_M
+    assert runspec.START_Z_TOLERANCE_M == scenario.START_Z_TOLERANCE_M
+    assert scenario.BUILDING_SIZE_M == w.WorldParams().building_size_m
+
+
+@pytest.mark.parametrize("name", builtin_names())
+def test_every_builtin_scenario_starts_clear_of_the_obstacles(name):
+    sc = load_scenario(name)
+    spec = runspec.spec_from_start({"run_id": "r", "scenario": sc.model_dump(mode="json")})
+    assert spec.starts == [tuple(d.start_enu_m) for d in sc.drones]

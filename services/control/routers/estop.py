@@ -37,9 +37,15 @@ class EstopResponse(BaseModel):
     acked: list[str]
     missing: list[str]
     ack_latency_ms: dict[str, float]
-    latency_ms: float | None = Field(description="request -> last expected acknowledgement; null if any is missing")
-    complete: bool
+    latency_ms: float | None = Field(description="request -> last expected acknowledgement; null if any is missing "
+                                                 "or none was expected")
+    complete: bool = Field(description="every expected source acknowledged; false if none was expected "
+                                       "(then no vehicle is known to have stopped, see detail)")
     t_wall_s: float
+    detail: str = Field("", description="why the e-stop is not complete when nobody was expected to acknowledge")
+    pending_run_id: str | None = Field(
+        None, description="a run still starting when the e-stop arrived: it gets the same e-stop as soon as "
+                          "physics has started it (its result is then in the run's estops)")
 
 
 async def _estop(bus, t0: float, run_id: str | None, body: EstopRequest | None) -> EstopResponse:

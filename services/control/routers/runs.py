@@ -109,14 +109,19 @@ def resume_run(run_id: str, bus: BusDep) -> dict:
 
 
 @router.post("/{run_id}/stop", dependencies=[Authorized], summary="Stop a run (idempotent)",
-             responses={**AUTH_RESPONSES, 404: {"description": "unknown run"}})
+             responses={**AUTH_RESPONSES, 404: {"description": "unknown run"},
+                        502: {"description": "physics refused the stop (the run is stopped here all the same)"},
+                        504: {"description": "physics did not answer the stop (the run is stopped here all the same)"}})
 def stop_run(run_id: str, bus: BusDep) -> dict:
     """A run still starting is stopped as soon as physics has started it: the answer waits for that and
-    is the stopped run (or the failed one, if it did not start)."""
+    is the stopped run (or the failed one, if it did not start). If physics did not confirm the stop, the
+    run is stopped here (no run is active, another can start) and the answer is a 502 or 504 with the error."""
     try:
-        return bus.stop_run(run_id)
+        return bus.stop_run(run_id, confirmed=True)
     except core.UnknownRun:
         raise _unknown(run_id) from None
+    except StartError as exc:  # StopError: physics did not confirm
+        raise HTTPException(exc.status, detail=exc.detail) from None
 
 
 @router.get("/{run_id}/metrics", summary="The run summary (final once the run stopped)")
