@@ -49,6 +49,8 @@ GF_ACTIONS = {0: ACT_NONE, 1: ACT_WARN, 2: ACT_HOLD, 3: ACT_RETURN, 5: ACT_LAND}
 OBL_ACTIONS = {0: ACT_LAND, 1: ACT_HOLD, 2: ACT_RETURN}  # COM_OBL_ACT
 DLL_ACTIONS = {0: ACT_NONE, 1: ACT_HOLD, 2: ACT_RETURN, 3: ACT_LAND}  # NAV_DLL_ACT
 FORCE_ARM_MAGIC = 21196
+# how severe a failsafe's mode is (PX4's failsafe framework: the most severe active action wins)
+_SEVERITY = {State.HOLD: 1, State.RTL: 2, State.LAND: 3}
 
 
 @dataclass
@@ -77,6 +79,7 @@ class Commander:
         self.landed_since_us = -1
         self.takeoff_alt_m = self.p.MIS_TAKEOFF_ALT  # above home
         self.failsafe = ""  # reason of the last failsafe still in effect ("" none)
+        self._fs_state = State.DISARMED  # the state that failsafe (or e-stop) put the vehicle in
         self.events: list[tuple[int, str]] = []  # (MAV_SEVERITY, text), drained by the MAVLink layer
         self.last_sp_us = -1
         self.gcs_seen = False
@@ -169,6 +172,8 @@ class Commander:
             return "outside geofence"
         if not health.landed:
             return "not landed"
+        if self.selected is State.OFFBOARD and now_us is not None and not self.offboard_ready(now_us):
+            return "offboard mode selected: no offboard signal"  # PX4's mode check (no silent arming in hold)
         return None
 
     def disarm(self, now_us: int, health: Health, force: bool = False) -> tuple[Result, str]:
@@ -196,8 +201,16 @@ class Commander:
             return Result.TEMPORARILY_REJECTED, "takeoff denied: no position estimate"
         self.takeoff_alt_m = alt_above_home_m if alt_above_home_m is not None else self.p.MIS_TAKEOFF_ALT
         self.failsafe = ""
+        self._restart_landed_timer(now_us)
         self._set(State.TAKEOFF)
         return Result.ACCEPTED, ""
+
+    def _restart_landed_timer(self, now_us: int) -> None:
+        """A mode that may take off was entered on the ground: the landing auto-disarm counts from now, not
+        from the touchdown before (a takeoff commanded just before COM_DISARM_LAND ran out was disarmed
+        while spooling up: PX4's land detector leaves 'landed' at once on the takeoff thrust)."""
+        if self.landed_since_us >= 0:
+            self.landed_since_us = now_us
 
     def takeoff_done(self) -> None:
         if self.state is State.TAKEOFF:
@@ -233,16 +246,16 @@ class Commander:
     def offboard(self, now_us: int, health: Health) -> tuple[Result, str]:
         if not self.offboard_ready(now_us):
             return Result.TEMPORARILY_REJECTED, "offboard denied: no setpoint stream (send setpoints first)"
-        return self._select_or_enter(State.OFFBOARD, health)
+        return self._select_or_enter(State.OFFBOARD, health, now_us)
 
     def mission(self, now_us: int, health: Health, why_not: str | None) -> tuple[Result, str]:
         """AUTO.MISSION. ``why_not`` is the navigator's reason the stored mission cannot be flown
         (None: it can). Disarmed, the mode is selected and arming starts the mission."""
         if why_not is not None:
             return Result.DENIED, "mission denied: " + why_not
-        return self._select_or_enter(State.MISSION, health)
+        return self._select_or_enter(State.MISSION, health, now_us)
 
-    def _select_or_enter(self, state: State, health: Health) -> tuple[Result, str]:
+    def _select_or_enter(self, state: State, health: Health, now_us: int) -> tuple[Result, str]:
         """Disarmed: select ``state`` (arming enters it). Armed: enter it, given a position estimate."""
         if not self.armed:
             self.selected = state
@@ -250,6 +263,8 @@ class Commander:
         if not health.gps_ok:
             return Result.TEMPORARILY_REJECTED, f"{state.value} denied: no position estimate"
         self.failsafe = ""
+        if state is not self.state:
+            self._restart_landed_timer(now_us)
         self._set(state)
         return Result.ACCEPTED, ""
 
@@ -280,7 +295,13 @@ class Commander:
             return True  # never climb away from a landing
         if not health.gps_ok:
             target = State.LAND  # hold and return need a position
+        if self.failsafe and self.state is self._fs_state and _SEVERITY[target] < _SEVERITY.get(self.state, 0):
+            # as PX4, the most severe failsafe action in effect wins: a fence breach or link loss (hold)
+            # never stops a battery-critical or e-stop landing, nor a battery-low return
+            self.event(4, f"failsafe: {reason} (already {self.state.value}: {self.failsafe})")
+            return True
         self.failsafe = reason
+        self._fs_state = target
         self.event(2, f"failsafe: {reason} -> {target.value}")
         self._set(target, again=target is State.HOLD)
         return True
@@ -291,11 +312,13 @@ class Commander:
             return Result.ACCEPTED, "disarmed"
         if behaviour == "land":
             self.failsafe = "estop"
+            self._fs_state = State.LAND
             self._set(State.LAND)
         elif behaviour == "hover":
             self.failsafe = "estop"
             if not (health.landed and not self.ever_in_air):
                 target = State.HOLD if health.gps_ok else State.LAND
+                self._fs_state = target
                 self._set(target, again=target is State.HOLD)
         else:
             return Result.DENIED, f"unknown e-stop behaviour {behaviour!r}"
@@ -315,11 +338,11 @@ class Commander:
         elif self.landed_since_us < 0:
             self.landed_since_us = now_us
         # auto-disarm
-        if landed and self.landed_since_us >= 0:
+        if landed and self.landed_since_us >= 0 and state is not _TAKEOFF:  # a takeoff under way: never
             if self.ever_in_air and now_us - self.landed_since_us >= p.COM_DISARM_LAND * 1e6:
                 self._disarm("auto-disarmed after landing")
                 return
-            if (not self.ever_in_air and state is not _TAKEOFF and p.COM_DISARM_PRFLT > 0
+            if (not self.ever_in_air and p.COM_DISARM_PRFLT > 0
                     and now_us - self.armed_at_us >= p.COM_DISARM_PRFLT * 1e6):
                 self._disarm("auto-disarmed: no takeoff")
                 return

@@ -762,19 +762,21 @@ class TruthCheck:
 
 
 def setpoint_from_mavlink(m, pos: tuple | None = None) -> Setpoint | None:
-    """PX4's type_mask rules: a set bit ignores that field (NaN); None for force setpoints. ``pos``: the
-    local position already worked out (SET_POSITION_TARGET_GLOBAL_INT), instead of x, y, z."""
+    """PX4's type_mask rules: a set bit ignores that field (NaN); None for a force setpoint (the FORCE bit
+    with an acceleration given: PX4 ignores the bit when all accelerations are, as in the common masks
+    0xFF8 = 4088 and 0xFC7 = 4039). ``pos``: the local position already worked out
+    (SET_POSITION_TARGET_GLOBAL_INT), instead of x, y, z."""
     tm = m.type_mask
-    if tm & TM_FORCE:
-        return None
 
     def f(bit, v):
         return NAN if tm & bit else float(v)
 
+    acc = (f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz))
+    if tm & TM_FORCE and any(math.isfinite(a) for a in acc):
+        return None
     return Setpoint(pos=pos if pos is not None else (f(TM_X, m.x), f(TM_Y, m.y), f(TM_Z, m.z)),
                     vel=(f(TM_VX, m.vx), f(TM_VY, m.vy), f(TM_VZ, m.vz)),
-                    acc=(f(TM_AX, m.afx), f(TM_AY, m.afy), f(TM_AZ, m.afz)),
-                    yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
+                    acc=acc, yaw=f(TM_YAW, m.yaw), yawspeed=f(TM_YAW_RATE, m.yaw_rate))
 
 
 def rotate_by_yaw(sp: Setpoint, yaw: float) -> Setpoint:

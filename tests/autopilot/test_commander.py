@@ -119,6 +119,20 @@ def test_given_offboard_selected_and_stream_when_armed_then_enters_offboard():
     assert c.state is State.OFFBOARD
 
 
+def test_given_offboard_selected_when_the_stream_stopped_before_arming_then_arming_denied_as_px4():
+    """PX4's mode checks refuse arming in OFFBOARD without an offboard signal; it used to arm (ACCEPTED)
+    into a hold on the ground instead of the mode the client selected."""
+    c = Commander()
+    c.offboard_setpoint(0)
+    assert c.offboard(100_000, health())[0] is Result.ACCEPTED  # selected
+    res, why = c.arm(1_200_000, health())  # the last setpoint is 1.2 s old
+    assert res is Result.TEMPORARILY_REJECTED and "offboard" in why and c.state is State.DISARMED
+    assert "offboard" in c.prearm_failure(health(), 1_200_000)  # SYS_STATUS: not armable
+    c.offboard_setpoint(1_300_000)  # the stream is back: arming enters offboard
+    assert c.prearm_failure(health(), 1_300_000) is None
+    assert c.arm(1_300_000, health())[0] is Result.ACCEPTED and c.state is State.OFFBOARD
+
+
 def test_given_no_setpoint_stream_when_offboard_requested_then_denied():
     c, t = in_state(State.HOLD)
     assert c.offboard(t, health(landed=False))[0] is Result.TEMPORARILY_REJECTED
@@ -274,6 +288,42 @@ def test_given_landing_when_battery_low_then_never_climbs_back_to_return():
     c, t = in_state(State.LAND)
     c.update(t + 1000, health(landed=False, battery=0.1))
     assert c.state is State.LAND
+
+
+def _fence_breach(c, t):
+    c.update(t, health(landed=False, battery=c._test_battery, inside_geofence=False, geofence_reason="xy"))
+
+
+def _link_loss(c, t):
+    c.update(t + 20 * S, health(landed=False, battery=c._test_battery))
+
+
+@pytest.mark.parametrize("first, battery, want", [
+    ("battery", 0.05, State.LAND),  # battery critical: landing
+    ("battery", 0.10, State.RTL),  # battery low: returning
+    ("estop", 1.0, State.LAND),  # e-stop land
+])
+@pytest.mark.parametrize("second", [_fence_breach, _link_loss])
+def test_given_a_severe_failsafe_in_effect_when_a_hold_failsafe_fires_then_it_does_not_stop_it(first, battery, want, second):
+    """PX4's failsafe framework takes the most severe action in effect: a geofence breach (GF_ACTION 2,
+    hold) or a data-link loss (NAV_DLL_ACT 1, hold) never stops a battery landing, a battery return or an
+    e-stop landing (it used to hover there, with the battery failsafes latched, until the battery ran out)."""
+    c, t = in_state(State.HOLD, Params(NAV_DLL_ACT=1))
+    c.gcs_heartbeat(t)
+    c._test_battery = battery
+    if first == "estop":
+        assert c.estop("land", health(landed=False))[0] is Result.ACCEPTED
+    else:
+        c.update(t, health(landed=False, battery=battery))
+    assert c.state is want
+    second(c, t + 1000)
+    assert c.state is want and c.failsafe in ("battery critical", "battery low", "estop")
+    # a hold failsafe still applies over a return the operator chose
+    assert c.hold(t + 2000, health(landed=False))[0] is Result.ACCEPTED  # the operator takes over
+    assert c.rtl(t + 2000, health(landed=False))[0] is Result.ACCEPTED
+    c.update(t + 3000, health(landed=False, battery=battery))
+    c.update(t + 4000, health(landed=False, battery=battery, inside_geofence=False, geofence_reason="xy"))
+    assert c.state is State.HOLD and "geofence" in c.failsafe
 
 
 @pytest.mark.parametrize("behaviour, want", [("hover", State.HOLD), ("land", State.LAND)])

@@ -287,3 +287,20 @@ def test_given_flying_above_the_takeoff_altitude_when_takeoff_commanded_then_it_
     assert any("Already higher than takeoff altitude" in text for _, text in lp.ap.cmd.events)
     lp.run(10.0)
     assert lp.ap.est.pos[2] == pytest.approx(z0, abs=0.5)  # PX4: stays, never down to 2.5 m
+
+
+@pytest.mark.parametrize("after_s", [1.6, 1.95])
+def test_given_landed_after_a_flight_when_takeoff_commanded_before_the_auto_disarm_then_it_takes_off(after_s):
+    """The landing auto-disarm (COM_DISARM_LAND 2 s) counted from the touchdown, also through a takeoff
+    accepted after it: one commanded 1.95 s after touchdown was disarmed 50 ms later, still spooling up."""
+    lp = airborne(alt=5.0)
+    assert lp.ap.do_land()[0] is Result.ACCEPTED
+    assert lp.run(30, lambda l: l.ap.land.landed)
+    lp.run(after_s)
+    assert lp.ap.cmd.state is State.LAND
+    assert lp.ap.takeoff(5.0)[0] is Result.ACCEPTED
+    assert lp.run(10, lambda l: l.ap.cmd.state is State.HOLD), lp.ap.cmd.state
+    assert abs(-lp.quad.pos[2] - 5.0) < 0.6
+    # and it still auto-disarms after the next landing
+    assert lp.ap.do_land()[0] is Result.ACCEPTED
+    assert lp.run(30, lambda l: l.ap.cmd.state is State.DISARMED)

@@ -230,11 +230,26 @@ def test_given_type_mask_when_setpoint_parsed_then_ignored_fields_are_nan(mask, 
     assert (sp.yaw == sp.yaw) == yaw_set
 
 
+FORCE_WITH_ACC = (POS_ONLY & ~0b111000000) | 512  # position + acceleration, the FORCE bit set
+
+
 def test_given_force_bit_when_setpoint_received_then_rejected_not_applied(rig):
-    out = rig.send(sp_msg(POS_ONLY | 512))
+    out = rig.send(sp_msg(FORCE_WITH_ACC))
     assert {m.get_type() for m in out} == {"STATUSTEXT"}  # its reason, in chunks if longer than 50 bytes
     assert "force" in whole_text(out)
     assert rig.mi.counts["setpoints_rejected"] == 1 and rig.ap.cmd.last_sp_us < 0
+
+
+@pytest.mark.parametrize("mask", [0b0000111111111000, 0b0000111111000111])  # 4088, 4039: FORCE bit, no acceleration
+def test_given_force_bit_with_accelerations_ignored_when_setpoint_received_then_applied_as_px4(rig, mask):
+    """PX4 refuses the FORCE bit only with an acceleration given (ocm.acceleration && FORCE_SET): the
+    widespread position (4088) and velocity (4039) masks of dronekit/MAVROS examples set it."""
+    out = rig.send(sp_msg(mask))
+    assert [m.get_type() for m in out] == ["POSITION_TARGET_LOCAL_NED"]
+    assert rig.mi.counts["setpoints_rejected"] == 0 and rig.ap.cmd.last_sp_us == rig.ap.now_us
+    sp = rig.ap.offboard_sp
+    assert all(v != v for v in sp.acc)
+    assert (sp.pos == (1.0, 2.0, -5.0)) if mask == 4088 else (sp.vel == (0.5, 0.0, 0.0))
 
 
 @pytest.mark.parametrize("msg", [

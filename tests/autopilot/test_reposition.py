@@ -153,7 +153,7 @@ def test_given_global_position_setpoints_in_offboard_then_the_vehicle_flies_to_t
 @pytest.mark.parametrize("frame, mask, words", [
     (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, POS_ONLY, "frame 11"),
     (mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY, "frame 1"),
-    (mavlink.MAV_FRAME_GLOBAL_INT, POS_ONLY | 512, "force"),
+    (mavlink.MAV_FRAME_GLOBAL_INT, (POS_ONLY & ~0b111000000) | 512, "force"),  # with accelerations
     (mavlink.MAV_FRAME_GLOBAL_INT, POS_ONLY | 1, "together"),  # longitude without latitude
 ])
 def test_given_a_bad_global_setpoint_then_rejected_with_the_reason_and_not_applied(frame, mask, words):
