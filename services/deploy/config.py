@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -129,6 +130,30 @@ class LaunchConfig:
             raise ConfigError(f"log_level: must be one of {list(LOG_LEVELS)}")
         if self.udp:
             self._check_udp_ports()
+        self._check_tcp_ports()
+
+    def _check_tcp_ports(self) -> None:
+        """Every service process of this host listens on ``zenoh.listen``, the hub on ``hub_listen`` and the
+        control plane on ``control_port``: a fixed TCP port may be bound by one of them only (else all but
+        the first fail to start, and the launcher even takes the hub answering on the control port for the
+        control plane being up)."""
+        n_services = sum(1 for s in self.services if s != "autopilots") + \
+            (len(self.ids_here()) if "autopilots" in self.services else 0)
+        peers = [b for b in map(_tcp_bind, self.zenoh_settings().listen) if b is not None and b[1] != 0]
+        if peers and n_services > 1:
+            raise ConfigError(f"zenoh.listen: fixed port {peers[0][1]}, but each of the {n_services} service "
+                              "processes here listens with these settings; use port 0 (any free port)")
+        hub = [b for b in map(_tcp_bind, self.hub_listen) if b is not None and b[1] != 0]
+        for p in peers:
+            for h in hub:
+                if _same_bind(p, h):
+                    raise ConfigError(f"zenoh.listen: port {p[1]} is also the hub's (hub_listen)")
+        if "control" in self.services:
+            for name, taken in (("hub_listen", hub), ("zenoh.listen", peers)):
+                for b in taken:
+                    if _same_bind((self.control_host, self.control_port), b):
+                        raise ConfigError(f"control_port: {self.control_port} is also a port of {name} "
+                                          f"({b[0]}:{b[1]})")
 
     def _check_udp_ports(self) -> None:
         """Vehicle i binds its local port (udp_local_base + i) and sends to its offboard port (udp_offboard_base
@@ -184,3 +209,23 @@ class LaunchConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+_WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+def _tcp_bind(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/HOST:PORT`` endpoint (options after ``?``/``#`` ignored), else None."""
+    proto, _, address = endpoint.partition("/")
+    if proto != "tcp":
+        return None
+    host, sep, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
+    if not sep or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def _same_bind(a: tuple[str, int], b: tuple[str, int]) -> bool:
+    """Two TCP listeners that cannot both bind: the same port on the same address, or one a wildcard."""
+    ha, hb = a[0].strip("[]"), b[0].strip("[]")
+    return a[1] == b[1] and (ha == hb or ha in _WILDCARD_HOSTS or hb in _WILDCARD_HOSTS)

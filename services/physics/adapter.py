@@ -42,9 +42,8 @@ import msgpack
 import zenoh
 
 from services.common import codec, keys, messages, runtime
-from services.common import mavlink as mav
 
-from . import hil, runspec
+from . import hil, runspec, sensors
 from .core import CoreConfig, PhysicsCore
 
 log = logging.getLogger("skylane.physics")
@@ -718,6 +717,10 @@ class PhysicsAdapter:
                 log.warning("run %s: real time fell %.3f s behind; re-basing the clock", run.spec.run_id,
                             now - deadline)
                 run.rt_base_wall, run.rt_base_step = now, core.step_count
+                # no sensor frame went out while physics stalled, so none was answered: the silence is
+                # ours, not the autopilots' (as after a pause, their timeouts start now)
+                for lk in run.links:
+                    lk.since_wall = max(lk.since_wall, now)
             timeout = self.s.lockstep_timeout_s
             for i, lk in enumerate(run.links):
                 if lk.alive and now - max(lk.since_wall, lk.last_wall) > timeout:
@@ -753,7 +756,7 @@ class PhysicsAdapter:
                           core.t_sim_s, d.pos)
             parts.append(pk.gps(t_usec, d))
         if k % self._every_state == 0:
-            lat, lon = mav.gps_from_ned(d.pos[1], d.pos[0], core.world.origin_lat_deg, core.world.origin_lon_deg)
+            lat, lon = sensors.geodetic(d.pos[1], d.pos[0], core.world.origin_lat_deg, core.world.origin_lon_deg)
             parts.append(pk.state(t_usec, d, lat, lon, core.world.origin_alt_m + d.pos[2]))
         if d.updated & 8:
             parts.append(pk.obstacles(d.ranges_usec, d.ranges, core.config.ray_range_m))

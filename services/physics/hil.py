@@ -70,6 +70,33 @@ def _clamp_i(v: float, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else int(round(v))
 
 
+_F32_MAX = 3.4028234663852886e38
+
+
+def _f32_fields(values: tuple) -> tuple:
+    """The float fields of ``values`` as a MAVLink float can carry them: beyond float32's range is
+    +-inf, anything not a real number NaN (a state gone bad must not stop the frames with an exception)."""
+    out = []
+    for v in values:
+        if isinstance(v, float):
+            if v > _F32_MAX or v < -_F32_MAX:
+                v = math.copysign(math.inf, v)
+        elif not isinstance(v, int):
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                v = math.nan
+        out.append(v)
+    return tuple(out)
+
+
+def _pack(unpacker: struct.Struct, *values) -> bytes:
+    try:
+        return unpacker.pack(*values)
+    except (OverflowError, struct.error):  # the rare path: only a state gone bad gets here
+        return unpacker.pack(*_f32_fields(values))
+
+
 class HilPacker:
     """One vehicle's MAVLink 2 sender (its own sequence number), as PX4's simulator is for it."""
 
@@ -92,8 +119,8 @@ class HilPacker:
         bits = FIELDS_ACCEL | FIELDS_GYRO
         if d.updated & 2:
             bits |= FIELDS_MAG | FIELDS_BARO
-        return self.frame(_SENSOR.id, _SENSOR.crc_extra, _SENSOR.unpacker.pack(
-            time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p, 0.0, palt, temp, bits, 0))
+        return self.frame(_SENSOR.id, _SENSOR.crc_extra, _pack(
+            _SENSOR.unpacker, time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, p, 0.0, palt, temp, bits, 0))
 
     def gps(self, time_usec: int, d: Drone) -> bytes:
         lat, lon, alt, vn, ve, vd = d.gps
@@ -111,8 +138,8 @@ class HilPacker:
         vn, ve, vd = frames.enu_to_ned(d.vel)
         ax, ay, az = d.imu[0:3]
         speed = _clamp_i(d.airspeed_mps * 100, 0, 65535)
-        return self.frame(_STATE.id, _STATE.crc_extra, _STATE.unpacker.pack(
-            time_usec, *q, p, qr, r, _clamp_i(lat_deg * 1e7, -_LAT_E7, _LAT_E7),
+        return self.frame(_STATE.id, _STATE.crc_extra, _pack(
+            _STATE.unpacker, time_usec, *q, p, qr, r, _clamp_i(lat_deg * 1e7, -_LAT_E7, _LAT_E7),
             _clamp_i(lon_deg * 1e7, -_LON_E7, _LON_E7), _clamp_i(alt_amsl_m * 1000.0, _I32_MIN, _I32_MAX),
             _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
             speed, speed, _clamp_i(ax * MG_PER_MPS2, -32767, 32767), _clamp_i(ay * MG_PER_MPS2, -32767, 32767),

@@ -47,14 +47,24 @@ class NoiseParams:
         return cls(**{k: 0.0 for k in cls.__dataclass_fields__})
 
 
+BARO_TOP_M = SEA_LEVEL_K / LAPSE_K_PER_M  # ~44.3 km: where the model's pressure reaches 0
+
+
 def pressure_hpa(alt_amsl_m: float) -> float:
-    """ISA static pressure (hPa) at an altitude above mean sea level."""
-    return SEA_LEVEL_HPA * (1.0 - LAPSE_K_PER_M * alt_amsl_m / SEA_LEVEL_K) ** _BARO_EXP
+    """ISA static pressure (hPa) at an altitude above mean sea level; 0 at and above ``BARO_TOP_M`` (the
+    power of a negative base is a complex number, which no MAVLink float field takes)."""
+    b = 1.0 - LAPSE_K_PER_M * alt_amsl_m / SEA_LEVEL_K
+    if b <= 0.0:  # (NaN passes through as NaN)
+        b = 0.0
+    return SEA_LEVEL_HPA * b ** _BARO_EXP
 
 
 def pressure_altitude_m(p_hpa: float) -> float:
-    """Inverse of ``pressure_hpa``."""
-    return SEA_LEVEL_K / LAPSE_K_PER_M * (1.0 - (p_hpa / SEA_LEVEL_HPA) ** (1.0 / _BARO_EXP))
+    """Inverse of ``pressure_hpa``; a pressure <= 0 (the noise of a reading near 0) is ``BARO_TOP_M``."""
+    r = p_hpa / SEA_LEVEL_HPA
+    if r <= 0.0:
+        r = 0.0
+    return SEA_LEVEL_K / LAPSE_K_PER_M * (1.0 - r ** (1.0 / _BARO_EXP))
 
 
 def temperature_c(alt_amsl_m: float) -> float:
@@ -142,10 +152,17 @@ class SensorSuite:
         z0, z1, z2, z3, z4, z5 = self._gps.take(6)
         north = pos_enu[1] + n.gps_xy_m * z0
         east = pos_enu[0] + n.gps_xy_m * z1
-        lat, lon = mav.gps_from_ned(north, east, self.origin_lat_deg, self.origin_lon_deg)
+        lat, lon = geodetic(north, east, self.origin_lat_deg, self.origin_lon_deg)
         alt = self.origin_alt_m + pos_enu[2] + n.gps_z_m * z2
         sv = n.gps_vel_mps
         return (lat, lon, alt, vel_enu[1] + sv * z3, vel_enu[0] + sv * z4, -vel_enu[2] + sv * z5)
+
+
+def geodetic(north_m: float, east_m: float, origin_lat_deg: float, origin_lon_deg: float) -> tuple[float, float]:
+    """``mav.gps_from_ned``, but NaN (not a math domain error) for a position that is not finite."""
+    if math.isfinite(north_m) and math.isfinite(east_m):
+        return mav.gps_from_ned(north_m, east_m, origin_lat_deg, origin_lon_deg)
+    return (math.nan, math.nan)
 
 
 def cog_deg(vn: float, ve: float) -> float:

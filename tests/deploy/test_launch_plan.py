@@ -175,3 +175,23 @@ def test_zenoh_runtime_reaches_every_service_and_the_hub_keeps_zenohs_pools():
     assert "--zenoh-runtime" not in specs[0].argv and "compact" in specs[2].argv
     with pytest.raises(ConfigError, match=r"zenoh\.runtime"):
         LaunchConfig.from_dict({"drones": 2, "zenoh": {"runtime": "many"}})
+
+
+@pytest.mark.parametrize("data, field", [
+    # the launcher probed tcp/127.0.0.1:7447 for the control plane: the hub answered, "control is up"
+    ({"control_port": 7447}, "control_port"),
+    ({"control_host": "0.0.0.0", "hub_listen": ["tcp/127.0.0.1:8081"], "control_port": 8081}, "control_port"),
+    ({"hub_listen": ["tcp/[::1]:8080"], "control_host": "::1"}, "control_port"),
+    # every service process here listens with these settings: all but the first fail to bind
+    ({"zenoh": {"mode": "peer", "gossip": True, "listen": ["tcp/127.0.0.1:7500"]}}, "zenoh.listen"),
+    ({"services": ["physics"], "zenoh": {"mode": "peer", "listen": ["tcp/0.0.0.0:7447"]}}, "zenoh.listen"),
+])
+def test_tcp_ports_bound_twice_on_this_host_fail_naming_the_field(data, field):
+    with pytest.raises(ConfigError, match=rf"^{field}: "):
+        LaunchConfig.from_dict(data)
+
+
+def test_distinct_or_remote_tcp_ports_are_accepted():
+    LaunchConfig.from_dict({"services": ["physics"], "zenoh": {"mode": "peer", "listen": ["tcp/0.0.0.0:7500"]}})
+    LaunchConfig.from_dict({"hub_listen": [], "control_port": 7447})  # the hub runs on another host
+    LaunchConfig.from_dict({"hub_listen": ["tcp/10.0.0.1:8080"], "control_host": "127.0.0.1"})

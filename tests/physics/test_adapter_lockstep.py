@@ -322,3 +322,44 @@ def test_wait_for_holds_the_first_run_only_so_a_dead_autopilot_cannot_stall_late
     finally:
         a.close()
         session.close()
+
+
+def test_an_infinite_state_still_gets_its_frames_out(phys):
+    """HIL_STATE_QUATERNION's lat/lon of an infinite position raised a math domain error in the step."""
+    import math
+
+    from services.common.mavlink import MavEndpoint
+
+    a, run = phys
+    d = run.core.drones[0]
+    d.pos, d.vel, d.gps = (math.inf,) * 3, (math.inf,) * 3, (math.inf,) * 6
+    kinds = [m.get_type() for m in MavEndpoint(0, 0).parse(a._sensor_payload(run, 0, run.core.time_usec))]
+    assert kinds[:3] == ["HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"]
+
+
+@pytest.mark.parametrize("realtime", [True], indirect=True)
+def test_realtime_a_stall_of_physics_itself_does_not_declare_every_autopilot_lost(realtime):
+    """The autopilots answer sensor frames: while physics stalls (a loaded host, a long GC) none is sent,
+    so none is answered. After the stall the clock is re-based; the silence is physics' own, and each
+    vehicle must keep its latest command (the others' timeouts start again), not have its motors cut."""
+    import time
+
+    a, run, _session = realtime
+    cmd = hil.ActuatorCommand(0, (0.6,) * 4, True, False)
+    stall = 3 * a.s.lockstep_timeout_s
+    now = time.monotonic()
+    with a._cv:
+        for lk in run.links:
+            lk.alive, lk.latest, lk.since_wall, lk.last_wall = True, cmd, now - stall, now - stall
+        run.rt_base_wall = now - stall  # the last step was due `stall` s ago
+    a._realtime_once(run, threading.Event())
+    assert run.core.step_count == 1
+    assert [lk.alive for lk in run.links] == [True, True]
+    assert run.core.drones[0].cmd == pytest.approx([0.6] * 4)
+    with a._cv:  # a vehicle that stays silent after the stall is lost one timeout later, as ever
+        for lk in run.links:
+            lk.since_wall -= a.s.lockstep_timeout_s + 0.01
+    a._realtime_once(run, threading.Event())
+    while run.core.step_count < 2:
+        a._realtime_once(run, threading.Event())
+    assert [lk.alive for lk in run.links] == [False, False]

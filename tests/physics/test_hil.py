@@ -204,3 +204,53 @@ def test_gps_and_state_of_a_state_gone_bad_pack_clamped_not_raise(drone, bad):
         sign = 1 if bad > 0 else -1
         assert (g.lat, g.lon) == (sign * 900_000_000, sign * 1_800_000_000) and (s.lat, s.lon) == (g.lat, g.lon)
         assert g.alt == s.alt == (2 ** 31 - 1 if bad > 0 else -(2 ** 31))
+
+
+def test_a_vehicle_above_the_baro_model_top_still_gets_its_frames():
+    """At 50 km AMSL the ISA formula's base is negative: its power was a complex number, and packing
+    HIL_SENSOR raised struct.error (in a lockstep callback: the physics server stopped for every vehicle)."""
+    import pybullet as pb
+
+    from services.physics import sensors
+
+    c = PhysicsCore(w.generate(), [(0.0, 0.0, 0.0)], CoreConfig())
+    try:
+        d = c.drones[0]
+        pb.resetBasePositionAndOrientation(d.body, (0, 0, 50_000.0), d.quat, physicsClientId=c.cid)
+        for _ in range(c.config.rate_hz // c.config.baro_mag_hz):
+            c.step()
+        assert d.updated & 2 and all(isinstance(v, float) for v in d.baro)
+        (m,) = _parse(hil.HilPacker(1, 1).sensor(c.time_usec, d))
+        assert m.abs_pressure == pytest.approx(0.0, abs=0.1) and m.pressure_alt > 44_000
+    finally:
+        c.close()
+    assert sensors.pressure_hpa(sensors.BARO_TOP_M + 1.0) == 0.0
+    assert sensors.pressure_altitude_m(-0.01) == pytest.approx(sensors.BARO_TOP_M)
+    assert math.isnan(sensors.pressure_hpa(math.nan))
+
+
+@pytest.mark.parametrize("bad", [1e39, -1e300, math.inf, math.nan])
+def test_sensor_and_state_floats_beyond_float32_pack_as_inf_not_raise(drone, bad):
+    """A finite double beyond float32's range raised OverflowError in struct.pack('f')."""
+    import copy
+
+    _c, d = drone
+    sick = copy.copy(d)
+    sick.imu, sick.mag, sick.ang_vel_world, sick.vel = (bad,) * 6, (bad,) * 3, (bad,) * 3, (bad,) * 3
+    pk = hil.HilPacker(1, 1)
+    (m,) = _parse(pk.sensor(1, sick))
+    (s,) = _parse(pk.state(1, sick, 0.0, 0.0, 0.0))
+    if bad == bad:
+        assert m.xacc == math.copysign(math.inf, bad) and m.xmag == math.copysign(math.inf, bad)
+    else:
+        assert math.isnan(m.xacc)
+    assert s.get_type() == "HIL_STATE_QUATERNION"
+
+
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, math.nan])
+def test_gps_of_an_infinite_position_is_nan_not_a_math_domain_error(bad):
+    from services.physics import sensors
+
+    s = sensors.SensorSuite(0, 0)
+    lat, lon, *_ = s.gps((bad, bad, bad), (bad, bad, bad))  # raised ValueError: math domain error
+    assert math.isnan(lat) and math.isnan(lon)
