@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,6 +112,28 @@ def json_int(v, where: str) -> int:
     return v
 
 
+MAX_ITEMS = 65535  # MISSION_COUNT.count is a uint16
+_FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+
+
+def _check_wire(items: list[MissionItem], where) -> list[MissionItem]:
+    """PlanError unless every item fits MISSION_ITEM_INT's fields (frame, current, autocontinue uint8, command
+    uint16, params and z float32: NaN and infinities pass, a finite value beyond float32 does not), so an upload
+    never fails half way on a value it cannot pack. ``where(i)`` names item i."""
+    if len(items) > MAX_ITEMS:
+        raise PlanError(f"{len(items)} items, more than MAVLink's {MAX_ITEMS}")
+    for i, it in enumerate(items):
+        for name, hi in (("frame", 255), ("command", 65535), ("current", 255), ("autocontinue", 255)):
+            v = getattr(it, name)
+            if not 0 <= v <= hi:
+                raise PlanError(f"{where(i)}: {name} {v} is not in [0, {hi}]")
+        for name in ("param1", "param2", "param3", "param4", "z"):
+            v = getattr(it, name)
+            if math.isfinite(v) and abs(v) > _FLOAT32_MAX:
+                raise PlanError(f"{where(i)}: {name} {v} is too large for a 32-bit float")
+    return items
+
+
 def from_qgc_plan(doc: dict) -> list[MissionItem]:
     """Items of a QGroundControl .plan document (its ``mission.items``)."""
     if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
@@ -138,7 +161,7 @@ def from_qgc_plan(doc: dict) -> list[MissionItem]:
                                x=_e7(p[4], 90.0, f"{where}.params.4 (latitude)"),
                                y=_e7(p[5], 180.0, f"{where}.params.5 (longitude)"),
                                z=p[6], autocontinue=int(bool(it.get("autoContinue", True)))))
-    return out
+    return _check_wire(out, lambda i: f"mission.items.{i}")
 
 
 def _coord(v, where: str) -> float:
@@ -230,7 +253,7 @@ def fence_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
                                FRAME_GLOBAL_RELATIVE_ALT, alt))
     elif ret is not None and not isinstance(ret, list):
         raise PlanError("geoFence.breachReturn: must be [latitude, longitude, altitude]")
-    return out
+    return _check_wire(out, lambda i: f"geoFence item {i}")
 
 
 def rally_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
@@ -248,7 +271,7 @@ def rally_from_qgc_plan(doc: dict) -> list[MissionItem] | None:
         x, y = _latlon(pt, where)
         alt = _coord(pt[2], f"{where}.2 (altitude)") if len(pt) > 2 else 0.0
         out.append(_qgc_item(i, mavlink.MAV_CMD_NAV_RALLY_POINT, 0.0, x, y, FRAME_GLOBAL_RELATIVE_ALT, alt))
-    return out
+    return _check_wire(out, lambda i: f"rallyPoints.points.{i}")
 
 
 @dataclass(frozen=True)
@@ -282,7 +305,7 @@ def from_wpl(text: str) -> list[MissionItem]:
         out.append(MissionItem(seq=seq, frame=frame, command=cmd, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
                                x=_e7(p[4], 90.0, f"line {n}: latitude"), y=_e7(p[5], 180.0, f"line {n}: longitude"),
                                z=p[6], autocontinue=auto, current=cur))
-    return out
+    return _check_wire(out, lambda i: f"line {i + 2}")
 
 
 def load(path: str | Path) -> list[MissionItem]:
@@ -292,7 +315,10 @@ def load(path: str | Path) -> list[MissionItem]:
 
 def load_plan(path: str | Path) -> PlanFile:
     """A .plan (JSON: mission, geofence, rally points) or WPL file (a mission), by its content."""
-    text = Path(path).read_text()
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:  # a binary file (OSError, e.g. a missing file, is the caller's)
+        raise PlanError(f"{path}: not a text file: {exc}") from None
     if text.lstrip().startswith("{"):
         try:
             doc = json.loads(text)

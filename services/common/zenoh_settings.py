@@ -21,8 +21,9 @@ from pathlib import Path
 import zenoh
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+$")
-_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\[\]:/]+):(\d{1,5})$")  # HOST:PORT, IPv6 in brackets
+# whole string only (fullmatch: "$" would let a trailing newline through, which Zenoh refuses at open)
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|unixsock-stream|ws)/.+")
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\[\]:/\s]+):(\d{1,5})")  # HOST:PORT, IPv6 in brackets
 MODES = ("client", "peer", "router")
 MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses values beyond an i64 with a raw error
 
@@ -64,13 +65,13 @@ class SessionCancelled(RuntimeError):
 def endpoint_problem(endpoint: str) -> str | None:
     """What is wrong with a Zenoh endpoint (``tcp/HOST:PORT``, ``unixsock-stream/PATH``; a ``?`` or
     ``#`` suffix of options is allowed), or None."""
-    if not _ENDPOINT.match(endpoint):
+    if not _ENDPOINT.fullmatch(endpoint):
         return "is not like tcp/HOST:PORT"
     proto, _, address = endpoint.partition("/")
     address = re.split(r"[?#]", address, maxsplit=1)[0]
     if proto == "unixsock-stream":
         return None if address else "has no socket path"
-    m = _HOST_PORT.match(address)
+    m = _HOST_PORT.fullmatch(address)
     if m is None:
         return "is not like tcp/HOST:PORT"
     if not 0 <= int(m.group(2)) <= 65535:
@@ -121,6 +122,9 @@ class ZenohSettings:
                 why = endpoint_problem(e)
                 if why is not None:
                     raise SettingsError(f"zenoh.{name}: endpoint {e!r} {why}")
+            dup = next((e for i, e in enumerate(eps) if e in eps[:i]), None)
+            if dup is not None:  # a second listener on it fails at open ("Address already in use")
+                raise SettingsError(f"zenoh.{name}: endpoint {dup!r} is listed twice")
         if self.mode == "client" and not self.connect:
             raise SettingsError("zenoh.connect: a client needs at least one endpoint to connect to")
         if self.mode == "router" and not self.listen:
@@ -150,10 +154,13 @@ class ZenohSettings:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "ZenohSettings":
-        text = Path(path).read_text()
+        try:
+            text = Path(path).read_text()
+        except (OSError, UnicodeDecodeError) as exc:  # missing, a directory, unreadable, not text
+            raise SettingsError(f"zenoh config {path}: cannot read: {exc}") from None
         try:
             data = json.loads(text)
-        except json.JSONDecodeError as exc:
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer of > 4300 digits, deep nesting
             raise SettingsError(f"{path}: not JSON: {exc}") from None
         return cls.from_dict(data.get("zenoh", data) if isinstance(data, dict) else data)
 

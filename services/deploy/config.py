@@ -203,7 +203,7 @@ class LaunchConfig:
     def from_file(cls, path: str | Path) -> "LaunchConfig":
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:  # also not text, a > 4300-digit integer, deep nesting
             raise ConfigError(f"{path}: {exc}") from None
         return cls.from_dict(data)
 

@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
+from pathlib import Path
 
 from services.common import keys, plan, runtime
 from services.common.mavclient import ZenohMavClient
@@ -91,6 +93,12 @@ def main(argv: list[str]) -> int:
             parser.error("download takes one list: --type mission, fence or rally")
         if args.action in ("upload", "start") and args.type != "mission":
             parser.error(f"--type is for download and clear, not {args.action}")
+        if not 0.0 <= args.wait_s < math.inf:  # NaN: the retry loop's deadline never passes
+            parser.error(f"--wait-s: {args.wait_s} is not a number of seconds >= 0")
+        if args.action == "download" and args.out:
+            out = Path(args.out)
+            if out.is_dir() or not out.parent.is_dir():
+                raise OSError(f"--out {args.out}: not a file in an existing directory")
     except (SettingsError, keys.KeyError_, plan.PlanError, OSError) as exc:
         print(f"skylane mission: {exc}", file=sys.stderr)
         return 2
@@ -119,8 +127,12 @@ def main(argv: list[str]) -> int:
                     return 1
                 text = plan.to_wpl(got)
                 if args.out:
-                    with open(args.out, "w") as f:
-                        f.write(text)
+                    try:
+                        with open(args.out, "w") as f:
+                            f.write(text)
+                    except OSError as exc:
+                        print(f"skylane mission: --out {args.out}: {exc}", file=sys.stderr)
+                        return 2
                 else:
                     sys.stdout.write(text)
                 return 0

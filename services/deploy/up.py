@@ -79,14 +79,18 @@ def main(argv: list[str]) -> int:
         cfg = build_config(args)  # first: a bad --log-level is a ConfigError, not a logging traceback
         runtime.setup_logging(args.log_level)
         world = ensure_world(cfg) if "physics" in cfg.services else (cfg.world or "")
+        if "control" in cfg.services:
+            ensure_api_token(Path(cfg.work_dir))
+        zenoh_file = write_zenoh_file(cfg)
     except (ConfigError, LaunchError) as exc:
         print(f"skylane up: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # work_dir cannot be created or written (world, api-token, zenoh settings)
+        print(f"skylane up: cannot write the work directory: {exc}", file=sys.stderr)
+        return 2
     log_dir = Path(cfg.work_dir) / "logs"
-    if "control" in cfg.services:
-        ensure_api_token(Path(cfg.work_dir))
     stop = runtime.shutdown_event()
-    launcher = Launcher(cfg, plan(cfg, world, zenoh_file=write_zenoh_file(cfg)), log_dir, cancel=stop)
+    launcher = Launcher(cfg, plan(cfg, world, zenoh_file=zenoh_file), log_dir, cancel=stop)
     try:
         launcher.start()
     except LaunchCancelled as exc:  # SIGINT/SIGTERM while starting: start() stopped what it had started
