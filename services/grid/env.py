@@ -9,7 +9,9 @@ Coordinates are ``(row, col)`` with row 0 at the top: ``up`` is row - 1, ``left`
 Rules decided here (the paper leaves them open; see docs/GRID.md):
 - A collision is a move into an obstacle or off the grid, two active drones ending the step
   in the same cell (this includes moving into a drone that stays), or two active drones
-  swapping cells. A drone that collides does not move, gets the collision reward and stops.
+  swapping cells. A drone that collides does not move, gets the collision reward and stops;
+  so a drone following it into its cell ends the step in the cell of a drone that stayed and
+  collides too (this cascades along a chain of followers).
 - A drone that reaches its goal gets the goal reward and stops. Stopped drones (arrived or
   collided) leave the airspace: they no longer block or collide with anyone.
 - An action code outside 0..4 is an "invalid move": it is executed as ``stay`` and costs the
@@ -257,6 +259,16 @@ def step_rules(
         (new_id[:, :, None] == old_id[:, None, :]) & (old_id[:, :, None] == new_id[:, None, :]) & pair
     ).any(-1)
     collided = wall | vertex | swap
+    # A colliding drone does not move, so a drone that follows it into its cell ends the step
+    # in the same cell as a drone that stayed: that is a collision too (for both), and the
+    # follower then does not move either, which can cascade along a chain of followers.
+    for _ in range(N_DRONES):
+        end_id = np.where(collided, old_id, new_id)
+        clash = ((end_id[:, :, None] == end_id[:, None, :]) & pair).any(-1)
+        if not (clash & ~collided).any():
+            break
+        vertex |= clash
+        collided |= clash
 
     moves = was_active & ~collided
     d_old = goal_distance(old)

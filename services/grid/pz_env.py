@@ -33,7 +33,9 @@ class GridParallelEnv(ParallelEnv):
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
-        return spaces.Box(-1.0, E.MAX_STEPS / E.TRAVEL_NORM, shape=(E.OBS_DIM,), dtype=np.float32)
+        # cumulative travel / TRAVEL_NORM grows by at most 1 / TRAVEL_NORM per step of this env
+        high = max(self.max_steps, E.MAX_STEPS) / E.TRAVEL_NORM
+        return spaces.Box(-1.0, high, shape=(E.OBS_DIM,), dtype=np.float32)
 
     @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Discrete:

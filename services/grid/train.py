@@ -73,6 +73,18 @@ class Args:
     valid_episodes: int = _h(200, "validation layouts (VALID_STREAM, 20 obstacles)")
     log_every_seconds: float = _h(30.0, "log a summary line this often")
 
+    def validate(self) -> None:
+        """Refuse settings the loop cannot run: a zero divisor, or a replay that never fills."""
+        if self.arch not in ARCHS:
+            raise ValueError(f"unknown arch {self.arch!r}; choose from {ARCHS}")
+        for name in ("num_envs", "max_steps", "buffer_size", "batch_size", "train_every",
+                     "target_sync_episodes", "n_step", "valid_episodes", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.learning_starts > self.buffer_size:
+            raise ValueError(f"--learning-starts ({self.learning_starts}) exceeds --buffer-size "
+                             f"({self.buffer_size}): the replay never fills enough to learn")
+
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.arch}_{'extra' if self.extra_obs else 'paper'}obs_s{self.seed}"
 
@@ -125,8 +137,7 @@ def plot_curves(csv_path: Path, png_path: Path, title: str) -> None:
 
 
 def train(args: Args, progress: bool = True) -> dict:
-    if args.arch not in ARCHS:
-        raise ValueError(f"unknown arch {args.arch!r}; choose from {ARCHS}")
+    args.validate()
     run_name = args.resolved_run_name()
     run_dir = Path(args.out_dir) / run_name
     run_dir.mkdir(parents=True, exist_ok=True)

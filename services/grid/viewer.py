@@ -144,7 +144,9 @@ def view_episode(checkpoint: str | None, seed: int = 0, index: int = 0, headless
             episode = finished[0]
     if gif:
         Path(gif).parent.mkdir(parents=True, exist_ok=True)
-        imageio.mimsave(gif, frames, duration=1.0 / fps, loop=0)
+        # imageio >= 2.28 writes GIFs with the pillow plugin, whose duration is in milliseconds
+        # (1.0 / fps there is a fraction of a millisecond, stored as 0: the --fps was ignored)
+        imageio.mimsave(gif, frames, duration=1000.0 / fps, loop=0)
         log.info("wrote %s (%d frames)", gif, len(frames))
     pygame.display.quit()
     return ViewResult(episode.steps, episode.success_rate, episode.collisions, len(frames))

@@ -35,3 +35,16 @@ def test_eval_writes_table_and_json(tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["seed"] == 9 and [r["episodes"] for r in data["results"]] == [4, 4, 4]
     assert data["results"][0]["success_all"] == 1.0
+
+
+def test_train_refuses_settings_that_crash_or_never_learn(capsys, tmp_path):
+    base = ["train", "--out-dir", str(tmp_path), "--max-episodes", "1", "--no-progress"]
+    # the replay holds at most 1000 transitions, so 5000 are never stored: zero updates, exit 0
+    assert main(base + ["--buffer-size", "1000", "--batch-size", "32"]) == 2
+    assert "--learning-starts (5000) exceeds --buffer-size (1000)" in capsys.readouterr().err
+    # zero divisors used to end in a ZeroDivisionError traceback
+    assert main(base + ["--target-sync-episodes", "0"]) == 2
+    assert "--target-sync-episodes must be at least 1" in capsys.readouterr().err
+    assert main(base + ["--train-every", "0"]) == 2
+    assert "--train-every must be at least 1" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before any artefact is written

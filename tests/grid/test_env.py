@@ -214,3 +214,23 @@ def test_action_features():
     assert f1[:, 2].tolist() == [0, 0, 1, 0, 0]  # occupied
     f0 = E.observe(state)[0, 0][E.SLICE_ACTIONS].reshape(E.N_ACTIONS, E.ACTION_FEATS)
     assert f0[E.STAY, 4] == 0 and f0[E.RIGHT, 2] == 1
+
+
+def test_following_a_drone_that_hits_an_obstacle_is_a_collision():
+    # drone 1 tries to enter an obstacle and stays; drone 0 follows it into its cell
+    state = make_state([(5, 5), (5, 6), (19, 0), (19, 19)], obstacles=[(5, 7)])
+    out = step(state, [R, R, S, S])
+    assert out.wall[0, 1] and out.collided[0, :2].all() and out.vertex[0, 0]
+    assert tuple(state.pos[0, 0]) == (5, 5) and tuple(state.pos[0, 1]) == (5, 6)
+    assert out.rewards[0, 0] == E.RewardConfig().collision
+    assert not state.active[0, :2].any() and state.active[0, 2:].all()
+
+
+def test_following_a_drone_that_collides_cascades_along_the_chain():
+    # drones 1 and 2 both enter (5, 7); drone 0 follows drone 1, drone 3 follows drone 0
+    state = make_state([(5, 5), (5, 6), (5, 8), (5, 4)])
+    out = step(state, [R, R, L, R])
+    assert out.collided[0].all()
+    assert state.pos[0].tolist() == [[5, 5], [5, 6], [5, 8], [5, 4]]
+    # no two drones ever share a cell after a step
+    assert len({tuple(p) for p in state.pos[0].tolist()}) == 4

@@ -27,3 +27,16 @@ def test_view_planner_episode_to_gif(tmp_path):
     gif = tmp_path / "ep.gif"
     res = view_episode(None, seed=0, index=1, headless=True, gif=str(gif))
     assert gif.stat().st_size > 0 and res.frames == res.steps + 1 and res.success_rate == 1.0
+
+
+def test_gif_frame_duration_follows_fps(tmp_path):
+    from PIL import Image
+
+    gif = tmp_path / "ep.gif"
+    view_episode(None, seed=0, index=1, headless=True, gif=str(gif), fps=4)
+    with Image.open(gif) as im:
+        durations = []
+        for k in range(1, min(im.n_frames, 4)):  # frame 0 may carry no duration field
+            im.seek(k)
+            durations.append(im.info.get("duration"))
+    assert durations and all(d == 250 for d in durations)
