@@ -40,6 +40,16 @@ class Message:
         return None
 
 
+def run_and_uav_problem(run_id: str, uav_id: int) -> str | None:
+    """Why ``run_id`` is not a run id or ``uav_id`` not a vehicle id (keys' rules), or None."""
+    try:
+        keys.check_chunk(run_id, "run_id")
+        keys.check_uav_id(uav_id)
+    except keys.KeyError_ as exc:
+        return str(exc)
+    return None
+
+
 def sim_time_problem(t_s) -> str | None:
     """Why ``t_s`` is not a sim time (a finite number >= 0; None stands for NaN in a plain form)."""
     if t_s is None or not 0.0 <= t_s < math.inf:  # NaN fails the comparison
@@ -263,11 +273,8 @@ class VehicleFence(Message):
     not_applied_seqs: list[int] = field(default_factory=list)
 
     def check(self) -> str | None:
-        try:
-            keys.check_chunk(self.run_id, "run_id")
-            keys.check_uav_id(self.uav_id)
-        except keys.KeyError_ as exc:
-            return str(exc)
+        if (why := run_and_uav_problem(self.run_id, self.uav_id)) is not None:
+            return why
         if len(self.shapes) > MAX_FENCE_SHAPES:
             return f"{len(self.shapes)} shapes, more than {MAX_FENCE_SHAPES}"
         return None
@@ -288,11 +295,8 @@ class SetpointTrace(Message):
     vel_ned_mps: Vec3
 
     def check(self) -> str | None:
-        try:
-            keys.check_chunk(self.run_id, "run_id")
-            keys.check_uav_id(self.uav_id)
-        except keys.KeyError_ as exc:
-            return str(exc)
+        if (why := run_and_uav_problem(self.run_id, self.uav_id)) is not None:
+            return why
         if self.t_applied_mono_ns < 0 or self.setpoints_applied < 0:
             return "t_applied_mono_ns and setpoints_applied must be >= 0"
         return None
