@@ -23,6 +23,9 @@ from services.recorder.writer import TOTAL_FIELDS, McapRecording, RecordingFaile
 log = logging.getLogger("skylane.recorder")
 
 DEFAULT_QUEUE_MESSAGES = 200_000
+# Payload bytes the queue may hold: a message bound alone lets a burst of large payloads (up to
+# codec.MAX_PAYLOAD_BYTES each, or more on a raw key) take gigabytes before anything is dropped.
+DEFAULT_QUEUE_BYTES = 512 * 1024 * 1024
 # The writer is woken when this many messages wait, else it looks every WRITER_PERIOD_S: one wake-up
 # (a context switch) per batch instead of one per message at the nominal 2 kHz of a 3-drone run.
 WAKE_BATCH = 256
@@ -50,12 +53,13 @@ class Sink:
                 tracker = self._seq[key] = SeqTracker() if spec_for_key(key).kind == "mavlink" else None
             if tracker is not None:
                 tracker.feed(payload)
-            if len(p._queue) >= p.max_messages:
+            if len(p._queue) >= p.max_messages or p._queued_bytes + len(payload) > p.max_bytes:
                 self.dropped[key] = self.dropped.get(key, 0) + 1
                 p.dropped_total += 1
                 return False
             queue = p._queue
             queue.append((self, key, payload, log_time_ns))
+            p._queued_bytes += len(payload)
             if p._writer_waiting and len(queue) >= p.wake_batch:
                 p._cond.notify()
         return True
@@ -79,10 +83,14 @@ class Pipeline:
     """The queue and the writer thread. ``open_recording(run_id, scenario_json)`` makes a recording."""
 
     def __init__(self, open_recording: OpenFn, max_messages: int = DEFAULT_QUEUE_MESSAGES,
-                 flush_period_s: float = FLUSH_PERIOD_S):
+                 flush_period_s: float = FLUSH_PERIOD_S, max_bytes: int = DEFAULT_QUEUE_BYTES):
         if not isinstance(max_messages, int) or max_messages < 1:
             raise ValueError(f"queue_messages: {max_messages!r} must be an integer >= 1")
+        if not isinstance(max_bytes, int) or max_bytes < 1:
+            raise ValueError(f"queue_bytes: {max_bytes!r} must be an integer >= 1")
         self.max_messages = max_messages
+        self.max_bytes = max_bytes
+        self._queued_bytes = 0  # payload bytes in the queue (the batch being written is held apart)
         self.wake_batch = min(WAKE_BATCH, max(1, max_messages // 4))  # a small queue must not fill up first
         self._open = open_recording
         self._cond = threading.Condition()
@@ -153,10 +161,13 @@ class Pipeline:
             gaps = sink.seq_gaps() if sink else {}
         table = count_table(dict(rec.counts) if rec else {}, received, dropped, gaps) if (rec or sink) else {}
         totals = {name: sum(row.get(name, 0) for row in table.values()) for name in TOTAL_FIELDS}
-        state = "idle" if rec is None else "failed" if rec.failed else "recording"
+        if rec is None:
+            state = "failed" if sink is not None else "idle"  # a sink without a file: it could not be opened
+        else:
+            state = "failed" if rec.failed else "recording"
         return RecorderStatus(
             state=state, queue_depth=depth, queue_max=self.max_messages, lost_total=self.lost_total,
-            run_id=rec.run_id if rec else "", file=str(rec.part_path) if rec else "", totals=totals,
+            run_id=rec.run_id if rec else sink.run_id if sink else "", file=str(rec.part_path) if rec else "", totals=totals,
             channels=table, dropped_total=self.dropped_total, late_total=self.late_total,
             errors=list(self.errors[-5:]),
             closed_files=[RecordedFile(c.run_id, c.path) for c in self.closed_files[-20:]])
@@ -174,6 +185,7 @@ class Pipeline:
                         self._cond.wait(WRITER_PERIOD_S)
                 self._writer_waiting = False
                 batch, self._queue = self._queue, collections.deque()
+                self._queued_bytes = 0
             for item in batch:
                 if item[0] == "stop":
                     with self._cond:
@@ -210,10 +222,10 @@ class Pipeline:
         head = item[0]
         if isinstance(head, Sink):
             sink, key, payload, t_ns = item
-            if sink is not self._current_sink or self._current is None:
+            if sink is not self._current_sink:
                 self.late_total += 1
                 return
-            if self._current.failed:
+            if self._current is None or self._current.failed:  # None: its file could not be opened
                 self.lost_total += 1
                 return
             self._current.write(key, payload, t_ns)
@@ -221,7 +233,13 @@ class Pipeline:
         elif head == "open":
             self._close_current()
             sink, scenario_json = item[1], item[2]
-            rec = self._open(sink.run_id, scenario_json)
+            try:
+                rec = self._open(sink.run_id, scenario_json)
+            except Exception as exc:  # directory gone, disk full, permissions: the run is failed, not idle
+                with self._cond:
+                    self._current, self._current_sink = None, sink
+                self._error(f"recording of run {sink.run_id} could not be opened: {type(exc).__name__}: {exc}")
+                return
             with self._cond:
                 self._current, self._current_sink = rec, sink
             log.info("recording run %s to %s", sink.run_id, rec.part_path)
@@ -235,6 +253,9 @@ class Pipeline:
     def _close_current(self) -> None:
         rec, sink = self._current, self._current_sink
         if rec is None:
+            if sink is not None:  # its file could not be opened: nothing to close
+                with self._cond:
+                    self._current_sink = None
             return
         with self._cond:
             received = dict(sink.received) if sink else {}

@@ -170,8 +170,13 @@ async def telemetry(ws: WebSocket, run_id: str, bus: BusDep) -> None:
 
     try:  # subscribed before the view is read, so a run that ends in between still closes the socket
         unsubscribe = bus.subscribe_telemetry(run_id, lambda frame: loop.call_soon_threadsafe(put, frame))
-        view = bus.run_view(run_id, with_metrics=False)
     except core.UnknownRun:
+        await ws.close(code=4404, reason=f"no run {run_id!r}")
+        return
+    try:
+        view = bus.run_view(run_id, with_metrics=False)
+    except core.UnknownRun:  # trimmed from the book in between: the listener must not stay behind
+        unsubscribe()
         await ws.close(code=4404, reason=f"no run {run_id!r}")
         return
     receiver = asyncio.ensure_future(_drain(ws))
