@@ -13,7 +13,8 @@ https://mavlink.io/en/services/mission.html
   applies them (``Autopilot.set_fence``). Rally points (MAV_MISSION_TYPE_RALLY, ``rally.check_item``)
   the same way, at most ``rally.MAX_RALLY_ITEMS``: RTL goes to the closest of home and them.
 * The last item sent again after the upload ended (our MISSION_ACK was lost) is answered with the ACK
-  again. Items from anyone but the uploading partner are ignored (PX4 answers them with an error).
+  again. Items from anyone but the uploading partner are ignored (PX4 answers them with an error); a
+  MISSION_COUNT from another partner is refused with MAV_MISSION_ERROR, as PX4: the upload goes on.
 """
 
 from __future__ import annotations
@@ -140,6 +141,11 @@ class MissionLink:
             else:
                 self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out, f"mission type {mtype} not supported")
             return
+        if self.upload is not None and partner != self.upload.partner:
+            # another ground station's upload is going on: it goes on, this one is refused (as PX4)
+            self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,
+                      f"{_what(self.upload.mission_type)} upload of another ground station in progress")
+            return
         if self.upload is not None and self.upload.mission_type != mtype:
             # one transfer at a time: the running upload of the other list goes on (PX4 answers busy too)
             self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,
@@ -218,11 +224,14 @@ class MissionLink:
 
     def on_ack(self, m, out: list) -> None:
         """A MISSION_ACK from the partner during an upload: UNSUPPORTED to MISSION_REQUEST_INT means a
-        ground station without MISSION_ITEM_INT (ask with MISSION_REQUEST); anything else cancels it.
+        ground station without MISSION_ITEM_INT (ask with MISSION_REQUEST); another error cancels it. An ACK
+        of another list's type, or ACCEPTED (the end of a download going on at the same time), is no part of it.
         Outside an upload it ends a download: nothing to do."""
         u = self.upload
         if u is None or self._partner(m) != u.partner:
             return
+        if getattr(m, "mission_type", TYPE_MISSION) != u.mission_type or m.type == mavlink.MAV_MISSION_ACCEPTED:
+            return  # the end of a download (of another list), not about this upload (PX4 ignores it too)
         if m.type == mavlink.MAV_MISSION_UNSUPPORTED and u.int_items:
             u.int_items = False
             self._request(out)
@@ -278,6 +287,11 @@ class MissionLink:
         partner = self._partner(m)
         if mtype not in LISTS and mtype != TYPE_ALL:
             self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mtype, out, f"mission type {mtype} not supported")
+            return
+        if self.upload is not None and partner != self.upload.partner:
+            # another ground station's upload is going on: not ended under it (PX4 ignores the clear, busy)
+            self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,
+                      f"{_what(self.upload.mission_type)} upload of another ground station in progress: clear refused")
             return
         if self.upload is not None and mtype not in (self.upload.mission_type, TYPE_ALL):
             self._ack(partner, mavlink.MAV_MISSION_ERROR, mtype, out,

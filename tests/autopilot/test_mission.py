@@ -810,3 +810,46 @@ def test_an_item_with_autocontinue_0_is_reported_reached_and_held_until_the_miss
     assert lp.run(30, lambda l: l.ap.mission.complete)
     lp.run(3.0)
     assert math.dist(lp.quad.pos[:2], (10.0, 10.0)) < 0.6
+
+
+def test_a_download_ended_by_its_ack_during_an_upload_of_another_list_does_not_cancel_the_upload(rig):
+    items = [item_at(rig, 0, 5.0, 5.0, 5.0), item_at(rig, 1, 10.0, 5.0, 5.0)]
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2))
+    rig.send(mav_item(items[0]))
+    # meanwhile the ground station downloads the rally points and ends that with MISSION_ACK ACCEPTED
+    rig.send(mavlink.MAVLink_mission_request_list_message(1, 1, mavlink.MAV_MISSION_TYPE_RALLY))
+    rig.send(mavlink.MAVLink_mission_ack_message(1, 1, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_RALLY))
+    rig.send(mavlink.MAVLink_mission_ack_message(1, 1, mavlink.MAV_MISSION_ERROR, mavlink.MAV_MISSION_TYPE_FENCE))
+    assert rig.mi.missions.upload is not None
+    out = rig.send(mav_item(items[1]))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in items]
+
+
+def test_a_mission_count_from_another_ground_station_during_an_upload_is_refused_and_the_upload_goes_on(rig):
+    items = [item_at(rig, 0, 5.0, 5.0, 5.0), item_at(rig, 1, 10.0, 5.0, 5.0)]
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2))
+    rig.send(mav_item(items[0]))
+    other = mavdefs.MavEndpoint(254, 190)
+    out = other.parse(b"".join(rig.mi.handle_mavlink(other.pack(mavlink.MAVLink_mission_count_message(1, 1, 1)))))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ERROR]
+    assert not _types(out, "MISSION_REQUEST_INT")
+    out = rig.send(mav_item(items[1]))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in items]
+
+
+def test_a_clear_all_from_another_ground_station_during_an_upload_is_refused_and_the_upload_goes_on(rig):
+    old = [item_at(rig, 0, 1.0, 1.0, 5.0)]
+    upload(rig, old)
+    items = [item_at(rig, 0, 5.0, 5.0, 5.0), item_at(rig, 1, 10.0, 5.0, 5.0)]
+    rig.send(mavlink.MAVLink_mission_count_message(1, 1, 2))
+    rig.send(mav_item(items[0]))
+    other = mavdefs.MavEndpoint(254, 190)
+    out = other.parse(b"".join(rig.mi.handle_mavlink(
+        other.pack(mavlink.MAVLink_mission_clear_all_message(1, 1, mavlink.MAV_MISSION_TYPE_ALL)))))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ERROR]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in old] and rig.mi.missions.upload is not None
+    out = rig.send(mav_item(items[1]))
+    assert [a.type for a in _types(out, "MISSION_ACK")] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert [key(i) for i in rig.ap.mission.items] == [key(i) for i in items]
