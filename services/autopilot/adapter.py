@@ -301,12 +301,10 @@ class AutopilotAdapter:
         if out:
             self._broadcast(out, origin)
         if trace is not None:  # after the echo: the trace costs the client's round trip nothing
-            pub = self._trace_pub
-            if pub is not None:
-                try:
-                    pub.put(codec.encode(trace))
-                except Exception as exc:  # rebinding or closing
-                    log.debug("setpoint trace put failed: %s", exc)
+            try:
+                self._trace_pub.put(codec.encode(trace))
+            except Exception as exc:  # rebinding or closing
+                log.debug("setpoint trace put failed: %s", exc)
         if fence_changed:
             self._publish_fence()
 

@@ -70,6 +70,13 @@ def _run(send, samples: int, rate_hz: float, echoes: dict, traces: dict, cond: t
     return rtts, one_way
 
 
+def _summary(xs: list[float], prefix: str) -> dict[str, float]:
+    """p50, p99, mean and max of ``xs`` (ms), NaN when empty, as ``<prefix>p50_ms`` etc."""
+    nan = float("nan")
+    return {f"{prefix}p50_ms": percentile(xs, 50), f"{prefix}p99_ms": percentile(xs, 99),
+            f"{prefix}mean_ms": sum(xs) / len(xs) if xs else nan, f"{prefix}max_ms": max(xs, default=nan)}
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="skylane bench latency", description=__doc__)
     p.add_argument("--samples", type=int, default=1000)
@@ -159,12 +166,7 @@ def main(argv: list[str]) -> int:
     rows, out = [], {"bench": "latency", "samples": args.samples, "rate_hz": args.rate_hz, "results": {},
                      "bad_traces": bad_traces[0]}
     for name, (rtts, one_way) in results.items():
-        stats = {"received": len(rtts), "p50_ms": percentile(rtts, 50), "p99_ms": percentile(rtts, 99),
-                 "mean_ms": sum(rtts) / len(rtts) if rtts else float("nan"), "max_ms": max(rtts, default=float("nan")),
-                 "applied": len(one_way), "one_way_p50_ms": percentile(one_way, 50),
-                 "one_way_p99_ms": percentile(one_way, 99),
-                 "one_way_mean_ms": sum(one_way) / len(one_way) if one_way else float("nan"),
-                 "one_way_max_ms": max(one_way, default=float("nan"))}
+        stats = {"received": len(rtts), **_summary(rtts, ""), "applied": len(one_way), **_summary(one_way, "one_way_")}
         out["results"][name] = stats
         rows.append([name, f"{stats['applied']}/{args.samples}", f"{stats['one_way_p50_ms']:.3f}",
                      f"{stats['one_way_p99_ms']:.3f}", f"{stats['one_way_max_ms']:.3f}",

@@ -4,7 +4,7 @@ Validated with pydantic; an invalid scenario raises ``ScenarioError`` whose mess
 field at fault (``drones.1.waypoints_enu_m.0``). Positions are world ENU metres.
 A drone flies at most ``MAX_WAYPOINTS`` waypoints (1000); seeds are integers in [0, 2**64 - 1]
 (what msgpack carries to physics). Drones start on the ground (z = 0), inside the geofence, at
-least ``MIN_START_SEPARATION_M`` apart; only the 'scripted' controller exists for now.
+least ``vehicle.MIN_START_SEPARATION_M`` apart; only the 'scripted' controller exists for now.
 ``parse_scenario`` (and so ``load_scenario``) also checks that the building grid fits inside the
 geofence (physics' rule, services.physics.world): ``world_error``.
 Built-in scenarios live in ``services/deploy/scenarios/<name>.yaml``.
@@ -22,6 +22,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from services.common import vehicle
+from services.physics import world as world_mod  # pure (no pybullet): the generator's own footprint rule
 from services.common.keys import MAX_DRONES, MAX_SEED
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
@@ -29,11 +30,6 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
 Vec3 = tuple[float, float, float]
 
 MAX_WAYPOINTS = 1000  # per drone; the whole scenario must also fit in one RunAnnounce (codec.MAX_PAYLOAD_BYTES)
-START_Z_TOLERANCE_M = vehicle.START_Z_TOLERANCE_M  # where a vehicle may start: see services.common.vehicle
-MIN_START_SEPARATION_M = vehicle.MIN_START_SEPARATION_M
-# The building footprint side of the generated world (services.physics.world.WorldParams.building_size_m);
-# a scenario cannot change it.
-BUILDING_SIZE_M = 15.0
 # The controllers the policy service can build (services.policy.fleet.build_controller).
 AVAILABLE_CONTROLLERS = ("scripted",)
 
@@ -53,13 +49,6 @@ class _Strict(BaseModel):
 def _finite(v: Vec3) -> Vec3:
     if not all(math.isfinite(c) for c in v):
         raise ValueError("coordinates must be finite numbers")
-    return v
-
-
-def _on_ground(v: Vec3) -> Vec3:
-    _finite(v)
-    if abs(v[2]) > START_Z_TOLERANCE_M:
-        raise ValueError(f"a drone starts on the ground: z must be 0 (within {START_Z_TOLERANCE_M:g} m), got {v[2]:g}")
     return v
 
 
@@ -100,7 +89,7 @@ class DroneSpec(_Strict):
     speed_mps: float = Field(5.0, gt=0, le=15.0, description="cruise ground speed")
     acceptance_radius_m: float = Field(2.0, gt=0, le=20.0)
 
-    _chk_start = field_validator("start_enu_m")(lambda cls, v: _on_ground(v))
+    _chk_start = field_validator("start_enu_m")(lambda cls, v: _finite(v))
 
     @field_validator("waypoints_enu_m")
     @classmethod
@@ -147,13 +136,8 @@ class Scenario(_Strict):
                 if abs(w[0]) > self.geofence_xy_m or abs(w[1]) > self.geofence_xy_m or w[2] > self.ceiling_m:
                     where = "start_enu_m" if j == 0 else f"waypoints_enu_m.{j - 1}"
                     raise ValueError(f"drones.{i}.{where}: {list(w)} is outside the geofence")
-        starts = [d.start_enu_m for d in self.drones]
-        for j, b in enumerate(starts):
-            for i, a in enumerate(starts[:j]):
-                gap = math.dist(a, b)
-                if gap < MIN_START_SEPARATION_M:
-                    raise ValueError(f"drones.{j}.start_enu_m: {gap:.2f} m from the start of drone {i}; starts must be "
-                                     f"at least {MIN_START_SEPARATION_M:g} m apart")
+        if (bad := vehicle.start_problem([d.start_enu_m for d in self.drones])) is not None:
+            raise ValueError(f"drones.{bad[0]}.start_enu_m: {bad[1]}")
         if self.controller == "policy" and not self.policy_checkpoint:
             raise ValueError("policy_checkpoint: required when controller is 'policy'")
         if self.controller not in AVAILABLE_CONTROLLERS:
@@ -170,7 +154,7 @@ def world_error(sc: Scenario) -> str | None:
     (services.physics.world.WorldParams.validate), randomized world or not (the randomization
     changes heights, trees and wind, never the footprints): every building inside the geofence."""
     w = sc.world
-    half = max(w.cols - 1, w.rows - 1) * w.spacing_m / 2 + BUILDING_SIZE_M / 2
+    half = world_mod.WorldParams(rows=w.rows, cols=w.cols, spacing_m=w.spacing_m).half_extent_m()
     if half > sc.geofence_xy_m:
         return (f"{w.cols} x {w.rows} buildings {w.spacing_m:g} m apart reach {half:g} m from the centre, outside "
                 f"the {sc.geofence_xy_m:g} m geofence_xy_m (fewer rows or cols, a smaller spacing_m, "

@@ -65,3 +65,19 @@ def allocation_matrix() -> list[list[float]]:
         rows[2].append(x)
         rows[3].append(spin * YAW_MOMENT_M)
     return rows
+
+
+def start_problem(starts) -> tuple[int, str] | None:
+    """The first of ``starts`` (world ENU metres) a vehicle cannot start from, as (its index, why): off the
+    ground, or closer than MIN_START_SEPARATION_M to an earlier start; None if every one is fine. The one rule
+    of the scenario (services.common.scenario) and of physics (services.physics.runspec, which also knows the
+    obstacles)."""
+    for j, b in enumerate(starts):
+        if abs(b[2]) > START_Z_TOLERANCE_M:
+            return j, f"a drone starts on the ground: z must be 0 (within {START_Z_TOLERANCE_M:g} m), got {b[2]:g}"
+        for i, a in enumerate(starts[:j]):
+            gap = math.dist(a, b)
+            if gap < MIN_START_SEPARATION_M:
+                return j, (f"{gap:.2f} m from the start of drone {i}; starts must be at least "
+                           f"{MIN_START_SEPARATION_M:g} m apart")
+    return None

@@ -62,6 +62,14 @@ class SessionCancelled(RuntimeError):
     """``ZenohSettings.open`` was cancelled (a signal) before the session was open."""
 
 
+def tcp_host_port(endpoint: str) -> tuple[str, int] | None:
+    """(host without IPv6 brackets, port) of a well-formed ``tcp/HOST:PORT`` endpoint (options after ``?``/``#``
+    ignored), else None."""
+    proto, _, address = endpoint.partition("/")
+    m = _HOST_PORT.fullmatch(re.split(r"[?#]", address, maxsplit=1)[0]) if proto == "tcp" else None
+    return (m.group(1).strip("[]"), int(m.group(2))) if m else None
+
+
 def endpoint_problem(endpoint: str) -> str | None:
     """What is wrong with a Zenoh endpoint (``tcp/HOST:PORT``, ``unixsock-stream/PATH``; a ``?`` or
     ``#`` suffix of options is allowed), or None."""

@@ -101,11 +101,12 @@ def main(argv: list[str]) -> int:
     # uvicorn installs no signal handlers off the main thread: ours set `stop`, which stops it cleanly.
     thread = threading.Thread(target=server.run, name="uvicorn")
     thread.start()
-    announced = False
-    while thread.is_alive() and not stop.wait(0.05 if not announced else 0.2):
-        if server.started and not announced:  # bound and serving: only now say so
-            log.info("control plane on http://%s:%d (docs at /docs)", settings.host, settings.port)
-            announced = True
+    while thread.is_alive() and not server.started and not stop.wait(0.05):
+        pass
+    if server.started:  # bound and serving: only now say so
+        log.info("control plane on http://%s:%d (docs at /docs)", settings.host, settings.port)
+    while thread.is_alive() and not stop.wait(0.2):
+        pass
     server.should_exit = True
     thread.join()
     if not server.started and stop.is_set():

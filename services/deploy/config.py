@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from services.common.keys import DEFAULT_RUN, MAX_DRONES, check_chunk
 from services.common.scenario import MAX_SEED
-from services.common.zenoh_settings import DEFAULT_HUB, ZenohSettings, endpoint_problem
+from services.common.zenoh_settings import DEFAULT_HUB, ZenohSettings, endpoint_problem, tcp_host_port
 
 #: Services as gossiping peers: they find each other through the hub, then talk directly (one hop
 #: instead of two; the lockstep exchange is latency-bound). Measured in bench/zenoh_lockstep_ceiling.py.
@@ -139,11 +138,11 @@ class LaunchConfig:
         control plane being up)."""
         n_services = sum(1 for s in self.services if s != "autopilots") + \
             (len(self.ids_here()) if "autopilots" in self.services else 0)
-        peers = [b for b in map(_tcp_bind, self.zenoh_settings().listen) if b is not None and b[1] != 0]
+        peers = [b for b in map(tcp_host_port, self.zenoh_settings().listen) if b is not None and b[1] != 0]
         if peers and n_services > 1:
             raise ConfigError(f"zenoh.listen: fixed port {peers[0][1]}, but each of the {n_services} service "
                               "processes here listens with these settings; use port 0 (any free port)")
-        hub = [b for b in map(_tcp_bind, self.hub_listen) if b is not None and b[1] != 0]
+        hub = [b for b in map(tcp_host_port, self.hub_listen) if b is not None and b[1] != 0]
         for p in peers:
             for h in hub:
                 if _same_bind(p, h):
@@ -212,17 +211,6 @@ class LaunchConfig:
 
 
 _WILDCARD_HOSTS = ("0.0.0.0", "::", "")
-
-
-def _tcp_bind(endpoint: str) -> tuple[str, int] | None:
-    """(host, port) of a ``tcp/HOST:PORT`` endpoint (options after ``?``/``#`` ignored), else None."""
-    proto, _, address = endpoint.partition("/")
-    if proto != "tcp":
-        return None
-    host, sep, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
-    if not sep or not port.isdigit():
-        return None
-    return host.strip("[]"), int(port)
 
 
 def _same_bind(a: tuple[str, int], b: tuple[str, int]) -> bool:

@@ -6,7 +6,7 @@
 "seed": int}`` and raises ``SpecError`` naming the field at fault. ``wind_mps`` overrides the
 world's wind unless the world is randomized (then the randomized wind is used). Given starts must
 be on the ground, inside the geofence, clear of every building, tree and pedestrian footprint, and
-``MIN_START_SEPARATION_M`` apart (the scenario's rules, plus the obstacles only physics knows).
+``vehicle.MIN_START_SEPARATION_M`` apart (the scenario's rules, plus the obstacles only physics knows).
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ from services.common import keys, vehicle
 from . import world as world_mod
 
 CLOCKS = ("lockstep", "realtime")
-START_Z_TOLERANCE_M = vehicle.START_Z_TOLERANCE_M  # the scenario's start rules (services.common.vehicle)
-MIN_START_SEPARATION_M = vehicle.MIN_START_SEPARATION_M
 
 
 class SpecError(ValueError):
@@ -68,14 +66,13 @@ def _seed(v, where: str) -> int:
 
 
 def _check_starts(world: world_mod.WorldDescription, starts: list[tuple[float, float, float]]) -> None:
-    """A vehicle starts on the ground, inside the geofence, its collision sphere clear of every
-    obstacle footprint, and not too close to another vehicle."""
+    """A vehicle starts on the ground and apart from the others (``vehicle.start_problem``, the scenario's
+    rule), inside the geofence, and with its collision sphere clear of every obstacle footprint."""
+    if (bad := vehicle.start_problem(starts)) is not None:
+        raise SpecError(f"scenario.drones.{bad[0]}.start_enu_m: {bad[1]}")
     r = vehicle.COLLISION_RADIUS_M
     for i, s in enumerate(starts):
         where = f"scenario.drones.{i}.start_enu_m"
-        if abs(s[2]) > START_Z_TOLERANCE_M:
-            raise SpecError(f"{where}: a drone starts on the ground: z must be 0 (within {START_Z_TOLERANCE_M:g} m), "
-                            f"got {s[2]:g}")
         if abs(s[0]) > world.geofence_xy_m or abs(s[1]) > world.geofence_xy_m:
             raise SpecError(f"{where}: {list(s)} is outside the {world.geofence_xy_m:g} m geofence")
         boxes = [(b.name, world_mod._box_distance(s[0], s[1], b.center_enu_m, b.size_m))
@@ -86,11 +83,6 @@ def _check_starts(world: world_mod.WorldDescription, starts: list[tuple[float, f
             if dist <= r:
                 raise SpecError(f"{where}: {list(s)} is inside or touching {name} (the vehicle, a {r:g} m sphere, "
                                 f"needs {r:g} m of clearance; it has {max(dist, 0.0):.2f} m)")
-        for j, o in enumerate(starts[:i]):
-            gap = math.dist(s, o)
-            if gap < MIN_START_SEPARATION_M:
-                raise SpecError(f"{where}: {gap:.2f} m from the start of drone {j}; starts must be at least "
-                                f"{MIN_START_SEPARATION_M:g} m apart")
 
 
 def _world_error(exc: world_mod.WorldError) -> SpecError:

@@ -108,8 +108,7 @@ def test_a_start_the_vehicle_cannot_stand_on_is_refused_naming_the_drone(starts,
 
 
 def test_starts_the_minimum_apart_and_on_the_ground_within_rounding_are_valid():
-    from services.common.scenario import MIN_START_SEPARATION_M, START_Z_TOLERANCE_M
-    from services.common.vehicle import COLLISION_RADIUS_M
+    from services.common.vehicle import COLLISION_RADIUS_M, MIN_START_SEPARATION_M, START_Z_TOLERANCE_M
     assert MIN_START_SEPARATION_M > 2 * COLLISION_RADIUS_M  # spheres on the ground do not touch
     sep = MIN_START_SEPARATION_M
     starts = [[0, 0, 0], [sep, 0, 0], [2 * sep, 0, START_Z_TOLERANCE_M / 2]]

@@ -105,17 +105,24 @@ def test_a_start_on_a_tree_is_refused_and_one_clear_of_everything_is_accepted():
     x, y = tree.center_enu_m[0] + tree.radius_m + 0.2, tree.center_enu_m[1]  # 0.2 m from its trunk
     with pytest.raises(runspec.SpecError, match=rf"^scenario\.drones\.0\.start_enu_m: .*{tree.name}"):
         runspec.spec_from_start({"run_id": "r", "scenario": {"drones": [{"start_enu_m": [x, y, 0]}]}})
-    sep = runspec.MIN_START_SEPARATION_M
+    from services.common import vehicle
+    sep = vehicle.MIN_START_SEPARATION_M
     ok = [[0, 0, 0], [sep, 0, 0], [2 * sep, 0, 0.005]]  # the minimum apart; z within the rounding tolerance
     spec = runspec.spec_from_start({"run_id": "r", "scenario": {"drones": [{"start_enu_m": s} for s in ok]}})
     assert spec.starts == [tuple(float(c) for c in s) for s in ok]
 
 
 def test_the_start_rules_are_the_scenarios():
-    from services.common import scenario, vehicle
-    assert runspec.MIN_START_SEPARATION_M == scenario.MIN_START_SEPARATION_M > 2 * vehicle.COLLISION_RADIUS_M
-    assert runspec.START_Z_TOLERANCE_M == scenario.START_Z_TOLERANCE_M
-    assert scenario.BUILDING_SIZE_M == w.WorldParams().building_size_m
+    """One rule (vehicle.start_problem) for both, naming the same drone for the same starts."""
+    from services.common import vehicle
+    from services.common.scenario import ScenarioError, parse_scenario
+    assert vehicle.MIN_START_SEPARATION_M > 2 * vehicle.COLLISION_RADIUS_M
+    for starts in ([[0, 0, 0], [0.5, 0, 0]], [[0, 0, 0], [5, 0, 0.5]]):
+        with pytest.raises(runspec.SpecError, match=r"^scenario\.drones\.1\.start_enu_m: "):
+            runspec.spec_from_start({"run_id": "r", "scenario": {"drones": [{"start_enu_m": s} for s in starts]}})
+        with pytest.raises(ScenarioError, match=r"drones\.1\.start_enu_m"):
+            parse_scenario({"name": "t", "drones": [{"start_enu_m": s, "waypoints_enu_m": [[s[0], s[1], 10]]}
+                                                     for s in starts]})
 
 
 @pytest.mark.parametrize("name", builtin_names())

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.common.codec import MAX_PAYLOAD_BYTES
 from services.common.scenario import Scenario, ScenarioError, builtin_names, load_scenario, parse_scenario
 from services.control import core
-from services.control.bus import TELEMETRY_QUEUE, StartError
+from services.control.bus import TELEMETRY_QUEUE, StartError, StopError
 from services.control.deps import AUTH_RESPONSES, Authorized, BusDep, SettingsDep
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -120,7 +120,7 @@ def stop_run(run_id: str, bus: BusDep) -> dict:
         return bus.stop_run(run_id, confirmed=True)
     except core.UnknownRun:
         raise _unknown(run_id) from None
-    except StartError as exc:  # StopError: physics did not confirm
+    except StopError as exc:  # physics did not confirm
         raise HTTPException(exc.status, detail=exc.detail) from None
 
 
