@@ -321,6 +321,8 @@ class PhysicsReply(Message):
     clock: str = ""  # start: "lockstep" | "realtime"
     starts_enu_m: list[Vec3] = field(default_factory=list)  # start: where the vehicles stand
     t_sim_s: float = 0.0  # stop: sim time the run ended at
+    invalid: bool = False  # start refused because of the scenario itself (``error`` names the field,
+    # "scenario.<field>: why"): the caller's fault, not physics' (a REST client gets a 422, not a 502)
 
 
 @dataclass

@@ -52,6 +52,18 @@ class StartError(RuntimeError):
         self.detail = detail
 
 
+class ScenarioRefused(StartError):
+    """Physics refused the scenario itself (e.g. a start inside a building of the world it generated, which
+    only physics knows): a 422 naming ``field`` (the scenario's dotted path), as a scenario the control plane
+    refuses."""
+
+    def __init__(self, error: str):
+        super().__init__(422, error)
+        head, sep, msg = error.partition(": ")
+        path = head.removeprefix("scenario.") if head.startswith("scenario.") else ""
+        self.field, self.msg = (path, msg) if sep and path else ("scenario", error)
+
+
 class StopError(StartError):
     """Physics did not confirm a stop (the run is stopped here all the same): ``status`` is 502 or 504."""
 
@@ -288,6 +300,8 @@ class ControlBus:
             if undo:  # physics started it: stop it, if the session still carries the query
                 self._query_physics("stop", {"run_id": run_id}, SHUTDOWN_STOP_TIMEOUT_S)
             self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.FAILED, "error": err})
+            if status == 502 and reply.invalid:
+                raise ScenarioRefused(reply.error)
             raise StartError(status, err)
         self._push(run_id, {"type": "run_state", "run_id": run_id, "state": core.RUNNING})
         log.info("run %s started (%s, %d drones)", run_id, scenario.name, len(scenario.drones))

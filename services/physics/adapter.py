@@ -506,7 +506,7 @@ class PhysicsAdapter:
             spec = runspec.spec_from_start(payload, self.s.drones)
         except runspec.SpecError as exc:
             log.warning("start refused: %s", exc)
-            return messages.PhysicsReply(ok=False, error=str(exc))
+            return messages.PhysicsReply(ok=False, error=str(exc), invalid=True)
         with self._cv:
             old, self._run = self._run, None
         if old is not None:

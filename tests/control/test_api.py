@@ -247,6 +247,26 @@ def test_no_physics_is_504_and_refusal_is_502(client, standin):
     _start(client)
 
 
+def test_a_scenario_physics_refuses_is_422_naming_the_field(client, standin):
+    """Only physics knows the buildings of the world it generates: its refusal of the scenario itself
+    (invalid) is the client's fault, a 422 shaped as the control plane's own, and frees the slot."""
+    err = "scenario.drones.1.start_enu_m: [0.0, -52.5, 0.0] is inside or touching building_2"
+    s = standin(start_reply={"ok": False, "error": err, "invalid": True})
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    (d,) = r.json()["detail"]
+    assert d["field"] == "drones.1.start_enu_m" and d["loc"] == ["body", "scenario", "drones", "1", "start_enu_m"]
+    assert d["msg"] == "[0.0, -52.5, 0.0] is inside or touching building_2"
+    runs = client.get("/runs").json()
+    assert runs["active"] is None and runs["runs"][0]["state"] == "failed" and err in runs["runs"][0]["error"]
+    s.start_reply = {"ok": False, "error": "start: payload must be a map", "invalid": True}  # no field in it
+    r = client.post("/runs", json={"scenario": "dense"}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "scenario", r.text
+    assert r.json()["detail"][0]["msg"] == "start: payload must be a map"
+    s.start_reply = {"ok": True, "error": ""}
+    _start(client)
+
+
 # -- e-stop -------------------------------------------------------------------------------------------
 def test_estop_collects_every_acknowledgement(client, standin):
     s = standin()

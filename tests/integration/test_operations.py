@@ -55,6 +55,17 @@ def test_invalid_scenario_gets_422_naming_the_field(http):
     assert r.status_code == 422 and "no-such-scenario" in r.text
 
 
+def test_a_start_inside_a_building_is_422_from_physics(http):
+    """The control plane cannot know a generated world's buildings; physics refuses the start and the
+    client gets a 422 naming the drone's start (not a 502), and the slot is free again."""
+    bad = {"name": "in-a-building", "drones": [{"start_enu_m": [0, -52.5, 0], "waypoints_enu_m": [[0, -30, 10]]}]}
+    r = http.post("/runs", json={"scenario": bad}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    (d,) = r.json()["detail"]
+    assert d["field"] == "drones.0.start_enu_m" and "inside or touching building_2" in d["msg"], d
+    assert http.get("/runs").json()["active"] is None
+
+
 def test_services_are_listed_from_liveliness(http):
     r = http.get("/services")
     assert r.status_code == 200

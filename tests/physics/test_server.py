@@ -194,6 +194,7 @@ def test_control_pause_resume_stop_start_and_estop(stack):
         clock.close()
         bad = stack.query("start", {"run_id": "third", "scenario": {"clock": "warp"}})
         assert bad["ok"] is False and "scenario.clock" in bad["error"]
+        assert bad["invalid"] is True  # the scenario's fault: the control plane answers a 422
         assert stack.query("status")["run_id"] == "second"
     finally:
         acks.close()

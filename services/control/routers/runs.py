@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.common.codec import MAX_PAYLOAD_BYTES
 from services.common.scenario import Scenario, ScenarioError, builtin_names, load_scenario, parse_scenario
 from services.control import core
-from services.control.bus import TELEMETRY_QUEUE, StartError, StopError
+from services.control.bus import TELEMETRY_QUEUE, ScenarioRefused, StartError, StopError
 from services.control.deps import AUTH_RESPONSES, Authorized, BusDep, SettingsDep
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -66,8 +66,9 @@ def _unknown(run_id: str) -> HTTPException:
 
 @router.post("", status_code=status.HTTP_201_CREATED, dependencies=[Authorized],
              responses={**AUTH_RESPONSES, 409: {"description": "another run is active"},
-                        422: {"description": "invalid scenario; detail[i].field names the field"},
-                        502: {"description": "physics refused the run"},
+                        422: {"description": "invalid scenario (also one that physics refused, e.g. a start "
+                                              "inside a building); detail[i].field names the field"},
+                        502: {"description": "physics failed to start the run"},
                         504: {"description": "physics did not answer"}},
              summary="Start a run from a built-in or inline scenario")
 def start_run(body: StartRunRequest, bus: BusDep) -> dict:
@@ -76,6 +77,8 @@ def start_run(body: StartRunRequest, bus: BusDep) -> dict:
         return bus.start_run(scenario)
     except core.RunBusy as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    except ScenarioRefused as exc:
+        raise _scenario_error(ScenarioError([(exc.field, exc.msg)])) from None
     except StartError as exc:
         raise HTTPException(exc.status, detail=exc.detail) from None
 
