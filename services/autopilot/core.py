@@ -255,9 +255,10 @@ class Autopilot:
         self.fence_items = list(items)
         self._fence_shapes = shapes
         self._fence = None
-        self.fence_changes += 1
         if self.est.origin_set:
-            self._local_fence()
+            self._local_fence()  # counts the change
+        else:
+            self.fence_changes += 1
 
     def applied_fence(self) -> tuple[list[fence.Shape], list[fence.Shape]]:
         """The uploaded shapes this vehicle applies now, and those it does not (PX4's drop rules, decided on

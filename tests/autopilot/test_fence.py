@@ -215,6 +215,18 @@ def test_given_a_fence_that_does_not_contain_home_then_that_shape_is_not_applied
     assert lp.ap.applied_fence() == ([], [])
 
 
+def test_each_fence_change_is_counted_once_with_or_without_an_origin():
+    """Autopilot.fence_changes tells the adapter to publish VehicleFence again: one change, one count."""
+    lp = converged()
+    o = origin_of(lp)
+    for ap in (lp.ap, Autopilot()):  # the estimator has an origin (the fence is projected at once), or not yet
+        before = ap.fence_changes
+        ap.set_fence([circle(0, 30.0, 0.0, 10.0, origin=o)])
+        assert ap.fence_changes == before + 1
+        ap.set_fence([])
+        assert ap.fence_changes == before + 2
+
+
 def test_given_a_mission_item_inside_an_exclusion_zone_then_the_mission_is_refused():
     lp = converged()
     o = origin_of(lp)
