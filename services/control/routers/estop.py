@@ -62,7 +62,7 @@ async def _estop(bus, t0: float, run_id: str | None, body: EstopRequest | None) 
 
 
 @router.post("/estop", dependencies=[Authorized], response_model=EstopResponse, responses=AUTH_RESPONSES,
-             summary="E-stop every vehicle of the active (else the latest) run")
+             summary="E-stop every vehicle of the running run (else the run physics simulates)")
 async def estop_all(bus: BusDep, body: EstopRequest | None = None) -> EstopResponse:
     return await _estop(bus, time.perf_counter(), None, body)
 
