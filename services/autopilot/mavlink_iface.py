@@ -386,13 +386,7 @@ class MavlinkInterface:
         """One datagram / Zenoh payload of whole frames (a trailing partial frame is dropped, so links never mix)."""
         bad0 = self.ep.bad_frames
         msgs = self.ep.parse(data)
-        self.counts["bad_frames"] += self.ep.bad_frames - bad0
-        rx = self.ep._rx
-        if rx.buf_len() > 0:
-            self.counts["bad_frames"] += 1
-            rx.buf = bytearray()
-            rx.buf_index = 0
-            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        self.counts["bad_frames"] += self.ep.bad_frames - bad0  # (a trailing partial frame is one: ep.parse)
         out: list[bytes] = []
         for m in msgs:
             t = m.get_type()

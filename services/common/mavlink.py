@@ -162,12 +162,20 @@ class MavEndpoint:
                         for k, c in enumerate(chunks))
 
     def parse(self, data: bytes) -> list:
+        """The messages of one payload of whole frames: a partial frame at its end is dropped (a bad frame),
+        never completed from the bytes of the next payload, whose frames it would swallow."""
         out = []
+        rx = self._rx
         try:
-            msgs = self._rx.parse_buffer(bytes(data))
+            msgs = rx.parse_buffer(bytes(data))
         except mavlink.MAVError:
+            msgs = None
+        if msgs is None or rx.buf_len() > 0:
             self.bad_frames += 1
-            return out
+            rx.buf = bytearray()  # pymavlink's parser state, as its __init__ sets it
+            rx.buf_index = 0
+            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+            rx.have_prefix_error = False
         for m in msgs or ():
             if m.get_type() == "BAD_DATA":
                 self.bad_frames += 1

@@ -19,6 +19,7 @@ from services.common import keys
 
 RUN_STATES = ("starting", "running", "stopped")  # RunAnnounce.state
 PHYSICS_STATES = ("idle", "running", "paused")  # PhysicsStatus.state
+ESTOP_BEHAVIOURS = ("hover", "land")  # EstopCommand.behaviour
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -42,9 +43,15 @@ class Message:
 
 def run_and_uav_problem(run_id: str, uav_id: int) -> str | None:
     """Why ``run_id`` is not a run id or ``uav_id`` not a vehicle id (keys' rules), or None."""
+    return run_and_uavs_problem(run_id, (uav_id,))
+
+
+def run_and_uavs_problem(run_id: str, uav_ids) -> str | None:
+    """Why ``run_id`` is not a run id or one of ``uav_ids`` not a vehicle id (keys' rules), or None."""
     try:
         keys.check_chunk(run_id, "run_id")
-        keys.check_uav_id(uav_id)
+        for uav_id in uav_ids:
+            keys.check_uav_id(uav_id)
     except keys.KeyError_ as exc:
         return str(exc)
     return None
@@ -84,16 +91,17 @@ class WorldState(Message):
     vehicles: list[VehicleState]
 
     def check(self) -> str | None:
-        return _world_state_problem(self.t_sim_s, [v.uav_id for v in self.vehicles])
+        return _world_state_problem(self.run_id, self.t_sim_s, [v.uav_id for v in self.vehicles])
 
     @classmethod
     def check_plain(cls, obj: dict) -> str | None:
-        return _world_state_problem(obj["t_sim_s"], [v["uav_id"] for v in obj["vehicles"]])
+        return _world_state_problem(obj["run_id"], obj["t_sim_s"], [v["uav_id"] for v in obj["vehicles"]])
 
 
-def _world_state_problem(t_sim_s, uav_ids: list[int]) -> str | None:
-    """WorldState's rules, on the message or its plain form: a sim time, and each vehicle once."""
-    why = sim_time_problem(t_sim_s)
+def _world_state_problem(run_id: str, t_sim_s, uav_ids: list[int]) -> str | None:
+    """WorldState's rules, on the message or its plain form: a run id, a sim time, and each vehicle once, by
+    its vehicle id."""
+    why = sim_time_problem(t_sim_s) or run_and_uavs_problem(run_id, uav_ids)
     if why is None and len(set(uav_ids)) != len(uav_ids):
         why = f"a vehicle is listed twice (uav ids {sorted(uav_ids)})"
     return why
@@ -123,11 +131,11 @@ class CollisionEvent(Message):
     pos_enu_m: Vec3
 
     def check(self) -> str | None:
-        return sim_time_problem(self.t_sim_s)
+        return sim_time_problem(self.t_sim_s) or run_and_uav_problem(self.run_id, self.uav_id)
 
     @classmethod
     def check_plain(cls, obj: dict) -> str | None:
-        return sim_time_problem(obj["t_sim_s"])
+        return sim_time_problem(obj["t_sim_s"]) or run_and_uav_problem(obj["run_id"], obj["uav_id"])
 
 
 @dataclass
@@ -157,6 +165,11 @@ class EstopCommand(Message):
     behaviour: str = "hover"
     pause_physics: bool = True
     reason: str = ""
+
+    def check(self) -> str | None:
+        if self.behaviour not in ESTOP_BEHAVIOURS:
+            return f"behaviour {self.behaviour!r} is not one of {ESTOP_BEHAVIOURS}"
+        return run_and_uavs_problem(self.run_id, self.uav_ids)
 
 
 ESTOP_PHYSICS_SOURCE = "physics"  # EstopAck.source of the physics server
@@ -220,6 +233,13 @@ class MissionProgress(Message):
     waypoint_count: int
     success: bool  # every waypoint reached and landed without collision
     detail: str = ""
+
+    def check(self) -> str | None:
+        return sim_time_problem(self.t_sim_s) or run_and_uav_problem(self.run_id, self.uav_id)
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return sim_time_problem(obj["t_sim_s"]) or run_and_uav_problem(obj["run_id"], obj["uav_id"])
 
 
 @dataclass

@@ -388,7 +388,10 @@ class PhysicsAdapter:
                     try:
                         payload = msgpack.unpackb(raw, raw=False)
                     except Exception as exc:
-                        self._reply(query, messages.PhysicsReply(ok=False, error=f"payload is not msgpack: {exc}"))
+                        self._refuse(query, f"payload is not msgpack: {exc}")
+                        return
+                    if not isinstance(payload, dict):  # a nil or a list is no request: it must not stop or pause the run
+                        self._refuse(query, f"payload must be a map, got {type(payload).__name__}")
                         return
             if verb in ("pause", "resume"):
                 with self._cv:
@@ -416,6 +419,11 @@ class PhysicsAdapter:
         except Exception as exc:  # a control request must never take the server down
             log.exception("control %s failed", verb)
             self._reply(query, messages.PhysicsReply(ok=False, error=f"{type(exc).__name__}: {exc}"))
+
+    def _refuse(self, query: zenoh.Query, why: str) -> None:
+        """A request whose payload is malformed: counted, and answered with the reason."""
+        self.rejects.reject(str(query.key_expr), why)
+        self._reply(query, messages.PhysicsReply(ok=False, error=why))
 
     @staticmethod
     def _reply(query: zenoh.Query, msg: messages.Message) -> None:

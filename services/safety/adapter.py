@@ -328,6 +328,8 @@ class SafetyAdapter:
                 config = self.settings.monitor_config(scenario)
         except ValueError as exc:  # ScenarioError, or a bad monitor setting from it
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
+            if ann.run_id == self.run:
+                return  # no new scenario for the run watched now: its monitor and metrics are not reset
         self._announce_json = ann.scenario_json
         self.counters["run_changes"] += 1
         if ann.run_id == self.run:

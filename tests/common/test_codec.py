@@ -142,3 +142,39 @@ def test_recorder_status_roundtrips_and_rejects_a_bad_state_or_count():
         codec.decode(RecorderStatus, msgpack.packb({**wire, "state": "paused"}))
     with pytest.raises(codec.DecodeError, match=r"channels\['skylane/@v1/r1/clock'\]\['written'\]: expected an integer"):
         codec.decode(RecorderStatus, msgpack.packb({**wire, "channels": {"skylane/@v1/r1/clock": {"written": "5"}}}))
+
+
+def _wire_of(msg):
+    return msgpack.unpackb(codec.encode(msg), raw=False)
+
+
+@pytest.mark.parametrize("name, over, reason", [
+    ("WorldState", {"run_id": "a/b"}, "WorldState: run_id 'a/b'"),
+    ("WorldState", {"vehicles": [{"uav_id": 2**64 - 1}]}, "WorldState: uav id 18446744073709551615"),
+    ("WorldState", {"vehicles": [{"uav_id": -1}]}, "WorldState: uav id -1"),
+    ("CollisionEvent", {"uav_id": 2**64 - 1}, "CollisionEvent: uav id 18446744073709551615"),
+    ("CollisionEvent", {"run_id": "x" * 65}, "CollisionEvent: run_id 'xxx"),
+    ("MissionProgress", {"uav_id": -2**63}, "MissionProgress: uav id -9223372036854775808"),
+    ("MissionProgress", {"t_sim_s": math.nan}, "MissionProgress: t_sim_s nan is not a time"),
+    ("MissionProgress", {"run_id": ""}, "MissionProgress: run_id ''"),
+    ("EstopCommand", {"behaviour": "fly"}, "EstopCommand: behaviour 'fly' is not one of"),
+    ("EstopCommand", {"uav_ids": [0, 10_000]}, "EstopCommand: uav id 10000"),
+    ("EstopCommand", {"run_id": "x" * 65}, "EstopCommand: run_id 'xxx"),
+])
+def test_run_and_vehicle_ids_outside_the_keyspace_and_unknown_estop_behaviours_are_rejected(name, over, reason):
+    """What the services act on names a run and vehicles as keys.py does: a collision of vehicle 2**64 - 1 is no
+    collision to e-stop the run for, nor a vehicle to add to the run's metrics; an e-stop is a hover or a landing."""
+    from services.common.messages import CollisionEvent, MissionProgress
+
+    good = {"WorldState": WorldState(run_id="r", t_sim_s=1.5, step=375, wind_enu_mps=(2.5, 0.0, 0.0),
+                                     vehicles=[_vehicle(0)]),
+            "CollisionEvent": CollisionEvent("r", 1.5, 0, "building_3", (1.0, 2.0, 3.0)),
+            "MissionProgress": MissionProgress("r", 1.5, 0, "enroute", 1, 2, False),
+            "EstopCommand": EstopCommand("r", "req", 0.0, [0, 1], "land")}[name]
+    cls = type(good)
+    wire = _wire_of(good)
+    assert codec.decode(cls, msgpack.packb(wire)) == good
+    if "vehicles" in over:
+        over = {"vehicles": [{**wire["vehicles"][0], **over["vehicles"][0]}]}
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(cls, msgpack.packb({**wire, **over}))

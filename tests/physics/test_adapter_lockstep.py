@@ -363,3 +363,54 @@ def test_realtime_a_stall_of_physics_itself_does_not_declare_every_autopilot_los
     while run.core.step_count < 2:
         a._realtime_once(run, threading.Event())
     assert [lk.alive for lk in run.links] == [False, False]
+
+
+class _Query:
+    """A control request as the adapter reads it: key, payload, and the replies it gets."""
+
+    def __init__(self, verb, raw):
+        import types
+
+        from services.common import keys
+
+        self.key_expr = keys.ctl_key("physics", verb)
+        self.payload = types.SimpleNamespace(to_bytes=lambda: raw)
+        self.replies = []
+
+    def reply(self, key, data):
+        self.replies.append(data)
+
+
+@pytest.mark.parametrize("verb", ["stop", "pause", "start"])
+@pytest.mark.parametrize("raw", [b"\xc0", b"\x92\x01\x02", b"\xa4stop", b"\x07", b"\xc1"],
+                         ids=["nil", "list", "string", "int", "not-msgpack"])
+def test_a_control_request_whose_payload_is_no_map_is_refused_counted_and_changes_nothing(phys, verb, raw):
+    from services.common import codec, messages
+
+    a, run = phys
+    q = _Query(verb, raw)
+    t = threading.Thread(target=a._on_query, args=(verb, q))
+    t.start()
+    while t.is_alive():  # the main thread's part of a stop or a start
+        a._handle_commands()
+        t.join(0.01)
+    reply = codec.decode(messages.PhysicsReply, q.replies[0])
+    assert not reply.ok and ("payload must be a map" in reply.error or "payload is not msgpack" in reply.error)
+    assert a._run is run and not a.paused
+    assert a.rejects.by_key == {str(q.key_expr): 1}
+
+
+@pytest.mark.parametrize("over", [{"behaviour": "fly"}, {"run_id": "x" * 65}, {"uav_ids": [2**64 - 1]}])
+def test_an_estop_that_is_no_estop_is_rejected_and_does_not_pause(phys, over):
+    import types
+
+    import msgpack
+
+    from services.common import codec, keys, messages
+
+    a, run = phys
+    key = keys.run_key("t", "safety_estop")
+    wire = {**msgpack.unpackb(codec.encode(messages.EstopCommand("t", "req", 0.0))), **over}
+    a._on_estop(run, types.SimpleNamespace(key_expr=key, payload=types.SimpleNamespace(
+        to_bytes=lambda: msgpack.packb(wire))))
+    assert not a.paused and a.rejects.by_key == {key: 1}

@@ -323,6 +323,18 @@ def test_frames_from_another_system_and_garbage_are_dropped():
     assert phase(f) == "idle"
 
 
+
+@pytest.mark.parametrize("cut", [1, 5, 11, -1])
+def test_a_frame_cut_short_at_the_end_of_a_payload_is_a_bad_frame_and_never_eats_the_next_payload(cut):
+    """A payload is whole frames: what is left of a truncated one is dropped (counted), not completed from the
+    next payload's bytes (a lone 0xFD once swallowed the next ~250 bytes of telemetry, uncounted)."""
+    f = make_fleet()
+    hb = MavEndpoint(1, 1).pack(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+    assert f.on_mavlink(0, hb[:cut]) == (b"", 0)
+    assert f.links[0].bad_frames == 1
+    assert f.on_mavlink(0, hb)[1] == 1 and f.on_mavlink(0, hb + hb)[1] == 2
+    assert f.links[0].bad_frames == 1
+
 class _LandAtOnce:
     """A stand-in learned controller: sees every vehicle, reports its route finished right away."""
 

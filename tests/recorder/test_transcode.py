@@ -11,8 +11,8 @@ import msgpack
 import pytest
 
 from services.common import codec
-from services.common.messages import (ALL_MESSAGES, Clock, CollisionEvent, FenceShape, RunAnnounce, SafetyEvent, VehicleFence,
-                                      WorldState)
+from services.common.messages import (ALL_MESSAGES, Clock, CollisionEvent, EstopCommand, FenceShape, MissionProgress,
+                                      RunAnnounce, SafetyEvent, VehicleFence, WorldState)
 from services.recorder import channels, synthetic
 from services.recorder.transcode import TranscodeError, compile_transcoder
 
@@ -61,6 +61,8 @@ SAMPLES = {
         FenceShape("exclusion", 4, [(47.395, 8.545)], 12.5)], [7]),
     "RunAnnounce": lambda: RunAnnounce("r", "running", '{"drones": 3}', 1.7e9),
     "CollisionEvent": lambda: CollisionEvent("r", 1.5, 0, "building_3", (1.0, 2.0, 3.0)),
+    "MissionProgress": lambda: MissionProgress("r", 1.5, 2, "enroute", 1, 3, False, "to waypoint 1"),
+    "EstopCommand": lambda: EstopCommand("r", "req-1", 1.7e9, [0, 2], "land", True, "collision"),
 }
 
 

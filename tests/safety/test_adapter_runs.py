@@ -2,6 +2,8 @@
 queued for the previous run stays out of the new one, a stopped run is never reset, and a resume sends
 what the e-stop held back."""
 
+import msgpack
+
 from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import Clock, CollisionEvent, MissionProgress, RunAnnounce
@@ -94,3 +96,25 @@ def test_a_hold_held_back_by_the_estop_is_sent_when_the_clock_resumes():
     sent = [m for k, d in s.puts if k == keys.uav_key("r1", 1, "mavlink_in") for m in MavEndpoint(2).parse(d)]
     assert [(m.command, m.target_system) for m in sent] == [(mavlink.MAV_CMD_DO_SET_MODE, 2)]
 
+
+
+def test_an_announce_of_the_watched_run_with_a_scenario_that_cannot_be_read_resets_nothing():
+    """Rejected (counted), and the run's monitor and metrics are kept: it is no new scenario to reset to."""
+    a = SafetyAdapter(RecordingSession(), SafetySettings(run="r1"))
+    a._ws_backlog.append(world_state("r1", 1.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (3, 0, 10), (0, 0, 0))]))
+    a._drain()
+    monitor, changes = a.monitor, a.counters["run_changes"]
+    feed(a, ("announce", keys.run_announce_key(), codec.encode(RunAnnounce("r1", "running", "x" * 1000, 0.0))))
+    assert a.rejects.by_key == {keys.run_announce_key(): 1}
+    assert a.monitor is monitor and a.metrics.samples == 1 and a.counters["run_changes"] == changes
+
+
+def test_a_collision_of_no_vehicle_id_is_rejected_and_stops_nothing():
+    s = RecordingSession()
+    a = SafetyAdapter(s, SafetySettings(run="r1"))  # on_collision: estop
+    bad = {**msgpack.unpackb(codec.encode(CollisionEvent("r1", 1.0, 0, "building_1", (0.0, 0.0, 5.0)))),
+           "uav_id": 2**64 - 1}
+    feed(a, ("collision", keys.run_key("r1", "world_collision"), msgpack.packb(bad)))
+    assert a.rejects.by_key == {keys.run_key("r1", "world_collision"): 1}
+    assert a.counters["estops"] == 0 and a.metrics.summary().collisions == 0 and a.monitor.counts["collision"] == 0
+    assert not s.puts
