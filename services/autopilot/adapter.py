@@ -346,6 +346,9 @@ class AutopilotAdapter:
         cmd = self.rejects.decode(EstopCommand, key, sample.payload.to_bytes())
         if cmd is None:
             return
+        if cmd.run_id != self.run:  # on this run's key, about another run
+            self.rejects.reject(key, f"e-stop {cmd.request_id} is for run {cmd.run_id!r}, not {self.run!r}")
+            return
         vid = self.s.vehicle_id
         if cmd.uav_ids and vid not in cmd.uav_ids:
             return

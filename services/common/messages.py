@@ -119,6 +119,13 @@ class Clock(Message):
     mode: str  # "lockstep" | "realtime"
     paused: bool
 
+    def check(self) -> str | None:
+        return sim_time_problem(self.t_sim_s) or run_and_uavs_problem(self.run_id, ())
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return sim_time_problem(obj["t_sim_s"]) or run_and_uavs_problem(obj["run_id"], ())
+
 
 @dataclass
 class CollisionEvent(Message):

@@ -445,6 +445,12 @@ class ControlBus:
                     self.rejects.reject(key, f"run_id {msg.run_id!r} on the key of run {run_id!r}")
                     self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
                     return
+                with self._lock:
+                    why = self.book.vehicles_problem(run_id, msg)
+                if why is not None:
+                    self.rejects.reject(key, f"{type(msg).__name__}: {why}")
+                    self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
+                    return
                 try:
                     fn(run_id, msg)
                 except Exception:  # a bug must not kill the Zenoh callback thread

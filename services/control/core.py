@@ -31,6 +31,7 @@ from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopComm
                                       SafetyEvent, WorldState)
 from services.common.scenario import Scenario
 from services.control.summary import TERMINAL_PHASES, Accumulator, new_accumulator
+from services.safety import rules
 
 STARTING, RUNNING, STOPPING, STOPPED, FAILED = "starting", "running", "stopping", "stopped", "failed"
 ACTIVE_STATES = frozenset({STARTING, RUNNING, STOPPING})
@@ -408,6 +409,24 @@ class RunBook:
         rec = self._live(run_id)
         if rec is not None:
             rec.accumulator.on_safety_event(ev)
+
+    def vehicles_problem(self, run_id: str, msg) -> str | None:
+        """Why ``msg`` (a WorldState, MissionProgress or CollisionEvent of run ``run_id``) is about a vehicle that
+        is not one of the run's drones, or None."""
+        rec = self._runs.get(run_id)
+        if rec is None:
+            return None
+        if isinstance(msg, WorldState):
+            ids = [v.uav_id for v in msg.vehicles]
+        elif isinstance(msg, CollisionEvent):
+            other = rules.other_uav(msg.other)  # uav_<id>: a vehicle too
+            ids = [msg.uav_id] + ([other] if other is not None else [])
+        elif isinstance(msg, MissionProgress):
+            ids = [msg.uav_id]
+        else:
+            return None
+        foreign = sorted(set(ids) - set(rec.uav_ids))
+        return f"uav {foreign} not in run {run_id!r} ({len(rec.uav_ids)} drones)" if foreign else None
 
     def record_estop(self, result: EstopResult) -> None:
         rec = self._runs.get(result.run_id)

@@ -366,8 +366,14 @@ class PhysicsAdapter:
             self._advance(run)
 
     def _on_estop(self, run: Run, sample: zenoh.Sample) -> None:
-        msg = self.rejects.decode(messages.EstopCommand, str(sample.key_expr), sample.payload.to_bytes())
-        if msg is None or not msg.pause_physics:
+        key = str(sample.key_expr)
+        msg = self.rejects.decode(messages.EstopCommand, key, sample.payload.to_bytes())
+        if msg is None:
+            return
+        if msg.run_id != run.spec.run_id:  # on this run's key, about another run
+            self.rejects.reject(key, f"e-stop {msg.request_id} is for run {msg.run_id!r}, not {run.spec.run_id!r}")
+            return
+        if not msg.pause_physics:
             return
         with self._cv:
             if run is not self._run:
@@ -395,14 +401,21 @@ class PhysicsAdapter:
                         return
             if verb in ("pause", "resume"):
                 with self._cv:
-                    self.paused = verb == "pause"
-                    if self._run is not None and not self.paused:
-                        now = time.monotonic()
-                        self._run.rt_base_wall = now
-                        self._run.rt_base_step = self._run.core.step_count
-                        for lk in self._run.links:  # nobody answered a paused physics: the timeouts start now
-                            lk.since_wall = now
-                    self._cv.notify_all()
+                    current = self._run.spec.run_id if self._run is not None else None
+                    named = payload.get("run_id") if payload is not None else None
+                    refused = named not in (None, current)  # as stop: another run's request changes nothing
+                    if not refused:
+                        self.paused = verb == "pause"
+                        if self._run is not None and not self.paused:
+                            now = time.monotonic()
+                            self._run.rt_base_wall = now
+                            self._run.rt_base_step = self._run.core.step_count
+                            for lk in self._run.links:  # nobody answered a paused physics: the timeouts start now
+                                lk.since_wall = now
+                        self._cv.notify_all()
+                if refused:
+                    self._refuse(query, f"run_id {named!r} is not the current run {current!r}")
+                    return
                 log.info("%s requested", verb)
                 self._reply(query, messages.PhysicsReply(ok=True, paused=self.paused))
             elif verb == "status":

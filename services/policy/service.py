@@ -180,6 +180,9 @@ class PolicyService:
             cmd = self.rejects.decode(EstopCommand, key, sample.payload.to_bytes())
             if cmd is None:
                 return
+            if cmd.run_id != b.run_id:  # on this run's key, about another run
+                self.rejects.reject(key, f"e-stop {cmd.request_id} is for run {cmd.run_id!r}, not {b.run_id!r}")
+                return
             with self._lock:
                 if not b.active:
                     return
@@ -195,6 +198,9 @@ class PolicyService:
         def cb(sample: zenoh.Sample) -> None:
             ev = self.rejects.decode(CollisionEvent, key, sample.payload.to_bytes())
             if ev is None:
+                return
+            if ev.run_id != b.run_id:  # on this run's key, about another run
+                self.rejects.reject(key, f"collision of run {ev.run_id!r}, not {b.run_id!r}")
                 return
             with self._lock:
                 if not b.active:

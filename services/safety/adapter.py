@@ -30,13 +30,18 @@ from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyMetrics, SafetyStatus, VehicleFence, WorldState)
 from services.common.scenario import scenario_from_json
-from services.safety import commands
+from services.safety import commands, rules
 from services.safety.core import Action, Output, SafetyMonitor
 from services.safety.metrics import RunMetrics
 from services.safety.settings import SafetySettings
 
 log = logging.getLogger("skylane.safety")
 WS_BACKLOG = 256  # WorldStates waiting for the worker (~5 s at 50 Hz, ~25 ms of work)
+
+
+def _drone_ids(scenario) -> frozenset[int] | None:
+    """The vehicle ids of a scenario's run (0..n-1), or None without a scenario."""
+    return frozenset(range(len(scenario.drones))) if scenario is not None else None
 
 
 class SafetyAdapter:
@@ -62,7 +67,7 @@ class SafetyAdapter:
         self.estop_acks: dict[str, list[str]] = {}
         self._announce_json: str | None = None
         self._runs_stopped: set[str] = set()  # run ids announced stopped: never bound (or reset) again
-        self._bind(settings.run, settings.monitor_config())
+        self._bind(settings.run, settings.monitor_config(), _drone_ids(settings.scenario))
         self._announce_sub = session.declare_subscriber(keys.run_announce_key(), self._on_announce)
         self._status_q = session.declare_queryable(keys.ctl_key("safety", "status"), self._on_status)
         self._stop = threading.Event()
@@ -85,10 +90,12 @@ class SafetyAdapter:
         with self._lock:
             self._unbind()
 
-    def _reset(self, run: str, config) -> None:
-        """A fresh monitor and metrics for ``run`` (keys unchanged)."""
+    def _reset(self, run: str, config, uav_ids: frozenset[int] | None) -> None:
+        """A fresh monitor and metrics for ``run`` (keys unchanged); ``uav_ids``: the run's vehicles (None: not
+        known, no scenario)."""
         self.run = run
         self.config = config
+        self.uav_ids = uav_ids
         self.monitor = SafetyMonitor(config, run)
         self.metrics = RunMetrics(run, config.separation_m, config.airborne_alt_m, config.collision_quiet_s,
                                   config.ground_crash_speed_mps)
@@ -100,9 +107,9 @@ class SafetyAdapter:
                  config.on_conflict, config.on_loss_of_separation, config.on_geofence, config.on_collision,
                  config.estop_behaviour)
 
-    def _bind(self, run: str, config) -> None:
+    def _bind(self, run: str, config, uav_ids: frozenset[int] | None) -> None:
         """Declare every run-scoped key and start a fresh monitor."""
-        self._reset(run, config)
+        self._reset(run, config, uav_ids)
         s = self.session
         self._pub = {ch: s.declare_publisher(keys.run_key(run, ch)) for ch in ("safety_event", "safety_metrics")}
         # as the control plane's e-stop: never dropped under congestion, the highest priority, no batching
@@ -208,7 +215,9 @@ class SafetyAdapter:
                 continue  # queued before a run change: it belongs to the previous run
             if kind == "collision":
                 ev = self._decode_run(CollisionEvent, key, payload)
-                if ev is not None:
+                other = rules.other_uav(ev.other) if ev is not None else None  # uav_<id>: a vehicle too
+                if ev is not None and self._in_run(key, [ev.uav_id] + ([other] if other is not None else []),
+                                                   "CollisionEvent"):
                     self.metrics.add_collision(ev)
                     self._handle(self.monitor.collision(ev))
             elif kind == "clock":
@@ -217,7 +226,7 @@ class SafetyAdapter:
                     self._handle(self.monitor.clock(clk.paused, now))
             elif kind == "progress":
                 mp = self._decode_run(MissionProgress, key, payload)
-                if mp is not None:
+                if mp is not None and self._in_run(key, [mp.uav_id], "MissionProgress"):
                     self.metrics.add_progress(mp)
             elif kind == "estop_ack":
                 ack = self._decode_run(EstopAck, key, payload)
@@ -239,6 +248,8 @@ class SafetyAdapter:
                         keys.check_uav_id(v.uav_id)
                 except keys.KeyError_ as exc:
                     self.rejects.reject(key, f"WorldState.vehicles: {exc}")
+                    continue
+                if not self._in_run(key, [v.uav_id for v in ws.vehicles], "WorldState.vehicles"):
                     continue
                 self.counters["world_states"] += 1
                 for v in ws.vehicles:
@@ -267,6 +278,16 @@ class SafetyAdapter:
             self.rejects.reject(key, f"{cls.__name__} of run {msg.run_id!r} on a key of run {self.run!r}")
             return None
         return msg
+
+    def _in_run(self, key: str, uav_ids, what: str) -> bool:
+        """False (rejected) if one of ``uav_ids`` is not a vehicle of the run (when its scenario is known)."""
+        if self.uav_ids is None:
+            return True
+        foreign = sorted(set(uav_ids) - self.uav_ids)
+        if foreign:
+            self.rejects.reject(key, f"{what}: uav {foreign} not in run {self.run!r} (uavs {sorted(self.uav_ids)})")
+            return False
+        return True
 
     def _mavlink(self, key: str, frames: bytes, now: float) -> None:
         try:
@@ -322,10 +343,12 @@ class SafetyAdapter:
         if ann.run_id == self.run and ann.scenario_json == self._announce_json:
             return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()
+        uav_ids = self.uav_ids if ann.run_id == self.run else _drone_ids(self.settings.scenario)
         try:
             scenario = scenario_from_json(ann.scenario_json) if ann.scenario_json else None
             if scenario is not None:
                 config = self.settings.monitor_config(scenario)
+                uav_ids = _drone_ids(scenario)
         except ValueError as exc:  # ScenarioError, or a bad monitor setting from it
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
             if ann.run_id == self.run:
@@ -334,11 +357,11 @@ class SafetyAdapter:
         self.counters["run_changes"] += 1
         if ann.run_id == self.run:
             log.info("run announce: %s (%s) with a new scenario -> reset", ann.run_id, ann.state)
-            self._reset(ann.run_id, config)
+            self._reset(ann.run_id, config, uav_ids)
             return
         log.info("run announce: %s (%s) -> rebinding", ann.run_id, ann.state)
         self._unbind()
-        self._bind(ann.run_id, config)
+        self._bind(ann.run_id, config, uav_ids)
 
     def _ensure_vehicle(self, uav: int, source: str = "WorldState") -> None:
         if uav not in self._mavlink_in:

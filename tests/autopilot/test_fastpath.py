@@ -311,3 +311,17 @@ def test_given_vehicle_reset_between_reply_and_telemetry_when_sensor_handled_the
         1_000_000, 0.0, 0.0, -9.81, 0.0, 0.0, 0.0, *m, 955.0, 0.0, 500.0, 15.0, 0x1FFF, 0))))
     assert [x[0] for x in log] == ["actuator"] and adapter.steps == 1
     assert adapter.iface.counts["hil_sensor"] == 0
+
+
+def test_given_adapter_when_an_estop_names_another_run_then_rejected_and_nothing_happens():
+    from services.common import codec, keys
+    from services.common.messages import EstopCommand
+
+    adapter, log = _offline_adapter()
+    adapter.run = "r1"
+    adapter._ack_pub = _Pub("ack", log)
+    key = keys.run_key("r1", "safety_estop")
+    adapter._on_estop(_Sample(codec.encode(EstopCommand(run_id="other", request_id="x", t_wall_s=0.0)), key))
+    assert log == [] and adapter.rejects.by_key == {key: 1}
+    adapter._on_estop(_Sample(codec.encode(EstopCommand(run_id="r1", request_id="y", t_wall_s=0.0)), key))
+    assert [x[0] for x in log][:1] == ["ack"] and adapter.rejects.total == 1

@@ -178,3 +178,17 @@ def test_run_and_vehicle_ids_outside_the_keyspace_and_unknown_estop_behaviours_a
         over = {"vehicles": [{**wire["vehicles"][0], **over["vehicles"][0]}]}
     with pytest.raises(codec.DecodeError, match=reason):
         codec.decode(cls, msgpack.packb({**wire, **over}))
+
+
+@pytest.mark.parametrize("over, reason", [
+    ({"t_sim_s": float("nan")}, "Clock: t_sim_s nan is not a time"),
+    ({"t_sim_s": -1.0}, "Clock: t_sim_s -1.0 is not a time"),
+    ({"run_id": "a/b"}, "Clock: run_id"),
+])
+def test_a_clock_with_no_sim_time_or_no_run_id_is_rejected(over, reason):
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(Clock, msgpack.packb(_clock_dict(**over)))
+    plain = {**_clock_dict(**over)}
+    plain["t_sim_s"] = None if plain["t_sim_s"] != plain["t_sim_s"] else plain["t_sim_s"]  # NaN as None
+    assert Clock.check_plain(plain) is not None  # the recorder's fast path: the same verdict
+    assert Clock.check_plain(_clock_dict()) is None and Clock(**_clock_dict()).check() is None

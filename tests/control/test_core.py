@@ -276,3 +276,34 @@ def test_run_summary_is_fed_by_the_run_and_json_safe():
     assert s["min_distance_m"] == pytest.approx(2.0) and s["min_distance_pair"] == [0, 1]
     assert s["successes"] == 1
     assert rec.view()["metrics"] == s
+
+
+def test_messages_about_a_vehicle_not_in_the_run_are_rejected_by_the_bus_and_add_no_drone(tmp_path):
+    """uav 5 in a 2-drone run: its MissionProgress, WorldState entries and collisions are rejected (counted),
+    not added to the run's progress and summary."""
+    import types
+
+    from services.common import codec
+    from services.control.bus import ControlBus
+    from services.control.prom import ControlMetrics
+    from services.control.settings import ControlSettings
+
+    bus = ControlBus(None, ControlSettings(token="t" * 32, recordings_dir=tmp_path), ControlMetrics())
+    rec = bus.book.begin(_scenario(drones=2), T0)
+    run = rec.run_id
+    bus.book.started(run, T0 + 0.1)
+
+    def put(channel, cls, fn, msg):
+        key = keys.run_key(run, channel)
+        bus._callback(run, key, cls, fn)(types.SimpleNamespace(
+            payload=types.SimpleNamespace(to_bytes=lambda: codec.encode(msg))))
+
+    put("mission_progress", MissionProgress, bus._on_progress, _mp(run, 5, "enroute"))
+    put("world_state", WorldState, bus._on_world_state,
+        WorldState(run, 1.0, 250, (0.0, 0.0, 0.0), [_vs(0, (0.0, 0.0, 5.0)), _vs(5, (50.0, 0.0, 5.0))]))
+    put("world_collision", CollisionEvent, bus._on_collision, CollisionEvent(run, 1.0, 5, "tree_1", (0.0, 0.0, 5.0)))
+    assert rec.progress == {} and rec.summary()["drones"] == 0 and rec.summary()["collisions"] == 0
+    assert bus.rejects.total == 3
+    put("mission_progress", MissionProgress, bus._on_progress, _mp(run, 1, "enroute"))
+    assert list(rec.progress) == [1] and bus.rejects.total == 3
+    assert core.RunBook().vehicles_problem("nope", _mp("nope", 5, "enroute")) is None  # an unknown run: no verdict

@@ -414,3 +414,35 @@ def test_an_estop_that_is_no_estop_is_rejected_and_does_not_pause(phys, over):
     a._on_estop(run, types.SimpleNamespace(key_expr=key, payload=types.SimpleNamespace(
         to_bytes=lambda: msgpack.packb(wire))))
     assert not a.paused and a.rejects.by_key == {key: 1}
+
+
+def test_an_estop_for_another_run_on_this_runs_key_is_rejected_and_does_not_pause(phys):
+    from services.common import codec, keys, messages
+
+    a, run = phys
+    key = keys.run_key("t", "safety_estop")
+    a._on_estop(run, _sample(key, codec.encode(messages.EstopCommand("other", "req", 0.0))))
+    assert not a.paused and a.rejects.by_key == {key: 1}
+    a._on_estop(run, _sample(key, codec.encode(messages.EstopCommand("t", "req", 0.0))))
+    assert a.paused and a.rejects.total == 1
+
+
+@pytest.mark.parametrize("verb", ["pause", "resume"])
+def test_a_pause_or_resume_naming_another_run_is_refused_counted_and_changes_nothing(phys, verb):
+    import msgpack
+
+    from services.common import codec, messages
+
+    a, run = phys
+    a.paused = verb == "resume"
+    q = _Query(verb, msgpack.packb({"run_id": "other"}))
+    a._on_query(verb, q)
+    reply = codec.decode(messages.PhysicsReply, q.replies[0])
+    assert not reply.ok and "'other' is not the current run 't'" in reply.error
+    assert a.paused is (verb == "resume") and a.rejects.by_key == {str(q.key_expr): 1}
+    for raw in (msgpack.packb({"run_id": "t"}), msgpack.packb({}), b""):  # its own run, or no run named
+        q = _Query(verb, raw)
+        a._on_query(verb, q)
+        assert codec.decode(messages.PhysicsReply, q.replies[0]).ok and a.paused is (verb == "pause")
+        a.paused = verb == "resume"
+    assert a.rejects.total == 1

@@ -484,3 +484,32 @@ def test_a_vehicle_never_heard_from_fails_after_duration_s():
     vs = {0: FakeVehicle(0)}  # vehicles 1.. never answer
     fly(f, vs, f.scenario.duration_s + 5.0, until=lambda: f.missions[1].finished)
     assert f.missions[1].step == "failed" and "no telemetry" in f.missions[1].detail
+
+
+def test_an_estop_or_collision_naming_another_run_on_this_runs_keys_is_rejected_and_changes_nothing():
+    import types
+
+    from services.common import codec, keys
+    from services.common.messages import RunAnnounce
+    from services.common.zenoh_settings import ZenohSettings
+    from services.policy.service import PolicyService
+
+    def sample(key, msg):
+        return types.SimpleNamespace(key_expr=key, payload=types.SimpleNamespace(to_bytes=lambda: codec.encode(msg)))
+
+    with ZenohSettings(mode="peer", connect=[], listen=[]).open() as session:
+        svc = PolicyService(session)
+        try:
+            svc.handle_announce(RunAnnounce(run_id="r1", state="running", scenario_json=scenario().to_json(),
+                                            t_wall_s=0.0))
+            b = svc._binding
+            estop_key, coll_key = keys.run_key("r1", "safety_estop"), keys.run_key("r1", "world_collision")
+            svc._estop_cb(b)(sample(estop_key, EstopCommand(run_id="r2", request_id="x", t_wall_s=0.0)))
+            svc._collision_cb(b)(sample(coll_key, CollisionEvent("r2", 5.0, 0, "building_1", (0.0, 0.0, 5.0))))
+            m = svc.fleet.missions[0]
+            assert not m.finished and m.step == "wait_link"
+            assert svc.rejects.by_key == {estop_key: 1, coll_key: 1}
+            svc._estop_cb(b)(sample(estop_key, EstopCommand(run_id="r1", request_id="y", t_wall_s=0.0)))
+            assert m.finished and svc.rejects.total == 2
+        finally:
+            svc.close()

@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.common import codec, keys
-from services.common.messages import ALL_MESSAGES, Clock
+from services.common.messages import ALL_MESSAGES, Clock, SafetyEvent
 from services.recorder import channels, synthetic
 from services.recorder.pipeline import Pipeline, open_in_dir
 from services.recorder.writer import McapRecording, RecordingFailed, WriterSettings, final_path_for
@@ -265,9 +265,11 @@ def test_pipeline_writer_is_woken_by_a_batch_sized_to_the_queue_and_by_stop(tmp_
 
 def test_a_message_without_a_valid_sim_time_keeps_its_channel_on_sim_time(tmp_path):
     rec = McapRecording(tmp_path / "p.mcap", RUN, T0)
-    key = keys.run_key(RUN, "clock")
+    # (a SafetyEvent: Clock, WorldState and the other messages whose check needs a sim time refuse a NaN one)
+    key = keys.run_key(RUN, "safety_event")
     for i, t_sim in enumerate((0.5, math.nan, 0.75)):
-        assert rec.write(key, codec.encode(Clock(RUN, t_sim, i, 1.7e9, 1.0, "lockstep", False)), T0 + i)
+        ev = SafetyEvent(RUN, t_sim, "stale", [0], "info", f"event {i}")
+        assert rec.write(key, codec.encode(ev), T0 + i)
     rec.close()
     _, msgs, _ = _read(tmp_path / "p.mcap")
     assert [m.publish_time for _, _, m in msgs] == [500_000_000, 500_000_000, 750_000_000]

@@ -118,3 +118,33 @@ def test_a_collision_of_no_vehicle_id_is_rejected_and_stops_nothing():
     assert a.rejects.by_key == {keys.run_key("r1", "world_collision"): 1}
     assert a.counters["estops"] == 0 and a.metrics.summary().collisions == 0 and a.monitor.counts["collision"] == 0
     assert not s.puts
+
+
+def test_messages_about_a_vehicle_not_in_the_announced_run_are_rejected_and_change_nothing():
+    """uav 5 in a 2-drone run: a collision of it does not e-stop the run, its progress and WorldState entries
+    add no drone to the summary."""
+    from services.common.scenario import parse_scenario
+
+    sc = parse_scenario({"name": "two", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 5, 5]]},
+                                                   {"start_enu_m": [10, 0, 0], "waypoints_enu_m": [[10, 5, 5]]}]})
+    s = RecordingSession()
+    a = SafetyAdapter(s, SafetySettings(run="r0"))  # on_collision: estop
+    feed(a, ("announce", keys.run_announce_key(), codec.encode(RunAnnounce("r1", "running", sc.to_json(), 0.0))))
+    assert a.run == "r1"
+    coll_key = keys.run_key("r1", "world_collision")
+    feed(a, ("collision", coll_key, codec.encode(CollisionEvent("r1", 1.0, 5, "building_1", (0.0, 0.0, 5.0)))),
+         ("collision", coll_key, codec.encode(CollisionEvent("r1", 1.0, 0, "uav_5", (0.0, 0.0, 5.0)))),
+         progress("r1", uav=5))
+    a._ws_backlog.append(world_state("r1", 1.0, [(0, (0, 0, 10), (0, 0, 0)), (5, (30, 0, 10), (0, 0, 0))]))
+    a._drain()
+    assert a.counters["estops"] == 0 and a.monitor.counts["collision"] == 0 and a.metrics.summary().collisions == 0
+    assert a.metrics.summary().per_drone == [] and a.metrics.samples == 0 and a._mavlink_in == {}
+    assert a.rejects.by_key == {coll_key: 2, keys.run_key("r1", "mission_progress"): 1,
+                                keys.run_key("r1", "world_state"): 1}
+    # the run's own vehicles are used
+    feed(a, progress("r1", uav=1))
+    a._ws_backlog.append(world_state("r1", 2.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (30, 0, 10), (0, 0, 0))]))
+    a._drain()
+    assert [d.uav_id for d in a.metrics.summary().per_drone] == [0, 1] and a.metrics.samples == 1
+    feed(a, ("collision", coll_key, codec.encode(CollisionEvent("r1", 2.0, 1, "building_1", (30.0, 0.0, 5.0)))))
+    assert a.counters["estops"] == 1 and a.rejects.total == 4

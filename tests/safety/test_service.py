@@ -31,7 +31,8 @@ def stack(tmp_path_factory):
     watch = LivelinessWatch(session)
     # a stand-in control plane that serves the current run, as services/control does on @ctl/control/run
     current = RunAnnounce(run_id="t1", state="running", scenario_json=Scenario(
-        name="current", geofence_xy_m=80.0, drones=[DroneSpec(start_enu_m=(0, 0, 0), waypoints_enu_m=[(5, 0, 5)])]
+        name="current", geofence_xy_m=80.0, drones=[DroneSpec(start_enu_m=(10 * i, 0, 0), waypoints_enu_m=[(5, 0, 5)])
+                                                    for i in range(2)]  # uavs 0 and 1, as the tests fly
     ).to_json(), t_wall_s=0.0)
     served = session.declare_queryable(keys.ctl_key("control", "run"),
                                        lambda q: q.reply(keys.ctl_key("control", "run"), codec.encode(current)))
@@ -143,7 +144,8 @@ def test_converging_drones_give_conflict_then_los_then_estop_and_garbage_is_coun
 
 def test_run_announce_rebinds_and_takes_the_scenario_safety_spec(stack):
     session, safety, logs = stack
-    scenario = Scenario(name="announce", drones=[DroneSpec(start_enu_m=(0, 0, 0), waypoints_enu_m=[(10, 0, 10)])],
+    scenario = Scenario(name="announce", drones=[DroneSpec(start_enu_m=(10 * i, 0, 0), waypoints_enu_m=[(10, 0, 10)])
+                                                 for i in range(3)],  # uav 2 is in the run
                         geofence_xy_m=50.0, safety=SafetySpec(on_geofence="land", estop_behaviour="land"))
     announce = session.declare_publisher(keys.run_announce_key())
     announce.put(b"\x93garbage")  # not a RunAnnounce: counted, ignored
