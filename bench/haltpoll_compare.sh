@@ -17,9 +17,9 @@ S=.venv/bin/skylane
 for r in $(seq 1 "$rounds"); do
   for ns in 0 "$poll"; do
     echo "$ns" > $knob
-    $S bench rtf --drones 3 --zenoh-mode peer --seconds 10 --json "$out/rtf-poll$ns-r$r.json" | grep -m1 '^3 ' \
+    $S bench rtf --drones 3 --zenoh-mode peer --seconds 10 --json "$out/rtf-poll$ns-r$r.json" | awk '/^3 / && !n++' \
       | sed "s/^/poll_ns=$ns round $r: /"
-    $S bench latency --samples 1000 --json "$out/latency-poll$ns-r$r.json" | grep -iE 'zenoh|udp' \
+    $S bench latency --samples 1000 --json "$out/latency-poll$ns-r$r.json" | awk 'tolower($0) ~ /^(zenoh|udp) /' \
       | sed "s/^/poll_ns=$ns round $r: /"
   done
 done

@@ -1,5 +1,5 @@
 """What one wake-up of another process costs on this machine: a 200-byte ping-pong between two Python
-processes over a Unix socketpair, both on one CPU and on two different CPUs (sched_setaffinity), so a
+processes over a Unix socketpair (SOCK_SEQPACKET), both on one CPU and on two different CPUs (sched_setaffinity), so a
 round trip is two wake-ups and nothing else (no Zenoh, no work).
 
     .venv/bin/python bench/wakeup.py [--rounds 3] [--exchanges 20000] [--json FILE]
@@ -40,7 +40,7 @@ def idle_settings() -> dict:
 
 def ping_pong(cpu_a: int | None, cpu_b: int | None, exchanges: int) -> float:
     """Mean round trip in microseconds; ``None`` leaves a side to the scheduler."""
-    a, b = socket.socketpair()
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)  # one recv is one whole message
     pid = os.fork()
     if pid == 0:  # the echo side
         try:

@@ -63,11 +63,13 @@ class SafetyAdapter:
         self._estops_pending: dict[str, list] = {}  # request id -> [attempts, next_send_s, payload, expected acks]
         self.counters = {"world_states": 0, "world_states_dropped": 0, "events": 0, "estops": 0,
                          "commands_sent": 0, "commands_acked": 0, "commands_failed": 0, "heartbeats": 0,
-                         "run_changes": 0, "estops_unacked": 0, "other_run_dropped": 0}
+                         "run_changes": 0, "estops_unacked": 0, "other_run_dropped": 0, "other_vehicle_mavlink": 0}
         self.estop_acks: dict[str, list[str]] = {}
         self._announce_json: str | None = None
         self._runs_stopped: set[str] = set()  # run ids announced stopped: never bound (or reset) again
-        self._bind(settings.run, settings.monitor_config(), _drone_ids(settings.scenario))
+        # the vehicles of a run are known from its announce only: the run physics simulates before any announce
+        # has physics' own --drones, whatever --scenario says
+        self._bind(settings.run, settings.monitor_config(), None)
         self._announce_sub = session.declare_subscriber(keys.run_announce_key(), self._on_announce)
         self._status_q = session.declare_queryable(keys.ctl_key("safety", "status"), self._on_status)
         self._stop = threading.Event()
@@ -295,6 +297,11 @@ class SafetyAdapter:
         except keys.KeyError_ as exc:
             self.rejects.reject(key, str(exc))
             return
+        if self.uav_ids is not None and uav not in self.uav_ids:
+            # an autopilot of the deployment that is not a drone of this run (a 2-drone run on a 3-vehicle stack):
+            # its heartbeats are normal traffic, not a vehicle to watch (it would go stale when it stops)
+            self.counters["other_vehicle_mavlink"] += 1
+            return
         rx = self._rx.get(uav)
         if rx is None:
             rx = self._rx[uav] = MavEndpoint(commands.SAFETY_SYSTEM_ID, commands.SAFETY_COMPONENT_ID)
@@ -343,7 +350,7 @@ class SafetyAdapter:
         if ann.run_id == self.run and ann.scenario_json == self._announce_json:
             return  # a repeat
         config = self.config if ann.run_id == self.run else self.settings.monitor_config()
-        uav_ids = self.uav_ids if ann.run_id == self.run else _drone_ids(self.settings.scenario)
+        uav_ids = self.uav_ids if ann.run_id == self.run else None
         try:
             scenario = scenario_from_json(ann.scenario_json) if ann.scenario_json else None
             if scenario is not None:

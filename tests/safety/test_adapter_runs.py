@@ -148,3 +148,34 @@ def test_messages_about_a_vehicle_not_in_the_announced_run_are_rejected_and_chan
     assert [d.uav_id for d in a.metrics.summary().per_drone] == [0, 1] and a.metrics.samples == 1
     feed(a, ("collision", coll_key, codec.encode(CollisionEvent("r1", 2.0, 1, "building_1", (30.0, 0.0, 5.0)))))
     assert a.counters["estops"] == 1 and a.rejects.total == 4
+
+
+def _two_drones():
+    from services.common.scenario import parse_scenario
+
+    return parse_scenario({"name": "two", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 5, 5]]},
+                                                     {"start_enu_m": [10, 0, 0], "waypoints_enu_m": [[10, 5, 5]]}]})
+
+
+def test_before_any_announce_every_vehicle_physics_simulates_is_watched_whatever_the_scenario_says():
+    """The run physics simulates before an announce has physics' own --drones: safety started with a 2-drone
+    --scenario on a 3-vehicle stack still watches all three (it went blind: every WorldState rejected)."""
+    a = SafetyAdapter(RecordingSession(), SafetySettings(run="default", scenario=_two_drones()))
+    a._ws_backlog.append(world_state("default", 1.0, [(0, (0, 0, 10), (0, 0, 0)), (1, (30, 0, 10), (0, 0, 0)),
+                                                      (2, (60, 0, 10), (0, 0, 0))]))
+    a._drain()
+    assert a.metrics.samples == 1 and a.rejects.total == 0 and sorted(a._mavlink_in) == [0, 1, 2]
+    feed(a, ("collision", keys.run_key("default", "world_collision"),
+             codec.encode(CollisionEvent("default", 1.0, 2, "building_1", (60.0, 0.0, 5.0)))))
+    assert a.counters["estops"] == 1
+
+
+def test_the_heartbeats_of_an_autopilot_that_is_no_drone_of_the_run_are_not_watched():
+    """A 2-drone run on a 3-vehicle stack: autopilot 2 binds to the run's keys and keeps its heartbeat; safety
+    does not track it (it would report it stale when it stops) and counts it apart, not as a reject."""
+    a = SafetyAdapter(RecordingSession(), SafetySettings(run="r0"))
+    feed(a, ("announce", keys.run_announce_key(), codec.encode(RunAnnounce("r1", "running", _two_drones().to_json(),
+                                                                           0.0))))
+    feed(a, heartbeat("r1", uav=2), heartbeat("r1", uav=1))
+    assert a.monitor.stale.known() == {1} and a.counters["heartbeats"] == 1
+    assert a.counters["other_vehicle_mavlink"] == 1 and a.rejects.total == 0
