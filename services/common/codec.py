@@ -170,6 +170,7 @@ class Rejects:
     their own key)."""
 
     OTHER_KEYS = "(other keys)"
+    MAX_REASON_CHARS = 500  # of a reason in the log
 
     def __init__(self, logger: logging.Logger, log_every: int = 100, max_keys: int = 256):
         self._log = logger
@@ -189,6 +190,8 @@ class Rejects:
                 n = self.by_key.get(key, 0) + 1
                 self.by_key[key] = n
         if n == 1 or n % self._log_every == 0:
+            if len(reason) > self.MAX_REASON_CHARS:  # a reason quoting a 100 kB field is not a 100 kB log line
+                reason = f"{reason[:self.MAX_REASON_CHARS]}... ({len(reason)} characters)"
             self._log.warning("rejected payload on %s (%d so far): %s", key, n, reason)
 
     def decode(self, cls: type[M], key: str, payload: bytes) -> M | None:

@@ -91,6 +91,16 @@ def test_rejects_count_a_bounded_number_of_keys_by_name(caplog):
     assert "rejected payload on uav/3 (1 so far)" in caplog.text  # the first overflow is logged, with its key
 
 
+def test_a_reject_reason_quoting_a_huge_value_is_logged_cut_short(caplog):
+    """A 100 kB run id in a payload: the reason names it, the log line does not carry all of it."""
+    rejects = codec.Rejects(logging.getLogger("t"))
+    with caplog.at_level(logging.WARNING):
+        assert rejects.decode(Clock, "k", codec.encode(Clock(**{**_clock_dict(), "run_id": "r" * 100_000}))) is None
+    (rec,) = caplog.records
+    assert "run_id" in rec.getMessage() and len(rec.getMessage()) < 1000, len(rec.getMessage())
+    assert "characters)" in rec.getMessage() and rejects.total == 1
+
+
 @pytest.mark.parametrize("name", sorted(ALL_MESSAGES))
 def test_every_message_has_a_json_schema(name):
     schema = codec.json_schema(ALL_MESSAGES[name])
