@@ -93,6 +93,7 @@ def px4_mode_name(custom_mode: int) -> str:
     return name
 
 
+FLOAT32_MAX = 3.4028234663852886e38  # the largest finite value of a MAVLink float field
 STATUSTEXT_BYTES = 50  # of text in one STATUSTEXT
 STATUSTEXT_MAX_CHUNKS = 256  # chunk_seq is a uint8
 TEXTS_IN_PROGRESS = 16  # chunked texts a TextAssembler waits for at once

@@ -17,11 +17,10 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.mavlink import mavlink
+from services.common.mavlink import FLOAT32_MAX, mavlink
 
 WPL_HEADER = "QGC WPL 110"
 FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
@@ -113,7 +112,6 @@ def json_int(v, where: str) -> int:
 
 
 MAX_ITEMS = 65535  # MISSION_COUNT.count is a uint16
-_FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 
 
 def _check_wire(items: list[MissionItem], where) -> list[MissionItem]:
@@ -129,7 +127,7 @@ def _check_wire(items: list[MissionItem], where) -> list[MissionItem]:
                 raise PlanError(f"{where(i)}: {name} {v} is not in [0, {hi}]")
         for name in ("param1", "param2", "param3", "param4", "z"):
             v = getattr(it, name)
-            if math.isfinite(v) and abs(v) > _FLOAT32_MAX:
+            if math.isfinite(v) and abs(v) > FLOAT32_MAX:
                 raise PlanError(f"{where(i)}: {name} {v} is too large for a 32-bit float")
     return items
 

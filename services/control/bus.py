@@ -442,13 +442,13 @@ class ControlBus:
             msg = self._decode(cls, key, sample.payload.to_bytes())
             if msg is not None:
                 if getattr(msg, "run_id", run_id) != run_id:
-                    self.rejects.reject(key, f"run_id {msg.run_id!r} on the key of run {run_id!r}")
-                    self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
-                    return
-                with self._lock:
-                    why = self.book.vehicles_problem(run_id, msg)
-                if why is not None:
-                    self.rejects.reject(key, f"{type(msg).__name__}: {why}")
+                    why = f"run_id {msg.run_id!r} on the key of run {run_id!r}"
+                else:
+                    with self._lock:
+                        why = self.book.vehicles_problem(run_id, msg)
+                    why = why and f"{type(msg).__name__}: {why}"
+                if why:
+                    self.rejects.reject(key, why)
                     self._metrics.rejected.labels(keys.parse_key(key).channel).inc()
                     return
                 try:

@@ -416,16 +416,7 @@ class RunBook:
         rec = self._runs.get(run_id)
         if rec is None:
             return None
-        if isinstance(msg, WorldState):
-            ids = [v.uav_id for v in msg.vehicles]
-        elif isinstance(msg, CollisionEvent):
-            other = rules.other_uav(msg.other)  # uav_<id>: a vehicle too
-            ids = [msg.uav_id] + ([other] if other is not None else [])
-        elif isinstance(msg, MissionProgress):
-            ids = [msg.uav_id]
-        else:
-            return None
-        foreign = sorted(set(ids) - set(rec.uav_ids))
+        foreign = sorted(set(rules.vehicles_named(msg)) - set(rec.uav_ids))
         return f"uav {foreign} not in run {run_id!r} ({len(rec.uav_ids)} drones)" if foreign else None
 
     def record_estop(self, result: EstopResult) -> None:

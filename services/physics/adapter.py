@@ -400,19 +400,12 @@ class PhysicsAdapter:
                         self._refuse(query, f"payload must be a map, got {type(payload).__name__}")
                         return
             if verb in ("pause", "resume"):
+                named = payload.get("run_id") if payload is not None else None
                 with self._cv:
                     current = self._run.spec.run_id if self._run is not None else None
-                    named = payload.get("run_id") if payload is not None else None
                     refused = named not in (None, current)  # as stop: another run's request changes nothing
                     if not refused:
-                        self.paused = verb == "pause"
-                        if self._run is not None and not self.paused:
-                            now = time.monotonic()
-                            self._run.rt_base_wall = now
-                            self._run.rt_base_step = self._run.core.step_count
-                            for lk in self._run.links:  # nobody answered a paused physics: the timeouts start now
-                                lk.since_wall = now
-                        self._cv.notify_all()
+                        self._set_paused(verb == "pause")
                 if refused:
                     self._refuse(query, f"run_id {named!r} is not the current run {current!r}")
                     return
@@ -432,6 +425,17 @@ class PhysicsAdapter:
         except Exception as exc:  # a control request must never take the server down
             log.exception("control %s failed", verb)
             self._reply(query, messages.PhysicsReply(ok=False, error=f"{type(exc).__name__}: {exc}"))
+
+    def _set_paused(self, paused: bool) -> None:
+        """Under the lock. On a resume nobody answered the paused physics: the timeouts start now."""
+        self.paused = paused
+        run = self._run
+        if run is not None and not paused:
+            now = time.monotonic()
+            run.rt_base_wall, run.rt_base_step = now, run.core.step_count
+            for lk in run.links:
+                lk.since_wall = now
+        self._cv.notify_all()
 
     def _refuse(self, query: zenoh.Query, why: str) -> None:
         """A request whose payload is malformed: counted, and answered with the reason."""

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 from pymavlink.generator.mavcrc import x25crc
 
+from services.common.mavlink import FLOAT32_MAX
 from services.common.mavlink import mavlink as ml
 
 from . import frames
@@ -70,16 +71,13 @@ def _clamp_i(v: float, lo: int, hi: int) -> int:
     return lo if v < lo else hi if v > hi else int(round(v))
 
 
-_F32_MAX = 3.4028234663852886e38
-
-
 def _f32_fields(values: tuple) -> tuple:
     """The float fields of ``values`` as a MAVLink float can carry them: beyond float32's range is
     +-inf, anything not a real number NaN (a state gone bad must not stop the frames with an exception)."""
     out = []
     for v in values:
         if isinstance(v, float):
-            if v > _F32_MAX or v < -_F32_MAX:
+            if v > FLOAT32_MAX or v < -FLOAT32_MAX:
                 v = math.copysign(math.inf, v)
         elif not isinstance(v, int):
             try:

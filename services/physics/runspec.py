@@ -75,14 +75,10 @@ def _check_starts(world: world_mod.WorldDescription, starts: list[tuple[float, f
         where = f"scenario.drones.{i}.start_enu_m"
         if abs(s[0]) > world.geofence_xy_m or abs(s[1]) > world.geofence_xy_m:
             raise SpecError(f"{where}: {list(s)} is outside the {world.geofence_xy_m:g} m geofence")
-        boxes = [(b.name, world_mod._box_distance(s[0], s[1], b.center_enu_m, b.size_m))
-                 for b in (*world.buildings, *world.pedestrians)]
-        trees = [(t.name, math.hypot(s[0] - t.center_enu_m[0], s[1] - t.center_enu_m[1]) - t.radius_m)
-                 for t in world.trees]
-        for name, dist in boxes + trees:
-            if dist <= r:
-                raise SpecError(f"{where}: {list(s)} is inside or touching {name} (the vehicle, a {r:g} m sphere, "
-                                f"needs {r:g} m of clearance; it has {max(dist, 0.0):.2f} m)")
+        name, dist = world.nearest_obstacle_xy(s[0], s[1])
+        if dist <= r:
+            raise SpecError(f"{where}: {list(s)} is inside or touching {name} (the vehicle, a {r:g} m sphere, "
+                            f"needs {r:g} m of clearance; it has {max(dist, 0.0):.2f} m)")
 
 
 def _world_error(exc: world_mod.WorldError) -> SpecError:

@@ -186,13 +186,20 @@ class WorldDescription:
     # -- geometry ------------------------------------------------------------------------------
     def obstacle_distance_xy(self, x: float, y: float) -> float:
         """Horizontal distance from (x, y) to the nearest building, tree or pedestrian (<= 0 inside)."""
-        best = math.inf
-        for b in self.buildings:
-            best = min(best, _box_distance(x, y, b.center_enu_m, b.size_m))
-        for p in self.pedestrians:
-            best = min(best, _box_distance(x, y, p.center_enu_m, p.size_m))
+        return self.nearest_obstacle_xy(x, y)[1]
+
+    def nearest_obstacle_xy(self, x: float, y: float) -> tuple[str, float]:
+        """The name of the building, tree or pedestrian nearest to (x, y) and its horizontal distance (<= 0
+        inside); ("", inf) in an empty world."""
+        best = ("", math.inf)
+        for b in (*self.buildings, *self.pedestrians):
+            d = _box_distance(x, y, b.center_enu_m, b.size_m)
+            if d < best[1]:
+                best = (b.name, d)
         for t in self.trees:
-            best = min(best, math.hypot(x - t.center_enu_m[0], y - t.center_enu_m[1]) - t.radius_m)
+            d = math.hypot(x - t.center_enu_m[0], y - t.center_enu_m[1]) - t.radius_m
+            if d < best[1]:
+                best = (t.name, d)
         return best
 
     def inside_geofence(self, pos_enu_m) -> bool:

@@ -39,11 +39,6 @@ log = logging.getLogger("skylane.safety")
 WS_BACKLOG = 256  # WorldStates waiting for the worker (~5 s at 50 Hz, ~25 ms of work)
 
 
-def _drone_ids(scenario) -> frozenset[int] | None:
-    """The vehicle ids of a scenario's run (0..n-1), or None without a scenario."""
-    return frozenset(range(len(scenario.drones))) if scenario is not None else None
-
-
 class SafetyAdapter:
     def __init__(self, session: zenoh.Session, settings: SafetySettings):
         self.session = session
@@ -217,9 +212,7 @@ class SafetyAdapter:
                 continue  # queued before a run change: it belongs to the previous run
             if kind == "collision":
                 ev = self._decode_run(CollisionEvent, key, payload)
-                other = rules.other_uav(ev.other) if ev is not None else None  # uav_<id>: a vehicle too
-                if ev is not None and self._in_run(key, [ev.uav_id] + ([other] if other is not None else []),
-                                                   "CollisionEvent"):
+                if ev is not None and self._in_run(key, ev):
                     self.metrics.add_collision(ev)
                     self._handle(self.monitor.collision(ev))
             elif kind == "clock":
@@ -228,7 +221,7 @@ class SafetyAdapter:
                     self._handle(self.monitor.clock(clk.paused, now))
             elif kind == "progress":
                 mp = self._decode_run(MissionProgress, key, payload)
-                if mp is not None and self._in_run(key, [mp.uav_id], "MissionProgress"):
+                if mp is not None and self._in_run(key, mp):
                     self.metrics.add_progress(mp)
             elif kind == "estop_ack":
                 ack = self._decode_run(EstopAck, key, payload)
@@ -243,16 +236,8 @@ class SafetyAdapter:
         for key, payload in backlog:
             if not self._of_this_run(key):
                 continue
-            ws = self.rejects.decode(WorldState, key, payload)
-            if ws is not None:
-                try:
-                    for v in ws.vehicles:
-                        keys.check_uav_id(v.uav_id)
-                except keys.KeyError_ as exc:
-                    self.rejects.reject(key, f"WorldState.vehicles: {exc}")
-                    continue
-                if not self._in_run(key, [v.uav_id for v in ws.vehicles], "WorldState.vehicles"):
-                    continue
+            ws = self.rejects.decode(WorldState, key, payload)  # (its check refuses ids outside the keyspace)
+            if ws is not None and self._in_run(key, ws):
                 self.counters["world_states"] += 1
                 for v in ws.vehicles:
                     self._ensure_vehicle(v.uav_id)
@@ -281,13 +266,14 @@ class SafetyAdapter:
             return None
         return msg
 
-    def _in_run(self, key: str, uav_ids, what: str) -> bool:
-        """False (rejected) if one of ``uav_ids`` is not a vehicle of the run (when its scenario is known)."""
+    def _in_run(self, key: str, msg) -> bool:
+        """False (rejected) if ``msg`` is about a vehicle that is not one of the run's (when its scenario is known)."""
         if self.uav_ids is None:
             return True
-        foreign = sorted(set(uav_ids) - self.uav_ids)
+        foreign = sorted(set(rules.vehicles_named(msg)) - self.uav_ids)
         if foreign:
-            self.rejects.reject(key, f"{what}: uav {foreign} not in run {self.run!r} (uavs {sorted(self.uav_ids)})")
+            self.rejects.reject(key, f"{type(msg).__name__}: uav {foreign} not in run {self.run!r} "
+                                     f"(uavs {sorted(self.uav_ids)})")
             return False
         return True
 
@@ -355,7 +341,7 @@ class SafetyAdapter:
             scenario = scenario_from_json(ann.scenario_json) if ann.scenario_json else None
             if scenario is not None:
                 config = self.settings.monitor_config(scenario)
-                uav_ids = _drone_ids(scenario)
+                uav_ids = frozenset(range(len(scenario.drones)))
         except ValueError as exc:  # ScenarioError, or a bad monitor setting from it
             self.rejects.reject(key, f"RunAnnounce.scenario_json: {exc}")
             if ann.run_id == self.run:

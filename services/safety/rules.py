@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import re
 
+from services.common.messages import CollisionEvent, MissionProgress, WorldState
+
 AIRBORNE_ALT_M = 1.0  # a vehicle whose world ENU z is above this is airborne
 # A ground contact below this speed (the drone's speed in its last WorldState) is a landing, not a
 # collision. 0 = count every ground CollisionEvent: the physics server already drops touch-downs
@@ -22,6 +24,20 @@ def other_uav(other: str) -> int | None:
     """The vehicle id when a collision's ``other`` is another drone (``uav_3`` -> 3), else None."""
     m = _UAV_OTHER.match(other)
     return int(m.group(1)) if m else None
+
+
+def vehicles_named(msg) -> list[int]:
+    """The vehicle ids a WorldState, MissionProgress or CollisionEvent is about (a collision's ``other``
+    counts when it is a drone); [] for any other message. The safety monitor and the control plane both
+    refuse one about a vehicle that is not a drone of the run."""
+    if isinstance(msg, WorldState):
+        return [v.uav_id for v in msg.vehicles]
+    if isinstance(msg, MissionProgress):
+        return [msg.uav_id]
+    if isinstance(msg, CollisionEvent):
+        other = other_uav(msg.other)
+        return [msg.uav_id] if other is None else [msg.uav_id, other]
+    return []
 
 
 def collision_kind(other: str, speed_mps: float, crash_speed_mps: float = GROUND_CRASH_SPEED_MPS) -> str | None:

@@ -65,6 +65,11 @@ def test_given_wpl_text_then_read_and_written_back_the_same(tmp_path):
     ("QGC WPL 110\n0\t1\t3\t22\t0\t0\t0\t0\t47\t8\t6\n", "line 2: 12 fields"),
     ("QGC WPL 110\n1\t1\t3\t22\t0\t0\t0\t0\t47\t8\t6\t1\n", "sequence number 1, expected 0"),
     ("QGC WPL 110\n0\t1\t3\tTAKEOFF\t0\t0\t0\t0\t47\t8\t6\t1\n", "line 2"),
+    # values MAVLink cannot carry (MISSION_ITEM_INT's uint8/uint16 and float32 fields)
+    ("QGC WPL 110\n0\t0\t3\t70000\t0\t0\t0\t0\t47.1\t8.5\t10\t1\n", "line 2: command 70000"),
+    ("QGC WPL 110\n0\t300\t3\t16\t0\t0\t0\t0\t47.1\t8.5\t10\t1\n", "line 2: current 300"),
+    ("QGC WPL 110\n0\t0\t3\t16\t0\t0\t0\t0\t47.1\t8.5\t10\t-1\n", "line 2: autocontinue -1"),
+    ("QGC WPL 110\n0\t0\t3\t16\t1e39\t0\t0\t0\t47.1\t8.5\t10\t1\n", "line 2: param1"),
 ])
 def test_given_bad_wpl_then_the_error_names_the_line(text, words):
     with pytest.raises(plan.PlanError, match=words):

@@ -85,17 +85,6 @@ def test_a_plan_value_mavlink_cannot_carry_is_refused_naming_the_item(tmp_path, 
         plan.load_plan(bad)
 
 
-@pytest.mark.parametrize("row, words", [
-    ("0\t0\t3\t70000\t0\t0\t0\t0\t47.1\t8.5\t10\t1", "line 2: command 70000"),
-    ("0\t300\t3\t16\t0\t0\t0\t0\t47.1\t8.5\t10\t1", "line 2: current 300"),
-    ("0\t0\t3\t16\t0\t0\t0\t0\t47.1\t8.5\t10\t-1", "line 2: autocontinue -1"),
-    ("0\t0\t3\t16\t1e39\t0\t0\t0\t47.1\t8.5\t10\t1", "line 2: param1"),
-])
-def test_a_wpl_value_mavlink_cannot_carry_is_refused_naming_the_line(row, words):
-    with pytest.raises(plan.PlanError, match=words):
-        plan.from_wpl(f"QGC WPL 110\n{row}\n")
-
-
 def test_a_binary_mission_file_is_a_plan_error(tmp_path):
     path = tmp_path / "x.plan"
     path.write_bytes(b"\xff\xfe\x00\x01binary")
