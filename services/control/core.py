@@ -411,8 +411,8 @@ class RunBook:
             rec.accumulator.on_safety_event(ev)
 
     def vehicles_problem(self, run_id: str, msg) -> str | None:
-        """Why ``msg`` (a WorldState, MissionProgress or CollisionEvent of run ``run_id``) is about a vehicle that
-        is not one of the run's drones, or None."""
+        """Why ``msg`` (a WorldState, MissionProgress, CollisionEvent or SafetyEvent of run ``run_id``) is about a
+        vehicle that is not one of the run's drones, or None."""
         rec = self._runs.get(run_id)
         if rec is None:
             return None

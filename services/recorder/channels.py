@@ -5,17 +5,21 @@ Three storage kinds:
 * ``json``: a msgpack wire message (``services.common.messages``), transcoded to JSON with a
   JSON schema (MCAP well-known encodings ``json`` / ``jsonschema``). NaN floats become ``null``
   (JSON has no NaN); replay turns them back into NaN.
-* ``mavlink``: raw MAVLink 2 frames, byte for byte (message encoding ``mavlink2``, no schema).
+* ``mavlink``: raw MAVLink 2 frames, byte for byte (message encoding ``mavlink2``, no schema). A payload
+  is recorded only if it is whole MAVLink 2 frames of the ``common`` dialect with good CRCs
+  (``mavlink2_problem``, the autopilot's C-speed splitter).
 * ``raw``: any other key under the run (``policy/<name>/<leaf>``, or a key outside the known
   keyspace): bytes as received (message encoding ``application/octet-stream``, no schema).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
 from dataclasses import dataclass
 
+from services.autopilot.fastmav import FrameError, split_payloads
 from services.common import codec, keys
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
                                       SafetyEvent, SafetyMetrics, SetpointTrace, VehicleFence, VehicleState,
@@ -55,11 +59,13 @@ MAVLINK2_MIN_FRAME = 12  # header 10 + checksum 2, empty payload
 
 @dataclass(frozen=True)
 class ChannelSpec:
-    """How one key is stored: ``kind`` is json, mavlink or raw; ``cls`` is set for json."""
+    """How one key is stored: ``kind`` is json, mavlink or raw; ``cls`` is set for json. ``run`` is the run the
+    key names (None outside the keyspace), ``uav_id`` the vehicle a per-vehicle key names (else None)."""
 
     kind: str
     cls: type[Message] | None = None
     run: str | None = None
+    uav_id: int | None = None
 
     @property
     def message_encoding(self) -> str:
@@ -73,11 +79,44 @@ def spec_for_key(key: str) -> ChannelSpec:
     except keys.KeyError_:
         return ChannelSpec("raw")
     found = CHANNEL_TYPES.get((parsed.kind, parsed.channel))
+    uav_id = parsed.uav_id if parsed.kind == "uav" else None
     if found is None:
         return ChannelSpec("raw", run=parsed.run)
     if found == MAVLINK:
-        return ChannelSpec("mavlink", run=parsed.run)
-    return ChannelSpec("json", cls=found, run=parsed.run)
+        return ChannelSpec("mavlink", run=parsed.run, uav_id=uav_id)
+    return ChannelSpec("json", cls=found, run=parsed.run, uav_id=uav_id)
+
+
+def _cut(value: typing.Any, n: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= n else f"{text[:n]}... ({len(text)} characters)"
+
+
+def key_check(spec: ChannelSpec) -> typing.Callable[[dict], str | None] | None:
+    """The rule that a well-formed message of a json channel must not contradict its key, on its plain form (the
+    msgpack map with its fields checked, as ``transcode`` has it): ``fn(obj) -> reason or None``; None when
+    ``spec``'s class has nothing the key names. Its ``run_id`` must be the key's run; on a per-vehicle key its
+    ``uav_id`` must be the key's vehicle and its ``uav_ids`` none but it. (On a run-wide key ``uav_id`` and
+    ``uav_ids`` name vehicles of the run, which the key does not list: they are not checked against it.)"""
+    if spec.kind != "json":
+        return None
+    names = {f.name for f in dataclasses.fields(spec.cls)}
+    run = spec.run if "run_id" in names else None
+    uav = spec.uav_id
+    one, many = uav is not None and "uav_id" in names, uav is not None and "uav_ids" in names
+    if run is None and not one and not many:
+        return None
+    cls_name = spec.cls.__name__
+
+    def check(obj: dict) -> str | None:
+        if run is not None and obj["run_id"] != run:
+            return f"{cls_name}: run_id {_cut(obj['run_id'])} on a key of run {run!r}"
+        if one and obj["uav_id"] != uav:
+            return f"{cls_name}: uav_id {_cut(obj['uav_id'])} on a key of uav {uav}"
+        if many and any(i != uav for i in obj["uav_ids"]):
+            return f"{cls_name}: uav_ids {_cut(obj['uav_ids'])} on a key of uav {uav}"
+        return None
+    return check
 
 
 def invalid_topic(key: str) -> str:
@@ -120,11 +159,25 @@ def recorded_json_schema(cls: type[Message]) -> dict:
 
 
 def looks_like_mavlink2(payload: bytes) -> str | None:
-    """None if the payload starts like a MAVLink 2 frame, else the reason (CRC is not checked)."""
+    """None if the payload starts like a MAVLink 2 frame, else the reason: only its length and first byte (the
+    recorder's verdict is ``mavlink2_problem``, which checks every frame and its CRC)."""
     if len(payload) < MAVLINK2_MIN_FRAME:
         return f"{len(payload)} bytes is shorter than a MAVLink 2 frame"
     if payload[0] != MAVLINK2_STX:
         return f"first byte 0x{payload[0]:02x} is not the MAVLink 2 start 0xfd"
+    return None
+
+
+def mavlink2_problem(payload: bytes) -> str | None:
+    """None if the payload is one or more whole MAVLink 2 frames, each of a message of the ``common`` dialect with
+    a good CRC (signed frames: the signature is not verified), else the reason: what the recorder keeps on a
+    MAVLink channel. ``fastmav.split_payloads`` (C-speed CRC, a fast path for one frame) does the splitting."""
+    if len(payload) < MAVLINK2_MIN_FRAME or payload[0] != MAVLINK2_STX:
+        return looks_like_mavlink2(payload)
+    try:
+        split_payloads(payload if type(payload) is bytes else bytes(payload))
+    except FrameError as exc:
+        return f"not MAVLink 2 frames: {exc}"
     return None
 
 

@@ -171,16 +171,19 @@ def _has_own_check(tp, seen: set | None = None) -> bool:
 
 
 @lru_cache(maxsize=None)
-def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, float | None]]:
-    """``fn(payload) -> (json bytes, t_sim_s or None)``; raises ``TranscodeError`` with the reason. A class
-    with value rules of its own (``check``) is also decoded by ``codec.decode`` for its verdict: those
-    messages are rare (announcements, fences), and the rules are then kept in one place."""
+def compile_transcoder(cls: type[Message]) -> Callable[..., tuple[bytes, float | None]]:
+    """``fn(payload, check_more=None) -> (json bytes, t_sim_s or None)``; raises ``TranscodeError`` with the
+    reason. A class with value rules of its own (``check``) is also decoded by ``codec.decode`` for its verdict:
+    those messages are rare (announcements, fences), and the rules are then kept in one place. ``check_more``, if
+    given, is one more rule on the valid message's plain form (``fn(obj) -> reason or None``, e.g. the
+    recorder's ``channels.key_check``: a message must not contradict its key); its reason is raised the same way."""
     check = _compile_message(cls)
     root = cls.__name__
     plain_check = cls.check_plain if cls.check_plain.__func__ is not Message.check_plain.__func__ else None
     own_check = plain_check is None and _has_own_check(cls)
 
-    def transcode(payload: bytes) -> tuple[bytes, float | None]:
+    def transcode(payload: bytes, check_more: Callable[[dict], str | None] | None = None,
+                  ) -> tuple[bytes, float | None]:
         if len(payload) > codec.MAX_PAYLOAD_BYTES:
             raise TranscodeError(f"payload of {len(payload)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
         try:
@@ -200,6 +203,8 @@ def compile_transcoder(cls: type[Message]) -> Callable[[bytes], tuple[bytes, flo
                 codec.decode(cls, payload)
             except codec.DecodeError as exc:
                 raise TranscodeError(str(exc)) from None
+        if check_more is not None and (why := check_more(out)):
+            raise TranscodeError(why)
         return _dumps(out).encode(), out.get("t_sim_s")
 
     return transcode

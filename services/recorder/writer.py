@@ -4,9 +4,13 @@ Layout of a file (``<run_id>.mcap``, written as ``<run_id>.mcap.part`` and renam
 
 * one channel per key expression (topic = the key); typed msgpack channels are stored as JSON
   with a JSON schema named after the message class, MAVLink channels raw (``mavlink2``);
-* a payload that fails validation on a typed channel is counted as ``rejected`` and written, as
-  received, to the channel ``@invalid/<key>`` (``application/octet-stream``, metadata ``invalid_of``,
-  ``expected``): nothing published is silently lost, and replay skips those channels;
+* a payload that fails validation is counted as ``rejected`` and written, as received, to the channel
+  ``@invalid/<key>`` (``application/octet-stream``, metadata ``invalid_of``, ``expected``), its reason logged
+  (``codec.Rejects``) and kept as the channel's ``last_reason``: nothing published is silently lost, and
+  replay skips those channels. Validation: on a typed channel the codec's verdict, and the message must not
+  contradict its key (``channels.key_check``: its ``run_id`` the key's run, on a per-vehicle key its
+  ``uav_id``/``uav_ids`` the key's vehicle); on a MAVLink channel whole MAVLink 2 frames of the common dialect
+  with good CRCs (``channels.mavlink2_problem``);
 * metadata ``skylane`` (version, run_id, start time), ``scenario`` (``scenario_json``, when known)
   and, last, ``counts`` (totals, plus one JSON entry per topic: received/written/rejected/dropped);
 * log time = receive wall time (ns). Publish time: on the channels of message classes with a
@@ -34,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from services.common import codec
 from services.recorder import channels
-from services.recorder.channels import ChannelSpec
+from services.recorder.channels import ChannelSpec, mavlink2_problem
 from services.recorder.transcode import TranscodeError, compile_transcoder
 
 log = logging.getLogger("skylane.recorder.writer")
@@ -86,7 +90,8 @@ class _Channel:
     id: int
     spec: ChannelSpec
     counts: ChannelCounts
-    transcode: Callable[[bytes], tuple[bytes, float | None]] | None = None
+    transcode: Callable[..., tuple[bytes, float | None]] | None = None
+    key_check: Callable[[dict], str | None] | None = None  # the message must not contradict its key
     mavlink: bool = False
     sequence: int = 0
     sim_publish: bool = False  # publish time = t_sim_s
@@ -171,7 +176,8 @@ class McapRecording:
             counts = self.counts[key] = ChannelCounts()
             ch = self._channels[key] = _Channel(cid, spec, counts,
                                                 compile_transcoder(spec.cls) if spec.kind == "json" else None,
-                                                spec.kind == "mavlink", sim_publish=sim_publish)
+                                                channels.key_check(spec), spec.kind == "mavlink",
+                                                sim_publish=sim_publish)
         return ch
 
     def _invalid_channel(self, key: str, spec: ChannelSpec) -> int:
@@ -198,7 +204,7 @@ class McapRecording:
         counts = ch.counts
         if ch.transcode is not None:  # typed msgpack channel -> JSON
             try:
-                data, t_sim_s = ch.transcode(payload)
+                data, t_sim_s = ch.transcode(payload, ch.key_check)
             except TranscodeError as exc:
                 return self._reject(key, ch, payload, log_time_ns, str(exc))
             if not ch.sim_publish:
@@ -209,8 +215,8 @@ class McapRecording:
                 publish_ns = ch.last_publish_ns
             self._add(ch.id, log_time_ns, data, publish_ns, ch.sequence)
         else:
-            if ch.mavlink and (len(payload) < channels.MAVLINK2_MIN_FRAME or payload[0] != channels.MAVLINK2_STX):
-                return self._reject(key, ch, payload, log_time_ns, channels.looks_like_mavlink2(payload))
+            if ch.mavlink and (why := mavlink2_problem(payload)) is not None:
+                return self._reject(key, ch, payload, log_time_ns, why)
             self._add(ch.id, log_time_ns, payload, log_time_ns, ch.sequence)
         ch.sequence += 1
         counts.written += 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import re
 
-from services.common.messages import CollisionEvent, MissionProgress, WorldState
+from services.common.messages import CollisionEvent, MissionProgress, SafetyEvent, WorldState
 
 AIRBORNE_ALT_M = 1.0  # a vehicle whose world ENU z is above this is airborne
 # A ground contact below this speed (the drone's speed in its last WorldState) is a landing, not a
@@ -27,9 +27,10 @@ def other_uav(other: str) -> int | None:
 
 
 def vehicles_named(msg) -> list[int]:
-    """The vehicle ids a WorldState, MissionProgress or CollisionEvent is about (a collision's ``other``
-    counts when it is a drone); [] for any other message. The safety monitor and the control plane both
-    refuse one about a vehicle that is not a drone of the run."""
+    """The vehicle ids a WorldState, MissionProgress, CollisionEvent or SafetyEvent is about (a collision's
+    ``other`` counts when it is a drone); [] for any other message. The safety monitor and the control plane both
+    refuse one about a vehicle that is not a drone of the run (the monitor publishes SafetyEvents, it does not
+    take them in)."""
     if isinstance(msg, WorldState):
         return [v.uav_id for v in msg.vehicles]
     if isinstance(msg, MissionProgress):
@@ -37,6 +38,8 @@ def vehicles_named(msg) -> list[int]:
     if isinstance(msg, CollisionEvent):
         other = other_uav(msg.other)
         return [msg.uav_id] if other is None else [msg.uav_id, other]
+    if isinstance(msg, SafetyEvent):
+        return list(msg.uav_ids)
     return []
 
 

@@ -307,3 +307,40 @@ def test_messages_about_a_vehicle_not_in_the_run_are_rejected_by_the_bus_and_add
     put("mission_progress", MissionProgress, bus._on_progress, _mp(run, 1, "enroute"))
     assert list(rec.progress) == [1] and bus.rejects.total == 3
     assert core.RunBook().vehicles_problem("nope", _mp("nope", 5, "enroute")) is None  # an unknown run: no verdict
+
+
+def test_a_safety_event_about_a_vehicle_not_in_the_run_is_rejected_by_the_bus_and_not_summarised(tmp_path, caplog):
+    """uav 7 in a 3-drone run: the SafetyEvent is rejected (counted, its reason logged), not in the run's summary
+    nor sent to its telemetry listeners; one about the run's drones is taken in."""
+    import types
+
+    from services.common import codec
+    from services.common.messages import SafetyEvent
+    from services.control.bus import ControlBus
+    from services.control.prom import ControlMetrics
+    from services.control.settings import ControlSettings
+
+    metrics = ControlMetrics()
+    bus = ControlBus(None, ControlSettings(token="t" * 32, recordings_dir=tmp_path), metrics)
+    rec = bus.book.begin(_scenario(drones=3), T0)
+    run = rec.run_id
+    bus.book.started(run, T0 + 0.1)
+    frames = []
+    bus.subscribe_telemetry(run, frames.append)
+    key = keys.run_key(run, "safety_event")
+
+    def put(uav_ids):
+        ev = SafetyEvent(run_id=run, t_sim_s=1.0, kind="conflict", uav_ids=uav_ids, severity="warning", detail="x")
+        bus._callback(run, key, SafetyEvent, bus._on_safety_event)(types.SimpleNamespace(
+            payload=types.SimpleNamespace(to_bytes=lambda: codec.encode(ev))))
+
+    with caplog.at_level("WARNING", logger="skylane.control"):
+        put([1, 7])
+        put([-1])
+    assert bus.rejects.by_key == {key: 2} and rec.summary()["safety_events"] == {} and frames == []
+    assert f"SafetyEvent: uav [7] not in run {run!r} (3 drones)" in caplog.text
+    assert metrics.rejected.labels("safety_event")._value.get() == 2
+    put([0, 2])
+    assert rec.summary()["safety_events"] == {"conflict": 1} and [f["type"] for f in frames] == ["safety_event"]
+    assert bus.rejects.total == 2
+    assert core.RunBook().vehicles_problem("nope", SafetyEvent("nope", 1.0, "stale", [9], "info", "")) is None

@@ -176,6 +176,9 @@ def test_dense_run_watch_estop_stop_and_download_the_recording(stack, http):
     meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert json.loads(meta["scenario"]["scenario_json"])["name"] == "dense"
     assert int(meta["counts"]["total_dropped"]) == 0
+    # the stack's own traffic is valid: no payload contradicts its key, every MAVLink frame has a good CRC
+    assert int(meta["counts"]["total_rejected"]) == 0, \
+        {k: v for k, v in meta["counts"].items() if not k.startswith("total_") and json.loads(v)["rejected"]}
 
 
 def test_another_run_starts_on_the_same_services_and_is_flown(stack, http, world_watch):

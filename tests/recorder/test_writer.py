@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -356,3 +357,115 @@ def test_the_writer_flushes_a_quiet_run_so_a_crash_loses_little(tmp_path):
             got = list(replay_core.iter_replay(f, replay_core.Transcoder(), replay_core.ReplayStats()))
     assert len(got) == 30  # on disk, readable, although the file is not finished
     pipeline.stop()
+
+
+def _vs(uav_id: int):
+    return synthetic.vehicle(uav_id, 1.0)
+
+
+def test_a_well_formed_message_that_contradicts_its_key_is_rejected_with_the_reason(tmp_path, caplog):
+    """A message of run B on a key of run A, a vehicle's message on another vehicle's key: kept on
+    ``@invalid/<key>``, counted per channel, the reason logged. What a run-wide key does not name (the vehicles
+    of a SafetyEvent or an EstopAck) is not held against it."""
+    from services.common.messages import EstopAck, MissionProgress, SetpointTrace, VehicleFence
+
+    state2 = keys.uav_key(RUN, 2, "state")
+    fence1 = keys.uav_key(RUN, 1, "fence")
+    trace0 = keys.uav_key(RUN, 0, "setpoint_trace")
+    clock = keys.run_key(RUN, "clock")
+    event = keys.run_key(RUN, "safety_event")
+    progress = keys.run_key(RUN, "mission_progress")
+    ack = keys.run_key(RUN, "safety_estop_ack")
+    world = keys.run_key(RUN, "world_state")
+    trace = dict(t_applied_mono_ns=1, setpoints_applied=1, vel_ned_mps=(0.0, 0.0, 0.0))
+    bad = [
+        (state2, codec.encode(_vs(5)), "VehicleState: uav_id 5 on a key of uav 2"),
+        (fence1, codec.encode(VehicleFence(run_id=RUN, uav_id=0, shapes=[])), "uav_id 0 on a key of uav 1"),
+        (fence1, codec.encode(VehicleFence(run_id="other", uav_id=1, shapes=[])), "run_id 'other' on a key of run"),
+        (trace0, codec.encode(SetpointTrace(run_id="other", uav_id=0, **trace)), "run_id 'other'"),
+        (trace0, codec.encode(SetpointTrace(run_id=RUN, uav_id=3, **trace)), "uav_id 3 on a key of uav 0"),
+        (clock, codec.encode(synthetic.clock("other", 1)), f"Clock: run_id 'other' on a key of run {RUN!r}"),
+        (event, codec.encode(synthetic.safety_event_nan("other")), "SafetyEvent: run_id 'other'"),
+        (progress, codec.encode(MissionProgress("other", 1.0, 0, "enroute", 0, 1, False)), "run_id 'other'"),
+        (ack, codec.encode(EstopAck(run_id="other", request_id="q", source="physics", t_wall_s=1.0)), "run_id"),
+        (world, codec.encode(synthetic.world_state("other", 1)), "WorldState: run_id 'other'"),
+    ]
+    good = [
+        (state2, codec.encode(_vs(2))),
+        (fence1, codec.encode(VehicleFence(run_id=RUN, uav_id=1, shapes=[]))),
+        (trace0, codec.encode(SetpointTrace(run_id=RUN, uav_id=0, **trace))),
+        (clock, codec.encode(synthetic.clock(RUN, 1))),
+        (event, codec.encode(dataclasses.replace(synthetic.safety_event_nan(RUN), uav_ids=[7, 9]))),
+        (progress, codec.encode(MissionProgress(RUN, 1.0, 7, "enroute", 0, 1, False))),
+        (ack, codec.encode(EstopAck(run_id=RUN, request_id="q", source="physics", t_wall_s=1.0))),
+        (world, codec.encode(synthetic.world_state(RUN, 1))),
+    ]
+    rec = McapRecording(tmp_path / "k.mcap", RUN, T0)
+    with caplog.at_level("WARNING", logger="skylane.recorder.writer"):
+        for i, (key, payload, why) in enumerate(bad):
+            assert rec.write(key, payload, T0 + i) is False, why
+            assert why in rec.counts[key].last_reason, rec.counts[key].last_reason
+    for i, (key, payload) in enumerate(good):
+        assert rec.write(key, payload, T0 + 100 + i), key
+    rec.close()
+    assert "rejected payload on " + state2 in caplog.text and "uav_id 5 on a key of uav 2" in caplog.text
+    summary, msgs, meta = _read(tmp_path / "k.mcap")
+    stored = {}
+    for _, c, m in msgs:
+        stored.setdefault(c.topic, []).append(m.data)
+    for key in {k for k, _, _ in bad}:
+        assert sorted(stored[channels.invalid_topic(key)]) == sorted(p for k, p, _ in bad if k == key), key
+        n_bad, n_good = sum(k == key for k, _, _ in bad), sum(k == key for k, _ in good)
+        assert json.loads(meta["counts"][key]) == {"received": n_bad + n_good, "written": n_good,
+                                                   "rejected": n_bad, "dropped": 0}, key
+        assert len(stored[key]) == n_good
+    assert meta["counts"]["total_rejected"] == str(len(bad))
+
+
+def _signed(frame: bytes) -> bytes:
+    b = bytearray(frame)
+    b[2] |= 1  # MAVLINK_IFLAG_SIGNED: a 13-byte signature follows the CRC (not verified)
+    from services.autopilot.fastmav import crc_mcrf4xx
+    from services.common.mavlink import mavlink
+    crc = crc_mcrf4xx(bytes(b[1:-2]), mavlink.mavlink_map[frame[7] | frame[8] << 8 | frame[9] << 16].crc_extra)
+    return bytes(b[:-2]) + bytes((crc & 0xFF, crc >> 8)) + bytes(13)
+
+
+def test_a_mavlink_payload_with_a_bad_crc_or_a_cut_or_garbage_frame_is_rejected(tmp_path):
+    """Every frame of a MAVLink payload is checked (length, message id, CRC), not only its first byte."""
+    k = synthetic.run_keys(RUN)
+    act, out = k["act0"], k["out1"]
+    good = synthetic.hil_actuator(0, 1)
+    hb, att = synthetic.heartbeat(1), synthetic.attitude(1, 2)
+
+    def flip(frame: bytes, i: int) -> bytes:
+        b = bytearray(frame)
+        b[i] ^= 0x55
+        return bytes(b)
+
+    unknown = bytearray(hb)
+    unknown[7:10] = (0xF7, 0xF7, 0x00)  # message id 63479: not in the common dialect, its CRC cannot be checked
+    bad = [
+        (act, flip(good, -1), "bad CRC"),  # the checksum
+        (act, flip(good, 14), "bad CRC"),  # a payload byte
+        (act, good[:-1], "truncated"),
+        (act, good[:len(good) // 2], "truncated"),
+        (out, hb + att[:20], "truncated"),  # a whole frame, then a cut one
+        (out, hb + b"\x00garbage!!!!", "is not a MAVLink 2 start marker"),
+        (out, att + flip(hb, -2), "bad CRC"),  # the second frame's
+        (out, bytes(unknown), "unknown msgid"),
+    ]
+    rec = McapRecording(tmp_path / "m.mcap", RUN, T0)
+    for i, (key, payload, why) in enumerate(bad):
+        assert rec.write(key, payload, T0 + i) is False, why
+        assert why in rec.counts[key].last_reason, (why, rec.counts[key].last_reason)
+    valid = [(act, good), (out, hb), (out, hb + att + synthetic.attitude(1, 3)), (out, _signed(att))]
+    for i, (key, payload) in enumerate(valid):
+        assert rec.write(key, payload, T0 + 100 + i), payload.hex()
+    rec.close()
+    summary, msgs, meta = _read(tmp_path / "m.mcap")
+    invalid = sorted(m.data for _, c, m in msgs if c.topic in (channels.invalid_topic(act), channels.invalid_topic(out)))
+    assert invalid == sorted(p for _, p, _ in bad)
+    assert sorted(m.data for _, c, m in msgs if c.topic in (act, out)) == sorted(p for _, p in valid)
+    assert json.loads(meta["counts"][act]) == {"received": 5, "written": 1, "rejected": 4, "dropped": 0}
+    assert json.loads(meta["counts"][out]) == {"received": 7, "written": 3, "rejected": 4, "dropped": 0}
