@@ -7,6 +7,8 @@ Zenoh (declared at bind time, re-declared when the control plane announces a new
     pub  uav/<id>/mavlink/out     telemetry, ACKs, setpoint echoes
     sub  safety/estop  -> pub safety/estop_ack
     sub  @ctl/run (RunAnnounce)   not run scoped
+    queryable @ctl/autopilot/<id>/status -> AutopilotStatus (not run scoped; the query's payload is ignored;
+              a query of @ctl/autopilot/*/status reaches every autopilot)
     liveliness @live/autopilot/<id>
 UDP, as PX4 SITL: bind 127.0.0.1:(14580+id), telemetry to 127.0.0.1:(14540+id) and to whoever sent
 commands; a second socket sends to the GCS port 14550. Every link feeds the same core under one lock,
@@ -29,7 +31,8 @@ from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
 from services.common import codec, keys, messages
 from services.autopilot import fence, storage
-from services.common.messages import EstopAck, EstopCommand, FenceShape, RunAnnounce, SetpointTrace, VehicleFence
+from services.common.messages import (AutopilotStatus, EstopAck, EstopCommand, FenceShape, RunAnnounce, SetpointTrace,
+                                      VehicleFence)
 
 log = logging.getLogger("skylane.autopilot")
 
@@ -141,12 +144,17 @@ class AutopilotAdapter:
         self._sim_payloads_seen = 0
         self.steps = 0
 
+    @property
+    def status_key(self) -> str:
+        return keys.ctl_vehicle_key("autopilot", self.s.vehicle_id, "status")
+
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
         s = self.session
         vid = self.s.vehicle_id
         self._decl.append(s.declare_subscriber(keys.run_announce_key(), self._on_announce))
         self.bind_run(self.s.run)
+        self._decl.append(s.declare_queryable(self.status_key, self._on_status))
         # the token last: physics and the launcher take it to mean "ready to answer"
         self._decl.append(s.liveliness().declare_token(keys.liveliness_key("autopilot", str(vid))))
         if self.s.udp:
@@ -234,7 +242,29 @@ class AutopilotAdapter:
             except Exception:  # already closed
                 pass
 
+    def status(self) -> AutopilotStatus:
+        """What ``@ctl/autopilot/<id>/status`` answers (never called under the core lock: it takes it)."""
+        total, by_key = self.rejects.snapshot()
+        with self.lock:
+            cmd = self.ap.cmd
+            mode, armed, failsafe = cmd.state.value, cmd.armed, cmd.failsafe
+            t_sim_s = self.ap.now_us / 1e6
+            link_counts = dict(self.iface.counts)
+            run = self.run
+        return AutopilotStatus(uav_id=self.s.vehicle_id, run_id=run, steps=self.steps, sim_payloads=self._sim_payloads,
+                               rejects_total=total, rejects_by_key=by_key, mode=mode, armed=armed, failsafe=failsafe,
+                               t_sim_s=t_sim_s, link_counts=link_counts,
+                               udp_send_errors=sum(link.errors for link in self.links))
+
     # -- Zenoh callbacks -------------------------------------------------------------------
+    def _on_status(self, query: zenoh.Query) -> None:
+        """A status query (its payload, if any, is not read: garbage there changes nothing). Answered on this
+        autopilot's own key, also for a wildcard query."""
+        try:
+            query.reply(self.status_key, codec.encode(self.status()))
+        except Exception as exc:  # closing, or the querier gone
+            log.warning("could not answer the status query on %s: %s", query.key_expr, exc)
+
     def _on_sensor(self, sample: zenoh.Sample) -> None:
         # the lockstep critical path: the physics server waits for this reply before stepping, so it
         # goes on the wire first; telemetry, diagnostics and counters follow (sim_after)

@@ -194,6 +194,11 @@ class Rejects:
                 reason = f"{reason[:self.MAX_REASON_CHARS]}... ({len(reason)} characters)"
             self._log.warning("rejected payload on %s (%d so far): %s", key, n, reason)
 
+    def snapshot(self) -> tuple[int, dict[str, int]]:
+        """The total and a copy of the counts per key, taken together (what a status query answers)."""
+        with self._lock:
+            return self.total, dict(self.by_key)
+
     def decode(self, cls: type[M], key: str, payload: bytes) -> M | None:
         """Decode or count-and-log; returns None for a rejected payload."""
         try:

@@ -18,7 +18,11 @@ Layout (version chunk ``@v1``; ``@`` chunks are never matched by ``*`` or ``**``
     skylane/@v1/<run>/safety/estop_ack         autopilot/physics -> * msgpack EstopAck
     skylane/@v1/<run>/policy/progress          policy -> all          msgpack MissionProgress
     skylane/@v1/<run>/policy/<name>/<leaf>     other policy service keys
-    skylane/@v1/@ctl/<service>/<verb>          control-plane RPC (queryables), not run scoped
+    skylane/@v1/@ctl/<service>/<verb>          control-plane RPC (queryables), not run scoped:
+                                               physics/start|stop|pause|resume|status, control/run,
+                                               safety|recorder|policy/status (msgpack <Service>Status)
+    skylane/@v1/@ctl/<service>/<id>/<verb>     the same, of vehicle <id>'s instance of a per-vehicle service:
+                                               autopilot/<id>/status (AutopilotStatus); autopilot/*/status asks all
     skylane/@v1/@ctl/run                       current run announcement (msgpack RunAnnounce)
     skylane/@v1/@live/<service>/<instance>     liveliness token of every service instance
 
@@ -127,6 +131,17 @@ def ctl_key(service: str, verb: str) -> str:
     return f"{PREFIX}/@ctl/{check_chunk(service, 'service')}/{check_chunk(verb, 'verb')}"
 
 
+def ctl_vehicle_key(service: str, uav_id: int, verb: str) -> str:
+    """Control-plane RPC key (a queryable) of vehicle ``uav_id``'s instance of a per-vehicle service, not scoped per
+    run, e.g. ``ctl_vehicle_key("autopilot", 3, "status")``."""
+    return f"{PREFIX}/@ctl/{check_chunk(service, 'service')}/{check_uav_id(uav_id)}/{check_chunk(verb, 'verb')}"
+
+
+def ctl_vehicle_wildcard(service: str, verb: str) -> str:
+    """Key expression matching ``verb`` of every vehicle's instance of ``service`` (one query reaches them all)."""
+    return f"{PREFIX}/@ctl/{check_chunk(service, 'service')}/*/{check_chunk(verb, 'verb')}"
+
+
 def run_announce_key() -> str:
     return f"{PREFIX}/@ctl/run"
 
@@ -143,7 +158,8 @@ def liveliness_wildcard(service: str | None = None) -> str:
 
 @dataclass(frozen=True)
 class ParsedKey:
-    """What a key names: ``kind`` is 'uav', 'run', 'policy', 'ctl', 'live' or 'announce'."""
+    """What a key names: ``kind`` is 'uav', 'run', 'policy', 'ctl', 'live' or 'announce'. A 'ctl' key's
+    ``channel`` is its verb; ``uav_id`` is set for a vehicle's instance (``ctl_vehicle_key``), else None."""
 
     kind: str
     channel: str
@@ -168,6 +184,13 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey("announce", "run")
         if len(parts) == 3:
             return ParsedKey("ctl", check_chunk(parts[2], "verb"), service=check_chunk(parts[1], "service"))
+        if len(parts) == 4:
+            try:
+                uav_id = parse_uav_id(parts[2])
+            except KeyError_ as exc:
+                raise KeyError_(f"{exc} (in {key!r})") from None
+            return ParsedKey("ctl", check_chunk(parts[3], "verb"), service=check_chunk(parts[1], "service"),
+                             uav_id=uav_id)
         raise KeyError_(f"malformed control key {key!r}")
     run = check_chunk(parts[0], "run")
     rest = parts[1:]

@@ -20,6 +20,8 @@ from services.common import keys
 RUN_STATES = ("starting", "running", "stopped")  # RunAnnounce.state
 PHYSICS_STATES = ("idle", "running", "paused")  # PhysicsStatus.state
 ESTOP_BEHAVIOURS = ("hover", "land")  # EstopCommand.behaviour
+# AutopilotStatus.mode: the autopilot commander's states (services.autopilot.commander.State values)
+AUTOPILOT_MODES = ("disarmed", "idle", "takeoff", "hold", "offboard", "mission", "land", "rtl")
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -440,9 +442,73 @@ class SafetyStatus(Message):
     service: str = "safety"
 
 
+def _rejects_problem(rejects_total: int, rejects_by_key: dict[str, int]) -> str | None:
+    """Why a status's reject counters are not counts (codec.Rejects: a total >= 0, each key's count >= 0)."""
+    if rejects_total < 0 or any(n < 0 for n in rejects_by_key.values()):
+        return "rejects_total and rejects_by_key must be counts >= 0"
+    return None
+
+
+@dataclass
+class AutopilotStatus(Message):
+    """Vehicle ``uav_id``'s autopilot's answer to ``@ctl/autopilot/<id>/status`` (``keys.ctl_vehicle_key``; a
+    query of ``keys.ctl_vehicle_wildcard("autopilot", "status")`` gets one from every autopilot). Counters
+    named "since start" count from the process's start; ``link_counts`` from the vehicle's last reset (a
+    run announced running, or stopped)."""
+
+    uav_id: int
+    run_id: str  # the run whose keys it is bound to
+    steps: int  # HIL_SENSOR steps answered (HIL_ACTUATOR_CONTROLS put) since start
+    sim_payloads: int  # sim/sensor payloads received since start (rejected ones included)
+    rejects_total: int  # malformed payloads rejected since start (sim/sensor, mavlink/in, UDP, e-stop, announce)
+    rejects_by_key: dict[str, int]  # per key ("udp:offboard" / "udp:gcs" for the UDP links)
+    mode: str  # the commander's state, one of AUTOPILOT_MODES
+    armed: bool
+    failsafe: str = ""  # the reason of the failsafe (or e-stop) in effect, "" none
+    t_sim_s: float = 0.0  # the vehicle's sim time: its last control step's HIL time_usec in seconds (0 before one)
+    link_counts: dict[str, int] = field(default_factory=dict)  # MAVLink link counters since the last reset:
+    # sim_payloads, hil_sensor, hil_gps, commands, setpoints, setpoints_rejected, wrong_target, bad_frames, param_*
+    udp_send_errors: int = 0  # UDP telemetry sends that failed since start (nobody listening, buffer full)
+
+    def check(self) -> str | None:
+        if self.mode not in AUTOPILOT_MODES:
+            return f"mode {self.mode!r} is not one of {AUTOPILOT_MODES}"
+        if min(self.steps, self.sim_payloads, self.udp_send_errors, *self.link_counts.values()) < 0:
+            return "steps, sim_payloads, udp_send_errors and link_counts must be counts >= 0"
+        return (_rejects_problem(self.rejects_total, self.rejects_by_key) or sim_time_problem(self.t_sim_s)
+                or run_and_uav_problem(self.run_id, self.uav_id))
+
+
+MAX_FINISHED_RUNS = 20  # PolicyStatus.runs_finished: the last ones
+
+
+@dataclass
+class PolicyStatus(Message):
+    """The policy service's answer to ``@ctl/policy/status``; the run fields are defaults while no run is bound."""
+
+    run_id: str  # the run it flies ("" none)
+    rejects_total: int  # malformed payloads rejected since start (mavlink/out, e-stop, collision, announce)
+    rejects_by_key: dict[str, int]
+    progress: list[MissionProgress] = field(default_factory=list)  # the bound run's drones, by uav id
+    counters: dict[str, int] = field(default_factory=dict)  # the bound run's: frames_in, messages_in,
+    # setpoints_out, commands_out
+    runs_finished: dict[str, bool] = field(default_factory=dict)  # run id -> every drone succeeded; the last
+    # MAX_FINISHED_RUNS, oldest first
+
+    def check(self) -> str | None:
+        if self.run_id:
+            try:
+                keys.check_chunk(self.run_id, "run_id")
+            except keys.KeyError_ as exc:
+                return str(exc)
+        if any(n < 0 for n in self.counters.values()):
+            return "counters must be counts >= 0"
+        return _rejects_problem(self.rejects_total, self.rejects_by_key)
+
+
 ALL_MESSAGES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (VehicleState, WorldState, Clock, CollisionEvent, SafetyEvent, EstopCommand, EstopAck, RunAnnounce,
                 MissionProgress, SafetyMetrics, FenceShape, VehicleFence, SetpointTrace, PhysicsReply, VehicleLinkStatus, PhysicsStatus, RecordedFile,
-                RecorderStatus, SafetyStatus)
+                RecorderStatus, SafetyStatus, AutopilotStatus, PolicyStatus)
 }

@@ -6,7 +6,9 @@ Keys (all from services.common.keys), declared when a run is bound:
   every ``progress_period_s``;
 - subscribes ``run_key(run, "safety_estop")`` (EstopCommand -> abort) and ``run_key(run, "world_collision")``.
 Always: subscribes ``run_announce_key()`` (RunAnnounce -> bind the new run; "stopped" -> stop sending),
-and at start asks the control plane's ``ctl_key("control", "run")`` for a run announced earlier.
+serves ``ctl_key("policy", "status")`` (PolicyStatus: reject counters, the bound run's progress; the query's
+payload is ignored), and at start asks the control plane's ``ctl_key("control", "run")`` for a run announced
+earlier.
 
 Zenoh callbacks take the lock and call the fleet; (re)binding happens on the main thread.
 """
@@ -17,13 +19,13 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import zenoh
 
 from services.common import keys
 from services.common.codec import Rejects, decode, DecodeError, encode
-from services.common.messages import CollisionEvent, EstopCommand, RunAnnounce
+from services.common.messages import MAX_FINISHED_RUNS, CollisionEvent, EstopCommand, PolicyStatus, RunAnnounce
 from services.common.scenario import Scenario, scenario_from_json
 from services.policy.fleet import ControllerError, Fleet
 
@@ -75,6 +77,8 @@ class PolicyService:
         self.runs_finished: list[tuple[str, bool]] = []  # (run id, every drone succeeded)
         self._announce_sub = (session.declare_subscriber(keys.run_announce_key(), self._on_announce)
                               if self.options.follow_announce else None)
+        self._status_key = keys.ctl_key("policy", "status")
+        self._status_q = session.declare_queryable(self._status_key, self._on_status)
 
     # ------------------------------------------------------------------ binding (main thread)
     def bind(self, run_id: str, scenario: Scenario) -> None:
@@ -146,7 +150,25 @@ class PolicyService:
         except Exception as exc:  # no control plane: nothing to pick up
             log.debug("no current run from the control plane: %s", exc)
 
+    def status(self) -> PolicyStatus:
+        """What ``@ctl/policy/status`` answers (takes the lock)."""
+        total, by_key = self.rejects.snapshot()
+        with self._lock:
+            b = self._binding
+            finished = dict(self.runs_finished[-MAX_FINISHED_RUNS:])
+            if b is None:
+                return PolicyStatus(run_id="", rejects_total=total, rejects_by_key=by_key, runs_finished=finished)
+            return PolicyStatus(run_id=b.run_id, rejects_total=total, rejects_by_key=by_key,
+                                progress=[b.fleet.progress(i) for i in b.fleet.uav_ids],
+                                counters=asdict(b.fleet.stats), runs_finished=finished)
+
     # ------------------------------------------------------------------ Zenoh callbacks
+    def _on_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self._status_key, encode(self.status()))
+        except Exception as exc:  # closing, or the querier gone
+            log.warning("could not answer the status query on %s: %s", query.key_expr, exc)
+
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), sample.payload.to_bytes())
         if ann is not None:
@@ -258,9 +280,10 @@ class PolicyService:
 
     def close(self) -> None:
         self.unbind("shutdown")
-        if self._announce_sub is not None:
-            try:
-                self._announce_sub.undeclare()
-            except Exception:
-                pass
-            self._announce_sub = None
+        for d in (self._announce_sub, self._status_q):
+            if d is not None:
+                try:
+                    d.undeclare()
+                except Exception:
+                    pass
+        self._announce_sub = self._status_q = None

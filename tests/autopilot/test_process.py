@@ -11,7 +11,7 @@ import pytest
 from services.common import mavlink as _mavdefs  # noqa: F401  (sets MAVLINK20 before pymavlink.mavutil)
 from services.common import codec, keys
 from services.common.mavlink import MavEndpoint, mavlink
-from services.common.messages import EstopAck, EstopCommand
+from services.common.messages import AutopilotStatus, EstopAck, EstopCommand
 from services.common.procs import LivelinessWatch, ServiceProcess, free_port, free_udp_port
 from services.common.zenoh_settings import ZenohSettings
 
@@ -215,6 +215,51 @@ def test_given_running_autopilot_when_a_new_run_is_announced_then_it_rebinds_and
     assert proc.wait(timeout=15) == 0
     log = (stack["tmp"] / "autopilot.log").read_text()
     assert log.count("rejected payload") >= 2 and "autopilot 0 stopped" in log
+
+
+def _autopilot_status(session, key: str) -> list[AutopilotStatus]:
+    return [codec.decode(AutopilotStatus, r.ok.payload.to_bytes()) for r in session.get(key, timeout=5.0)
+            if r.ok is not None]
+
+
+def test_given_running_autopilot_when_malformed_payloads_arrive_then_its_status_query_counts_them(stack):
+    session = stack["session"]
+    every = keys.ctl_vehicle_wildcard("autopilot", "status")
+    # given: the autopilot answers a status query of every autopilot with its own
+    (st0,) = _autopilot_status(session, every)
+    assert (st0.uav_id, st0.run_id, st0.mode, st0.armed, st0.rejects_total) == (0, RUN, "disarmed", False, 0), st0
+    # when: it steps, then garbage arrives on its sensor and command keys, and a malformed e-stop
+    sensor_key, in_key, estop_key = (keys.uav_key(RUN, 0, "sim_sensor"), keys.uav_key(RUN, 0, "mavlink_in"),
+                                     keys.run_key(RUN, "safety_estop"))
+    tx = MavEndpoint(0, 0)
+    t_us = 1_000_000
+    deadline = time.monotonic() + 30
+    while (st1 := _autopilot_status(session, keys.ctl_vehicle_key("autopilot", 0, "status"))[0]).steps < 3:
+        assert time.monotonic() < deadline, f"the autopilot never stepped: {st1}"  # (routing may take a moment)
+        session.put(sensor_key, _sensor_frame(tx, t_us))
+        t_us += 4000
+    assert st1.rejects_total == 0 and st1.sim_payloads >= st1.steps, st1
+    session.put(sensor_key, b"\x00garbage")
+    session.put(sensor_key, _sensor_frame(tx, t_us)[:-3])
+    session.put(in_key, _sensor_frame(tx, t_us)[:-1])  # a frame cut short
+    session.put(estop_key, b"\x93not an e-stop")
+    want = {sensor_key: 2, in_key: 1, estop_key: 1}
+    deadline = time.monotonic() + 15
+    while True:  # then: its status counts each
+        (st,) = _autopilot_status(session, keys.ctl_vehicle_key("autopilot", 0, "status"))
+        if st.rejects_by_key == want or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert st.rejects_by_key == want and st.rejects_total == 4, st
+    assert st.sim_payloads >= st1.sim_payloads + 2 and st.link_counts["bad_frames"] == 3, st
+    assert st.t_sim_s > 1.0 and st.steps >= 3, st
+    # and a status query with a garbage payload is answered as well, without a crash
+    replies = list(session.get(every, payload=b"\xc1\x81\x01garbage", timeout=5.0))
+    assert [codec.decode(AutopilotStatus, r.ok.payload.to_bytes()).uav_id for r in replies] == [0]
+    # then: SIGINT exits 0, and the reject count it logs is the one it answered
+    assert stack["ap"].stop(grace_s=15) == 0
+    log = (stack["tmp"] / "autopilot.log").read_text()
+    assert "autopilot 0 stopped" in log and "rejects 4" in log and "Traceback" not in log
 
 
 def test_given_a_params_file_when_a_parameter_is_set_then_saved_and_in_force_after_a_restart(tmp_path):

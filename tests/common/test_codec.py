@@ -202,3 +202,93 @@ def test_a_clock_with_no_sim_time_or_no_run_id_is_rejected(over, reason):
     plain["t_sim_s"] = None if plain["t_sim_s"] != plain["t_sim_s"] else plain["t_sim_s"]  # NaN as None
     assert Clock.check_plain(plain) is not None  # the recorder's fast path: the same verdict
     assert Clock.check_plain(_clock_dict()) is None and Clock(**_clock_dict()).check() is None
+
+
+def _autopilot_status(**over):
+    from services.common.messages import AutopilotStatus
+
+    return AutopilotStatus(**{"uav_id": 2, "run_id": "r1", "steps": 250, "sim_payloads": 251, "rejects_total": 3,
+                              "rejects_by_key": {"skylane/@v1/r1/uav/2/sim/sensor": 2, "udp:offboard": 1},
+                              "mode": "offboard", "armed": True, "failsafe": "", "t_sim_s": 1.0,
+                              "link_counts": {"hil_sensor": 250, "bad_frames": 2}, "udp_send_errors": 0, **over})
+
+
+def _policy_status(**over):
+    from services.common.messages import MissionProgress, PolicyStatus
+
+    return PolicyStatus(**{"run_id": "r1", "rejects_total": 1, "rejects_by_key": {"skylane/@v1/@ctl/run": 1},
+                           "progress": [MissionProgress("r1", 2.5, 0, "enroute", 1, 3, False, "to waypoint 1")],
+                           "counters": {"frames_in": 10, "setpoints_out": 4}, "runs_finished": {"r0": True}, **over})
+
+
+def test_the_autopilot_and_policy_status_replies_round_trip_and_are_registered():
+    from services.common.messages import AutopilotStatus, PolicyStatus
+
+    for msg in (_autopilot_status(), _policy_status(), _policy_status(run_id="", progress=[], counters={})):
+        cls = type(msg)
+        assert ALL_MESSAGES[cls.__name__] is cls
+        assert codec.decode(cls, codec.encode(msg)) == msg
+    # the defaults fill what an older reply leaves out
+    minimal = {"uav_id": 0, "run_id": "default", "steps": 0, "sim_payloads": 0, "rejects_total": 0,
+               "rejects_by_key": {}, "mode": "disarmed", "armed": False}
+    st = codec.decode(AutopilotStatus, msgpack.packb(minimal))
+    assert (st.failsafe, st.t_sim_s, st.link_counts, st.udp_send_errors) == ("", 0.0, {}, 0)
+    st = codec.decode(PolicyStatus, msgpack.packb({"run_id": "", "rejects_total": 0, "rejects_by_key": {}}))
+    assert (st.progress, st.counters, st.runs_finished) == ([], {}, {})
+
+
+def test_the_autopilot_modes_are_the_commanders_states():
+    from services.autopilot.commander import State
+    from services.common.messages import AUTOPILOT_MODES
+
+    assert set(AUTOPILOT_MODES) == {s.value for s in State}
+
+
+@pytest.mark.parametrize("over, reason", [
+    ({"mode": "flying"}, "mode 'flying' is not one of"),
+    ({"uav_id": 10_000}, "uav id 10000"),
+    ({"uav_id": -1}, "uav id -1"),
+    ({"run_id": "a/b"}, "run_id 'a/b'"),
+    ({"run_id": ""}, "run_id ''"),
+    ({"steps": -1}, "must be counts >= 0"),
+    ({"link_counts": {"hil_sensor": -5}}, "must be counts >= 0"),
+    ({"rejects_total": -1}, "rejects_total and rejects_by_key must be counts"),
+    ({"rejects_by_key": {"k": -1}}, "rejects_total and rejects_by_key must be counts"),
+    ({"t_sim_s": -1.0}, "t_sim_s -1.0 is not a time"),
+    ({"t_sim_s": math.nan}, "t_sim_s nan is not a time"),
+    ({"armed": 1}, "armed: expected a boolean"),
+    ({"rejects_by_key": {"k": "1"}}, r"rejects_by_key\['k'\]: expected an integer"),
+])
+def test_a_malformed_autopilot_status_is_rejected_with_the_reason(over, reason):
+    from services.common.messages import AutopilotStatus
+
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(AutopilotStatus, msgpack.packb({**_wire_of(_autopilot_status()), **over}))
+
+
+@pytest.mark.parametrize("over, reason", [
+    ({"run_id": "a/b"}, "run_id 'a/b'"),
+    ({"rejects_total": -1}, "rejects_total and rejects_by_key must be counts"),
+    ({"rejects_by_key": {"k": -2}}, "rejects_total and rejects_by_key must be counts"),
+    ({"counters": {"frames_in": -1}}, "counters must be counts"),
+    ({"progress": [{"run_id": "r1", "t_sim_s": 1.0, "uav_id": 10_000, "phase": "idle", "waypoint_index": 0,
+                    "waypoint_count": 1, "success": False}]}, "uav id 10000"),
+    ({"runs_finished": {"r0": "yes"}}, r"runs_finished\['r0'\]: expected a boolean"),
+    ({"rejects_by_key": [1]}, "rejects_by_key: expected a map"),
+])
+def test_a_malformed_policy_status_is_rejected_with_the_reason(over, reason):
+    from services.common.messages import PolicyStatus
+
+    with pytest.raises(codec.DecodeError, match=reason):
+        codec.decode(PolicyStatus, msgpack.packb({**_wire_of(_policy_status()), **over}))
+
+
+def test_rejects_snapshot_is_the_total_and_a_copy_of_the_counts_by_key():
+    r = codec.Rejects(logging.getLogger("test"))
+    r.reject("a", "x")
+    r.reject("a", "x")
+    r.reject("b", "y")
+    total, by_key = r.snapshot()
+    assert (total, by_key) == (3, {"a": 2, "b": 1})
+    r.reject("b", "y")
+    assert by_key == {"a": 2, "b": 1} and r.snapshot() == (4, {"a": 2, "b": 2})  # a copy

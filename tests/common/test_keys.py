@@ -86,3 +86,46 @@ def test_only_canonical_vehicle_ids_parse(uav_id):
 def test_canonical_vehicle_ids_parse():
     assert [keys.parse_uav_id(s) for s in ("0", "7", "9999")] == [0, 7, 9999]
     assert keys.parse_key("skylane/@v1/r/uav/0/state").uav_id == 0
+
+
+def test_a_vehicles_control_key_round_trips_and_its_wildcard_reaches_every_vehicle_but_no_other_key():
+    import zenoh
+
+    key = keys.ctl_vehicle_key("autopilot", 3, "status")
+    assert key == "skylane/@v1/@ctl/autopilot/3/status"
+    p = keys.parse_key(key)
+    assert (p.kind, p.service, p.channel, p.uav_id, p.run) == ("ctl", "autopilot", "status", 3, None)
+    assert keys.parse_key(keys.ctl_key("policy", "status")).uav_id is None  # a service's own: no vehicle
+    every = zenoh.KeyExpr(keys.ctl_vehicle_wildcard("autopilot", "status"))
+    assert str(every) == "skylane/@v1/@ctl/autopilot/*/status"
+    assert all(every.intersects(zenoh.KeyExpr(keys.ctl_vehicle_key("autopilot", i, "status"))) for i in (0, 7, 9999))
+    for other in (keys.ctl_key("autopilot", "status"), keys.ctl_key("policy", "status"),
+                  keys.ctl_vehicle_key("autopilot", 1, "start"), keys.ctl_vehicle_key("physics", 1, "status"),
+                  keys.liveliness_key("autopilot", "1")):
+        assert not every.intersects(zenoh.KeyExpr(other)), other
+    # a run's wildcard (what the recorder takes) does not reach them
+    assert not zenoh.KeyExpr("skylane/@v1/**").intersects(zenoh.KeyExpr(key))
+
+
+@pytest.mark.parametrize("bad", [
+    "skylane/@v1/@ctl/autopilot/01/status",   # not as str(id) writes it
+    "skylane/@v1/@ctl/autopilot/x/status",    # no vehicle id
+    "skylane/@v1/@ctl/autopilot/10000/status",
+    "skylane/@v1/@ctl/autopilot/1/st atus",   # bad verb chunk
+    "skylane/@v1/@ctl/auto pilot/1/status",   # bad service chunk
+    "skylane/@v1/@ctl/autopilot/1/status/x",  # too long
+])
+def test_malformed_vehicle_control_keys_are_rejected(bad):
+    with pytest.raises(keys.KeyError_):
+        keys.parse_key(bad)
+
+
+@pytest.mark.parametrize("args", [("autopilot", -1, "status"), ("autopilot", 10_000, "status"), ("autopilot", True, "status"),
+                                  ("a/b", 0, "status"), ("autopilot", 0, "*"), ("", 0, "status")])
+def test_the_vehicle_control_key_builder_rejects_what_is_no_chunk_or_vehicle(args):
+    with pytest.raises(keys.KeyError_):
+        keys.ctl_vehicle_key(*args)
+    if not isinstance(args[1], int) or isinstance(args[1], bool) or not 0 <= args[1] <= keys.MAX_UAV_ID:
+        return
+    with pytest.raises(keys.KeyError_):
+        keys.ctl_vehicle_wildcard(args[0], args[2])

@@ -22,9 +22,10 @@ import zenoh
 from services.common import codec, keys, messages
 from services.common.mavclient import ZenohMavClient
 from services.common.mavlink import mavlink
-from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, PhysicsReply,
-                                      PhysicsStatus, RecorderStatus, RunAnnounce, SafetyEvent, SafetyMetrics,
-                                      SafetyStatus, SetpointTrace, VehicleFence, VehicleState, WorldState)
+from services.common.messages import (AutopilotStatus, Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress,
+                                      PhysicsReply, PhysicsStatus, PolicyStatus, RecorderStatus, RunAnnounce,
+                                      SafetyEvent, SafetyMetrics, SafetyStatus, SetpointTrace, VehicleFence,
+                                      VehicleState, WorldState)
 from services.common.scenario import load_scenario
 from services.deploy.config import SERVICES
 from services.deploy.harness import local_stack
@@ -321,6 +322,8 @@ def fuzz_queries(session, run: str, rng: random.Random) -> int:
     for key, cls in ((keys.ctl_key("physics", "status"), PhysicsStatus),
                      (keys.ctl_key("safety", "status"), SafetyStatus),
                      (keys.ctl_key("recorder", "status"), RecorderStatus),
+                     (keys.ctl_key("policy", "status"), PolicyStatus),
+                     *((keys.ctl_vehicle_key("autopilot", i, "status"), AutopilotStatus) for i in range(DRONES)),
                      (keys.ctl_key("control", "run"), RunAnnounce)):
         for p in (b"", *garbage):
             ask(key, p, answers(cls))
@@ -358,6 +361,17 @@ def query(session, key: str, cls):
 
 def status(session, service: str, cls):
     return query(session, keys.ctl_key(service, "status"), cls)
+
+
+def autopilot_statuses(session) -> dict[int, AutopilotStatus]:
+    """Every autopilot's status, by vehicle id, from one query of them all."""
+    got = {}
+    for r in session.get(keys.ctl_vehicle_wildcard("autopilot", "status"), target=zenoh.QueryTarget.ALL, timeout=5.0):
+        assert r.ok is not None, r.err.payload.to_bytes()
+        st = codec.decode(AutopilotStatus, r.ok.payload.to_bytes())
+        assert str(r.ok.key_expr) == keys.ctl_vehicle_key("autopilot", st.uav_id, "status") and st.uav_id not in got
+        got[st.uav_id] = st
+    return got
 
 
 class Watch:
@@ -425,16 +439,28 @@ def undecodable(cls, plan, key: str) -> int:
     return n
 
 
+def contradicts_key(spec, payload: bytes) -> bool:
+    """Whether a message ``codec.decode`` takes names another run than its key, or on a vehicle's key another
+    vehicle."""
+    msg = codec.decode(spec.cls, payload)
+    if getattr(msg, "run_id", spec.run) != spec.run:
+        return True
+    return spec.uav_id is not None and (getattr(msg, "uav_id", spec.uav_id) != spec.uav_id
+                                        or any(i != spec.uav_id for i in getattr(msg, "uav_ids", ())))
+
+
 def recorder_verdicts(plan) -> dict[str, int]:
     """Per key, the payloads the recorder must store as rejected: on a typed channel those ``codec.decode``
-    rejects, on a MAVLink one those that do not even start like a frame (it keeps frames raw, unchecked)."""
+    rejects and those that contradict their key, on a MAVLink one those that are not whole frames with good CRCs
+    (every one sent: ``corrupt_frames`` holds no valid frame)."""
     out = collections.Counter()
     for key in {k for k, _ in plan}:
         spec = channels.spec_for_key(key)
         if spec.kind == "mavlink":
-            out[key] = sum(channels.looks_like_mavlink2(p) is not None for k, p in plan if k == key)
+            out[key] = sum(channels.mavlink2_problem(p) is not None for k, p in plan if k == key)
         elif spec.kind == "json":
-            out[key] = undecodable(spec.cls, plan, key)
+            out[key] = undecodable(spec.cls, plan, key) + sum(
+                contradicts_key(spec, p) for k, p in plan if k == key and not undecodable(spec.cls, [(k, p)], k))
     return out
 
 
@@ -456,12 +482,17 @@ def test_malformed_payloads_on_every_key_are_rejected_and_the_run_goes_on(stack)
                        "every autopilot to answer on the run's keys")
             wait_until(lambda: len(http.get(f"/runs/{run}").json()["progress"]) == DRONES, 30,
                        "the policy to fly the run")
+            wait_until(lambda: status(session, "policy", PolicyStatus).run_id == run, 30, "the policy to bind the run")
+            wait_until(lambda: [(i, st.run_id) for i, st in sorted(autopilot_statuses(session).items())] ==
+                       [(i, run) for i in range(DRONES)], 30, "every autopilot to bind the run")
             assert stack.watch.wait_for(live, 10), stack.watch.alive()
             announce = query(session, keys.ctl_key("control", "run"), RunAnnounce)
             assert (announce.run_id, announce.state) == (run, "running")
             physics0 = status(session, "physics", PhysicsStatus)
             safety0 = status(session, "safety", SafetyStatus)
             recorder0 = status(session, "recorder", RecorderStatus)
+            policy0 = status(session, "policy", PolicyStatus)
+            autopilots0 = autopilot_statuses(session)
             control0, by_channel0 = control_rejects(http)
 
             plan = put_plan(run, rng, announce.scenario_json)
@@ -547,16 +578,61 @@ def test_malformed_payloads_on_every_key_are_rejected_and_the_run_goes_on(stack)
             assert by_channel.get("safety_estop_ack", 0) > by_channel0.get("safety_estop_ack", 0)
             assert control > control0
 
-            # the services without a status query log each key's first reject with its reason
+            # the autopilots: one reject per payload on their sensor key (but an empty one: it holds no frame), their
+            # e-stop key, and the announcements they cannot decode (they ignore the scenario); on the command key at
+            # least one (a payload of several bad frames can count less, pymavlink skipping to the next start marker)
+            nonempty = collections.Counter(k for k, p in plan if p)
+            estop_key, announce_key = keys.run_key(run, "safety_estop"), keys.run_announce_key()
+
+            def autopilot_counts():
+                now = autopilot_statuses(session)
+                return now, {(i, k): n - autopilots0[i].rejects_by_key.get(k, 0)
+                             for i in now for k, n in now[i].rejects_by_key.items()
+                             if n > autopilots0[i].rejects_by_key.get(k, 0)}
+            want = {**{(i, keys.uav_key(run, i, "sim_sensor")): nonempty[keys.uav_key(run, i, "sim_sensor")]
+                       for i in range(DRONES)},
+                    **{(i, estop_key): sent[estop_key] for i in range(DRONES)},
+                    **{(i, announce_key): undecodable(RunAnnounce, plan, announce_key) for i in range(DRONES)}}
+            autopilots, counts = wait_until(
+                lambda: (c := autopilot_counts()) and all(c[1].get(k) == n for k, n in want.items()) and c, 15,
+                lambda: f"the autopilots' rejects {autopilot_counts()[1]} to include {want}")
+            for i in range(DRONES):
+                key = keys.uav_key(run, i, "mavlink_in")
+                assert 0 < counts.get((i, key), 0) <= sent[key], (key, counts)
+                assert set(k for j, k in counts if j == i) <= {keys.uav_key(run, i, "sim_sensor"), key, estop_key,
+                                                               announce_key}, counts  # nothing else rejected
+                ap, ap0 = autopilots[i], autopilots0[i]
+                assert ap.rejects_total - ap0.rejects_total == sum(n for (j, _), n in counts.items() if j == i), ap
+                # still flying the run: not reset, not e-stopped, stepping
+                assert ap.run_id == run and ap.failsafe != "estop" and ap.steps > ap0.steps, ap
+
+            # the policy: one reject per payload on the e-stop and collision keys and per announcement it cannot
+            # decode; on each vehicle's mavlink_out at least one (a payload can hold a bad frame and a foreign one)
+            def policy_counts():
+                s = status(session, "policy", PolicyStatus)
+                return s, {k: n - policy0.rejects_by_key.get(k, 0) for k, n in s.rejects_by_key.items()
+                           if n > policy0.rejects_by_key.get(k, 0)}
+            collision_key = keys.run_key(run, "world_collision")
+            want = {estop_key: sent[estop_key], collision_key: sent[collision_key],
+                    announce_key: undecodable(RunAnnounce, plan, announce_key)}
+            policy, counts = wait_until(lambda: (c := policy_counts()) and all(c[1].get(k) == n for k, n in want.items())
+                                        and c, 15, lambda: f"the policy's rejects {policy_counts()[1]} to include {want}")
+            out_keys = [keys.uav_key(run, i, "mavlink_out") for i in range(DRONES)]
+            assert all(counts.get(k, 0) > 0 for k in out_keys), counts
+            assert set(counts) <= {*want, *out_keys}, counts  # nothing else rejected
+            assert policy.rejects_total - policy0.rejects_total == sum(counts.values()), policy
+            assert policy.run_id == run and len(policy.progress) == DRONES, policy  # still flying the run: nothing
+            assert not any(p.phase in ("failed", "aborted") for p in policy.progress), policy  # failed or aborted
+
+            # and each service logs each key's first reject with its reason
             def logged(name, wanted):
                 text = (stack.log_dir / f"{name}.log").read_text(errors="replace")
                 return all(f"rejected payload on {k} " in text for k in wanted)
             for i in range(DRONES):
-                wanted = [keys.uav_key(run, i, "sim_sensor"), keys.uav_key(run, i, "mavlink_in"),
-                          keys.run_key(run, "safety_estop"), keys.run_announce_key()]
+                wanted = [keys.uav_key(run, i, "sim_sensor"), keys.uav_key(run, i, "mavlink_in"), estop_key,
+                          announce_key]
                 wait_until(lambda: logged(f"autopilot-{i}", wanted), 10, f"autopilot-{i}'s rejects in its log")
-            wanted = [*(keys.uav_key(run, i, "mavlink_out") for i in range(DRONES)), keys.run_key(run, "safety_estop"),
-                      keys.run_key(run, "world_collision"), keys.run_announce_key()]
+            wanted = [*out_keys, estop_key, collision_key, announce_key]
             wait_until(lambda: logged("policy", wanted), 10, "the policy's rejects in its log")
             for name in stack.children:  # a reason, never a traceback
                 text = (stack.log_dir / f"{name}.log").read_text(errors="replace")

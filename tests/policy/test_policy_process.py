@@ -6,7 +6,7 @@ import time
 import pytest
 
 from services.common import codec, keys, procs
-from services.common.messages import EstopCommand, RunAnnounce
+from services.common.messages import EstopCommand, PolicyStatus, RunAnnounce
 from services.common.scenario import load_scenario
 from services.common.zenoh_settings import ZenohSettings
 from tests.policy.zenoh_vehicles import ProgressWatch, ZenohVehicles
@@ -128,6 +128,52 @@ def test_announced_run_is_flown_and_estop_aborts_it(hub, tmp_path):
     assert f"rejected payload on {keys.run_announce_key()}" in text
     assert f"rejected payload on {keys.uav_key(run, 0, 'mavlink_out')} (1 so far): 1 bad MAVLink 2 frame(s)" in text
     assert "flying run poltest3" in text
+
+
+def policy_status(session, payload: bytes | None = None) -> PolicyStatus:
+    oks = [r.ok for r in session.get(keys.ctl_key("policy", "status"), payload=payload, timeout=5.0) if r.ok is not None]
+    assert len(oks) == 1, oks
+    return codec.decode(PolicyStatus, oks[0].payload.to_bytes())
+
+
+def test_the_policy_status_query_counts_the_malformed_payloads_it_rejected(hub, tmp_path):
+    endpoint, session, watch = hub
+    run = "poltest4"
+    pol = start_policy(tmp_path, endpoint, "--scenario", "demo", "--run", run)
+    try:
+        assert watch.wait_for({keys.liveliness_key("policy", "main")}, 30), log_of(tmp_path)
+        st0 = policy_status(session)
+        assert (st0.run_id, st0.rejects_total, st0.rejects_by_key) == (run, 0, {}), st0
+        assert [(p.uav_id, p.phase) for p in st0.progress] == [(0, "idle"), (1, "idle"), (2, "idle")], st0
+        # when: garbage on keys it subscribes to (a vehicle's MAVLink, the e-stop, the announcement)
+        out_key, estop_key = keys.uav_key(run, 1, "mavlink_out"), keys.run_key(run, "safety_estop")
+        want = {out_key: 1, estop_key: 2, keys.run_announce_key(): 1}
+        deadline = time.monotonic() + 20
+        while True:  # (re-sent until it is routed: each key counted once, from the first payload that arrived)
+            st = policy_status(session)
+            if all(st.rejects_by_key.get(k, 0) >= n for k, n in want.items()) or time.monotonic() > deadline:
+                break
+            for k, n in want.items():
+                if st.rejects_by_key.get(k, 0) < n:
+                    session.put(k, b"\xfd\x05not mavlink" if k == out_key else b"\x93\x01")
+            time.sleep(0.2)
+        # then: its status counts them, by key
+        assert all(st.rejects_by_key.get(k, 0) >= n for k, n in want.items()), st
+        assert st.rejects_total == sum(st.rejects_by_key.values()) and st.run_id == run, st
+        before = st.rejects_by_key[estop_key]
+        session.put(estop_key, codec.encode(EstopCommand(run_id="other", request_id="x", t_wall_s=time.time())))
+        deadline = time.monotonic() + 10
+        while (st := policy_status(session)).rejects_by_key[estop_key] == before:  # another run's e-stop, rejected
+            assert time.monotonic() < deadline, st
+            time.sleep(0.1)
+        assert all(p.phase == "idle" for p in st.progress), st  # and nothing aborted
+        # a status query with a garbage payload is answered too, and crashes nothing
+        assert policy_status(session, b"\xc1\x81\x01garbage").run_id == run
+        assert pol.alive()
+    finally:
+        code = pol.stop()
+    assert code == 0  # SIGINT -> clean exit
+    assert "Traceback" not in log_of(tmp_path)
 
 
 def test_bad_scenario_fails_at_start_naming_the_field(tmp_path):
