@@ -47,6 +47,13 @@ MAX_CONNECT_TIMEOUT_MS = 86_400_000  # a day (-1 waits forever); Zenoh refuses v
 RUNTIMES = {"compact": "(rx: (handover: app), net: (handover: app), acc: (handover: app))",
             "zenoh": None}
 RUNTIME_CHOICES = ("auto", *RUNTIMES)
+#: How a peer dials the peers it finds by scouting (gossip through the hub, or multicast). Zenoh's default,
+#: "always", has both peers of a pair dial each other at once. With ``low_latency`` a transport has one link, so
+#: one of the two opens is refused, and sometimes both sides then close and never retry ("Unable to connect to
+#: any locator of scouted peer"): in 3 of 4 tries a hub with 4 low-latency peers came up with links missing, and
+#: the lockstep ceiling bench got 1 exchange/s. "greater-zid": only the peer with the greater Zenoh id dials
+#: (12 of 12 tries with every link up). A router is always dialled; a peer on Zenoh's default still dials ours.
+AUTOCONNECT_STRATEGY = '{ peer: { to_router: "always", to_peer: "greater-zid" } }'
 RUNTIME_ENV = "ZENOH_RUNTIME"
 RUNTIME_MARK_ENV = "SKYLANE_ZENOH_RUNTIME"  # the value choose_runtime set (so children know it is not the user's)
 log = logging.getLogger("skylane.zenoh")
@@ -98,10 +105,12 @@ class ZenohSettings:
     gossip: peer gossip scouting (peers that connect to one router then find each other).
     connect_timeout_ms: -1 waits and retries for the router forever; >=0 fails after that long.
     low_latency: Zenoh's low-latency unicast transport (no batching pipeline, no QoS priorities);
-        every session of a deployment must agree, the hub included. Experimental: faster in
-        bench/zenoh_lockstep_ceiling.py and slightly faster for 3 vehicles, but a stack of 30
-        peers with it never came up (one autopilot's liveliness token was never seen), so
-        nothing uses it by default.
+        every session of a deployment must agree, the hub included. Experimental, and nothing uses it
+        by default: faster in bench/zenoh_lockstep_ceiling.py (3,844-4,232 exchanges/s against
+        2,835-3,115 on the default transport) and slightly faster for 3 vehicles. Peers on it used to
+        lose links at start-up (a stack of 30 never came up); AUTOCONNECT_STRATEGY fixed that, but in
+        2 of 5 runs of 4 meshes each a Zenoh call (a put, an undeclare, a session open) still blocked
+        for good on it (bench/zenoh_peer_mesh.py counts such hangs).
     runtime: Zenoh's thread pools in this process (see RUNTIMES): "auto" (the default: "compact" for a client
         or a peer, "zenoh" for a router), "compact" or "zenoh". The first session a process opens decides; a
         ZENOH_RUNTIME set in the environment wins over all of them.
@@ -210,6 +219,8 @@ class ZenohSettings:
         conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
+        for how in ("gossip", "multicast"):  # peers found by scouting: only one side of each pair dials
+            conf.insert_json5(f"scouting/{how}/autoconnect_strategy", AUTOCONNECT_STRATEGY)
         if self.low_latency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
