@@ -450,16 +450,17 @@ class PhysicsAdapter:
             log.warning("could not reply to %s: %s", query.key_expr, exc)
 
     def status(self) -> messages.PhysicsStatus:
+        rejects, rejects_by_key = self.rejects.snapshot()  # under the Rejects lock: a callback may count one now
         with self._cv:
             run = self._run
             if run is None:
-                return messages.PhysicsStatus(ok=True, state="idle", paused=self.paused, rejects=self.rejects.total)
+                return messages.PhysicsStatus(ok=True, state="idle", paused=self.paused, rejects=rejects)
             return messages.PhysicsStatus(
                 ok=True, state="paused" if self.paused else "running", run_id=run.spec.run_id,
                 clock=run.spec.clock, paused=self.paused, t_sim_s=run.core.t_sim_s, step=run.core.step_count,
                 rtf=self._rtf(run), vehicles=[messages.VehicleLinkStatus(i, lk.alive, lk.replies)
                                               for i, lk in enumerate(run.links)],
-                collisions=run.collisions, rejects=self.rejects.total, rejects_by_key=dict(self.rejects.by_key))
+                collisions=run.collisions, rejects=rejects, rejects_by_key=rejects_by_key)
 
     # -- main loop (main thread) -----------------------------------------------------------------
     def run_forever(self, stop: threading.Event, initial: runspec.RunSpec | None) -> None:

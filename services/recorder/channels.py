@@ -7,7 +7,7 @@ Three storage kinds:
   (JSON has no NaN); replay turns them back into NaN.
 * ``mavlink``: raw MAVLink 2 frames, byte for byte (message encoding ``mavlink2``, no schema). A payload
   is recorded only if it is whole MAVLink 2 frames of the ``common`` dialect with good CRCs
-  (``mavlink2_problem``, the autopilot's C-speed splitter).
+  (``mavlink2_problem``, services.common.mavframe's C-speed splitter).
 * ``raw``: any other key under the run (``policy/<name>/<leaf>``, or a key outside the known
   keyspace): bytes as received (message encoding ``application/octet-stream``, no schema).
 """
@@ -19,8 +19,8 @@ import math
 import typing
 from dataclasses import dataclass
 
-from services.autopilot.fastmav import FrameError, split_payloads
 from services.common import codec, keys
+from services.common.mavframe import FrameError, split_payloads
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
                                       SafetyEvent, SafetyMetrics, SetpointTrace, VehicleFence, VehicleState,
                                       WorldState)
@@ -171,7 +171,7 @@ def looks_like_mavlink2(payload: bytes) -> str | None:
 def mavlink2_problem(payload: bytes) -> str | None:
     """None if the payload is one or more whole MAVLink 2 frames, each of a message of the ``common`` dialect with
     a good CRC (signed frames: the signature is not verified), else the reason: what the recorder keeps on a
-    MAVLink channel. ``fastmav.split_payloads`` (C-speed CRC, a fast path for one frame) does the splitting."""
+    MAVLink channel. ``mavframe.split_payloads`` (C-speed CRC, a fast path for one frame) does the splitting."""
     if len(payload) < MAVLINK2_MIN_FRAME or payload[0] != MAVLINK2_STX:
         return looks_like_mavlink2(payload)
     try:

@@ -457,8 +457,9 @@ class SafetyAdapter:
         """What ``@ctl/safety/status`` answers (caller holds ``_lock``)."""
         with self._slot_lock:
             counters = dict(self.counters)
+        rejects_total, rejects_by_key = self.rejects.snapshot()  # a callback may count one meanwhile
         return SafetyStatus(
-            run_id=self.run, counters=counters, rejects_total=self.rejects.total,
-            rejects_by_key=dict(self.rejects.by_key), estop_acks={k: list(v) for k, v in self.estop_acks.items()},
+            run_id=self.run, counters=counters, rejects_total=rejects_total,
+            rejects_by_key=rejects_by_key, estop_acks={k: list(v) for k, v in self.estop_acks.items()},
             pending_commands=len(self._pending), monitor_json=json.dumps(self.monitor.snapshot()),
             config_json=json.dumps(self.config.to_dict()), metrics_json=json.dumps(self.metrics.summary().to_dict()))

@@ -425,7 +425,7 @@ def test_a_well_formed_message_that_contradicts_its_key_is_rejected_with_the_rea
 def _signed(frame: bytes) -> bytes:
     b = bytearray(frame)
     b[2] |= 1  # MAVLINK_IFLAG_SIGNED: a 13-byte signature follows the CRC (not verified)
-    from services.autopilot.fastmav import crc_mcrf4xx
+    from services.common.mavframe import crc_mcrf4xx
     from services.common.mavlink import mavlink
     crc = crc_mcrf4xx(bytes(b[1:-2]), mavlink.mavlink_map[frame[7] | frame[8] << 8 | frame[9] << 16].crc_extra)
     return bytes(b[:-2]) + bytes((crc & 0xFF, crc >> 8)) + bytes(13)
