@@ -5,7 +5,10 @@ Keys (all built by services.common.keys):
 - queries ``ctl_key(<physics>, "start" | "stop")`` with msgpack dicts, replies ``{"ok": bool, "error": str}``;
 - per run: subscribes world_state, clock, safety_event, world_collision, mission_progress;
   publishes EstopCommand on safety_estop and collects EstopAck on safety_estop_ack (declared once per run);
-- watches every liveliness token under ``liveliness_wildcard()``.
+- watches every liveliness token under ``liveliness_wildcard()``;
+- GET /services/status: queries ``ctl_key(<physics> | "safety" | "recorder" | "policy", "status")`` and
+  ``ctl_vehicle_wildcard("autopilot", "status")`` all at once (one overall timeout), decodes each reply
+  into its <Service>Status (a malformed one is counted in ``rejects``, logged, and reported as not answered).
 
 Zenoh callbacks run on Zenoh threads: they take the lock, update the core, and never query (a
 run that ends from a callback is stopped on the worker thread).
@@ -26,8 +29,9 @@ import zenoh
 
 from services.common import keys, runtime
 from services.common.codec import DecodeError, Rejects, decode, encode
-from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, PhysicsReply,
-                                      PhysicsStatus, RunAnnounce, SafetyEvent, WorldState)
+from services.common.messages import (AutopilotStatus, Clock, CollisionEvent, EstopAck, EstopCommand, Message,
+                                      MissionProgress, PhysicsReply, PhysicsStatus, PolicyStatus, RecorderStatus,
+                                      RunAnnounce, SafetyEvent, SafetyStatus, WorldState)
 from services.common.scenario import Scenario
 from services.control import core
 from services.control.prom import ControlMetrics
@@ -37,10 +41,33 @@ log = logging.getLogger("skylane.control")
 
 SHUTDOWN_STOP_TIMEOUT_S = 1.0
 PHYSICS_STATUS_TIMEOUT_S = 0.25
+SERVICE_STATUS_TIMEOUT_S = 1.0  # GET /services/status: every query in flight at once, so this is the whole wait
+ZENOH_TIMEOUT_ERROR = b"Timeout"  # the error reply Zenoh ends a query that timed out with
+STATUS_SERVICES: tuple[tuple[str, type[Message]], ...] = (
+    ("safety", SafetyStatus), ("recorder", RecorderStatus), ("policy", PolicyStatus))
 CLOCK_FRAME_HZ = 1.0  # WebSocket clock frames (sim time, RTF, paused)
 TELEMETRY_QUEUE = 256
 
 Listener = Callable[[dict], None]
+
+
+def _error_text(raw: bytes) -> str:
+    """The reason in a reply_err payload: msgpack ``{"error": ...}``, any msgpack, else the bytes as text."""
+    try:
+        err = msgpack.unpackb(raw, raw=False)
+        err = err.get("error", err) if isinstance(err, dict) else err
+    except Exception:
+        err = raw.decode(errors="replace")
+    return str(err)
+
+
+def reported_rejects(status: Message) -> int:
+    """The malformed payloads a service says it rejected, from its status message."""
+    if isinstance(status, PhysicsStatus):
+        return status.rejects
+    if isinstance(status, RecorderStatus):  # payloads of the run's keys, and run announcements
+        return status.totals.get("rejected", 0) + status.rejected_announces
+    return getattr(status, "rejects_total", 0)
 
 
 class StartError(RuntimeError):
@@ -176,14 +203,20 @@ class ControlBus:
 
     # -- decoding ---------------------------------------------------------------------------------
     def _decode(self, cls, key: str, payload: bytes):
-        msg = self.rejects.decode(cls, key, payload)
-        if msg is None:
-            try:
-                channel = keys.parse_key(key).channel
-            except keys.KeyError_:
-                channel = "unknown"
-            self._metrics.rejected.labels(channel).inc()
-        return msg
+        try:
+            return decode(cls, payload)
+        except DecodeError as exc:
+            self._reject(key, str(exc))
+            return None
+
+    def _reject(self, key: str, reason: str) -> None:
+        """Count (and log, rate limited) a malformed payload on ``key``."""
+        self.rejects.reject(key, reason)
+        try:
+            channel = keys.parse_key(key).channel
+        except keys.KeyError_:
+            channel = "unknown"
+        self._metrics.rejected.labels(channel).inc()
 
     # -- liveliness -------------------------------------------------------------------------------
     def _on_live(self, sample: zenoh.Sample) -> None:
@@ -208,6 +241,135 @@ class ControlBus:
             if pk.kind == "live":
                 out.setdefault(pk.service, []).append(pk.instance)
         return {k: sorted(v) for k, v in sorted(out.items())}
+
+    # -- service status ---------------------------------------------------------------------------
+    def _status_get(self, key: str, timeout_s: float):
+        """Send a status query (it does not wait): (its reply handler, "") or (None, why it could not be sent)."""
+        try:
+            return self._session.get(key, target=zenoh.QueryTarget.ALL, timeout=timeout_s), ""
+        except Exception as exc:
+            return None, f"query {key} failed: {exc}"
+
+    @staticmethod
+    def _drain(handler, error: str) -> tuple[list, str]:
+        """Every reply of a query sent by ``_status_get`` (blocks until it is finished: answered or timed out)."""
+        if handler is None:
+            return [], error
+        try:
+            return list(handler), ""
+        except Exception as exc:
+            return [], f"receiving the replies failed: {exc}"
+
+    @staticmethod
+    def _timed_out(reply) -> bool:
+        """Zenoh finishes a query that timed out with an error reply of its own, "Timeout"."""
+        return reply.ok is None and reply.err.payload.to_bytes() == ZENOH_TIMEOUT_ERROR
+
+    def _status_reply(self, cls: type[Message], reply) -> tuple[Message | None, str]:
+        """A reply decoded into ``cls``, or (None, why not); a malformed one is counted and logged."""
+        if reply.ok is None:
+            return None, f"replied an error: {_error_text(reply.err.payload.to_bytes())}"
+        key = str(reply.ok.key_expr)
+        try:
+            return decode(cls, reply.ok.payload.to_bytes()), ""
+        except DecodeError as exc:
+            self._reject(key, f"{cls.__name__} status reply: {exc}")
+            return None, f"malformed {cls.__name__} on {key}: {exc}"
+
+    @staticmethod
+    def _answered(key: str, live: bool, status: Message) -> dict[str, Any]:
+        return {"answered": True, "live": live, "key": key, "rejects": reported_rejects(status),
+                "status": core.jsonable(status)}
+
+    @staticmethod
+    def _silent(key: str, live: bool, timeout_s: float) -> dict[str, Any]:
+        why = f"no answer within {timeout_s:g} s" + ("" if live else " (no liveliness token: not running?)")
+        return {"answered": False, "live": live, "key": key, "error": why}
+
+    def service_status(self, timeout_s: float = SERVICE_STATUS_TIMEOUT_S) -> dict[str, Any]:
+        """What every service reports about itself (GET /services/status). Blocks for at most about
+        ``timeout_s``: every query is sent before any reply is waited for."""
+        t0 = time.monotonic()
+        physics = self._settings.physics_service
+        asks = [("physics", physics, PhysicsStatus), *((name, name, cls) for name, cls in STATUS_SERVICES)]
+        sent = [(name, service, cls, keys.ctl_key(service, "status")) for name, service, cls in asks]
+        sent = [(name, service, cls, key, *self._status_get(key, timeout_s)) for name, service, cls, key in sent]
+        ap_key = keys.ctl_vehicle_wildcard("autopilot", "status")
+        ap_handler, ap_error = self._status_get(ap_key, timeout_s)
+
+        alive = self.services()
+        services: dict[str, dict[str, Any]] = {}
+        for name, service, cls, key, handler, error in sent:
+            live = service in alive
+            replies, error = self._drain(handler, error)
+            entry = None
+            problems = [error] if error else []
+            for reply in replies:
+                if self._timed_out(reply):
+                    continue
+                msg, why = self._status_reply(cls, reply)
+                if msg is not None:
+                    entry = self._answered(key, live, msg)
+                    break
+                problems.append(why)
+            if entry is None:
+                entry = ({"answered": False, "live": live, "key": key, "error": "; ".join(problems)} if problems
+                         else self._silent(key, live, timeout_s))
+            services[name] = entry
+
+        expected: set[int] = set()
+        for instance in alive.get("autopilot", []):
+            try:
+                expected.add(keys.parse_uav_id(instance))
+            except keys.KeyError_:
+                pass
+        replies, error = self._drain(ap_handler, ap_error)
+        autopilots: dict[int, dict[str, Any]] = {}
+        unattributed: list[dict[str, str]] = [{"key": ap_key, "error": error}] if error else []
+        for reply in replies:
+            if self._timed_out(reply):  # the live autopilots that did not answer are listed below
+                continue
+            if reply.ok is None:  # an error reply does not say whose it is
+                unattributed.append({"key": ap_key, "error": self._status_reply(AutopilotStatus, reply)[1]})
+                continue
+            key = str(reply.ok.key_expr)
+            try:
+                uav_id = keys.parse_key(key).uav_id
+                if uav_id is None:
+                    raise keys.KeyError_(f"{key!r} names no vehicle")
+            except keys.KeyError_ as exc:
+                why = f"AutopilotStatus status reply on a key naming no vehicle: {exc}"
+                self._reject(key, why)
+                unattributed.append({"key": key, "error": why})
+                continue
+            if autopilots.get(uav_id, {}).get("answered"):
+                continue
+            msg, why = self._status_reply(AutopilotStatus, reply)
+            if msg is not None and msg.uav_id != uav_id:
+                why = f"AutopilotStatus of uav_id {msg.uav_id} on the key of vehicle {uav_id}"
+                self._reject(key, why)
+                msg = None
+            live = uav_id in expected
+            autopilots[uav_id] = (self._answered(key, live, msg) if msg is not None
+                                  else {"answered": False, "live": live, "key": key, "error": why})
+        for uav_id in expected - autopilots.keys():
+            key = keys.ctl_vehicle_key("autopilot", uav_id, "status")
+            autopilots[uav_id] = ({"answered": False, "live": True, "key": key, "error": error} if error
+                                  else self._silent(key, True, timeout_s))
+
+        total, by_key = self.rejects.snapshot()  # after this call's own rejects
+        services["control"] = {"answered": True, "live": True, "key": None, "rejects": total,
+                               "status": {"rejects_total": total, "rejects_by_key": by_key}}
+        entries = [*services.items(), *((f"autopilot/{i}", e) for i, e in sorted(autopilots.items()))]
+        return {
+            "services": services,
+            "autopilots": {str(i): autopilots[i] for i in sorted(autopilots)},
+            "unattributed": unattributed,
+            "rejects_total": sum(e["rejects"] for _, e in entries if e["answered"]),
+            "not_answered": [name for name, e in entries if not e["answered"]],
+            "timeout_s": timeout_s,
+            "elapsed_ms": round((time.monotonic() - t0) * 1e3, 1),
+        }
 
     # -- run announcement -------------------------------------------------------------------------
     def _on_run_query(self, query: zenoh.Query) -> None:
@@ -240,13 +402,8 @@ class ControlBus:
                           f"(is `skylane physics` running and connected to the same hub?)")
         reply = replies[0]
         if reply.ok is None:
-            raw = reply.err.payload.to_bytes()
-            try:
-                err = msgpack.unpackb(raw, raw=False)
-                err = err.get("error", err) if isinstance(err, dict) else err
-            except Exception:
-                err = raw.decode(errors="replace")
-            return PhysicsReply(ok=False, error=str(err)), f"{name} refused {verb!r}: {err}"
+            err = _error_text(reply.err.payload.to_bytes())
+            return PhysicsReply(ok=False, error=err), f"{name} refused {verb!r}: {err}"
         cls = PhysicsStatus if verb == "status" else PhysicsReply
         try:
             data = decode(cls, reply.ok.payload.to_bytes())

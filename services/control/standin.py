@@ -4,7 +4,8 @@ and nothing more (no simulation).
 
 - physics: queryables ``ctl_key("physics", "start" | "stop" | "status")`` replying PhysicsReply / PhysicsStatus;
   on start it binds to the run and acknowledges e-stops as ``physics``;
-- autopilot i: follows RunAnnounce and acknowledges e-stops as ``autopilot-<i>``;
+- autopilot i: follows RunAnnounce, acknowledges e-stops as ``autopilot-<i>`` and answers
+  ``ctl_vehicle_key("autopilot", i, "status")`` with an AutopilotStatus (the run it is bound to, no flying);
 - each holds its liveliness token (physics/standin, autopilot/<i>), like the real ones.
 
 Run as a process: ``python -m services.control.standin --drones 3 --connect tcp/127.0.0.1:PORT``.
@@ -22,7 +23,7 @@ import zenoh
 
 from services.common import keys, messages, runtime
 from services.common.codec import Rejects, decode, encode
-from services.common.messages import EstopAck, EstopCommand, PhysicsReply, PhysicsStatus, RunAnnounce
+from services.common.messages import AutopilotStatus, EstopAck, EstopCommand, PhysicsReply, PhysicsStatus, RunAnnounce
 from services.common.zenoh_settings import ZenohSettings
 
 log = logging.getLogger("skylane.standin")
@@ -110,6 +111,9 @@ class StandIn:
             self._decl.append(session.declare_queryable(keys.ctl_key("physics", "stop"), self._on_stop))
             self._decl.append(session.declare_queryable(keys.ctl_key("physics", "status"), self._on_status))
             self._tokens.append(session.liveliness().declare_token(keys.liveliness_key("physics", "standin")))
+        for a in self.ackers:
+            self._decl.append(session.declare_queryable(keys.ctl_vehicle_key("autopilot", a.uav_id, "status"),
+                                                        lambda q, a=a: self._on_autopilot_status(a, q)))
         for i in range(drones):
             self._tokens.append(session.liveliness().declare_token(keys.liveliness_key("autopilot", str(i))))
         self._decl.append(session.declare_subscriber(keys.run_announce_key(), self._on_announce))
@@ -136,6 +140,15 @@ class StandIn:
         run_id = self.physics.run_id if self.physics else None
         query.reply(keys.ctl_key("physics", "status"),
                     encode(PhysicsStatus(ok=True, state="running" if run_id else "idle", run_id=run_id or "")))
+
+    def _on_autopilot_status(self, acker: _Acker, query: zenoh.Query) -> None:
+        total, by_key = self.rejects.snapshot()
+        status = AutopilotStatus(uav_id=acker.uav_id, run_id=acker.run_id or keys.DEFAULT_RUN, steps=0, sim_payloads=0,
+                                 rejects_total=total, rejects_by_key=by_key, mode="idle", armed=False)
+        try:
+            query.reply(keys.ctl_vehicle_key("autopilot", acker.uav_id, "status"), encode(status))
+        except Exception as exc:  # closing, or the querier gone
+            log.warning("could not answer the status query on %s: %s", query.key_expr, exc)
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = decode(RunAnnounce, sample.payload.to_bytes())

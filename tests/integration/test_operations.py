@@ -197,3 +197,73 @@ def test_another_run_starts_on_the_same_services_and_is_flown(stack, http, world
     assert http.get(f"/runs/{run_id}").json()["state"] == "stopped"
     assert {n: c.pid for n, c in stack.children.items()} == pids
     assert all(c.alive() for c in stack.children.values())
+
+
+def test_every_service_reports_its_status_through_the_control_plane(stack, http, world_watch):
+    """GET /services/status during a run: physics, safety, recorder, policy and every autopilot answer their
+    status queryable, each about the run being flown."""
+    r = http.post("/runs", json={"scenario": "sparse"}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    ww = world_watch(stack.session, run_id)
+    try:
+        assert ww.wait(lambda ws: len(ws.vehicles) == 3 and all(v.pos_enu_m[2] > 3.0 for v in ws.vehicles), 120), \
+            "the run's drones never took off"
+
+        def bound(body) -> bool:  # the services bind to a run when they see its announcement
+            svc, aps = body["services"], body["autopilots"]
+            return (all(svc[n]["answered"] for n in ("physics", "safety", "recorder", "policy"))
+                    and set(aps) == {"0", "1", "2"} and all(a["answered"] for a in aps.values())
+                    and svc["recorder"]["status"]["run_id"] == run_id
+                    and svc["policy"]["status"]["run_id"] == run_id
+                    and all(a["status"]["run_id"] == run_id for a in aps.values()))
+
+        deadline, body = time.monotonic() + 30, None
+        while time.monotonic() < deadline:
+            t0 = time.monotonic()
+            r = http.get("/services/status")
+            elapsed = time.monotonic() - t0
+            assert r.status_code == 200, r.text
+            assert elapsed < 3.0, f"GET /services/status took {elapsed:.2f} s"
+            body = r.json()
+            if bound(body):
+                break
+            time.sleep(0.5)  # poll cadence while the services bind
+        assert body is not None and bound(body), json.dumps(body, indent=1)[:4000]
+        assert body["not_answered"] == [], body["not_answered"]
+        assert body["unattributed"] == []
+        svc, aps = body["services"], body["autopilots"]
+
+        phys = svc["physics"]
+        assert phys["live"] and phys["key"] == keys.ctl_key("physics", "status")
+        p = phys["status"]
+        assert p["ok"] is True and p["state"] == "running" and p["run_id"] == run_id, p
+        assert p["t_sim_s"] > 1.0 and p["step"] > 0
+        assert sorted(v["uav_id"] for v in p["vehicles"]) == [0, 1, 2]
+        assert all(v["alive"] for v in p["vehicles"]), p["vehicles"]
+
+        assert svc["safety"]["live"] and svc["safety"]["status"]["service"] == "safety"
+        assert svc["safety"]["status"]["run_id"] == run_id
+        assert svc["recorder"]["live"] and svc["recorder"]["status"]["state"] == "recording"
+        assert run_id in svc["recorder"]["status"]["file"], svc["recorder"]["status"]["file"]
+        pol = svc["policy"]["status"]
+        assert svc["policy"]["live"] and sorted(m["uav_id"] for m in pol["progress"]) == [0, 1, 2]
+
+        for vid, entry in aps.items():
+            assert entry["live"] and entry["key"] == keys.ctl_vehicle_key("autopilot", int(vid), "status")
+            st = entry["status"]
+            assert st["uav_id"] == int(vid), entry
+            assert st["steps"] > 0 and st["t_sim_s"] > 0.0, st
+            assert st["armed"] is True and st["mode"] in ("takeoff", "offboard", "mission", "hold"), st
+
+        # the sum is over every service that answered, the control plane included
+        per_service = [e["rejects"] for e in (*svc.values(), *aps.values())]
+        assert body["rejects_total"] == sum(per_service)
+        assert svc["control"]["rejects"] == http.get("/healthz").json()["rejected_payloads"]
+    finally:
+        assert http.post(f"/runs/{run_id}/stop", headers=AUTH).status_code == 200
+
+    # stopped: physics says so too
+    body = http.get("/services/status").json()
+    assert body["services"]["physics"]["answered"] and body["services"]["physics"]["status"]["state"] == "idle", \
+        body["services"]["physics"]
