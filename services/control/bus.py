@@ -389,7 +389,8 @@ class ControlBus:
                        timeout_s: float) -> tuple[PhysicsReply | PhysicsStatus | None, str]:
         """(reply, "") on an ok reply; else (the reply, or None if nobody answered, and the reason).
         ``status`` answers a PhysicsStatus, every other verb a PhysicsReply (validated: a malformed
-        reply is an error that names the field)."""
+        reply is an error that names the field). The error reply Zenoh ends a timed-out query with
+        (physics got the query but held it past ``timeout_s``) is no answer, not a refusal."""
         name = self._settings.physics_service
         key = keys.ctl_key(name, verb)
         try:
@@ -397,10 +398,12 @@ class ControlBus:
                                              timeout=timeout_s))
         except Exception as exc:
             return None, f"query {key} failed: {exc}"
-        if not replies:
-            return None, (f"{name} did not answer {verb!r} within {timeout_s:g} s "
-                          f"(is `skylane physics` running and connected to the same hub?)")
-        reply = replies[0]
+        answers = [r for r in replies if not self._timed_out(r)]
+        if not answers:
+            why = ("the query timed out: it reached physics, or a router on the way, and no reply came in time"
+                   if replies else "is `skylane physics` running and connected to the same hub?")
+            return None, f"{name} did not answer {verb!r} within {timeout_s:g} s ({why})"
+        reply = answers[0]
         if reply.ok is None:
             err = _error_text(reply.err.payload.to_bytes())
             return PhysicsReply(ok=False, error=err), f"{name} refused {verb!r}: {err}"

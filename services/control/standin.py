@@ -3,7 +3,8 @@ when the real services are not there: the Zenoh side of them that the control pl
 and nothing more (no simulation).
 
 - physics: queryables ``ctl_key("physics", "start" | "stop" | "status")`` replying PhysicsReply / PhysicsStatus;
-  on start it binds to the run and acknowledges e-stops as ``physics``;
+  on start it binds to the run and acknowledges e-stops as ``physics``; the verbs in ``hold`` it keeps
+  unanswered (until it closes), as a physics too busy to answer before the querier's deadline;
 - autopilot i: follows RunAnnounce, acknowledges e-stops as ``autopilot-<i>`` and answers
   ``ctl_vehicle_key("autopilot", i, "status")`` with an AutopilotStatus (the run it is bound to, no flying);
 - each holds its liveliness token (physics/standin, autopilot/<i>), like the real ones.
@@ -91,8 +92,11 @@ class StandIn:
     """Stand-in physics (unless ``physics=False``) and autopilots ``0..drones-1`` on one session."""
 
     def __init__(self, session: zenoh.Session, drones: int = 3, physics: bool = True,
-                 start_reply: dict | None = None, silent: set[str] | None = None, current_run: str | None = None):
+                 start_reply: dict | None = None, silent: set[str] | None = None, current_run: str | None = None,
+                 hold: set[str] | None = None):
         self.session = session
+        self.hold = set(hold or ())  # "start" / "stop": received, never answered (the querier times out)
+        self.held: list[zenoh.Query] = []
         self.rejects = Rejects(log)
         self.estops: list[tuple[str, EstopCommand]] = []
         self.starts: list[dict] = []
@@ -127,6 +131,9 @@ class StandIn:
     def _on_start(self, query: zenoh.Query) -> None:
         req = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else {}
         self.starts.append(req)
+        if "start" in self.hold:
+            self.held.append(query)  # kept: a dropped query would end with no reply, not time out
+            return
         if self.start_reply.get("ok") and isinstance(req, dict) and "run_id" in req:
             self.physics.bind(req["run_id"])
         query.reply(keys.ctl_key("physics", "start"), encode(PhysicsReply(**self.start_reply)))
@@ -134,6 +141,9 @@ class StandIn:
     def _on_stop(self, query: zenoh.Query) -> None:
         req = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else {}
         self.stops.append(req)
+        if "stop" in self.hold:
+            self.held.append(query)
+            return
         query.reply(keys.ctl_key("physics", "stop"), encode(PhysicsReply(ok=True)))
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -179,6 +189,12 @@ class StandIn:
                 pass
         self._decl.clear()
         self._tokens.clear()
+        for q in self.held:
+            try:
+                q.drop()
+            except Exception:
+                pass
+        self.held.clear()
         for a in self.all_ackers():
             a.close()
 
