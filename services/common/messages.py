@@ -22,6 +22,11 @@ PHYSICS_STATES = ("idle", "running", "paused")  # PhysicsStatus.state
 ESTOP_BEHAVIOURS = ("hover", "land")  # EstopCommand.behaviour
 # AutopilotStatus.mode: the autopilot commander's states (services.autopilot.commander.State values)
 AUTOPILOT_MODES = ("disarmed", "idle", "takeoff", "hold", "offboard", "mission", "land", "rtl")
+# SafetyEvent's enumerations: what the safety monitor publishes (services.safety.core KINDS, SEVERITY, ACTIONS)
+SAFETY_EVENT_KINDS = ("conflict", "loss_of_separation", "geofence", "collision", "stale")
+SAFETY_SEVERITIES = ("info", "warning", "critical")
+SAFETY_ACTIONS = ("none", "hold", "land", "estop")
+SAFETY_PHASES = ("start", "end")
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -162,6 +167,28 @@ class SafetyEvent(Message):
     action: str = "none"  # what the monitor did: none, hold, land, estop
     phase: str = "start"  # "start" | "end" of the episode (hysteresis: one of each per episode)
 
+    def check(self) -> str | None:
+        return _safety_event_problem(self.run_id, self.t_sim_s, self.uav_ids, self.kind, self.severity,
+                                     self.action, self.phase)
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return _safety_event_problem(obj["run_id"], obj["t_sim_s"], obj["uav_ids"], obj["kind"], obj["severity"],
+                                     obj["action"], obj["phase"])
+
+
+def _safety_event_problem(run_id: str, t_sim_s, uav_ids: list[int], kind: str, severity: str, action: str,
+                          phase: str) -> str | None:
+    """SafetyEvent's rules, on the message or its plain form: a sim time, a run id, vehicle ids (any number of
+    them), and each enumeration one of its values."""
+    why = sim_time_problem(t_sim_s) or run_and_uavs_problem(run_id, uav_ids)
+    if why is None:
+        for name, value, allowed in (("kind", kind, SAFETY_EVENT_KINDS), ("severity", severity, SAFETY_SEVERITIES),
+                                     ("action", action, SAFETY_ACTIONS), ("phase", phase, SAFETY_PHASES)):
+            if value not in allowed:
+                return f"{name} {value!r} is not one of {allowed}"
+    return why
+
 
 @dataclass
 class EstopCommand(Message):
@@ -182,6 +209,7 @@ class EstopCommand(Message):
 
 
 ESTOP_PHYSICS_SOURCE = "physics"  # EstopAck.source of the physics server
+ESTOP_ACK_NO_UAV = -1  # EstopAck.uav_id of an acknowledgement that is no vehicle's (physics')
 
 
 def estop_autopilot_source(uav_id: int) -> str:
@@ -205,7 +233,19 @@ class EstopAck(Message):
     request_id: str
     source: str
     t_wall_s: float
-    uav_id: int = -1
+    uav_id: int = ESTOP_ACK_NO_UAV  # the acknowledging vehicle's id, or ESTOP_ACK_NO_UAV (physics)
+
+    def check(self) -> str | None:
+        return _estop_ack_problem(self.run_id, self.uav_id)
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return _estop_ack_problem(obj["run_id"], obj["uav_id"])
+
+
+def _estop_ack_problem(run_id: str, uav_id: int) -> str | None:
+    """EstopAck's rules: a run id, and a vehicle id or ESTOP_ACK_NO_UAV."""
+    return run_and_uavs_problem(run_id, () if uav_id == ESTOP_ACK_NO_UAV else (uav_id,))
 
 
 @dataclass
@@ -258,6 +298,13 @@ class SafetyMetrics(Message):
     run_id: str
     t_sim_s: float
     summary_json: str
+
+    def check(self) -> str | None:
+        return sim_time_problem(self.t_sim_s) or run_and_uavs_problem(self.run_id, ())
+
+    @classmethod
+    def check_plain(cls, obj: dict) -> str | None:
+        return sim_time_problem(obj["t_sim_s"]) or run_and_uavs_problem(obj["run_id"], ())
 
 
 FENCE_KINDS = ("inclusion", "exclusion")  # FenceShape.kind

@@ -100,18 +100,24 @@ def mutations(template: dict, fields: dict) -> list[dict]:
     return out
 
 
-SIM_TIMED = (WorldState, CollisionEvent, MissionProgress)  # their t_sim_s is a sim time (>= 0)
+# their t_sim_s is a sim time (>= 0)
+SIM_TIMED = (WorldState, CollisionEvent, MissionProgress, SafetyEvent, SafetyMetrics)
+SAFETY_EVENT_ENUMS = {"kind": ("conflict", "loss_of_separation", "geofence", "collision", "stale"),
+                      "severity": ("info", "warning", "critical"), "action": ("none", "hold", "land", "estop"),
+                      "phase": ("start", "end")}  # a SafetyEvent's field -> what the safety monitor publishes
+SAFETY_EVENT_DEFAULTS = {"action": "none", "phase": "start"}
 
 
 def rule_problem(cls, wire: dict) -> str | None:
     """Why a wire map that is well typed is still no message by the keyspace's rules: a run id or vehicle id
-    that keys.py refuses, a sim time that is none (``messages.sim_time_problem``), an e-stop behaviour other than
-    hover or land, an announced scenario that is not one. (An EstopAck's uav_id only says who acknowledged.)"""
+    that keys.py refuses (an EstopAck's uav_id may also be -1: physics' ack is no vehicle's), a sim time that is
+    none (``messages.sim_time_problem``), an e-stop behaviour other than hover or land, a SafetyEvent kind,
+    severity, action or phase the safety monitor does not publish, an announced scenario that is not one."""
     try:
         if "run_id" in wire:
             keys.check_chunk(wire["run_id"], "run_id")
         ids = [*wire.get("uav_ids", ()), *(v["uav_id"] for v in wire.get("vehicles", ()))]
-        if "uav_id" in wire and cls is not EstopAck:
+        if "uav_id" in wire and not (cls is EstopAck and wire["uav_id"] == -1):
             ids.append(wire["uav_id"])
         for i in ids:
             keys.check_uav_id(i)
@@ -121,6 +127,10 @@ def rule_problem(cls, wire: dict) -> str | None:
         return why
     if cls is EstopCommand and wire.get("behaviour", "hover") not in ("hover", "land"):
         return "no e-stop behaviour"
+    if cls is SafetyEvent:
+        for name, allowed in SAFETY_EVENT_ENUMS.items():
+            if wire.get(name, SAFETY_EVENT_DEFAULTS.get(name)) not in allowed:
+                return f"no SafetyEvent {name}"
     if cls is RunAnnounce and wire["scenario_json"][:1] != "{":
         return "scenario_json is no scenario"
     return None

@@ -266,11 +266,11 @@ def test_pipeline_writer_is_woken_by_a_batch_sized_to_the_queue_and_by_stop(tmp_
 
 def test_a_message_without_a_valid_sim_time_keeps_its_channel_on_sim_time(tmp_path):
     rec = McapRecording(tmp_path / "p.mcap", RUN, T0)
-    # (a SafetyEvent: Clock, WorldState and the other messages whose check needs a sim time refuse a NaN one)
-    key = keys.run_key(RUN, "safety_event")
+    # (a VehicleState: Clock, WorldState, SafetyEvent and the other messages whose check needs a sim time refuse
+    # a NaN one; a vehicle's state is taken as it is, NaN included)
+    key = keys.uav_key(RUN, 0, "state")
     for i, t_sim in enumerate((0.5, math.nan, 0.75)):
-        ev = SafetyEvent(RUN, t_sim, "stale", [0], "info", f"event {i}")
-        assert rec.write(key, codec.encode(ev), T0 + i)
+        assert rec.write(key, codec.encode(dataclasses.replace(synthetic.vehicle(0, 1.0), t_sim_s=t_sim)), T0 + i)
     rec.close()
     _, msgs, _ = _read(tmp_path / "p.mcap")
     assert [m.publish_time for _, _, m in msgs] == [500_000_000, 500_000_000, 750_000_000]
