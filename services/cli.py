@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "control": ("services.control.main", "run the FastAPI control plane"),
     "up": ("services.deploy.up", "start and supervise the whole stack"),
     "demo": ("services.deploy.demo", "the end-to-end demo: three drones fly crossing routes"),
+    "status": ("services.deploy.status_cli", "what every service of a running stack reports (state, rejects)"),
     "mission": ("services.deploy.mission_cli", "upload, download, start or clear a vehicle's mission over Zenoh"),
     "bench": ("services.bench.main", "benchmarks: rtf, latency, estop"),
     "grid": ("services.grid.cli", "phase 1: grid world and attention DQN (train, eval, view)"),

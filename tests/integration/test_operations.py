@@ -5,6 +5,8 @@ import io
 import json
 import math
 import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -231,6 +233,15 @@ def test_every_service_reports_its_status_through_the_control_plane(stack, http,
             time.sleep(0.5)  # poll cadence while the services bind
         assert body is not None and bound(body), json.dumps(body, indent=1)[:4000]
         assert body["not_answered"] == [], body["not_answered"]
+        # `skylane status` prints the same, a row per service, and exits 0 (every service answered)
+        cli = subprocess.run([sys.executable, "-m", "services.cli", "status", "--url",
+                              f"http://127.0.0.1:{stack.cfg.control_port}"], capture_output=True, text=True, timeout=60)
+        assert cli.returncode == 0, cli.stdout + cli.stderr
+        table = {line.split()[0]: line.split() for line in cli.stdout.splitlines()[2:-1]}
+        assert set(table) == {"physics", "safety", "recorder", "policy", "control", "autopilot/0", "autopilot/1",
+                              "autopilot/2"}, cli.stdout
+        assert all(row[1:3] == ["yes", "yes"] for row in table.values()), cli.stdout
+        assert table["physics"][3] == run_id and "running" in table["physics"], cli.stdout
         assert body["unattributed"] == []
         svc, aps = body["services"], body["autopilots"]
 
