@@ -74,7 +74,9 @@ class PolicyService:
         self._lock = threading.Lock()
         self._announces: queue.SimpleQueue = queue.SimpleQueue()
         self._binding: _Binding | None = None
-        self.runs_finished: list[tuple[str, bool]] = []  # (run id, every drone succeeded)
+        # (run id, every drone succeeded), oldest first: the last MAX_FINISHED_RUNS (a late announce of an older
+        # run is no longer recognised as over; the status reply shows the same runs)
+        self.runs_finished: list[tuple[str, bool]] = []
         self._announce_sub = (session.declare_subscriber(keys.run_announce_key(), self._on_announce)
                               if self.options.follow_announce else None)
         self._status_key = keys.ctl_key("policy", "status")
@@ -136,7 +138,9 @@ class PolicyService:
         """Note how ``run_id`` ended, once (its first outcome stays); True if it was new."""
         if any(r == run_id for r, _ in self.runs_finished):
             return False
-        self.runs_finished.append((run_id, ok))
+        with self._lock:  # status() reads it under the lock
+            self.runs_finished.append((run_id, ok))
+            del self.runs_finished[:-MAX_FINISHED_RUNS]
         return True
 
     def query_current_run(self) -> None:
@@ -155,7 +159,7 @@ class PolicyService:
         total, by_key = self.rejects.snapshot()
         with self._lock:
             b = self._binding
-            finished = dict(self.runs_finished[-MAX_FINISHED_RUNS:])
+            finished = dict(self.runs_finished)
             if b is None:
                 return PolicyStatus(run_id="", rejects_total=total, rejects_by_key=by_key, runs_finished=finished)
             return PolicyStatus(run_id=b.run_id, rejects_total=total, rejects_by_key=by_key,

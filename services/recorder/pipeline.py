@@ -4,6 +4,10 @@
 either queues it or, when the queue is full, drops it and counts the drop. The writer thread
 owns the file: it opens, writes and closes recordings in queue order, so a run switch puts
 every message of the old run into the old file.
+
+On a MAVLink key ``offer`` also gives the payload its verdict (``channels.mavlink2_problem``, once per
+payload: the writer is handed it with the message) and counts sequence gaps on the valid payloads only, so
+a corrupted frame's header bytes (seq, sysid) do not count as lost frames.
 """
 
 from __future__ import annotations
@@ -17,8 +21,8 @@ from pathlib import Path
 from typing import Callable
 
 from services.common.messages import RecordedFile, RecorderStatus
-from services.recorder.channels import SeqTracker, spec_for_key
-from services.recorder.writer import TOTAL_FIELDS, McapRecording, RecordingFailed, count_table
+from services.recorder.channels import SeqTracker, mavlink2_problem, spec_for_key
+from services.recorder.writer import TOTAL_FIELDS, UNCHECKED, McapRecording, RecordingFailed, count_table
 
 log = logging.getLogger("skylane.recorder")
 
@@ -46,19 +50,23 @@ class Sink:
     def offer(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Queue one message; False (and counted as dropped) if the queue is full. Never blocks."""
         p = self._p
+        tracker = self._seq.get(key, False)
+        if tracker is False:  # a new key
+            with p._cond:
+                tracker = self._seq.setdefault(key, SeqTracker() if spec_for_key(key).kind == "mavlink" else None)
+        # the writer's verdict on a MAVLink payload, outside the lock; a dropped payload is judged too, so
+        # that it is not counted as lost before the recorder
+        verdict = UNCHECKED if tracker is None else mavlink2_problem(payload)
         with p._cond:
             self.received[key] = self.received.get(key, 0) + 1
-            tracker = self._seq.get(key, False)
-            if tracker is False:
-                tracker = self._seq[key] = SeqTracker() if spec_for_key(key).kind == "mavlink" else None
-            if tracker is not None:
+            if verdict is None:  # only valid MAVLink payloads: not a corrupted frame's seq and sysid
                 tracker.feed(payload)
             if len(p._queue) >= p.max_messages or p._queued_bytes + len(payload) > p.max_bytes:
                 self.dropped[key] = self.dropped.get(key, 0) + 1
                 p.dropped_total += 1
                 return False
             queue = p._queue
-            queue.append((self, key, payload, log_time_ns))
+            queue.append((self, key, payload, log_time_ns, verdict))
             p._queued_bytes += len(payload)
             if p._writer_waiting and len(queue) >= p.wake_batch:
                 p._cond.notify()
@@ -221,14 +229,14 @@ class Pipeline:
     def _handle(self, item: tuple) -> None:
         head = item[0]
         if isinstance(head, Sink):
-            sink, key, payload, t_ns = item
+            sink, key, payload, t_ns, verdict = item
             if sink is not self._current_sink:
                 self.late_total += 1
                 return
             if self._current is None or self._current.failed:  # None: its file could not be opened
                 self.lost_total += 1
                 return
-            self._current.write(key, payload, t_ns)
+            self._current.write(key, payload, t_ns, verdict)
             self._dirty = True
         elif head == "open":
             self._close_current()

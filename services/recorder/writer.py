@@ -32,7 +32,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from mcap.writer import CompressionType, Writer
 
@@ -72,6 +72,10 @@ class WriterSettings:
             raise ValueError(f"compression: {self.compression!r} is not one of {sorted(COMPRESSIONS)}")
         if not isinstance(self.chunk_bytes, int) or self.chunk_bytes < 1024:
             raise ValueError(f"chunk_bytes: {self.chunk_bytes!r} must be an integer >= 1024")
+
+
+#: ``McapRecording.write``'s ``mavlink_problem`` when the caller has not judged the payload (the writer does).
+UNCHECKED: Any = object()
 
 
 class RecordingFailed(RuntimeError):
@@ -190,16 +194,18 @@ class McapRecording:
         return cid
 
     # -- messages --------------------------------------------------------------------------------
-    def write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
-        """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``)."""
+    def write(self, key: str, payload: bytes, log_time_ns: int, mavlink_problem: Any = UNCHECKED) -> bool:
+        """Write one received payload; returns False if it was rejected (stored on ``@invalid/<key>``).
+        ``mavlink_problem``: on a MAVLink channel, ``channels.mavlink2_problem(payload)`` if the caller already
+        has it (the pipeline does, for its sequence-gap count): the CRCs are not checked again."""
         if self.closed or self.failed:
             raise RuntimeError(f"recording {self.path} is {'closed' if self.closed else 'failed'}")
         try:  # (the per-message path: a try costs nothing, a context manager ~1 us)
-            return self._write(key, payload, log_time_ns)
+            return self._write(key, payload, log_time_ns, mavlink_problem)
         except (OSError, ValueError) as exc:
             self._raise_file_error(exc)
 
-    def _write(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+    def _write(self, key: str, payload: bytes, log_time_ns: int, why: Any = UNCHECKED) -> bool:
         ch = self._channels.get(key) or self._channel(key)
         counts = ch.counts
         if ch.transcode is not None:  # typed msgpack channel -> JSON
@@ -215,8 +221,11 @@ class McapRecording:
                 publish_ns = ch.last_publish_ns
             self._add(ch.id, log_time_ns, data, publish_ns, ch.sequence)
         else:
-            if ch.mavlink and (why := mavlink2_problem(payload)) is not None:
-                return self._reject(key, ch, payload, log_time_ns, why)
+            if ch.mavlink:
+                if why is UNCHECKED:
+                    why = mavlink2_problem(payload)
+                if why is not None:
+                    return self._reject(key, ch, payload, log_time_ns, why)
             self._add(ch.id, log_time_ns, payload, log_time_ns, ch.sequence)
         ch.sequence += 1
         counts.written += 1

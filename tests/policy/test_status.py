@@ -51,3 +51,25 @@ def test_the_policy_answers_its_status_with_the_bound_run_and_its_reject_counter
     finally:
         svc.close()
     assert list(session.get(keys.ctl_key("policy", "status"), timeout=0.5)) == []  # undeclared
+
+
+def test_the_policy_keeps_only_the_last_finished_runs(session):
+    """``runs_finished`` does not grow with every run: the last MAX_FINISHED_RUNS are kept, as the status shows."""
+    from services.common.messages import MAX_FINISHED_RUNS
+
+    one = parse_scenario({"name": "one", "drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 5, 5]]}]})
+    svc = PolicyService(session)
+    try:
+        n = MAX_FINISHED_RUNS + 5
+        for i in range(n):
+            svc.handle_announce(RunAnnounce(run_id=f"r{i}", state="running", scenario_json=one.to_json(),
+                                            t_wall_s=float(i)))
+            svc.handle_announce(RunAnnounce(run_id=f"r{i}", state="stopped", scenario_json="", t_wall_s=i + 0.5))
+        want = [(f"r{i}", False) for i in range(n - MAX_FINISHED_RUNS, n)]
+        assert svc.runs_finished == want
+        assert list(_ask(session).runs_finished.items()) == want
+        svc.handle_announce(RunAnnounce(run_id=f"r{n - 1}", state="running", scenario_json=one.to_json(),
+                                        t_wall_s=float(n)))
+        assert svc.run_id is None  # a kept run is still known to be over
+    finally:
+        svc.close()
