@@ -22,10 +22,9 @@ from services.bench.mesh import STRATEGY_ENV
 
 STRATEGIES = {"greater-zid": "", "always": '{ peer: { to_router: "always", to_peer: "always" } }'}
 ROUND = r"""
-import json, os, sys
-from services.common import zenoh_settings
-zenoh_settings.AUTOCONNECT_STRATEGY = os.environ.get("SKYLANE_BENCH_AUTOCONNECT") or zenoh_settings.AUTOCONNECT_STRATEGY
-from services.bench.mesh import one_mesh
+import json, sys
+from services.bench.mesh import one_mesh, use_strategy_from_env
+use_strategy_from_env()
 print(json.dumps(one_mesh(peers=int(sys.argv[1]), low_latency=sys.argv[2] == "1")))
 """
 

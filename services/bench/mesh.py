@@ -7,20 +7,29 @@ Real processes on free loopback ports; the peers are stopped with SIGINT, then k
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
 
-from services.common import procs
+from services.common import procs, zenoh_settings
 from services.common.zenoh_settings import ZenohSettings
 
 STRATEGY_ENV = "SKYLANE_BENCH_AUTOCONNECT"  # bench/zenoh_peer_mesh.py: another autoconnect strategy, to compare
+
+
+def use_strategy_from_env() -> None:
+    """This process's sessions dial with the strategy in STRATEGY_ENV, if set (bench/zenoh_peer_mesh.py)."""
+    if os.environ.get(STRATEGY_ENV):
+        zenoh_settings.AUTOCONNECT_STRATEGY = os.environ[STRATEGY_ENV]
+
+
 PEER = r"""
-import json, os, signal, sys, threading
-from services.common import zenoh_settings
+import json, signal, sys, threading
+from services.bench.mesh import use_strategy_from_env
 from services.common.zenoh_settings import ZenohSettings
-zenoh_settings.AUTOCONNECT_STRATEGY = os.environ.get("SKYLANE_BENCH_AUTOCONNECT") or zenoh_settings.AUTOCONNECT_STRATEGY
+use_strategy_from_env()
 hub_ep, i, low = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *a: stop.set())

@@ -22,7 +22,8 @@ PHYSICS_STATES = ("idle", "running", "paused")  # PhysicsStatus.state
 ESTOP_BEHAVIOURS = ("hover", "land")  # EstopCommand.behaviour
 # AutopilotStatus.mode: the autopilot commander's states (services.autopilot.commander.State values)
 AUTOPILOT_MODES = ("disarmed", "idle", "takeoff", "hold", "offboard", "mission", "land", "rtl")
-# SafetyEvent's enumerations: what the safety monitor publishes (services.safety.core KINDS, SEVERITY, ACTIONS)
+# SafetyEvent's enumerations (services.safety.core takes its KINDS and ACTIONS from here; SEVERITY's values are
+# warning and critical, and an episode's end is info)
 SAFETY_EVENT_KINDS = ("conflict", "loss_of_separation", "geofence", "collision", "stale")
 SAFETY_SEVERITIES = ("info", "warning", "critical")
 SAFETY_ACTIONS = ("none", "hold", "land", "estop")

@@ -282,9 +282,13 @@ class ControlBus:
                 "status": core.jsonable(status)}
 
     @staticmethod
-    def _silent(key: str, live: bool, timeout_s: float) -> dict[str, Any]:
+    def _unanswered(key: str, live: bool, error: str) -> dict[str, Any]:
+        return {"answered": False, "live": live, "key": key, "error": error}
+
+    @classmethod
+    def _silent(cls, key: str, live: bool, timeout_s: float) -> dict[str, Any]:
         why = f"no answer within {timeout_s:g} s" + ("" if live else " (no liveliness token: not running?)")
-        return {"answered": False, "live": live, "key": key, "error": why}
+        return cls._unanswered(key, live, why)
 
     def service_status(self, timeout_s: float = SERVICE_STATUS_TIMEOUT_S) -> dict[str, Any]:
         """What every service reports about itself (GET /services/status). Blocks for at most about
@@ -313,7 +317,7 @@ class ControlBus:
                     break
                 problems.append(why)
             if entry is None:
-                entry = ({"answered": False, "live": live, "key": key, "error": "; ".join(problems)} if problems
+                entry = (self._unanswered(key, live, "; ".join(problems)) if problems
                          else self._silent(key, live, timeout_s))
             services[name] = entry
 
@@ -333,10 +337,8 @@ class ControlBus:
                 unattributed.append({"key": ap_key, "error": self._status_reply(AutopilotStatus, reply)[1]})
                 continue
             key = str(reply.ok.key_expr)
-            try:
+            try:  # the reply's key matches the wildcard: a parsed one names a vehicle
                 uav_id = keys.parse_key(key).uav_id
-                if uav_id is None:
-                    raise keys.KeyError_(f"{key!r} names no vehicle")
             except keys.KeyError_ as exc:
                 why = f"AutopilotStatus status reply on a key naming no vehicle: {exc}"
                 self._reject(key, why)
@@ -350,12 +352,10 @@ class ControlBus:
                 self._reject(key, why)
                 msg = None
             live = uav_id in expected
-            autopilots[uav_id] = (self._answered(key, live, msg) if msg is not None
-                                  else {"answered": False, "live": live, "key": key, "error": why})
+            autopilots[uav_id] = self._answered(key, live, msg) if msg is not None else self._unanswered(key, live, why)
         for uav_id in expected - autopilots.keys():
             key = keys.ctl_vehicle_key("autopilot", uav_id, "status")
-            autopilots[uav_id] = ({"answered": False, "live": True, "key": key, "error": error} if error
-                                  else self._silent(key, True, timeout_s))
+            autopilots[uav_id] = self._unanswered(key, True, error) if error else self._silent(key, True, timeout_s)
 
         total, by_key = self.rejects.snapshot()  # after this call's own rejects
         services["control"] = {"answered": True, "live": True, "key": None, "rejects": total,

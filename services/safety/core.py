@@ -43,7 +43,8 @@ import numpy as np
 
 from services.common import fence_geometry as geometry
 from services.common import mavlink as mav
-from services.common.messages import CollisionEvent, SafetyEvent, VehicleFence, WorldState
+from services.common.messages import (SAFETY_ACTIONS, SAFETY_EVENT_KINDS, CollisionEvent, SafetyEvent, VehicleFence,
+                                      WorldState)
 from services.common.scenario import SafetySpec
 from services.safety import rules
 from services.safety.cpa import MODES, pairwise
@@ -51,8 +52,8 @@ from services.safety.geofence import Geofence
 from services.safety.hysteresis import Edge, EpisodeTracker
 from services.safety.stale import StaleTracker
 
-ACTIONS = ("none", "hold", "land", "estop")
-KINDS = ("conflict", "loss_of_separation", "geofence", "collision", "stale")
+ACTIONS = SAFETY_ACTIONS  # the wire contract defines them (SafetyEvent checks against them)
+KINDS = SAFETY_EVENT_KINDS
 SEVERITY = {"conflict": "warning", "loss_of_separation": "critical", "geofence": "warning",
             "collision": "critical", "stale": "warning"}
 _LEVEL = {"hold": 1, "land": 2}
