@@ -212,7 +212,14 @@ def _record(stack, run, n_steps):
         ap.close()
 
 
+# determinism holds while every autopilot answers: a vehicle declared lost (its motors cut) flies another path,
+# and the default 0.5 s lockstep timeout passed once under the full suite's load on 2 cores
+NO_LOSS = ("--lockstep-timeout-s", "30")
+
+
 def test_lockstep_is_deterministic_for_a_seed(stack):
+    assert stack.stop_physics() == 0
+    stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *NO_LOSS, *stack.variant)
     a = _record(stack, "default", 400)
     # the same scenario again in the same process (a new run), then in a fresh process
     starts = world_mod.start_positions(world_mod.generate(world_mod.WorldParams(seed=3)), 2)
@@ -225,7 +232,7 @@ def test_lockstep_is_deterministic_for_a_seed(stack):
     assert stack.stop_physics() == 0
     # a fresh process that steps in the other thread: the same steps, bit for bit
     other = VARIANTS[OTHER[stack.variant_name]]
-    stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *other, name="physics2")
+    stack.start_physics("--drones", "2", "--seed", "3", "--wait-for", "2", *NO_LOSS, *other, name="physics2")
     c = _record(stack, "default", 400)
     assert a == c
     # a different seed: different noise
