@@ -1,6 +1,7 @@
 """Experiment: ceiling with spin-polling (try_recv + sched_yield) vs callbacks, peer mode."""
 import os, sys, time, threading, multiprocessing as mp
-sys.path.insert(0, "/work/main"); sys.path.insert(0, "/work/main/bench")
+_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+sys.path.insert(0, _ROOT); sys.path.insert(0, os.path.join(_ROOT, "bench"))
 import zenoh
 from zenoh_lockstep_ceiling import _settings, echo_fleet, measure
 

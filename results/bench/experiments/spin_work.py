@@ -1,5 +1,6 @@
 import os, sys, time, threading
-sys.path.insert(0, "/work/main"); sys.path.insert(0, "/work/main/bench")
+_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+sys.path.insert(0, _ROOT); sys.path.insert(0, os.path.join(_ROOT, "bench"))
 import zenoh
 from zenoh_lockstep_ceiling import _settings, echo_fleet, spin
 from zenoh_lockstep_work import measure as measure_cb
