@@ -82,6 +82,17 @@ class RandomizationSpec(_Strict):
         return v
 
 
+class GpsSpec(_Strict):
+    """The GPS error that wanders (physics ``sensors.NoiseParams``: a first-order Gauss-Markov bias per
+    axis, zero at the start, on top of the white noise). Off (0) by default; about 1 m and 2 m in PX4 SITL."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    bias_xy_m: float = Field(0.0, ge=0, le=50, description="stationary spread of the horizontal bias")
+    bias_z_m: float = Field(0.0, ge=0, le=50, description="stationary spread of the vertical bias")
+    bias_tau_s: float = Field(30.0, gt=0, le=3600, description="correlation time of the bias")
+
+
 class DroneSpec(_Strict):
     start_enu_m: Vec3 = Field(description="start position on the ground, world ENU")
     waypoints_enu_m: list[Vec3] = Field(min_length=1, max_length=MAX_WAYPOINTS,
@@ -119,6 +130,7 @@ class Scenario(_Strict):
     world: WorldSpec = WorldSpec()
     wind_mps: float = Field(2.5, ge=0, le=20, description="steady wind along +X (east)")
     gusts: bool = False
+    gps: GpsSpec = GpsSpec()
     clock: Literal["realtime", "lockstep"] = "realtime"
     duration_s: float = Field(120.0, gt=0, le=3600, description="sim-time limit of the run")
     controller: Literal["scripted", "policy"] = "scripted"

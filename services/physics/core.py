@@ -222,7 +222,7 @@ class PhysicsCore:
                               linearDamping=0.0, angularDamping=0.0, restitution=0.0,
                               localInertiaDiagonal=vehicle.INERTIA_KGM2, physicsClientId=cid)
             suite = SensorSuite(config.seed, i, config.noise, world.origin_alt_m, world.origin_lat_deg,
-                                world.origin_lon_deg)
+                                world.origin_lon_deg, gps_period_s=1.0 / config.gps_hz)
             d = Drone(uav_id=i, body=body, suite=suite)
             d.pos, d.quat = pos, qz
             d.rot = rot_from_xyzw(qz)

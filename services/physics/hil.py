@@ -125,7 +125,8 @@ class HilPacker:
         vel = math.hypot(vn, ve)
         return self.frame(_GPS.id, _GPS.crc_extra, _GPS.unpacker.pack(
             time_usec, _clamp_i(lat * 1e7, -_LAT_E7, _LAT_E7), _clamp_i(lon * 1e7, -_LON_E7, _LON_E7),
-            _clamp_i(alt * 1000.0, _I32_MIN, _I32_MAX), 30, 50, _clamp_i(vel * 100, 0, 65534),
+            _clamp_i(alt * 1000.0, _I32_MIN, _I32_MAX), d.suite.gps_eph_cm, d.suite.gps_epv_cm,
+            _clamp_i(vel * 100, 0, 65534),
             _clamp_i(vn * 100, -32767, 32767), _clamp_i(ve * 100, -32767, 32767), _clamp_i(vd * 100, -32767, 32767),
             _clamp_i(cog_deg(vn, ve) * 100, 0, 35999) if vel > 0.2 else 65535, 3, 12, 0, 0))
 

@@ -47,6 +47,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime-callbacks", action="store_true",
                    help="real time: handle actuator replies in Zenoh callbacks as they arrive (default: with the "
                         "wildcard subscriber, the main thread drains them from a FIFO right before each step)")
+    p.add_argument("--gps-bias-xy-m", type=float, default=d.gps_bias_xy_m, metavar="M",
+                   help="GPS position error that wanders (first-order Gauss-Markov): its horizontal spread "
+                        "(default 0: off; about 1 in PX4 SITL)")
+    p.add_argument("--gps-bias-z-m", type=float, default=d.gps_bias_z_m, metavar="M",
+                   help="... its vertical spread (default 0: off; about 2 in PX4 SITL)")
+    p.add_argument("--gps-bias-tau-s", type=float, default=d.gps_bias_tau_s, metavar="S",
+                   help="... its correlation time (default %(default)s s)")
     p.add_argument("--log-level", default="INFO")
     ZenohSettings.add_arguments(p)
     return p
@@ -63,7 +70,8 @@ def main(argv: list[str]) -> int:
             lockstep_timeout_s=args.lockstep_timeout_s, seed=args.seed, wait_for=args.wait_for, gusts=args.gusts,
             express=args.express, step_in_callback=not args.step_in_main,
             actuator_sub=args.actuator_sub, realtime_drain=not args.realtime_callbacks,
-            realtime_batch=args.realtime_batch)
+            realtime_batch=args.realtime_batch, gps_bias_xy_m=args.gps_bias_xy_m, gps_bias_z_m=args.gps_bias_z_m,
+            gps_bias_tau_s=args.gps_bias_tau_s)
         settings.validate()
         world = world_mod.load(args.world) if args.world else world_mod.generate(world_mod.WorldParams(seed=args.seed))
         initial = None if args.idle else runspec.default_spec(settings.run_id, world, settings.drones, settings.clock,

@@ -26,9 +26,22 @@ _BARO_EXP = 5.25588
 MAG_ENU_GAUSS = (mav.WORLD_MAG_NED_GAUSS[1], mav.WORLD_MAG_NED_GAUSS[0], -mav.WORLD_MAG_NED_GAUSS[2])
 
 
+SIGNED_NOISE = ("accel_bias_mps2", "gyro_bias_radps")  # the NoiseParams that may be negative (constant biases)
+
+
 @dataclass(frozen=True)
 class NoiseParams:
-    """White-noise standard deviations (and constant biases) of each sensor."""
+    """White-noise standard deviations (and constant biases) of each sensor, and the slowly wandering
+    error of GPS position.
+
+    GPS position error = white noise (``gps_xy_m``, ``gps_z_m``) + a bias that wanders as a first-order
+    Gauss-Markov process per axis: stationary standard deviation ``gps_bias_xy_m`` / ``gps_bias_z_m``,
+    correlation time ``gps_bias_tau_s``, zero at the start. It is off by default; 1 m and 2 m are about what
+    PX4 SITL's Gazebo GPS plugin wanders by (random walk 2 and 4 (m/s)/sqrt(Hz), decaying by 1/60 per 5 Hz
+    sample, i.e. over ~12 s); the 30 s correlation is ours (a receiver's error wanders over tens of seconds).
+    With it on, the vehicles fly where their GPS says they are, off their setpoints in truth by about the
+    bias; the autopilot fuses GPS height with a third of the baro's weight, so a vertical bias moves the
+    held altitude too (PX4 estimates a GNSS height bias against the baro; our estimator does not)."""
 
     accel_mps2: float = 0.05
     gyro_radps: float = 0.003
@@ -40,11 +53,24 @@ class NoiseParams:
     gps_xy_m: float = 0.3
     gps_z_m: float = 0.5
     gps_vel_mps: float = 0.05
+    gps_bias_xy_m: float = 0.0  # off by default (physics --gps-bias-xy-m); 1.0 is about PX4 SITL's
+    gps_bias_z_m: float = 0.0  # (physics --gps-bias-z-m); 2.0 is about PX4 SITL's
+    gps_bias_tau_s: float = 30.0
     range_m: float = 0.02
 
     @classmethod
     def zero(cls) -> "NoiseParams":
-        return cls(**{k: 0.0 for k in cls.__dataclass_fields__})
+        return cls(**{k: 0.0 for k in cls.__dataclass_fields__ if k != "gps_bias_tau_s"})
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name}: {v!r} is not a finite number")
+            if name not in SIGNED_NOISE and v < 0:
+                raise ValueError(f"{name}: {v!r} must be >= 0")
+        if self.gps_bias_tau_s <= 0:
+            raise ValueError(f"gps_bias_tau_s: {self.gps_bias_tau_s!r} must be > 0")
 
 
 BARO_TOP_M = SEA_LEVEL_K / LAPSE_K_PER_M  # ~44.3 km: where the model's pressure reaches 0
@@ -109,7 +135,8 @@ class SensorSuite:
 
     def __init__(self, seed: int, uav_id: int, noise: NoiseParams = NoiseParams(),
                  origin_alt_m: float = mav.WORLD_ORIGIN_ALT_M, origin_lat_deg: float = mav.WORLD_ORIGIN_LAT_DEG,
-                 origin_lon_deg: float = mav.WORLD_ORIGIN_LON_DEG):
+                 origin_lon_deg: float = mav.WORLD_ORIGIN_LON_DEG, gps_period_s: float = 0.1):
+        """``gps_period_s``: the time between two ``gps`` calls (the GPS bias's step)."""
         if seed < 0 or uav_id < 0:  # numpy refuses negative seed words; say which
             raise ValueError(f"sensor seed {seed} and vehicle id {uav_id} must be >= 0")
         base = [int(seed), int(uav_id)]
@@ -118,6 +145,17 @@ class SensorSuite:
         self._baro = GaussStream(base + [3])
         self._gps = GaussStream(base + [4])
         self.ranges = GaussStream(base + [5])
+        self._gps_walk = GaussStream(base + [6])  # the bias has its own stream: the white noise is as before
+        if not gps_period_s > 0:
+            raise ValueError(f"gps_period_s: {gps_period_s!r} must be > 0")
+        a = math.exp(-gps_period_s / noise.gps_bias_tau_s)
+        self._bias_a = a
+        k = math.sqrt(1.0 - a * a)
+        self._bias_k = (noise.gps_bias_xy_m * k, noise.gps_bias_xy_m * k, noise.gps_bias_z_m * k)
+        self.gps_bias_neu_m = [0.0, 0.0, 0.0]  # north, east, up (m): the wandering part of the GPS error
+        # what HIL_GPS reports as its accuracy (cm): the standard deviation of the whole model error
+        self.gps_eph_cm = _accuracy_cm(noise.gps_xy_m, noise.gps_bias_xy_m)
+        self.gps_epv_cm = _accuracy_cm(noise.gps_z_m, noise.gps_bias_z_m)
         self.noise = noise
         self.origin_alt_m = origin_alt_m
         self.origin_lat_deg, self.origin_lon_deg = origin_lat_deg, origin_lon_deg
@@ -150,12 +188,22 @@ class SensorSuite:
         """(lat deg, lon deg, alt m AMSL, vn, ve, vd m/s)."""
         n = self.noise
         z0, z1, z2, z3, z4, z5 = self._gps.take(6)
-        north = pos_enu[1] + n.gps_xy_m * z0
-        east = pos_enu[0] + n.gps_xy_m * z1
+        b, a, (kn, ke, ku) = self.gps_bias_neu_m, self._bias_a, self._bias_k
+        w0, w1, w2 = self._gps_walk.take(3)
+        b[0] = a * b[0] + kn * w0
+        b[1] = a * b[1] + ke * w1
+        b[2] = a * b[2] + ku * w2
+        north = pos_enu[1] + b[0] + n.gps_xy_m * z0
+        east = pos_enu[0] + b[1] + n.gps_xy_m * z1
         lat, lon = geodetic(north, east, self.origin_lat_deg, self.origin_lon_deg)
-        alt = self.origin_alt_m + pos_enu[2] + n.gps_z_m * z2
+        alt = self.origin_alt_m + pos_enu[2] + b[2] + n.gps_z_m * z2
         sv = n.gps_vel_mps
         return (lat, lon, alt, vel_enu[1] + sv * z3, vel_enu[0] + sv * z4, -vel_enu[2] + sv * z5)
+
+
+def _accuracy_cm(white_m: float, bias_m: float) -> int:
+    """A HIL_GPS eph/epv (cm, 1 ..65534; 65535 means unknown) for a white error and a stationary bias."""
+    return max(1, min(65534, round(100.0 * math.hypot(white_m, bias_m))))
 
 
 def geodetic(north_m: float, east_m: float, origin_lat_deg: float, origin_lon_deg: float) -> tuple[float, float]:

@@ -48,6 +48,7 @@ def _scenario(**over):
 def test_minimal_scenario_gets_defaults():
     sc = parse_scenario(_scenario())
     assert sc.clock == "realtime" and sc.wind_mps == 2.5 and sc.safety.separation_m == 5.0
+    assert (sc.gps.bias_xy_m, sc.gps.bias_z_m, sc.gps.bias_tau_s) == (0.0, 0.0, 30.0)  # no wandering GPS error
 
 
 @pytest.mark.parametrize("over, field", [
@@ -61,6 +62,10 @@ def test_minimal_scenario_gets_defaults():
     ({"controller": "policy"}, "policy_checkpoint"),
     ({"randomization": {"wind_mps": [float("nan"), 1.0]}}, "randomization.wind_mps"),
     ({"seed": 2**64}, "seed"),
+    ({"gps": {"bias_xy_m": -1.0}}, "gps.bias_xy_m"),
+    ({"gps": {"bias_z_m": float("inf")}}, "gps.bias_z_m"),
+    ({"gps": {"bias_tau_s": 0}}, "gps.bias_tau_s"),
+    ({"gps": {"bias": 1.0}}, "gps.bias"),
     ({"drones": [{"start_enu_m": [0, 0, 0], "waypoints_enu_m": [[0, 0, 10]] * 1001}]}, "drones.0.waypoints_enu_m"),
 ])
 def test_bad_scenarios_name_the_field(over, field):

@@ -201,6 +201,42 @@ def test_another_run_starts_on_the_same_services_and_is_flown(stack, http, world
     assert all(c.alive() for c in stack.children.values())
 
 
+def test_a_scenarios_gps_error_reaches_the_vehicles_gps(stack, http, world_watch):
+    """``scenario.gps`` over REST: physics' HIL_GPS wanders off the truth by the bias (white noise alone stays
+    within ~1 m) and says so in its accuracy, which the autopilot passes on in GPS_RAW_INT."""
+    from services.common.mavlink import ned_from_gps
+    from services.common.scenario import load_scenario
+
+    sc = load_scenario("sparse").model_dump(mode="json")
+    sc.update(name="sparse-gps", gps={"bias_xy_m": 4.0, "bias_z_m": 0.0, "bias_tau_s": 5.0})
+    r = http.post("/runs", json={"scenario": sc}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    ww = world_watch(stack.session, run_id)
+    client = ZenohMavClient(stack.session, run_id, 0)
+    try:
+        errors, last = [], -1
+        deadline = time.monotonic() + 60
+        while len(errors) < 60 and time.monotonic() < deadline:  # 12 s of 5 Hz GPS_RAW_INT
+            m = client.wait_message("GPS_RAW_INT", 5.0, where=lambda m: m.time_usec > last)
+            if m is None:
+                continue
+            last = m.time_usec
+            assert m.eph == round(100 * math.hypot(0.3, 4.0)), m  # the white noise and the bias
+            with ww.cond:
+                truth = min(ww.history, key=lambda ws: abs(ws.t_sim_s - m.time_usec * 1e-6), default=None)
+            if truth is None or abs(truth.t_sim_s - m.time_usec * 1e-6) > 0.03:
+                continue
+            north, east = ned_from_gps(m.lat * 1e-7, m.lon * 1e-7)
+            x, y, _ = truth.vehicles[0].pos_enu_m
+            errors.append(math.hypot(north - y, east - x))
+        assert len(errors) >= 40, f"only {len(errors)} GPS fixes matched to the truth"
+        assert max(errors) > 2.0, f"the GPS never wandered off: errors {min(errors):.2f}..{max(errors):.2f} m"
+    finally:
+        client.close()
+        assert http.post(f"/runs/{run_id}/stop", headers=AUTH).status_code == 200
+
+
 def test_every_service_reports_its_status_through_the_control_plane(stack, http, world_watch):
     """GET /services/status during a run: physics, safety, recorder, policy and every autopilot answer their
     status queryable, each about the run being flown."""

@@ -27,6 +27,9 @@ def test_default_settings_are_valid():
     ("seed", -1),
     ("gusts", "no"),
     ("realtime_drain", 1),
+    ("gps_bias_xy_m", -1.0),
+    ("gps_bias_z_m", math.nan),
+    ("gps_bias_tau_s", 0.0),
 ])
 def test_bad_physics_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"^{field}: "):
@@ -40,3 +43,21 @@ def test_bad_physics_settings_name_the_field(field, value):
 def test_bad_core_settings_name_the_field(field, value):
     with pytest.raises(CoreError, match=f"^{field}: "):
         CoreConfig(**{field: value}).validate()
+
+
+def test_the_gps_bias_settings_reach_the_sensors():
+    """--gps-bias-* become the run's noise: the vehicles' GPS wanders (and says so in eph/epv)."""
+    from services.physics import world
+    from services.physics.core import PhysicsCore
+
+    settings = PhysicsSettings(gps_bias_xy_m=1.5, gps_bias_z_m=2.5, gps_bias_tau_s=20.0)
+    settings.validate()
+    noise = settings.noise()
+    assert (noise.gps_bias_xy_m, noise.gps_bias_z_m, noise.gps_bias_tau_s) == (1.5, 2.5, 20.0)
+    with PhysicsCore(world.generate(), [(0.0, 0.0, 0.0)], CoreConfig(noise=noise)) as core:
+        suite = core.drones[0].suite
+        for _ in range(250):  # 1 s: 10 GPS readings
+            core.step()
+        assert suite.gps_bias_neu_m != [0.0, 0.0, 0.0]
+        assert (suite.gps_eph_cm, suite.gps_epv_cm) == (153, 255)
+    assert PhysicsSettings().noise().gps_bias_xy_m == 0.0  # off by default

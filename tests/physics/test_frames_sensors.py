@@ -1,5 +1,6 @@
 """Frame conversions (ENU/FLU <-> NED/FRD) and the sensor models."""
 
+import dataclasses
 import math
 
 import pytest
@@ -146,3 +147,91 @@ def test_a_negative_sensor_seed_is_refused(seed, uav):
     """abs(seed) made seeds -3 and 3 the same noise; the run spec refuses negative seeds, and so does this."""
     with pytest.raises(ValueError, match="must be >= 0"):
         sensors.SensorSuite(seed, uav)
+
+
+# -- GPS position bias: a first-order Gauss-Markov process per axis --------------------------------------------
+
+def _bias_only(**kw) -> sensors.NoiseParams:
+    """Only the wandering GPS bias: the GPS error is then exactly the bias."""
+    return sensors.NoiseParams(**{**{k: 0.0 for k in sensors.NoiseParams.__dataclass_fields__
+                                     if not k.startswith("gps_bias")}, **kw})
+
+
+def _gps_errors(suite: sensors.SensorSuite, n: int) -> list[tuple[float, float, float]]:
+    """(north, east, up) error of ``n`` successive GPS readings of a vehicle at rest at (30, 40, 12) ENU."""
+    out = []
+    for _ in range(n):
+        lat, lon, alt, *_ = suite.gps((30.0, 40.0, 12.0), (0.0, 0.0, 0.0))
+        north, east = mav.ned_from_gps(lat, lon)
+        out.append((north - 40.0, east - 30.0, alt - mav.WORLD_ORIGIN_ALT_M - 12.0))
+    return out
+
+
+def _std(xs) -> float:
+    m = sum(xs) / len(xs)
+    return math.sqrt(sum((x - m) ** 2 for x in xs) / len(xs))
+
+
+def test_gps_bias_starts_at_zero_and_wanders_to_its_stationary_spread():
+    """Across 300 vehicles, after 3 correlation times the bias's spread is the stationary one (1 - e^-6 of it),
+    and after one GPS period it is only sqrt(1 - a^2) of it: it starts at zero, as PX4 SITL's GPS does."""
+    noise = _bias_only(gps_bias_xy_m=1.0, gps_bias_z_m=2.0, gps_bias_tau_s=5.0)
+    first, later = [], []
+    for uav in range(300):
+        errs = _gps_errors(sensors.SensorSuite(7, uav, noise, gps_period_s=0.1), 150)  # 15 s = 3 tau
+        first.append(errs[0])
+        later.append(errs[-1])
+    k = math.sqrt(1.0 - math.exp(-2 * 0.1 / 5.0))  # the first step's share of the stationary spread
+    for axis, sigma in ((0, 1.0), (1, 1.0), (2, 2.0)):
+        assert _std([e[axis] for e in first]) == pytest.approx(sigma * k, rel=0.2)
+        assert _std([e[axis] for e in later]) == pytest.approx(sigma * math.sqrt(1 - math.exp(-6)), rel=0.2)
+
+
+def test_gps_bias_is_correlated_over_its_correlation_time():
+    """The correlation of the bias with itself one correlation time later is e^-1 (a white error's is 0)."""
+    tau, period = 2.0, 0.1
+    lag = round(tau / period)
+    noise = _bias_only(gps_bias_xy_m=1.0, gps_bias_tau_s=tau)
+    pairs = []
+    for uav in range(40):
+        north = [e[0] for e in _gps_errors(sensors.SensorSuite(3, uav, noise, gps_period_s=period), 600)]
+        pairs += [(north[i], north[i + lag]) for i in range(100, 600 - lag, 5)]
+    xs, ys = [p[0] for p in pairs], [p[1] for p in pairs]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    corr = sum((x - mx) * (y - my) for x, y in pairs) / (len(pairs) * _std(xs) * _std(ys))
+    assert corr == pytest.approx(math.exp(-1), abs=0.08)
+    next_step = sum(a * b for a, b in zip(north[100:], north[101:])) / sum(a * a for a in north[100:-1])
+    assert next_step == pytest.approx(math.exp(-period / tau), abs=0.03)
+
+
+def test_gps_bias_is_seeded_per_vehicle_and_leaves_the_white_noise_as_it_was():
+    on = dataclasses.replace(sensors.NoiseParams(), gps_bias_xy_m=1.0, gps_bias_z_m=2.0)
+    a = _gps_errors(sensors.SensorSuite(5, 1, on), 50)
+    assert a == _gps_errors(sensors.SensorSuite(5, 1, on), 50)
+    assert a != _gps_errors(sensors.SensorSuite(5, 2, on), 50)
+    # the bias draws from its own stream: with it off the readings are the white-noise-only ones
+    no_bias = sensors.NoiseParams()
+    assert (no_bias.gps_bias_xy_m, no_bias.gps_bias_z_m) == (0.0, 0.0)  # off by default
+    with_bias = _gps_errors(sensors.SensorSuite(5, 1, on), 50)
+    without = _gps_errors(sensors.SensorSuite(5, 1, no_bias), 50)
+    suite = sensors.SensorSuite(5, 1, on)
+    bias = []
+    for _ in range(50):
+        suite.gps((30.0, 40.0, 12.0), (0.0, 0.0, 0.0))
+        bias.append(tuple(suite.gps_bias_neu_m))
+    for w, wo, b in zip(with_bias, without, bias):
+        assert w == pytest.approx(tuple(x + y for x, y in zip(wo, b)), abs=1e-6)
+    assert max(abs(b[0]) for b in bias) > 0.01
+
+
+@pytest.mark.parametrize("field,value", [("gps_bias_xy_m", -1.0), ("gps_bias_tau_s", 0.0), ("gps_xy_m", math.nan),
+                                         ("baro_hpa", -0.1), ("gps_bias_z_m", True)])
+def test_noise_params_refuse_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        sensors.NoiseParams(**{field: value})
+    sensors.NoiseParams(accel_bias_mps2=-0.2, gyro_bias_radps=-0.01)  # constant biases may be negative
+
+
+def test_gps_period_must_be_positive():
+    with pytest.raises(ValueError, match="gps_period_s"):
+        sensors.SensorSuite(0, 0, gps_period_s=0.0)

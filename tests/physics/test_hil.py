@@ -6,7 +6,7 @@ import pytest
 
 from services.common import vehicle
 from services.common.mavlink import MavEndpoint, mavlink as ml
-from services.physics import hil, world as w
+from services.physics import hil, sensors, world as w
 from services.physics.core import CoreConfig, PhysicsCore
 
 
@@ -68,6 +68,12 @@ def test_gps_and_state_units(drone):
     lat, lon, alt, vn, ve, vd = d.gps
     assert g.lat == round(lat * 1e7) and g.lon == round(lon * 1e7) and g.alt == round(alt * 1000)
     assert g.vn == round(vn * 100) and g.vd == round(vd * 100)
+    # the accuracy is the spread of the whole error model (white noise and the wandering bias), in cm
+    n = d.suite.noise
+    assert g.eph == round(100 * math.hypot(n.gps_xy_m, n.gps_bias_xy_m)) == 30
+    assert g.epv == round(100 * math.hypot(n.gps_z_m, n.gps_bias_z_m)) == 50
+    biased = sensors.SensorSuite(0, 0, sensors.NoiseParams(gps_bias_xy_m=1.0, gps_bias_z_m=2.0))
+    assert (biased.gps_eph_cm, biased.gps_epv_cm) == (104, 206)
     (s,) = _parse(pk.state(c.time_usec, d, 47.0, 8.0, 500.0))
     assert s.lat == 470000000 and s.alt == 500000
     q = s.attitude_quaternion

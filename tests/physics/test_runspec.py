@@ -48,6 +48,13 @@ def test_control_plane_scenario_is_accepted():
     ({"run_id": "a", "scenario": {"world": {"seed": 2**64}}}, "scenario.world.seed"),
     ({"run_id": "a", "scenario": {"world": {"seed": 1.5}}}, "scenario.world.seed"),
     ({"run_id": "a", "scenario": {"world": {"seed": True}}}, "scenario.world.seed"),
+    ({"run_id": "a", "scenario": {"gps": [1.0]}}, "scenario.gps"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_m": 1.0}}}, "scenario.gps.bias_m"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_xy_m": -0.5}}}, "scenario.gps.bias_xy_m"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_z_m": math.inf}}}, "scenario.gps.bias_z_m"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_z_m": 51.0}}}, "scenario.gps.bias_z_m"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_tau_s": 0}}}, "scenario.gps.bias_tau_s"),
+    ({"run_id": "a", "scenario": {"gps": {"bias_tau_s": "30"}}}, "scenario.gps.bias_tau_s"),
 ])
 def test_bad_start_names_the_field(payload, field):
     with pytest.raises(runspec.SpecError, match=field.replace(".", r"\.")):
@@ -130,3 +137,19 @@ def test_every_builtin_scenario_starts_clear_of_the_obstacles(name):
     sc = load_scenario(name)
     spec = runspec.spec_from_start({"run_id": "r", "scenario": sc.model_dump(mode="json")})
     assert spec.starts == [tuple(d.start_enu_m) for d in sc.drones]
+
+
+def test_the_scenarios_gps_error_is_the_runs():
+    """``scenario.gps`` (the control plane's GpsSpec, whole) is the run's; without it the process's own."""
+    from services.common.scenario import GpsSpec
+
+    base = {"world": {"rows": 3, "cols": 3, "spacing_m": 40.0}, "drones": [{"start_enu_m": [20, 2, 0]}]}
+    assert runspec.spec_from_start({"run_id": "r", "scenario": base}).gps_bias is None
+    spec = runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": {"bias_xy_m": 1.5}}})
+    assert spec.gps_bias == (1.5, 0.0, 30.0)
+    full = GpsSpec(bias_xy_m=1.0, bias_z_m=2.0, bias_tau_s=12.0).model_dump(mode="json")
+    assert set(full) == set(runspec.GPS_KEYS)
+    assert runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": full}}).gps_bias == (1.0, 2.0, 12.0)
+    for name, field in GpsSpec.model_fields.items():  # the same limits on both sides
+        limit = runspec.MAX_GPS_TAU_S if name == "bias_tau_s" else runspec.MAX_GPS_BIAS_M
+        assert any(getattr(m, "le", None) == limit for m in field.metadata), name
