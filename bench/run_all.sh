@@ -12,5 +12,6 @@ $S bench rtf --drones 25 30 35 --clock realtime --variant default rt-batch2 --se
 $S bench latency --samples 1000 --json $out/latency.json
 $S bench estop --trials 200 --json $out/estop.json
 .venv/bin/python bench/zenoh_lockstep_ceiling.py --seconds 5 --json $out/zenoh_ceiling.json
+.venv/bin/python bench/multihost_netns.py --seconds 10 --json $out/multihost.json || echo "multihost bench: not run (needs root for network namespaces)"
 $S demo --work-dir runs/bench-demo --json $out/demo.json
 uptime
