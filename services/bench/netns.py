@@ -5,7 +5,8 @@
 
 Nothing is changed in the machine's own network namespace: the switch is a bridge inside a namespace of
 its own, and the probe (an operator on host A) runs inside host A. Needs root (CAP_NET_ADMIN); see
-``available()``.
+``available()``. Every `skylane up` stops with the process that made it, even a SIGKILLed one
+(SKYLANE_PARENT_PID); only then are the empty namespaces left (``ip netns list``: ``skl-*``).
 
     python -m services.bench.netns [--seconds 10] [--json FILE]       # the bench (bench/multihost_netns.py)
     python -m services.bench.netns probe --seconds 5                  # the probe alone (run inside host A)
@@ -39,7 +40,9 @@ PEER_ZENOH = {"mode": "peer", "gossip": True, "connect": [ROUTER], "listen": ["t
 
 def _ip(*args: str, ns: str | None = None) -> None:
     cmd = (["ip", "netns", "exec", ns] if ns else []) + ["ip", *args]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: exit {p.returncode}: {p.stderr.strip()}")
 
 
 def available() -> str | None:
@@ -111,15 +114,24 @@ def host_config(config: str, peers: bool) -> dict:
 
 
 def _stop(p: subprocess.Popen, grace_s: float = 20.0) -> int | None:
-    """SIGINT (`skylane up` stops its services cleanly), then SIGKILL."""
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-    return p.returncode
+    """SIGINT (`skylane up` stops its services cleanly), then SIGKILL; None if even that did not end it."""
+    try:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        return p.returncode
+    except Exception:  # noqa: BLE001  (the next hosts are stopped all the same)
+        return None
+
+
+def _env() -> dict[str, str]:
+    """The children's environment: the repository importable, and SKYLANE_PARENT_PID so that each `skylane up`
+    (``ip netns exec`` execs straight into it) stops with this process, however it dies (services.cli)."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), "SKYLANE_PARENT_PID": str(os.getpid())}
 
 
 @contextlib.contextmanager
@@ -138,13 +150,11 @@ def multihost_stack(work: Path, peers: bool = False, log_level: str = "WARNING",
                 d.mkdir(parents=True, exist_ok=True)
                 cfg = d / config
                 cfg.write_text(json.dumps(host_config(config, peers)))
-                env = {**os.environ, "PYTHONPATH": str(ROOT)}
-                log = open(d / "up.log", "w")
-                procs[h] = subprocess.Popen(
-                    vh.exec_argv("a" if one_host else h, [*skylane, "up", "--config", str(cfg), "--work-dir", str(d / "runs"),
-                                     "--log-level", log_level]),
-                    cwd=d, env=env, stdout=log, stderr=subprocess.STDOUT)
-                log.close()
+                with open(d / "up.log", "w") as log:
+                    procs[h] = subprocess.Popen(
+                        vh.exec_argv("a" if one_host else h, [*skylane, "up", "--config", str(cfg), "--work-dir",
+                                                              str(d / "runs"), "--log-level", log_level]),
+                        cwd=d, env=_env(), stdout=log, stderr=subprocess.STDOUT)
             yield vh
         finally:
             vh.returncodes = {h: _stop(procs[h]) for h in reversed(list(procs))}
@@ -152,10 +162,13 @@ def multihost_stack(work: Path, peers: bool = False, log_level: str = "WARNING",
 
 # -- the probe: an operator on host A --------------------------------------------------------------------
 
-def probe(seconds: float, takeoff_m: float = 5.0, timeout_s: float = 120.0) -> dict:
+PROBE_DEADLINE_S = 180.0  # the whole probe; run_probe waits a minute more
+
+
+def probe(seconds: float, takeoff_m: float = 5.0, deadline_s: float = PROBE_DEADLINE_S) -> dict:
     """From host A: every service of every host live; the lockstep clock's RTF over ``seconds``; vehicle 2
     (on host D) armed over MAVLink-on-Zenoh and taken off to ``takeoff_m``; every service's status through
-    the control plane (on A's loopback)."""
+    the control plane (on A's loopback). All within ``deadline_s``; what failed is in ``why``."""
     import httpx
 
     from services.common import codec, keys
@@ -166,7 +179,12 @@ def probe(seconds: float, takeoff_m: float = 5.0, timeout_s: float = 120.0) -> d
     from services.common.zenoh_settings import ZenohSettings
     from services.deploy import status_cli
 
-    out: dict = {"ok": False}
+    out: dict = {"ok": False, "why": ""}
+    end = time.monotonic() + deadline_s
+
+    def left() -> float:
+        return max(0.0, end - time.monotonic())
+
     wanted = {keys.liveliness_key("hub", "main"), keys.liveliness_key("physics", "main"),
               *(keys.liveliness_key("autopilot", str(i)) for i in range(3)),
               keys.liveliness_key("safety", "main"), keys.liveliness_key("recorder", "main"),
@@ -189,24 +207,29 @@ def probe(seconds: float, takeoff_m: float = 5.0, timeout_s: float = 120.0) -> d
         client = None
         try:
             t0 = time.monotonic()
-            out["all_live"] = live.wait_for(wanted, timeout_s)
+            out["all_live"] = live.wait_for(wanted, left())
             out["live"] = sorted(live.alive())
             out["live_s"] = round(time.monotonic() - t0, 1)
             if not out["all_live"]:
+                out["why"] = f"not live: {sorted(wanted - set(out['live']))}"
                 return out
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline and (len(clocks) < 2 or clocks[-1][1] <= clocks[0][1]):
+            while left() > 0 and (len(clocks) < 2 or clocks[-1][1] <= clocks[0][1]):
                 time.sleep(0.05)  # until the lockstep run steps (physics waits for the three autopilots)
+            if len(clocks) < 2 or clocks[-1][1] <= clocks[0][1]:
+                out["why"] = f"the lockstep clock did not advance ({len(clocks)} clock messages)"
+                return out
             a = clocks[-1]
-            time.sleep(seconds)
+            time.sleep(min(seconds, left()))
             b = clocks[-1]
             out["rtf"] = (b[1] - a[1]) / (b[0] - a[0]) if b[0] > a[0] else 0.0
+            if not states or len(states[-1].vehicles) < 3:
+                out["why"] = "no world state with three vehicles"
+                return out
             client = ZenohMavClient(s, run, 2)
-            out["armed"] = client.arm()
+            out["armed"] = client.arm(timeout_s=min(60.0, left()))
             client.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, takeoff_m)
             z0 = states[-1].vehicles[2].pos_enu_m[2]
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline and states[-1].vehicles[2].pos_enu_m[2] - z0 < takeoff_m - 0.5:
+            while left() > 0 and states[-1].vehicles[2].pos_enu_m[2] - z0 < takeoff_m - 0.5:
                 time.sleep(0.05)
             out["vehicle2_climb_m"] = round(states[-1].vehicles[2].pos_enu_m[2] - z0, 2)
             body = httpx.get("http://127.0.0.1:8080/services/status", timeout=10.0).json()  # as `skylane status`
@@ -223,12 +246,11 @@ def probe(seconds: float, takeoff_m: float = 5.0, timeout_s: float = 120.0) -> d
             live.close()
 
 
-def run_probe(vh: VirtualHosts, seconds: float, timeout_s: float = 240.0) -> dict:
+def run_probe(vh: VirtualHosts, seconds: float) -> dict:
     """``probe`` in a process on host A; its JSON result."""
     p = subprocess.run(vh.exec_argv("a", [sys.executable, "-m", "services.bench.netns", "probe", "--seconds",
                                           str(seconds)]),
-                       cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
-                       timeout=timeout_s)
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=PROBE_DEADLINE_S + seconds + 60)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
     if p.returncode != 0 or not lines:
         raise RuntimeError(f"probe failed ({p.returncode}): {p.stderr[-2000:]}")
@@ -257,10 +279,15 @@ def main(argv: list[str] | None = None) -> int:
         for mode in a.modes:
             for one in (False, True):
                 where = "1 host" if one else "4 hosts"
-                with multihost_stack(Path(a.work_dir).resolve() / f"{mode}-{len(rows)}", peers=mode == "peer",
-                                     one_host=one) as vh:
-                    r = run_probe(vh, a.seconds)
-                r.update(mode=mode, hosts=where, round=rnd, stopped=vh.returncodes)
+                made: list[VirtualHosts] = []
+                try:
+                    with multihost_stack(Path(a.work_dir).resolve() / f"{mode}-{len(rows)}", peers=mode == "peer",
+                                         one_host=one) as vh:
+                        made.append(vh)
+                        r = run_probe(vh, a.seconds)
+                except (RuntimeError, subprocess.SubprocessError, OSError) as exc:  # the other rows still run
+                    r = {"ok": False, "why": str(exc)[-500:]}
+                r.update(mode=mode, hosts=where, round=rnd, stopped=(made[0].returncodes if made else None) or {})
                 rows.append(r)
     print(f"{'zenoh':<7} {'hosts':<7} {'all live':>8} {'live s':>6} {'lockstep RTF':>12} {'vehicle 2 climb m':>17} "
           f"{'status answered':>15} {'clean stops':>11}")
@@ -268,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         clean = sum(rc == 0 for rc in (r["stopped"] or {}).values())
         print(f"{r['mode']:<7} {r['hosts']:<7} {str(r.get('all_live')):>8} {r.get('live_s', 0):>6} "
               f"{r.get('rtf', 0):>12.2f} {r.get('vehicle2_climb_m', 0):>17} {len(r.get('status_answered', [])):>15} "
-              f"{clean:>7}/{len(r['stopped'] or {})}")
+              f"{clean:>7}/{len(r['stopped'] or {})}" + (f"  FAILED: {r['why']}" if r.get("why") else ""))
     print("Every host's services: deploy/multihost (A: hub, control, safety, recorder; B: physics, policy; C: autopilots "
           "0-1; D: autopilot 2). '1 host': the same four `skylane up` in one namespace.")
     if a.json:

@@ -130,7 +130,7 @@ class Scenario(_Strict):
     world: WorldSpec = WorldSpec()
     wind_mps: float = Field(2.5, ge=0, le=20, description="steady wind along +X (east)")
     gusts: bool = False
-    gps: GpsSpec = GpsSpec()
+    gps: GpsSpec | None = None  # None: physics' own setting (its --gps-bias-* flags; off by default)
     clock: Literal["realtime", "lockstep"] = "realtime"
     duration_s: float = Field(120.0, gt=0, le=3600, description="sim-time limit of the run")
     controller: Literal["scripted", "policy"] = "scripted"

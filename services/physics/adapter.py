@@ -112,6 +112,11 @@ class PhysicsSettings:
             raise ValueError(f"clock: {self.clock!r} is not one of {runspec.CLOCKS}")
         CoreConfig(rate_hz=self.rate_hz, gps_hz=self.gps_hz).validate()
         self.noise()
+        for name in ("gps_bias_xy_m", "gps_bias_z_m"):  # the scenario's limits (runspec, scenario.GpsSpec)
+            if getattr(self, name) > runspec.MAX_GPS_BIAS_M:
+                raise ValueError(f"{name}: {getattr(self, name)!r} is more than {runspec.MAX_GPS_BIAS_M:g} m")
+        if self.gps_bias_tau_s > runspec.MAX_GPS_TAU_S:
+            raise ValueError(f"gps_bias_tau_s: {self.gps_bias_tau_s!r} is more than {runspec.MAX_GPS_TAU_S:g} s")
         for name in ("telemetry_hz", "state_hz", "gps_hz"):
             hz = getattr(self, name)
             if hz <= 0 or self.rate_hz % hz:

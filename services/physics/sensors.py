@@ -150,7 +150,7 @@ class SensorSuite:
             raise ValueError(f"gps_period_s: {gps_period_s!r} must be > 0")
         a = math.exp(-gps_period_s / noise.gps_bias_tau_s)
         self._bias_a = a
-        k = math.sqrt(1.0 - a * a)
+        k = math.sqrt(-math.expm1(-2.0 * gps_period_s / noise.gps_bias_tau_s))  # sqrt(1 - a^2), also for a long tau
         self._bias_k = (noise.gps_bias_xy_m * k, noise.gps_bias_xy_m * k, noise.gps_bias_z_m * k)
         self.gps_bias_neu_m = [0.0, 0.0, 0.0]  # north, east, up (m): the wandering part of the GPS error
         # what HIL_GPS reports as its accuracy (cm): the standard deviation of the whole model error

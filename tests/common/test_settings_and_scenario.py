@@ -48,7 +48,7 @@ def _scenario(**over):
 def test_minimal_scenario_gets_defaults():
     sc = parse_scenario(_scenario())
     assert sc.clock == "realtime" and sc.wind_mps == 2.5 and sc.safety.separation_m == 5.0
-    assert (sc.gps.bias_xy_m, sc.gps.bias_z_m, sc.gps.bias_tau_s) == (0.0, 0.0, 30.0)  # no wandering GPS error
+    assert sc.gps is None  # physics' own GPS error (off by default)
 
 
 @pytest.mark.parametrize("over, field", [

@@ -30,6 +30,8 @@ def test_default_settings_are_valid():
     ("gps_bias_xy_m", -1.0),
     ("gps_bias_z_m", math.nan),
     ("gps_bias_tau_s", 0.0),
+    ("gps_bias_xy_m", 1e6),  # was accepted: eph saturated at 65534 cm
+    ("gps_bias_tau_s", 1e17),  # was accepted: a rounded to 1, the bias stayed 0 while eph said 1 m
 ])
 def test_bad_physics_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"^{field}: "):
@@ -59,5 +61,6 @@ def test_the_gps_bias_settings_reach_the_sensors():
         for _ in range(250):  # 1 s: 10 GPS readings
             core.step()
         assert suite.gps_bias_neu_m != [0.0, 0.0, 0.0]
+        assert suite._bias_a == pytest.approx(math.exp(-0.1 / 20.0))  # stepped at the GPS rate (10 Hz), not 250 Hz
         assert (suite.gps_eph_cm, suite.gps_epv_cm) == (153, 255)
     assert PhysicsSettings().noise().gps_bias_xy_m == 0.0  # off by default

@@ -150,6 +150,12 @@ def test_the_scenarios_gps_error_is_the_runs():
     full = GpsSpec(bias_xy_m=1.0, bias_z_m=2.0, bias_tau_s=12.0).model_dump(mode="json")
     assert set(full) == set(runspec.GPS_KEYS)
     assert runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": full}}).gps_bias == (1.0, 2.0, 12.0)
+    # what the control plane sends: a scenario without gps carries null, so physics' own setting applies
+    for name in builtin_names():
+        sent = load_scenario(name).model_dump(mode="json")
+        assert sent["gps"] is None and runspec.spec_from_start({"run_id": "r", "scenario": sent}).gps_bias is None
+    sent = load_scenario("sparse").model_copy(update={"gps": GpsSpec(bias_xy_m=2.0)}).model_dump(mode="json")
+    assert runspec.spec_from_start({"run_id": "r", "scenario": sent}).gps_bias == (2.0, 0.0, 30.0)
     for name, field in GpsSpec.model_fields.items():  # the same limits on both sides
         limit = runspec.MAX_GPS_TAU_S if name == "bias_tau_s" else runspec.MAX_GPS_BIAS_M
         assert any(getattr(m, "le", None) == limit for m in field.metadata), name
