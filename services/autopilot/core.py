@@ -142,8 +142,8 @@ class Autopilot:
         self.steps = 0
 
     # -- sensor inputs ---------------------------------------------------------------------
-    def on_gps(self, t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats) -> None:
-        self.est.on_gps(t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats)
+    def on_gps(self, t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats, epv_cm=0xFFFF) -> None:
+        self.est.on_gps(t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn, ve, vd, sats, epv_cm)
 
     def step(self, t_us: int, acc, gyro, mag, abs_pressure_hpa: float, fields: int) -> tuple:
         """One HIL_SENSOR: estimate, control, mix, then supervise. Returns motor commands (PX4 order, 0..1)."""

@@ -212,13 +212,13 @@ class Estimator:
         self.att_ok = True
 
     def on_gps(self, t_us: int, fix_type: int, lat_e7: int, lon_e7: int, alt_mm: int,
-               eph_cm: int, vn_cms: int, ve_cms: int, vd_cms: int, sats: int) -> None:
+               eph_cm: int, vn_cms: int, ve_cms: int, vd_cms: int, sats: int, epv_cm: int = 0xFFFF) -> None:
         """One HIL_GPS (lat/lon degE7, alt mm AMSL, NED velocity cm/s). A fix no newer than the last one
         fused (a lockstep re-send of the same step) is ignored: fusing it twice would change the estimate;
         one more than GPS_REPLAY_WINDOW_US older is a restarted simulation and is taken."""
         if 0 <= self.gps_t_us - t_us < GPS_REPLAY_WINDOW_US and self.gps_raw is not None:
             return
-        self.gps_raw = (t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn_cms, ve_cms, vd_cms, sats)
+        self.gps_raw = (t_us, fix_type, lat_e7, lon_e7, alt_mm, eph_cm, vn_cms, ve_cms, vd_cms, sats, epv_cm)
         eph_m = eph_cm * 0.01 if eph_cm != 0xFFFF else 99.0
         good = fix_type >= GPS_MIN_FIX and sats >= GPS_MIN_SATS and eph_m <= GPS_MAX_EPH_M
         self.gps_fix = fix_type

@@ -132,7 +132,7 @@ class MavlinkInterface:
             elif msgid == _HIL_GPS_ID:
                 g = _decode_gps(body)
                 # wire order: time_usec lat lon alt eph epv vel vn ve vd cog fix sats id yaw
-                ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12])
+                ap.on_gps(g[0], g[11], g[1], g[2], g[3], g[4], g[7], g[8], g[9], g[12], g[5])
                 n_gps += 1
             elif msgid == _OBSTACLE_DISTANCE_ID:  # the simulator's proximity sensor: sent on as telemetry
                 t = int.from_bytes(body[:8], "little")  # time_usec (the payload's first field)
@@ -354,10 +354,10 @@ class MavlinkInterface:
         g = self.ap.est.gps_raw
         if g is None:
             return None
-        t_us, fix, lat, lon, alt, eph, vn, ve, vd, sats = g
+        t_us, fix, lat, lon, alt, eph, vn, ve, vd, sats, epv = g
         vel = min(65534, int(math.hypot(vn, ve)))
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if vel > 20 else 65535
-        return mavlink.MAVLink_gps_raw_int_message(t_us, fix, lat, lon, alt, eph, 65535, vel, cog, sats)
+        return mavlink.MAVLink_gps_raw_int_message(t_us, fix, lat, lon, alt, eph, epv, vel, cog, sats)
 
     def _msg_home_position(self):
         e, h = self.ap.est, self.ap.home

@@ -311,3 +311,16 @@ def test_skylane_mission_cli_uploads_a_qgc_plan_over_zenoh_starts_it_and_downloa
         partial = subprocess.run(cli + ["upload", str(bad2)] + zargs, capture_output=True, text=True, timeout=60)
         assert partial.returncode == 1 and "INVALID_PARAM1" in partial.stderr, partial.stderr
         assert "mission already replaced" in partial.stderr and "mission of 3 items uploaded" in partial.stdout
+
+
+def test_physics_gps_bias_flags_reach_the_autopilots_gps():
+    """`skylane physics --gps-bias-xy-m 4 --gps-bias-z-m 1` (no scenario gps: the default run): HIL_GPS says so in
+    its accuracy, which the autopilot passes on in GPS_RAW_INT (eph/epv 401/112 cm; 30/50 without)."""
+    with local_stack(drones=1, clock="realtime", extra={"physics": ["--gps-bias-xy-m", "4", "--gps-bias-z-m", "1"]}) \
+            as stack:
+        client = ZenohMavClient(stack.session, stack.cfg.run, 0)
+        try:
+            m = client.wait_message("GPS_RAW_INT", 30.0)
+            assert m is not None and (m.eph, m.epv) == (401, 112), m
+        finally:
+            client.close()
