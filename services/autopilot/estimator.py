@@ -74,6 +74,10 @@ class Estimator:
         self.gps_sats = 0
         self.gps_good_since_us = -1
         self.gps_innov_m = 0.0
+        # GPS height minus the estimate, slowly learned (PX4's GNSS height bias with the baro as the height
+        # reference, EKF2_HGT_REF): GPS height corrects only around it, so a wandering GPS altitude error
+        # does not move the altitude, which the baro carries
+        self.gps_hgt_bias_m = 0.0
         self.baro_offset = NAN  # baro altitude of the origin
         self.baro_alt = NAN
         self._gps_acc = (0.0, 0.0, 0.0)
@@ -263,9 +267,11 @@ class Estimator:
         p = self.p
         kp, kv = p.EKF_GPS_POS_K, p.EKF_GPS_VEL_K
         pos, vel = self.pos, self.vel
-        meas = (n, e, d)
         innov2 = 0.0
         kz = p.EKF_GPS_Z_K
+        if self.baro_offset == self.baro_offset:  # the baro holds the height: learn GPS height's offset from it
+            self.gps_hgt_bias_m += p.EKF_GPS_HB_K * ((d - pos[2]) - self.gps_hgt_bias_m)
+        meas = (n, e, d - self.gps_hgt_bias_m)
         for i in range(3):
             ep = meas[i] - pos[i]
             innov2 += ep * ep

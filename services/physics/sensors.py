@@ -40,8 +40,8 @@ class NoiseParams:
     PX4 SITL's Gazebo GPS plugin wanders by (random walk 2 and 4 (m/s)/sqrt(Hz), decaying by 1/60 per 5 Hz
     sample, i.e. over ~12 s); the 30 s correlation is ours (a receiver's error wanders over tens of seconds).
     With it on, the vehicles fly where their GPS says they are, off their setpoints in truth by about the
-    bias; the autopilot fuses GPS height with a third of the baro's weight, so a vertical bias moves the
-    held altitude too (PX4 estimates a GNSS height bias against the baro; our estimator does not)."""
+    horizontal bias; the altitude stays the baro's (the autopilot learns GPS height's offset from it, as PX4
+    does with the baro as height reference)."""
 
     accel_mps2: float = 0.05
     gyro_radps: float = 0.003

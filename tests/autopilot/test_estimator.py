@@ -131,3 +131,24 @@ def test_given_a_gps_fix_resent_for_the_same_step_when_fed_twice_then_fused_once
     before = (once.pos, once.vel)
     once.on_gps(*older)
     assert (once.pos, once.vel) == before
+
+
+@pytest.mark.parametrize("learn", [True, False], ids=["bias-learned", "EKF_GPS_HB_K-0"])
+def test_given_gps_height_3m_off_the_baro_when_resting_then_the_altitude_stays_the_baros(learn):
+    """PX4 with the baro as height reference estimates a GNSS height bias: a GPS altitude 3 m off (a wandering
+    GPS error) leaves the altitude where the baro says it is. Without that (EKF_GPS_HB_K 0) GPS height pulls it."""
+    params = Params()
+    if not learn:
+        params.set("EKF_GPS_HB_K", 0.0)
+    lp = Loop(params=params, noise=0.0)
+    lp.converge()
+    on_gps = lp.ap.on_gps
+    lp.ap.on_gps = lambda t, fix, lat, lon, alt_mm, *rest: on_gps(t, fix, lat, lon, alt_mm + 3000, *rest)
+    lp.run(30.0)
+    e = lp.ap.est
+    err = abs(e.pos[2] - lp.quad.pos[2])
+    if learn:
+        assert err < 0.1, f"altitude {err:.2f} m off the truth"
+        assert e.gps_hgt_bias_m == pytest.approx(-3.0, abs=0.15)  # NED down: the GPS says 3 m higher
+    else:
+        assert err > 0.2 and e.gps_hgt_bias_m == 0.0  # pulled about 0.35 m at rest

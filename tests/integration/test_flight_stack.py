@@ -51,10 +51,12 @@ def test_stack_comes_up_with_every_vehicle_on_the_ground_and_live(world_watch):
             client.close()
 
 
-@pytest.mark.parametrize("clock, physics_args", [("lockstep", []), ("realtime", ["--realtime-batch", "2"])],
-                         ids=["lockstep", "realtime-batch2"])
+@pytest.mark.parametrize("clock, physics_args", [
+    ("lockstep", []), ("realtime", ["--realtime-batch", "2"]),
+    ("lockstep", ["--gps-bias-xy-m", "1", "--gps-bias-z-m", "2"])], ids=["lockstep", "realtime-batch2", "gps-error"])
 def test_takeoff_then_hold_altitude_within_half_a_metre_in_wind(world_watch, clock, physics_args):
-    """Also in real time with sensor frames batched by two (commands held for two steps): still within 0.5 m."""
+    """Also in real time with sensor frames batched by two (commands held for two steps), and with a GPS that
+    wanders about PX4 SITL's 1 m horizontally and 2 m vertically (the altitude is the baro's): within 0.5 m."""
     target = 10.0
     with local_stack(drones=1, clock=clock, extra={"physics": physics_args}) as stack:
         ww = world_watch(stack.session, stack.cfg.run)
