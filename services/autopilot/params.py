@@ -77,9 +77,9 @@ _TABLE = (
     Param("EKF_ATT_KI", 0.05, 0.0, 1.0, "1/s^2", "attitude: gyro bias correction gain"),
     Param("EKF_MAG_KP", 0.5, 0.0, 10.0, "1/s", "attitude: magnetometer heading correction gain"),
     Param("EKF_GPS_POS_K", 0.15, 0.0, 1.0, "-", "position correction per GPS fix (fraction of innovation)"),
-    Param("EKF_GPS_Z_K", 0.05, 0.0, 1.0, "-", "vertical position correction per GPS fix (baro carries the altitude)"),
+    Param("EKF_GPS_Z_K", 0.02, 0.0, 1.0, "-", "vertical position correction per GPS fix (baro carries the altitude)"),
     Param("EKF_GPS_VEL_K", 0.25, 0.0, 1.0, "-", "velocity correction per GPS fix"),
-    Param("EKF_GPS_HB_K", 0.05, 0.0, 1.0, "-", "GPS height bias learned per fix against the baro height (0: GPS "
+    Param("EKF_GPS_HB_K", 0.2, 0.0, 1.0, "-", "GPS height bias learned per fix against the baro height (0: GPS "
           "height corrects the altitude as it is)"),
     Param("EKF_BARO_K", 0.02, 0.0, 1.0, "-", "vertical position correction per baro sample"),
     Param("EKF_CONV_S", 1.0, 0.0, 30.0, "s", "good GPS time before the estimator reports converged"),

@@ -151,4 +151,4 @@ def test_given_gps_height_3m_off_the_baro_when_resting_then_the_altitude_stays_t
         assert err < 0.1, f"altitude {err:.2f} m off the truth"
         assert e.gps_hgt_bias_m == pytest.approx(-3.0, abs=0.15)  # NED down: the GPS says 3 m higher
     else:
-        assert err > 0.2 and e.gps_hgt_bias_m == 0.0  # pulled about 0.35 m at rest
+        assert err > 0.1 and e.gps_hgt_bias_m == 0.0  # pulled about 0.15 m at rest

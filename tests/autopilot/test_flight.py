@@ -252,9 +252,9 @@ def test_supervision_runs_after_the_control_steps_and_covers_every_one_of_them()
     ap.supervise()
     assert ap.cmd.state is not State.OFFBOARD  # the offboard-loss failsafe, now
     drawn = ap.battery.power(m1) * MAX_STEP_DT_S + ap.battery.power(m2) * 0.004  # the 1.5 s gap is clamped
-    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-12)
+    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-9)  # float rounding of the two draws
     ap.supervise()  # a second call without a control step does nothing
-    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-12)
+    assert e0 - ap.battery.energy_j == pytest.approx(drawn, rel=1e-9)
 
 
 @pytest.mark.parametrize("k", [1, 2, 5, 10])
