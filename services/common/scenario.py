@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from services.common import vehicle
 from services.physics import world as world_mod  # pure (no pybullet): the generator's own footprint rule
+from services.physics.sensors import MAX_GPS_BIAS_M, MAX_GPS_TAU_S, NoiseParams  # the sensor model's own limits
 from services.common.keys import MAX_DRONES, MAX_SEED
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
@@ -88,9 +89,9 @@ class GpsSpec(_Strict):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    bias_xy_m: float = Field(0.0, ge=0, le=50, description="stationary spread of the horizontal bias")
-    bias_z_m: float = Field(0.0, ge=0, le=50, description="stationary spread of the vertical bias")
-    bias_tau_s: float = Field(30.0, gt=0, le=3600, description="correlation time of the bias")
+    bias_xy_m: float = Field(0.0, ge=0, le=MAX_GPS_BIAS_M, description="stationary spread of the horizontal bias")
+    bias_z_m: float = Field(0.0, ge=0, le=MAX_GPS_BIAS_M, description="stationary spread of the vertical bias")
+    bias_tau_s: float = Field(NoiseParams.gps_bias_tau_s, gt=0, le=MAX_GPS_TAU_S, description="correlation time of the bias")
 
 
 class DroneSpec(_Strict):

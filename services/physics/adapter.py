@@ -89,9 +89,11 @@ class PhysicsSettings:
     realtime_drain: bool = True  # real time: the main thread drains actuator replies from a FIFO (False: callbacks)
     actuator_sub: str = "wildcard"  # "wildcard": one subscriber for every vehicle (one callback thread, ~10%
     # less physics CPU at 30 vehicles); "per-vehicle": one subscriber (and Zenoh callback thread) each
-    gps_bias_xy_m: float = 0.0  # the wandering GPS position error (sensors.NoiseParams): stationary spread,
-    gps_bias_z_m: float = 0.0  # horizontal and vertical (0: off) ...
-    gps_bias_tau_s: float = 30.0  # ... and correlation time
+    # the wandering GPS position error (sensors.NoiseParams): stationary spread horizontal and vertical (0: off),
+    # and correlation time; for runs whose scenario sets none
+    gps_bias_xy_m: float = sensors.NoiseParams.gps_bias_xy_m
+    gps_bias_z_m: float = sensors.NoiseParams.gps_bias_z_m
+    gps_bias_tau_s: float = sensors.NoiseParams.gps_bias_tau_s
 
     def noise(self) -> sensors.NoiseParams:
         """The sensors' noise: the defaults, with this process's GPS bias (ValueError naming a bad field)."""
@@ -112,11 +114,6 @@ class PhysicsSettings:
             raise ValueError(f"clock: {self.clock!r} is not one of {runspec.CLOCKS}")
         CoreConfig(rate_hz=self.rate_hz, gps_hz=self.gps_hz).validate()
         self.noise()
-        for name in ("gps_bias_xy_m", "gps_bias_z_m"):  # the scenario's limits (runspec, scenario.GpsSpec)
-            if getattr(self, name) > runspec.MAX_GPS_BIAS_M:
-                raise ValueError(f"{name}: {getattr(self, name)!r} is more than {runspec.MAX_GPS_BIAS_M:g} m")
-        if self.gps_bias_tau_s > runspec.MAX_GPS_TAU_S:
-            raise ValueError(f"gps_bias_tau_s: {self.gps_bias_tau_s!r} is more than {runspec.MAX_GPS_TAU_S:g} s")
         for name in ("telemetry_hz", "state_hz", "gps_hz"):
             hz = getattr(self, name)
             if hz <= 0 or self.rate_hz % hz:
@@ -244,9 +241,8 @@ class PhysicsAdapter:
         runtime.undeclare_all(self._decl)
 
     def _begin_run(self, spec: runspec.RunSpec) -> Run:
-        noise = self.s.noise() if spec.gps_bias is None else sensors.NoiseParams(
-            gps_bias_xy_m=spec.gps_bias[0], gps_bias_z_m=spec.gps_bias[1], gps_bias_tau_s=spec.gps_bias[2])
-        cfg = CoreConfig(rate_hz=self.s.rate_hz, seed=spec.seed, gusts=spec.gusts, gps_hz=self.s.gps_hz, noise=noise)
+        cfg = CoreConfig(rate_hz=self.s.rate_hz, seed=spec.seed, gusts=spec.gusts, gps_hz=self.s.gps_hz,
+                         noise=spec.gps_noise or self.s.noise())
         core = PhysicsCore(spec.world, spec.starts, cfg, wind_enu_mps=spec.wind_enu_mps)
         n = len(spec.starts)
         run = Run(spec, core, [Link() for _ in range(n)], [hil.HilPacker(system_id=i + 1, component_id=1)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from services.common import keys, vehicle
 
-from . import world as world_mod
+from . import sensors, world as world_mod
 
 CLOCKS = ("lockstep", "realtime")
 
@@ -34,7 +34,7 @@ class RunSpec:
     seed: int
     wind_enu_mps: tuple[float, float, float]
     gusts: bool = False
-    gps_bias: tuple[float, float, float] | None = None  # (xy m, z m, tau s) of the scenario; None: the process's
+    gps_noise: sensors.NoiseParams | None = None  # the scenario's GPS bias on the default noise; None: the process's
 
 
 def default_spec(run_id: str, world: world_mod.WorldDescription, drones: int, clock: str, seed: int,
@@ -167,16 +167,14 @@ def spec_from_start(payload, default_drones: int = 3) -> RunSpec:
     gusts = sc.get("gusts", False)
     if not isinstance(gusts, bool):
         raise SpecError(f"scenario.gusts: expected a boolean, got {gusts!r}")
-    return RunSpec(run_id, world, starts, clock, seed, wind, gusts, _gps_bias(sc.get("gps")))
+    return RunSpec(run_id, world, starts, clock, seed, wind, gusts, _gps_noise(sc.get("gps")))
 
 
-GPS_KEYS = ("bias_xy_m", "bias_z_m", "bias_tau_s")  # as services.common.scenario.GpsSpec
-MAX_GPS_BIAS_M = 50.0
-MAX_GPS_TAU_S = 3600.0
+GPS_KEYS = ("bias_xy_m", "bias_z_m", "bias_tau_s")  # scenario.gps (services.common.scenario.GpsSpec): NoiseParams' gps_*
 
 
-def _gps_bias(g) -> tuple[float, float, float] | None:
-    """``scenario.gps`` as (xy m, z m, tau s), or None when the scenario has none."""
+def _gps_noise(g) -> sensors.NoiseParams | None:
+    """``scenario.gps`` as the run's sensor noise (NoiseParams checks the values), or None when there is none."""
     if g is None:
         return None
     if not isinstance(g, dict):
@@ -184,10 +182,9 @@ def _gps_bias(g) -> tuple[float, float, float] | None:
     for k in g:
         if k not in GPS_KEYS:
             raise SpecError(f"scenario.gps.{k}: unknown (known: {list(GPS_KEYS)})")
-    xy, z, tau = (_num(g.get(k, d), f"scenario.gps.{k}") for k, d in zip(GPS_KEYS, (0.0, 0.0, 30.0)))
-    for k, v in (("bias_xy_m", xy), ("bias_z_m", z)):
-        if not 0.0 <= v <= MAX_GPS_BIAS_M:
-            raise SpecError(f"scenario.gps.{k}: {v} is not in [0, {MAX_GPS_BIAS_M:g}] m")
-    if not 0.0 < tau <= MAX_GPS_TAU_S:
-        raise SpecError(f"scenario.gps.bias_tau_s: {tau} is not in (0, {MAX_GPS_TAU_S:g}] s")
-    return (xy, z, tau)
+    try:
+        return sensors.NoiseParams(**{f"gps_{k}": _num(v, f"scenario.gps.{k}") for k, v in g.items()})
+    except ValueError as exc:  # "gps_bias_xy_m: ..." names NoiseParams' field: name the scenario's
+        if isinstance(exc, SpecError):
+            raise
+        raise SpecError(f"scenario.gps.{str(exc).removeprefix('gps_')}") from None

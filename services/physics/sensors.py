@@ -27,6 +27,8 @@ MAG_ENU_GAUSS = (mav.WORLD_MAG_NED_GAUSS[1], mav.WORLD_MAG_NED_GAUSS[0], -mav.WO
 
 
 SIGNED_NOISE = ("accel_bias_mps2", "gyro_bias_radps")  # the NoiseParams that may be negative (constant biases)
+MAX_GPS_BIAS_M = 50.0  # limits of the wandering GPS bias (also the scenario's, services.common.scenario.GpsSpec)
+MAX_GPS_TAU_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,11 @@ class NoiseParams:
                 raise ValueError(f"{name}: {v!r} is not a finite number")
             if name not in SIGNED_NOISE and v < 0:
                 raise ValueError(f"{name}: {v!r} must be >= 0")
-        if self.gps_bias_tau_s <= 0:
-            raise ValueError(f"gps_bias_tau_s: {self.gps_bias_tau_s!r} must be > 0")
+        for name in ("gps_bias_xy_m", "gps_bias_z_m"):
+            if getattr(self, name) > MAX_GPS_BIAS_M:
+                raise ValueError(f"{name}: {getattr(self, name)!r} is more than {MAX_GPS_BIAS_M:g} m")
+        if not 0 < self.gps_bias_tau_s <= MAX_GPS_TAU_S:  # a huge tau rounds exp(-T/tau) to 1: a bias stuck at 0
+            raise ValueError(f"gps_bias_tau_s: {self.gps_bias_tau_s!r} must be in (0, {MAX_GPS_TAU_S:g}] s")
 
 
 BARO_TOP_M = SEA_LEVEL_K / LAPSE_K_PER_M  # ~44.3 km: where the model's pressure reaches 0

@@ -6,7 +6,7 @@ import pytest
 
 from services.common import keys
 from services.common.scenario import load_scenario, builtin_names
-from services.physics import runspec, world as w
+from services.physics import runspec, sensors, world as w
 
 
 def test_minimal_start():
@@ -139,23 +139,29 @@ def test_every_builtin_scenario_starts_clear_of_the_obstacles(name):
     assert spec.starts == [tuple(d.start_enu_m) for d in sc.drones]
 
 
+def _bias(spec):
+    n = spec.gps_noise
+    return None if n is None else (n.gps_bias_xy_m, n.gps_bias_z_m, n.gps_bias_tau_s)
+
+
 def test_the_scenarios_gps_error_is_the_runs():
     """``scenario.gps`` (the control plane's GpsSpec, whole) is the run's; without it the process's own."""
     from services.common.scenario import GpsSpec
 
     base = {"world": {"rows": 3, "cols": 3, "spacing_m": 40.0}, "drones": [{"start_enu_m": [20, 2, 0]}]}
-    assert runspec.spec_from_start({"run_id": "r", "scenario": base}).gps_bias is None
+    assert runspec.spec_from_start({"run_id": "r", "scenario": base}).gps_noise is None
     spec = runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": {"bias_xy_m": 1.5}}})
-    assert spec.gps_bias == (1.5, 0.0, 30.0)
+    assert _bias(spec) == (1.5, 0.0, 30.0)
+    assert spec.gps_noise.gps_xy_m == sensors.NoiseParams().gps_xy_m  # the rest of the noise as by default
     full = GpsSpec(bias_xy_m=1.0, bias_z_m=2.0, bias_tau_s=12.0).model_dump(mode="json")
     assert set(full) == set(runspec.GPS_KEYS)
-    assert runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": full}}).gps_bias == (1.0, 2.0, 12.0)
+    assert _bias(runspec.spec_from_start({"run_id": "r", "scenario": {**base, "gps": full}})) == (1.0, 2.0, 12.0)
     # what the control plane sends: a scenario without gps carries null, so physics' own setting applies
     for name in builtin_names():
         sent = load_scenario(name).model_dump(mode="json")
-        assert sent["gps"] is None and runspec.spec_from_start({"run_id": "r", "scenario": sent}).gps_bias is None
+        assert sent["gps"] is None and runspec.spec_from_start({"run_id": "r", "scenario": sent}).gps_noise is None
     sent = load_scenario("sparse").model_copy(update={"gps": GpsSpec(bias_xy_m=2.0)}).model_dump(mode="json")
-    assert runspec.spec_from_start({"run_id": "r", "scenario": sent}).gps_bias == (2.0, 0.0, 30.0)
+    assert _bias(runspec.spec_from_start({"run_id": "r", "scenario": sent})) == (2.0, 0.0, 30.0)
     for name, field in GpsSpec.model_fields.items():  # the same limits on both sides
-        limit = runspec.MAX_GPS_TAU_S if name == "bias_tau_s" else runspec.MAX_GPS_BIAS_M
+        limit = sensors.MAX_GPS_TAU_S if name == "bias_tau_s" else sensors.MAX_GPS_BIAS_M
         assert any(getattr(m, "le", None) == limit for m in field.metadata), name
