@@ -29,7 +29,7 @@ from services.autopilot.core import Autopilot
 from services.autopilot.mavlink_iface import MavlinkInterface
 from services.autopilot.params import Params
 from services.autopilot.params import save_file as save_params_file
-from services.common import codec, keys, messages
+from services.common import codec, keys, messages, runtime
 from services.autopilot import fence, storage
 from services.common.messages import (AutopilotStatus, EstopAck, EstopCommand, FenceShape, RunAnnounce, SetpointTrace,
                                       VehicleFence)
@@ -174,7 +174,7 @@ class AutopilotAdapter:
     def bind_run(self, run: str) -> None:
         """(Re)declare every run-scoped key under ``run``."""
         s, vid = self.session, self.s.vehicle_id
-        self._undeclare(self._run_decl)
+        runtime.undeclare_all(self._run_decl)
         self.run = run
         self._act_pub = s.declare_publisher(keys.uav_key(run, vid, "sim_actuator"))
         self._out_pub = s.declare_publisher(keys.uav_key(run, vid, "mavlink_out"))
@@ -222,8 +222,8 @@ class AutopilotAdapter:
 
     def close(self) -> None:
         self._stop.set()
-        self._undeclare(self._run_decl)
-        self._undeclare(self._decl)
+        runtime.undeclare_all(self._run_decl)
+        runtime.undeclare_all(self._decl)
         for t in self._threads:
             t.join(timeout=2.0)
         for link in self.links:
@@ -232,15 +232,6 @@ class AutopilotAdapter:
                  self.iface.counts, self.rejects.total)
         log.info("autopilot %d estimator vs ground truth (HIL_STATE_QUATERNION): %s", self.s.vehicle_id,
                  self.iface.truth.summary())
-
-    @staticmethod
-    def _undeclare(items: list) -> None:
-        while items:
-            d = items.pop()
-            try:
-                d.undeclare()
-            except Exception:  # already closed
-                pass
 
     def status(self) -> AutopilotStatus:
         """What ``@ctl/autopilot/<id>/status`` answers (never called under the core lock: it takes it)."""
@@ -260,10 +251,7 @@ class AutopilotAdapter:
     def _on_status(self, query: zenoh.Query) -> None:
         """A status query (its payload, if any, is not read: garbage there changes nothing). Answered on this
         autopilot's own key, also for a wildcard query."""
-        try:
-            query.reply(self.status_key, codec.encode(self.status()))
-        except Exception as exc:  # closing, or the querier gone
-            log.warning("could not answer the status query on %s: %s", query.key_expr, exc)
+        runtime.reply(query, self.status(), self.status_key)
 
     def _on_sensor(self, sample: zenoh.Sample) -> None:
         # the lockstep critical path: the physics server waits for this reply before stepping, so it

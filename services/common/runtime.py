@@ -11,7 +11,7 @@ from typing import Iterator
 
 import zenoh
 
-from services.common import keys
+from services.common import codec, keys
 
 _LOG_FORMAT = "%(asctime)s %(levelname).1s %(name)s: %(message)s"
 
@@ -73,6 +73,17 @@ def session_scope(settings, cancel: threading.Event | None = None) -> Iterator[z
     finally:
         with contextlib.suppress(Exception):
             session.close()
+
+
+def reply(query: zenoh.Query, msg, key=None) -> bool:
+    """Answer ``query`` with the wire message ``msg`` on ``key`` (default: the query's own key expression, which
+    must then be a plain key); a failure (the session closing, the querier gone) is logged, never raised."""
+    try:
+        query.reply(query.key_expr if key is None else key, codec.encode(msg))
+        return True
+    except Exception as exc:  # noqa: BLE001
+        logging.getLogger("skylane.runtime").warning("could not answer the query on %s: %s", query.key_expr, exc)
+        return False
 
 
 def undeclare_all(entities: list) -> None:

@@ -58,12 +58,7 @@ class _Acker:
             self.run_id = run_id
 
     def _unbind(self) -> None:
-        for d in (self._sub, self._pub):
-            if d is not None:
-                try:
-                    d.undeclare()
-                except Exception:
-                    pass
+        runtime.undeclare_all([d for d in (self._pub, self._sub) if d is not None])  # the subscriber first
         self._sub = self._pub = None
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
@@ -182,13 +177,8 @@ class StandIn:
     def close(self) -> None:
         # Undeclare what rebinds the ackers first, so none declares a subscriber after it closed
         # (a callback subscriber still referenced at interpreter exit keeps the process from exiting).
-        for d in [*self._decl, *self._tokens]:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decl.clear()
-        self._tokens.clear()
+        runtime.undeclare_all(self._decl)  # reverse order: the announce subscriber first
+        runtime.undeclare_all(self._tokens)
         for q in self.held:
             try:
                 q.drop()

@@ -456,10 +456,7 @@ class PhysicsAdapter:
 
     @staticmethod
     def _reply(query: zenoh.Query, msg: messages.Message) -> None:
-        try:
-            query.reply(query.key_expr, codec.encode(msg))
-        except Exception as exc:
-            log.warning("could not reply to %s: %s", query.key_expr, exc)
+        runtime.reply(query, msg)
 
     def status(self) -> messages.PhysicsStatus:
         rejects, rejects_by_key = self.rejects.snapshot()  # under the Rejects lock: a callback may count one now

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 
 import zenoh
 
-from services.common import keys
+from services.common import keys, runtime
 from services.common.codec import Rejects, decode, DecodeError, encode
 from services.common.messages import MAX_FINISHED_RUNS, CollisionEvent, EstopCommand, PolicyStatus, RunAnnounce
 from services.common.scenario import Scenario, scenario_from_json
@@ -168,10 +168,7 @@ class PolicyService:
 
     # ------------------------------------------------------------------ Zenoh callbacks
     def _on_status(self, query: zenoh.Query) -> None:
-        try:
-            query.reply(self._status_key, encode(self.status()))
-        except Exception as exc:  # closing, or the querier gone
-            log.warning("could not answer the status query on %s: %s", query.key_expr, exc)
+        runtime.reply(query, self.status(), self._status_key)
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), sample.payload.to_bytes())
@@ -284,10 +281,5 @@ class PolicyService:
 
     def close(self) -> None:
         self.unbind("shutdown")
-        for d in (self._announce_sub, self._status_q):
-            if d is not None:
-                try:
-                    d.undeclare()
-                except Exception:
-                    pass
+        runtime.undeclare_all([d for d in (self._announce_sub, self._status_q) if d is not None])
         self._announce_sub = self._status_q = None

@@ -14,7 +14,7 @@ import time
 
 import zenoh
 
-from services.common import codec, keys
+from services.common import codec, keys, runtime
 from services.common.messages import RecorderStatus, RunAnnounce
 from services.recorder.pipeline import Pipeline, Sink
 
@@ -44,10 +44,7 @@ class RecorderAdapter:
 
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------------
     def _on_status(self, query: zenoh.Query) -> None:
-        try:
-            query.reply(self._status_key, codec.encode(self.status()))
-        except Exception:
-            log.exception("status reply failed")
+        runtime.reply(query, self.status(), self._status_key)
 
     def _on_announce(self, sample: zenoh.Sample) -> None:
         ann = self.rejects.decode(RunAnnounce, keys.run_announce_key(), sample.payload.to_bytes())

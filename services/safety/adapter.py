@@ -25,7 +25,7 @@ from contextlib import suppress
 
 import zenoh
 
-from services.common import codec, keys, messages
+from services.common import codec, keys, messages, runtime
 from services.common.mavlink import MavEndpoint, mavlink
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, MissionProgress, RunAnnounce,
                                       SafetyMetrics, SafetyStatus, VehicleFence, WorldState)
@@ -173,8 +173,7 @@ class SafetyAdapter:
     def _on_status(self, query: zenoh.Query) -> None:
         with self._lock:
             status = self.status()
-        with suppress(Exception):
-            query.reply(query.key_expr, codec.encode(status))
+        runtime.reply(query, status)
 
     # -- worker ---------------------------------------------------------------------------------
     def _run(self) -> None:
