@@ -12,8 +12,8 @@ from __future__ import annotations
 import struct
 
 from services.common.mavlink import mavlink
-from services.common.mavframe import (_CRC_EXTRA, _CRC_EXTRA_REV, _HDR, _REV8, _REV8_1, _REV16, STX1,  # noqa: F401
-                                     STX2, FrameError, crc_hqx, crc_mcrf4xx, split_frames, split_payloads)
+from services.common.mavframe import _HDR, _REV8, _REV8_1, _REV16, STX2, crc_hqx, crc_mcrf4xx
+from services.common.mavframe import FrameError, split_frames, split_payloads  # noqa: F401  (callers use them here)
 
 
 HIL_SENSOR_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR

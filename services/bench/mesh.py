@@ -27,13 +27,12 @@ def use_strategy_from_env() -> None:
 
 PEER = r"""
 import json, signal, sys, threading
-from services.bench.mesh import use_strategy_from_env
-from services.common.zenoh_settings import ZenohSettings
+from services.bench.mesh import _settings, use_strategy_from_env
 use_strategy_from_env()
 hub_ep, i, low = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *a: stop.set())
-with ZenohSettings(mode="peer", connect=[hub_ep], listen=["tcp/127.0.0.1:0"], gossip=True, low_latency=low).open() as s:
+with _settings(hub_ep, low).open() as s:
     pong = s.declare_publisher(f"mesh/{i}/pong")
     sub = s.declare_subscriber(f"mesh/{i}/ping", lambda smp: pong.put(json.dumps(
         {"zid": str(s.info.zid()), "peers": sorted(str(z) for z in s.info.peers_zid())})))

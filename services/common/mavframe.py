@@ -15,7 +15,6 @@ from array import array
 from services.common.mavlink import mavlink
 
 STX2 = 0xFD
-STX1 = 0xFE
 _HDR = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sys comp msgid(lo16) msgid(hi8)
 _REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
 

@@ -544,11 +544,8 @@ class PolicyStatus(Message):
     # MAX_FINISHED_RUNS, oldest first
 
     def check(self) -> str | None:
-        if self.run_id:
-            try:
-                keys.check_chunk(self.run_id, "run_id")
-            except keys.KeyError_ as exc:
-                return str(exc)
+        if self.run_id and (why := run_and_uavs_problem(self.run_id, ())):
+            return why
         if any(n < 0 for n in self.counters.values()):
             return "counters must be counts >= 0"
         return _rejects_problem(self.rejects_total, self.rejects_by_key)

@@ -20,7 +20,7 @@ import typing
 from dataclasses import dataclass
 
 from services.common import codec, keys
-from services.common.mavframe import FrameError, split_payloads
+from services.common.mavframe import STX2, FrameError, split_payloads
 from services.common.messages import (Clock, CollisionEvent, EstopAck, EstopCommand, Message, MissionProgress,
                                       SafetyEvent, SafetyMetrics, SetpointTrace, VehicleFence, VehicleState,
                                       WorldState)
@@ -53,7 +53,7 @@ RAW_ENCODING = "application/octet-stream"
 MAVLINK_CHANNEL_METADATA = {"protocol": "mavlink2", "dialect": "common"}
 #: Topic prefix of the channel that keeps payloads rejected on a typed channel (see ``invalid_topic``).
 INVALID_PREFIX = "@invalid/"
-MAVLINK2_STX = 0xFD
+MAVLINK2_STX = STX2
 MAVLINK2_MIN_FRAME = 12  # header 10 + checksum 2, empty payload
 
 
@@ -158,24 +158,14 @@ def recorded_json_schema(cls: type[Message]) -> dict:
     return schema
 
 
-def looks_like_mavlink2(payload: bytes) -> str | None:
-    """None if the payload starts like a MAVLink 2 frame, else the reason: only its length and first byte (the
-    recorder's verdict is ``mavlink2_problem``, which checks every frame and its CRC)."""
-    if len(payload) < MAVLINK2_MIN_FRAME:
-        return f"{len(payload)} bytes is shorter than a MAVLink 2 frame"
-    if payload[0] != MAVLINK2_STX:
-        return f"first byte 0x{payload[0]:02x} is not the MAVLink 2 start 0xfd"
-    return None
-
-
 def mavlink2_problem(payload: bytes) -> str | None:
     """None if the payload is one or more whole MAVLink 2 frames, each of a message of the ``common`` dialect with
     a good CRC (signed frames: the signature is not verified), else the reason: what the recorder keeps on a
     MAVLink channel. ``mavframe.split_payloads`` (C-speed CRC, a fast path for one frame) does the splitting."""
-    if len(payload) < MAVLINK2_MIN_FRAME or payload[0] != MAVLINK2_STX:
-        return looks_like_mavlink2(payload)
+    if not payload:  # the splitter's one silent case: no frame at all
+        return "empty payload: no MAVLink 2 frame"
     try:
-        split_payloads(payload if type(payload) is bytes else bytes(payload))
+        split_payloads(payload)
     except FrameError as exc:
         return f"not MAVLink 2 frames: {exc}"
     return None
